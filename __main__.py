@@ -1,0 +1,3 @@
+from vascsim.cli import main
+
+raise SystemExit(main())

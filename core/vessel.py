@@ -1,0 +1,277 @@
+"""The segmented vessel model: an ordered route of cylindrical segments plus its centreline.
+
+File format ``vascsim.vessel`` version 1 (see docs/formats.md). Every length is in metres.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vascsim.core.errors import InputError
+from vascsim.core.frames import arc_length, bishop_frames
+from vascsim.core.jsonio import check_header, read_json, seal, verify_hash, write_json
+
+FORMAT = "vascsim.vessel"
+VERSION = 1
+MIN_SEGMENTS = 2
+
+
+@dataclass(eq=False)
+class VesselModel:
+    """One route through a vessel, cut into ``segment_count`` cylinders.
+
+    Attributes:
+      segment_start_m: (N,) arc length where each segment starts, from the route's start.
+      segment_length_m: (N,) length of each segment.
+      segment_radius_m: (N,) radius of the cylinder of equal volume over the segment.
+      centreline_s_m: (M,) arc length of the centreline samples, 0 .. route length.
+      centreline_m: (M, 3) centreline points in the mesh frame.
+      tangent, normal, binormal: (M, 3) unit Bishop frame at each sample.
+      kappa_normal_1_m, kappa_binormal_1_m: (M,) Bishop curvatures k1 = T'.N, k2 = T'.B.
+      name: a label. source: provenance of the mesh (sha256, path, units). build: build settings.
+    """
+
+    segment_start_m: np.ndarray
+    segment_length_m: np.ndarray
+    segment_radius_m: np.ndarray
+    centreline_s_m: np.ndarray
+    centreline_m: np.ndarray
+    tangent: np.ndarray
+    normal: np.ndarray
+    binormal: np.ndarray
+    kappa_normal_1_m: np.ndarray
+    kappa_binormal_1_m: np.ndarray
+    name: str = "vessel"
+    source: dict = field(default_factory=dict)
+    build: dict = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        for f in ("segment_start_m", "segment_length_m", "segment_radius_m", "centreline_s_m", "centreline_m",
+                  "tangent", "normal", "binormal", "kappa_normal_1_m", "kappa_binormal_1_m"):
+            setattr(self, f, np.asarray(getattr(self, f), dtype=np.float64))
+        self.validate()
+
+    # ---- construction -------------------------------------------------------------------------------
+    @classmethod
+    def from_profile(cls, centreline_m, segment_radius_m, *, segment_length_m=None, name="vessel",
+                     source=None, build=None) -> "VesselModel":
+        """A model from a centreline polyline (M, 3) and per-segment radii; equal segment lengths by default."""
+        pts = np.asarray(centreline_m, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 2:
+            raise InputError("centreline must be an (M >= 2, 3) array of points in metres", field="centreline_m")
+        s = arc_length(pts)
+        radius = np.asarray(segment_radius_m, dtype=np.float64)
+        n = radius.shape[0]
+        if segment_length_m is None:
+            length = np.full(n, s[-1] / max(n, 1))
+        else:
+            length = np.asarray(segment_length_m, dtype=np.float64)
+        start = np.concatenate([[0.0], np.cumsum(length)[:-1]])
+        t, nn, b, k1, k2 = bishop_frames(pts, s)
+        return cls(start, length, radius, s, pts, t, nn, b, k1, k2, name=name, source=source or {},
+                   build=build or {})
+
+    @classmethod
+    def straight(cls, segment_radius_m, length_m: float, samples: int = 64, name="straight") -> "VesselModel":
+        """A straight vessel along +x (for tests and examples)."""
+        x = np.linspace(0.0, length_m, samples)
+        pts = np.stack([x, np.zeros_like(x), np.zeros_like(x)], axis=1)
+        return cls.from_profile(pts, segment_radius_m, name=name)
+
+    # ---- derived ------------------------------------------------------------------------------------
+    @property
+    def segment_count(self) -> int:
+        return int(self.segment_radius_m.shape[0])
+
+    @property
+    def route_length_m(self) -> float:
+        return float(self.segment_start_m[-1] + self.segment_length_m[-1])
+
+    @property
+    def segment_edges_m(self) -> np.ndarray:
+        """(N + 1,) arc length of the segment boundaries."""
+        return np.concatenate([self.segment_start_m, [self.route_length_m]])
+
+    @property
+    def curvature_1_m(self) -> np.ndarray:
+        return np.hypot(self.kappa_normal_1_m, self.kappa_binormal_1_m)
+
+    def segment_index(self, depth_m) -> np.ndarray:
+        """Segment containing each depth; -1 outside [0, route length] or NaN."""
+        d = np.asarray(depth_m, dtype=np.float64)
+        idx = np.searchsorted(self.segment_edges_m, d, side="right") - 1
+        idx = np.clip(idx, 0, self.segment_count - 1)
+        bad = ~np.isfinite(d) | (d < 0.0) | (d > self.route_length_m)
+        return np.where(bad, -1, idx)
+
+    def poiseuille_resistance(self, viscosity_Pa_s: float) -> np.ndarray:
+        """(N,) hydraulic resistance 8 eta L / (pi R^4) of each segment, Pa s / m^3."""
+        return 8.0 * viscosity_Pa_s * self.segment_length_m / (math.pi * self.segment_radius_m ** 4)
+
+    def with_radii(self, segment_radius_m) -> "VesselModel":
+        """A copy with other segment radii (e.g. calibrated ones)."""
+        d = self.to_dict()
+        for seg, r in zip(d["segments"], np.asarray(segment_radius_m, dtype=np.float64)):
+            seg["radius_m"] = float(r)
+        return VesselModel.from_dict(d)
+
+    # ---- validation ---------------------------------------------------------------------------------
+    def validate(self, file: str | None = None) -> None:
+        def bad(msg, fld):
+            raise InputError(msg, file=file, field=fld)
+
+        n = self.segment_radius_m.shape[0] if self.segment_radius_m.ndim == 1 else -1
+        if n < MIN_SEGMENTS:
+            bad(f"a vessel needs at least {MIN_SEGMENTS} segments, got {max(n, 0)}", "segments")
+        for name in ("segment_start_m", "segment_length_m"):
+            if getattr(self, name).shape != (n,):
+                bad(f"shape {getattr(self, name).shape} does not match {n} segments", name)
+        for name, arr in (("segment_start_m", self.segment_start_m), ("segment_length_m", self.segment_length_m),
+                          ("segment_radius_m", self.segment_radius_m)):
+            i = _first_nonfinite(arr)
+            if i is not None:
+                bad(f"segment {i}: value is not finite", name.replace("segment_", "segments[].", 1))
+        i = _first(self.segment_radius_m <= 0)
+        if i is not None:
+            bad(f"segment {i}: radius must be positive, got {self.segment_radius_m[i]!r}", "segments[].radius_m")
+        i = _first(self.segment_length_m <= 0)
+        if i is not None:
+            bad(f"segment {i}: length must be positive, got {self.segment_length_m[i]!r}", "segments[].length_m")
+        if abs(self.segment_start_m[0]) > 1e-12:
+            bad(f"segment 0 must start at 0 m, starts at {self.segment_start_m[0]!r}", "segments[].start_m")
+        ends = self.segment_start_m[:-1] + self.segment_length_m[:-1]
+        gap = np.abs(self.segment_start_m[1:] - ends)
+        i = _first(gap > 1e-9 * max(1.0, self.route_length_m) + 1e-12)
+        if i is not None:
+            bad(f"segment {i + 1}: start {self.segment_start_m[i + 1]!r} is not the end of segment {i} "
+                f"({ends[i]!r}); arc length must be contiguous and increasing", "segments[].start_m")
+        m = self.centreline_s_m.shape[0]
+        if self.centreline_s_m.ndim != 1 or m < 2:
+            bad("centreline needs at least 2 samples", "centreline.s_m")
+        for name in ("centreline_m", "tangent", "normal", "binormal"):
+            if getattr(self, name).shape != (m, 3):
+                bad(f"shape {getattr(self, name).shape}, expected ({m}, 3)", name)
+        for name in ("kappa_normal_1_m", "kappa_binormal_1_m"):
+            if getattr(self, name).shape != (m,):
+                bad(f"shape {getattr(self, name).shape}, expected ({m},)", name)
+        for name in ("centreline_s_m", "centreline_m", "tangent", "normal", "binormal", "kappa_normal_1_m",
+                     "kappa_binormal_1_m"):
+            if _first_nonfinite(getattr(self, name).ravel()) is not None:
+                bad("contains NaN or infinity", name)
+        i = _first(np.diff(self.centreline_s_m) <= 0)
+        if i is not None:
+            bad(f"sample {i + 1}: arc length is not increasing", "centreline.s_m")
+        if abs(self.centreline_s_m[-1] - self.route_length_m) > 1e-6 * self.route_length_m:
+            bad(f"centreline length {self.centreline_s_m[-1]!r} m differs from the segments' total "
+                f"{self.route_length_m!r} m", "centreline.s_m")
+
+    # ---- file format --------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        doc = {
+            "format": FORMAT,
+            "version": VERSION,
+            "name": self.name,
+            "route_length_m": self.route_length_m,
+            "segment_count": self.segment_count,
+            "source": self.source,
+            "build": self.build,
+            "segments": [
+                {"index": i, "start_m": float(s), "length_m": float(ln), "radius_m": float(r)}
+                for i, (s, ln, r) in enumerate(zip(self.segment_start_m, self.segment_length_m,
+                                                   self.segment_radius_m))
+            ],
+            "centreline": {
+                "s_m": self.centreline_s_m.tolist(),
+                "point_m": self.centreline_m.tolist(),
+                "tangent": self.tangent.tolist(),
+                "normal": self.normal.tolist(),
+                "binormal": self.binormal.tolist(),
+                "kappa_normal_1_m": self.kappa_normal_1_m.tolist(),
+                "kappa_binormal_1_m": self.kappa_binormal_1_m.tolist(),
+            },
+        }
+        if self.extra:
+            doc["extra"] = self.extra
+        return seal(doc)
+
+    @classmethod
+    def from_dict(cls, doc: Any, file: str | None = None, verify: bool = True) -> "VesselModel":
+        check_header(doc, FORMAT, (VERSION,), file)
+        if verify:
+            verify_hash(doc, file)
+        try:
+            segs = doc["segments"]
+            c = doc["centreline"]
+            if not isinstance(segs, list):
+                raise InputError("must be a list of segment objects", file=file, field="segments")
+
+            def col(key):
+                out = []
+                for i, s in enumerate(segs):
+                    v = s.get(key) if isinstance(s, dict) else None
+                    if not isinstance(v, (int, float)) or isinstance(v, bool):
+                        raise InputError(f"segment {i}: '{key}' must be a number, got {v!r}", file=file,
+                                         field=f"segments[{i}].{key}")
+                    out.append(float(v))
+                return np.array(out)
+
+            def arr(key, shape_tail=()):
+                try:
+                    a = np.asarray(c[key], dtype=np.float64)
+                except (TypeError, ValueError):
+                    raise InputError("must be an array of numbers", file=file, field=f"centreline.{key}") from None
+                return a
+
+            model = cls(col("start_m"), col("length_m"), col("radius_m"), arr("s_m"), arr("point_m"),
+                        arr("tangent"), arr("normal"), arr("binormal"), arr("kappa_normal_1_m"),
+                        arr("kappa_binormal_1_m"), name=str(doc.get("name", "vessel")),
+                        source=dict(doc.get("source", {})), build=dict(doc.get("build", {})),
+                        extra=dict(doc.get("extra", {})))
+        except KeyError as e:
+            raise InputError(f"missing key {e.args[0]!r}", file=file, field=str(e.args[0])) from None
+        except InputError as e:
+            if e.file is None:
+                raise InputError(e.message, file=file, field=e.field) from None
+            raise
+        return model
+
+    def save(self, path: str | Path) -> dict:
+        doc = self.to_dict()
+        write_json(path, doc, indent=None)
+        return doc
+
+    @classmethod
+    def load(cls, path: str | Path) -> "VesselModel":
+        return cls.from_dict(read_json(path), file=str(path))
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, VesselModel):
+            return NotImplemented
+        return self.to_dict() == other.to_dict()
+
+    def table(self, viscosity_Pa_s: float = 3.5e-3) -> str:
+        """A text table: index, start, length, radius and Poiseuille resistance per segment."""
+        rh = self.poiseuille_resistance(viscosity_Pa_s)
+        lines = [f"vessel '{self.name}': {self.segment_count} segments, route {self.route_length_m * 1e3:.2f} mm, "
+                 f"resistance at viscosity {viscosity_Pa_s:g} Pa s",
+                 f"{'index':>5} {'start_mm':>9} {'length_mm':>9} {'radius_mm':>9} {'resistance_Pa_s_m3':>19}"]
+        for i in range(self.segment_count):
+            lines.append(f"{i:5d} {self.segment_start_m[i] * 1e3:9.3f} {self.segment_length_m[i] * 1e3:9.3f} "
+                         f"{self.segment_radius_m[i] * 1e3:9.4f} {rh[i]:19.4e}")
+        lines.append(f"total resistance {rh.sum():.4e} Pa s/m^3")
+        return "\n".join(lines)
+
+
+def _first(mask) -> int | None:
+    idx = np.flatnonzero(mask)
+    return int(idx[0]) if idx.size else None
+
+
+def _first_nonfinite(arr) -> int | None:
+    return _first(~np.isfinite(np.asarray(arr, dtype=np.float64)))

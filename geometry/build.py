@@ -1,0 +1,405 @@
+"""Mesh -> route -> centreline -> cross-sections -> segments (method and limits: docs/geometry.md)."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.interpolate import splev, splprep
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+
+from vascsim.core.errors import InputError
+from vascsim.core.frames import arc_length, bishop_frames, resample_uniform
+from vascsim.core.hashing import file_sha256
+from vascsim.core.vessel import VesselModel
+from vascsim.geometry.sections import Slicer
+
+MESH_SUFFIXES = (".stl", ".obj", ".ply")
+MIN_EXTENT_M, MAX_EXTENT_M = 1.0e-3, 1.0   # plausible vessel mesh sizes
+
+
+@dataclass
+class Opening:
+    """An open end of the mesh: a boundary loop."""
+
+    index: int
+    vertex_ids: np.ndarray
+    centroid_m: np.ndarray
+    radius_m: float          # perimeter / (2 pi)
+    component: int
+
+    def describe(self) -> str:
+        c = self.centroid_m * 1e3
+        return (f"{self.index:3d}  centre ({c[0]:9.3f}, {c[1]:9.3f}, {c[2]:9.3f}) mm  "
+                f"radius {self.radius_m * 1e3:7.3f} mm  piece {self.component}")
+
+
+@dataclass
+class LoadedMesh:
+    mesh: object              # trimesh.Trimesh, in metres
+    path: str
+    sha256: str
+    units: str
+    repairs: list[str] = field(default_factory=list)
+    openings: list[Opening] = field(default_factory=list)
+    component_count: int = 1
+
+
+def load_mesh(path: str | Path, units: str | None = None) -> LoadedMesh:
+    """Load STL/OBJ/PLY, check it, repair what is safe (merge duplicates, winding, small holes), in metres."""
+    import trimesh
+
+    path = Path(path)
+    fname = str(path)
+    if not path.is_file():
+        raise InputError("mesh file not found", file=fname)
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise InputError(f"unsupported mesh type {path.suffix!r}; use STL, OBJ or PLY", file=fname)
+    if units not in (None, "m", "mm"):
+        raise InputError(f"units must be 'm' or 'mm', got {units!r}", field="--units")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            mesh = trimesh.load(fname, force="mesh", process=False)
+    except Exception as e:  # trimesh raises many types on malformed files
+        raise InputError(f"not a readable mesh ({type(e).__name__}: {str(e)[:120]})", file=fname) from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(getattr(mesh, "faces", [])) == 0:
+        raise InputError("the file holds no triangles (empty or not a mesh)", file=fname)
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    if not np.all(np.isfinite(v)):
+        bad = int(np.flatnonzero(~np.isfinite(v).all(axis=1))[0])
+        raise InputError(f"vertex {bad} has NaN or infinite coordinates", file=fname)
+    repairs: list[str] = []
+    ext = float(np.max(mesh.extents))
+    if units is None:
+        units = "mm" if ext > 2.0 else "m"
+        repairs.append(f"units not given: extents {ext:.4g} look like {units} (pass --units to be explicit)")
+    scale = 1e-3 if units == "mm" else 1.0
+    ext_m = ext * scale
+    if not (MIN_EXTENT_M <= ext_m <= MAX_EXTENT_M):
+        other = "mm" if units == "m" else "m"
+        raise InputError(f"largest extent is {ext_m:.4g} m with --units {units}, not a plausible vessel "
+                         f"({MIN_EXTENT_M:g}..{MAX_EXTENT_M:g} m): is the mesh in {other}?", file=fname)
+    nv0, nf0 = len(mesh.vertices), len(mesh.faces)
+    mesh = trimesh.Trimesh(v * scale, np.asarray(mesh.faces), process=False)
+    mesh.merge_vertices(digits_vertex=12)
+    mesh.update_faces(mesh.unique_faces())
+    mesh.update_faces(mesh.nondegenerate_faces())
+    mesh.remove_unreferenced_vertices()
+    if len(mesh.vertices) < nv0:
+        repairs.append(f"merged {nv0 - len(mesh.vertices)} duplicate vertices")
+    if len(mesh.faces) < nf0:
+        repairs.append(f"removed {nf0 - len(mesh.faces)} duplicate or degenerate faces")
+    if len(mesh.faces) < 8:
+        raise InputError("fewer than 8 usable triangles", file=fname)
+    if not mesh.is_winding_consistent:
+        trimesh.repair.fix_winding(mesh)
+        repairs.append("made the face winding consistent")
+    loaded = LoadedMesh(mesh, fname, file_sha256(path), units, repairs)
+    _fill_small_holes(loaded)
+    loaded.openings, loaded.component_count = find_openings(loaded.mesh)
+    return loaded
+
+
+def _boundary_loops(mesh):
+    """Directed boundary edges grouped into loops: list of (edge array (k, 2), vertex ids)."""
+    import trimesh
+
+    idx = trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)
+    if len(idx) == 0:
+        return []
+    edges = mesh.edges[idx]
+    verts, inv = np.unique(edges, return_inverse=True)
+    inv = inv.reshape(-1, 2)
+    g = coo_matrix((np.ones(len(inv)), (inv[:, 0], inv[:, 1])), shape=(len(verts), len(verts)))
+    n, lab = connected_components(g, directed=False)
+    loops = []
+    for c in range(n):
+        e = edges[lab[inv[:, 0]] == c]
+        vids, deg = np.unique(e, return_counts=True)
+        if len(e) >= 3 and np.all(deg == 2):  # a closed cycle; open cracks are not openings
+            loops.append((e, vids))
+    return loops
+
+
+def _fill_small_holes(loaded: LoadedMesh) -> None:
+    """Close boundary loops that are holes in the wall, not vessel ends: few edges, or small perimeter."""
+    import trimesh
+
+    mesh = loaded.mesh
+    loops = _boundary_loops(mesh)
+    if len(loops) < 2:
+        return
+    perim = [np.linalg.norm(mesh.vertices[e[:, 1]] - mesh.vertices[e[:, 0]], axis=1).sum() for e, _ in loops]
+    big = max(perim)
+    new_v = [mesh.vertices]
+    new_f = [mesh.faces]
+    nv = len(mesh.vertices)
+    filled = 0
+    for (e, vids), p in zip(loops, perim):
+        if len(e) <= 3 or p < 0.15 * big:
+            c = mesh.vertices[vids].mean(axis=0)
+            new_v.append(c[None])
+            new_f.append(np.stack([e[:, 1], e[:, 0], np.full(len(e), nv)], 1))
+            nv += 1
+            filled += 1
+    if filled:
+        loaded.mesh = trimesh.Trimesh(np.concatenate(new_v), np.concatenate(new_f), process=False)
+        loaded.repairs.append(f"filled {filled} small hole(s) in the wall")
+
+
+def find_openings(mesh) -> tuple[list[Opening], int]:
+    """Open ends (boundary loops), largest first, and the number of connected pieces (by shared vertices)."""
+    import trimesh
+
+    labels = np.full(len(mesh.vertices), -1)
+    comps = trimesh.graph.connected_components(mesh.edges, nodes=np.arange(len(mesh.vertices)), min_len=1)
+    for k, c in enumerate(comps):
+        labels[c] = k
+    out = []
+    for e, vids in _boundary_loops(mesh):
+        p = np.linalg.norm(mesh.vertices[e[:, 1]] - mesh.vertices[e[:, 0]], axis=1).sum()
+        out.append((p, vids))
+    out.sort(key=lambda x: -x[0])
+    return [Opening(i, vids, mesh.vertices[vids].mean(axis=0), p / (2 * math.pi), int(labels[vids[0]]))
+            for i, (p, vids) in enumerate(out)], len(comps)
+
+
+def _vertex_graph(mesh):
+    e = mesh.edges_unique
+    w = mesh.edges_unique_length
+    n = len(mesh.vertices)
+    return coo_matrix((np.concatenate([w, w]), (np.concatenate([e[:, 0], e[:, 1]]),
+                                                np.concatenate([e[:, 1], e[:, 0]]))), shape=(n, n)).tocsr()
+
+
+def choose_route(loaded: LoadedMesh, start: int | None, end: int | None):
+    """(opening A, opening B, geodesic distance field from A, graph)."""
+    ops = loaded.openings
+    fname = loaded.path
+    if len(ops) == 0:
+        raise InputError("the mesh is a closed surface (no openings): a catheter route needs two open ends. "
+                         "Cut the vessel's inlet and outlet open (e.g. clip planes in a mesh editor) and "
+                         "build again", file=fname)
+    if len(ops) == 1:
+        raise InputError("the mesh has only one opening: a route needs two open ends (no tube-like part)",
+                         file=fname)
+    for name, i in (("--from", start), ("--to", end)):
+        if i is not None and not (0 <= i < len(ops)):
+            raise InputError(f"opening {i} does not exist (the mesh has openings 0..{len(ops) - 1}; "
+                             f"list them with `vascsim vessel openings`)", field=name)
+    if start is not None and start == end:
+        raise InputError("--from and --to must be different openings", field="--to")
+    graph = _vertex_graph(loaded.mesh)
+    if start is None or end is None:
+        if loaded.component_count > 1 and (start is None and end is None):
+            raise InputError(f"the mesh has {loaded.component_count} disconnected pieces; choose the route's "
+                             f"openings with --from and --to (see `vascsim vessel openings`)", file=fname)
+        cand = [o.index for o in ops]
+        fixed = start if start is not None else end
+        dist = {}
+        for i in ([fixed] if fixed is not None else cand):
+            d = dijkstra(graph, indices=ops[i].vertex_ids, min_only=True)
+            for j in cand:
+                if j != i:
+                    dist[(i, j)] = float(np.min(d[ops[j].vertex_ids]))
+        finite = {k: v for k, v in dist.items() if np.isfinite(v)}
+        if not finite:
+            raise InputError("no two openings are connected through the mesh", file=fname)
+        a, b = max(finite, key=finite.get)
+        if fixed is not None and end is None:
+            start, end = fixed, b
+        elif fixed is not None:
+            start, end = b, fixed
+        else:
+            # by default the catheter enters at the wider end (access vessels are the larger ones)
+            start, end = (a, b) if ops[a].radius_m >= ops[b].radius_m else (b, a)
+    oa, ob = ops[start], ops[end]
+    if np.linalg.norm(oa.centroid_m - ob.centroid_m) < 0.5 * min(oa.radius_m, ob.radius_m):
+        raise InputError(f"openings {start} and {end} are concentric (radii {oa.radius_m * 1e3:.2f} and "
+                         f"{ob.radius_m * 1e3:.2f} mm around one centre): they are the outer and inner rim of "
+                         f"one end of a thick-walled phantom, not two ends of a lumen. vascsim needs the lumen "
+                         f"(inner) surface with both ends open", file=fname)
+    da, pred, _ = dijkstra(graph, indices=ops[start].vertex_ids, min_only=True, return_predecessors=True)
+    if not np.isfinite(np.min(da[ops[end].vertex_ids])):
+        raise InputError(f"openings {start} and {end} lie on disconnected pieces of the mesh", file=fname)
+    return ops[start], ops[end], da, pred, graph
+
+
+def _band_centreline(mesh, a: Opening, b: Opening, da, pred) -> np.ndarray:
+    """First centreline estimate: centroids of geodesic-distance bands (level sets from opening A)."""
+    v = mesh.vertices
+    target = b.vertex_ids[np.argmin(da[b.vertex_ids])]
+    path = [target]
+    while pred[path[-1]] >= 0:
+        path.append(pred[path[-1]])
+    path = np.array(path[::-1])
+    el = mesh.edges_unique_length
+    h = max(2.0 * np.percentile(el, 90), da[target] / 2000.0)
+    band = np.floor(da / h).astype(np.int64)
+    e = mesh.edges_unique
+    same = band[e[:, 0]] == band[e[:, 1]]
+    n = len(v)
+    g = coo_matrix((np.ones(same.sum()), (e[same, 0], e[same, 1])), shape=(n, n))
+    _, lab = connected_components(g, directed=False)
+    pts = [a.centroid_m]
+    for k in range(1, int(band[target])):
+        on = path[band[path] == k]
+        if on.size == 0:
+            continue
+        comp = np.bincount(lab[on]).argmax()
+        members = np.flatnonzero(lab == comp)
+        pts.append(v[members].mean(axis=0))
+    pts.append(b.centroid_m)
+    return np.array(pts)
+
+
+def _loop_normal(mesh, op: Opening) -> np.ndarray:
+    p = mesh.vertices[op.vertex_ids] - op.centroid_m
+    n = np.linalg.svd(p, full_matrices=False)[2][-1]
+    # point into the vessel: towards the vertices near the opening but off its plane
+    near = mesh.vertices[np.linalg.norm(mesh.vertices - op.centroid_m, axis=1) < 3 * op.radius_m]
+    if (near - op.centroid_m).mean(axis=0) @ n < 0:
+        n = -n
+    return n / np.linalg.norm(n)
+
+
+def _march_centreline(mesh, slicer: Slicer, a: Opening, b: Opening) -> np.ndarray | None:
+    """Centreline by marching cross-sections from opening A into the lumen until opening B.
+
+    Used where the surface distance between the openings is short although the lumen between them is
+    long (two ends that touch, as in a U-shaped arch whose ends lie in one base plane).
+    """
+    step = 0.3 * a.radius_m
+    pts = [a.centroid_m]
+    d = _loop_normal(mesh, a)
+    p = a.centroid_m + step * d
+    reach = 4.0 * max(a.radius_m, b.radius_m)
+    bn = _loop_normal(mesh, b)
+    misses = 0
+    for _ in range(20000):
+        sec = slicer.section(p, d, reach)
+        if not sec.valid:
+            # go straight on through short stretches without a clean loop (welded ends, bifurcations)
+            misses += 1
+            if misses * step > 2.0 * a.radius_m:
+                break
+            p = p + step * d
+            continue
+        misses = 0
+        c = sec.centroid_m
+        new_d = c - pts[-1]
+        if np.linalg.norm(new_d) > 0:
+            d = 0.5 * d + 0.5 * new_d / np.linalg.norm(new_d)
+            d /= np.linalg.norm(d)
+        pts.append(c)
+        if len(pts) > 8 and np.linalg.norm(c - b.centroid_m) < 1.5 * b.radius_m:
+            break
+        p = c + step * d
+    if np.linalg.norm(pts[-1] - b.centroid_m) > 2.0 * max(b.radius_m, step):
+        return None
+    pts.append(b.centroid_m)
+    return np.array(pts)
+
+
+def _smooth(points: np.ndarray, spacing: float, smooth_m: float) -> np.ndarray:
+    s = arc_length(points)
+    keep = np.concatenate([[True], np.diff(s) > 1e-12])
+    points, s = points[keep], s[keep]
+    k = min(3, len(points) - 1)
+    tck, _ = splprep(points.T, u=s / s[-1], s=len(points) * smooth_m ** 2, k=k)
+    dense = np.array(splev(np.linspace(0, 1, max(200, 4 * len(points))), tck)).T
+    dense[0], dense[-1] = points[0], points[-1]
+    count = max(16, int(math.ceil(arc_length(dense)[-1] / spacing)) + 1)
+    return resample_uniform(dense, count)[1]
+
+
+def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_count: int | None = 30,
+                 segment_length_m: float | None = None, start: int | None = None, end: int | None = None,
+                 refine_iterations: int = 3, name: str | None = None, progress=None) -> VesselModel:
+    """Build a segmented vessel model along one route of a surface mesh."""
+    loaded = load_mesh(mesh_path, units)
+    a, b, da, pred, _ = choose_route(loaded, start, end)
+    mesh = loaded.mesh
+    # orient normals outward (checked against the first centreline), as the cross-sections need
+    raw = _band_centreline(mesh, a, b, da, pred)
+    r_typ = float(np.median([a.radius_m, b.radius_m]))
+    method = "geodesic bands + perpendicular sections"
+    if arc_length(raw)[-1] < 2.0 * (a.radius_m + b.radius_m) or len(raw) < 4:
+        # the openings are close on the surface: follow the lumen instead
+        marched = _march_centreline(mesh, Slicer(mesh.vertices, mesh.faces, mesh.face_normals,
+                                                 mesh.face_adjacency), a, b)
+        if marched is None:
+            raise InputError(f"could not follow the lumen from opening {a.index} to opening {b.index}: "
+                             f"no tube-like part between them", file=loaded.path)
+        raw = marched
+        method = "marching sections + perpendicular sections"
+
+    spacing = max(r_typ / 2.0, arc_length(raw)[-1] / 400.0)
+    pts = _smooth(raw, spacing, 0.1 * r_typ)
+    fc = mesh.triangles_center
+    near = pts[np.argmin(((fc[:, None, :] - pts[None, ::max(1, len(pts) // 200), :]) ** 2).sum(-1), axis=1)
+               * max(1, len(pts) // 200)]
+    if np.sum(np.einsum("ij,ij->i", mesh.face_normals, fc - near)) < 0:
+        mesh.invert()
+        loaded.repairs.append("normals pointed inward: flipped them")
+    slicer = Slicer(mesh.vertices, mesh.faces, mesh.face_normals, mesh.face_adjacency)
+    reach = 6.0 * max(o.radius_m for o in loaded.openings)
+    for _ in range(refine_iterations):
+        s = arc_length(pts)
+        t, *_ = bishop_frames(pts, s)
+        new = pts.copy()
+        for k in range(1, len(pts) - 1):
+            sec = slicer.section(pts[k], t[k], reach)
+            if sec.valid:
+                new[k] = sec.centroid_m
+        pts = _smooth(new, spacing, 0.02 * r_typ)
+    s = arc_length(pts)
+    length = float(s[-1])
+    if segment_length_m is not None:
+        if not (segment_length_m > 0):
+            raise InputError("segment length must be positive", field="--segment-length-m")
+        segment_count = max(2, int(round(length / segment_length_m)))
+    if segment_count is None or segment_count < 2:
+        raise InputError(f"need at least 2 segments, got {segment_count}", field="--segments")
+    t, n, bn, k1, k2 = bishop_frames(pts, s)
+    # cross-sections at sub-samples of each segment (midpoint rule for the mean area)
+    edges = np.linspace(0.0, length, segment_count + 1)
+    seg_len = length / segment_count
+    # fine sub-samples: the midpoint rule must resolve sudden steps of the radius inside a segment
+    step = max(0.05 * r_typ, length / 1500.0)
+    sub = max(4, int(math.ceil(seg_len / step)))
+    q = ((np.arange(segment_count)[:, None] + (np.arange(sub)[None, :] + 0.5) / sub) * seg_len).ravel()
+    qp = np.stack([np.interp(q, s, pts[:, j]) for j in range(3)], 1)
+    qt = np.stack([np.interp(q, s, t[:, j]) for j in range(3)], 1)
+    area = np.full(q.shape, np.nan)
+    for k in range(len(q)):
+        sec = slicer.section(qp[k], qt[k], reach)
+        if sec.valid:
+            area[k] = sec.area_m2
+        if progress is not None:
+            progress(k + 1, len(q))
+    ok = np.isfinite(area)
+    if ok.mean() < 0.5:
+        raise InputError(f"only {ok.mean():.0%} of the cross-sections along the route are closed loops around "
+                         f"the centreline: no tube-like part between openings {a.index} and {b.index}",
+                         file=loaded.path)
+    if not ok.all():
+        area[~ok] = np.interp(q[~ok], q[ok], area[ok])
+        loaded.repairs.append(f"{int((~ok).sum())} of {len(q)} cross-sections were not closed loops "
+                              f"(bifurcation or end zones): interpolated from neighbours")
+    mean_area = area.reshape(segment_count, sub).mean(axis=1)
+    radius = np.sqrt(mean_area / math.pi)
+    model = VesselModel(edges[:-1], np.full(segment_count, seg_len), radius, s, pts, t, n, bn, k1, k2,
+                        name=name or Path(mesh_path).stem,
+                        source={"mesh_sha256": loaded.sha256, "mesh_file": Path(mesh_path).name,
+                                "units": loaded.units},
+                        build={"segment_count": segment_count, "segment_length_m": seg_len,
+                               "from_opening": a.index, "to_opening": b.index,
+                               "samples_per_segment": sub, "refine_iterations": refine_iterations,
+                               "repairs": loaded.repairs, "method": method})
+    return model

@@ -1,0 +1,104 @@
+"""Plane cross-sections of a triangle mesh: the closed loop around a point, its area and centroid."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+
+@dataclass
+class Section:
+    valid: bool
+    area_m2: float = float("nan")
+    centroid_m: np.ndarray | None = None
+    max_radius_m: float = float("nan")
+
+
+class Slicer:
+    """Cross-sections of one mesh. Arrays are copied once; each call is vectorised over the faces."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, face_normals: np.ndarray,
+                 face_adjacency: np.ndarray):
+        self.v = np.asarray(vertices, dtype=np.float64)
+        self.f = np.asarray(faces, dtype=np.int64)
+        self.fn = np.asarray(face_normals, dtype=np.float64)
+        self.adj = np.asarray(face_adjacency, dtype=np.int64)
+        self.centroids = self.v[self.f].mean(axis=1)
+
+    def section(self, origin: np.ndarray, normal: np.ndarray, max_distance_m: float | None = None) -> Section:
+        """The smallest closed loop of the plane (origin, normal) that winds once around ``origin``."""
+        o = np.asarray(origin, dtype=np.float64)
+        nrm = np.asarray(normal, dtype=np.float64)
+        nrm = nrm / np.linalg.norm(nrm)
+        d = (self.v - o) @ nrm
+        d = np.where(d == 0.0, 1e-15, d)
+        df = d[self.f]
+        crossing = (df.min(axis=1) < 0) & (df.max(axis=1) > 0)
+        if max_distance_m is not None:
+            crossing &= np.linalg.norm(self.centroids - o, axis=1) < max_distance_m
+        fi = np.flatnonzero(crossing)
+        if fi.size < 3:
+            return Section(False)
+        tri = self.v[self.f[fi]]          # (k, 3, 3)
+        dd = df[fi]                      # (k, 3)
+        pts = []
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            sc = (dd[:, a] < 0) != (dd[:, b] < 0)
+            den = dd[:, a] - dd[:, b]
+            t = dd[:, a] / np.where(sc, den, 1.0)
+            p = tri[:, a] + t[:, None] * (tri[:, b] - tri[:, a])
+            pts.append((sc, p))
+        # each crossing face has exactly two sign-changing edges
+        mask = np.stack([m for m, _ in pts], 1)
+        allp = np.stack([p for _, p in pts], 1)  # (k, 3 edges, 3)
+        order = np.argsort(~mask, axis=1, kind="stable")[:, :2]
+        p1 = np.take_along_axis(allp, order[:, 0:1, None], 1)[:, 0]
+        p2 = np.take_along_axis(allp, order[:, 1:2, None], 1)[:, 0]
+        # orient every piece so that the face's outward normal lies to the right of travel
+        e = p2 - p1
+        m = self.fn[fi] - (self.fn[fi] @ nrm)[:, None] * nrm
+        flip = np.einsum("ij,ij->i", np.cross(e, nrm), m) < 0
+        p1, p2 = np.where(flip[:, None], p2, p1), np.where(flip[:, None], p1, p2)
+        # connected pieces: adjacent crossing faces
+        local = -np.ones(len(self.f), dtype=np.int64)
+        local[fi] = np.arange(fi.size)
+        la, lb = local[self.adj[:, 0]], local[self.adj[:, 1]]
+        keep = (la >= 0) & (lb >= 0)
+        g = coo_matrix((np.ones(keep.sum()), (la[keep], lb[keep])), shape=(fi.size, fi.size))
+        ncomp, labels = connected_components(g, directed=False)
+        # in-plane coordinates
+        u = np.cross(nrm, [1.0, 0.0, 0.0])
+        if np.linalg.norm(u) < 0.1:
+            u = np.cross(nrm, [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        w = np.cross(nrm, u)
+        x1 = np.stack([(p1 - o) @ u, (p1 - o) @ w], 1)
+        x2 = np.stack([(p2 - o) @ u, (p2 - o) @ w], 1)
+        cross = x1[:, 0] * x2[:, 1] - x1[:, 1] * x2[:, 0]
+        dot = (x1 * x2).sum(1)
+        ang = np.arctan2(cross, dot)
+        wind = np.bincount(labels, weights=ang, minlength=ncomp) / (2 * np.pi)
+        area = 0.5 * np.bincount(labels, weights=cross, minlength=ncomp)
+        # a closed loop of crossing faces is a cycle: as many adjacencies as faces (an open arc has one less)
+        nodes = np.bincount(labels, minlength=ncomp)
+        links = np.bincount(labels[la[keep]], minlength=ncomp)
+        best = None
+        for c in range(ncomp):
+            closed = links[c] == nodes[c] and abs(abs(wind[c]) - 1.0) < 0.2
+            # a loop broken by a crack in the mesh (an unconnected edge) still winds almost exactly once
+            nearly = links[c] >= nodes[c] - 2 and abs(abs(wind[c]) - 1.0) < 0.03
+            if (closed or nearly) and abs(area[c]) > 0:
+                if best is None or abs(area[c]) < abs(area[best]):
+                    best = c
+        if best is None:
+            return Section(False)
+        sel = labels == best
+        a = area[best]
+        cx = np.sum((x1[sel, 0] + x2[sel, 0]) * cross[sel]) / (6.0 * a)
+        cy = np.sum((x1[sel, 1] + x2[sel, 1]) * cross[sel]) / (6.0 * a)
+        centroid = o + cx * u + cy * w
+        rmax = float(np.sqrt(((x1[sel] - [cx, cy]) ** 2).sum(1)).max())
+        return Section(True, float(abs(a)), centroid, rmax)

@@ -1,0 +1,133 @@
+"""Synthetic vessels with exact ground truth: straight, tapered, stenosis, curved arch, paper-like.
+
+Each is a centreline c(s), a radius profile r(s) sampled at the mesh rings (the surface is linear between
+rings), and an open triangulated tube. The truth of a segment is the radius of the cylinder of equal volume,
+sqrt(mean r(s)^2), integrated exactly over the piecewise-linear profile.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from vascsim.core.errors import InputError
+from vascsim.core.frames import arc_length, bishop_frames
+
+SYNTH_KINDS = ("straight", "tapered", "stenosis", "curved", "paper")
+
+
+@dataclass
+class SynthVessel:
+    """A synthetic tube: its mesh arrays (metres) and its exact profile."""
+
+    kind: str
+    vertices_m: np.ndarray      # (V, 3)
+    faces: np.ndarray           # (F, 3) int, outward normals
+    ring_s_m: np.ndarray        # (K,) arc length of each ring along the centreline
+    ring_radius_m: np.ndarray   # (K,) radius of each ring
+    centreline_m: np.ndarray    # (K, 3)
+
+    @property
+    def route_length_m(self) -> float:
+        return float(self.ring_s_m[-1])
+
+    def radius_at(self, s_m) -> np.ndarray:
+        return np.interp(s_m, self.ring_s_m, self.ring_radius_m)
+
+    def segment_radius_m(self, segment_count: int) -> np.ndarray:
+        """Exact equal-volume radius of each of ``segment_count`` equal segments."""
+        edges = np.linspace(0.0, self.route_length_m, segment_count + 1)
+        return np.array([math.sqrt(_mean_sq(self.ring_s_m, self.ring_radius_m, a, b))
+                         for a, b in zip(edges[:-1], edges[1:])])
+
+    def truth(self) -> dict:
+        return {"kind": self.kind, "route_length_m": self.route_length_m, "units": "m",
+                "profile": {"s_m": self.ring_s_m.tolist(), "radius_m": self.ring_radius_m.tolist()}}
+
+    def trimesh(self):
+        import trimesh
+
+        return trimesh.Trimesh(self.vertices_m, self.faces, process=False)
+
+
+def _mean_sq(s, r, a, b) -> float:
+    """Mean of r(s)^2 over [a, b] for piecewise-linear r (exact: r^2 is quadratic on each piece)."""
+    knots = np.concatenate([[a], s[(s > a) & (s < b)], [b]])
+    ra = np.interp(knots, s, r)
+    r0, r1 = ra[:-1], ra[1:]
+    h = np.diff(knots)
+    return float(np.sum(h * (r0 * r0 + r0 * r1 + r1 * r1) / 3.0) / (b - a))
+
+
+def _paper_segment_values(rng: np.random.Generator) -> np.ndarray:
+    """Paper-like radii of 30 segments (m): about 3 mm, a sudden narrowing at segment 15, and thinner,
+    more variable after segment 20 (segments numbered from 1 as in the paper's Fig. 7)."""
+    r = np.empty(30)
+    r[:14] = 3.0e-3 - 0.08e-3 * np.abs(np.sin(np.arange(14) * 0.7))
+    r[14:20] = 2.15e-3 + 0.04e-3 * np.cos(np.arange(6))
+    r[20:] = 1.85e-3 + 0.18e-3 * rng.uniform(-1.0, 1.0, 10)
+    r[27] = 1.55e-3  # the second narrowing (collision peak at segment 28 in the paper's Fig. 8)
+    return r
+
+
+def _profile(kind: str, s: np.ndarray, length: float) -> np.ndarray:
+    if kind in ("straight", "curved"):
+        return np.full_like(s, 3.0e-3)
+    if kind == "tapered":
+        return 3.5e-3 + (2.0e-3 - 3.5e-3) * s / length
+    if kind == "stenosis":
+        return 3.0e-3 * (1.0 - 0.5 * np.exp(-0.5 * ((s - 0.5 * length) / 3.0e-3) ** 2))
+    raise AssertionError(kind)
+
+
+def synth_vessel(kind: str, ring_vertices: int = 64, seed: int = 7) -> SynthVessel:
+    """Build a synthetic vessel of ``kind`` (one of SYNTH_KINDS) with ``ring_vertices`` per ring."""
+    if kind not in SYNTH_KINDS:
+        raise InputError(f"unknown synthetic vessel {kind!r}; choose one of {', '.join(SYNTH_KINDS)}",
+                         field="KIND")
+    if ring_vertices < 8:
+        raise InputError("need at least 8 vertices per ring", field="ring_vertices")
+    if kind == "curved":
+        leg, rc = 15e-3, 25e-3
+        n_leg, n_arc = 16, 80
+        a = np.linspace(0.0, leg, n_leg, endpoint=False)
+        th = np.linspace(0.0, math.pi, n_arc, endpoint=False)
+        b = np.linspace(0.0, leg, n_leg)
+        p1 = np.stack([np.zeros_like(a), a, np.zeros_like(a)], 1)
+        p2 = np.stack([rc - rc * np.cos(th), leg + rc * np.sin(th), np.zeros_like(th)], 1)
+        p3 = np.stack([np.full_like(b, 2 * rc), leg - b, np.zeros_like(b)], 1)
+        centre = np.concatenate([p1, p2, p3])
+        s = arc_length(centre)
+        radius = _profile(kind, s, s[-1])
+    elif kind == "paper":
+        seg_r = _paper_segment_values(np.random.default_rng(seed))
+        seg_len = 1.5e-3
+        length = 30 * seg_len
+        ramp = 0.1e-3  # a sudden but finite step between segments
+        knots_s, knots_r = [0.0], [seg_r[0]]
+        for i in range(30):
+            a, b = i * seg_len, (i + 1) * seg_len
+            knots_s += [a + ramp / 2 if i else a, b - ramp / 2 if i < 29 else b]
+            knots_r += [seg_r[i], seg_r[i]]
+        ks, kr = np.array(knots_s[1:]), np.array(knots_r[1:])
+        s = np.unique(np.concatenate([np.linspace(0, length, 301), ks]))
+        radius = np.interp(s, ks, kr)
+        centre = np.stack([s, np.zeros_like(s), np.zeros_like(s)], 1)
+    else:
+        length = 40e-3
+        s = np.linspace(0.0, length, 161)
+        radius = _profile(kind, s, length)
+        centre = np.stack([s, np.zeros_like(s), np.zeros_like(s)], 1)
+    t, n, b, _, _ = bishop_frames(centre, s)
+    phi = np.linspace(0.0, 2 * math.pi, ring_vertices, endpoint=False)
+    ring = np.cos(phi)[None, :, None] * n[:, None, :] + np.sin(phi)[None, :, None] * b[:, None, :]
+    verts = centre[:, None, :] + radius[:, None, None] * ring
+    k, m = len(s), ring_vertices
+    idx = np.arange(k * m).reshape(k, m)
+    a0, a1 = idx[:-1], np.roll(idx[:-1], -1, axis=1)
+    b0, b1 = idx[1:], np.roll(idx[1:], -1, axis=1)
+    # (n, b, t) is right-handed, so (a0, a1, b1) winds outward
+    faces = np.concatenate([np.stack([a0, a1, b1], -1).reshape(-1, 3), np.stack([a0, b1, b0], -1).reshape(-1, 3)])
+    return SynthVessel(kind, verts.reshape(-1, 3), faces.astype(np.int64), s, radius, centre)
