@@ -46,14 +46,14 @@ class Params:
     viscosity_Pa_s: float = 3.5e-3
     catheter_radius_m: float = 1.25e-3
     tip_radius_m: float = 1.25e-3
-    tip_bend_rad: float = 0.35
+    tip_bend_rad: float = 0.22
     tip_bend_length_m: float = 5.0e-3
     segment_pressure_drop_Pa: float = 0.8
     flow_m3_s: float = 6.9e-6
     shear_coefficient: float = 2.0 * math.pi
     flow_direction: float = 1.0
     blood_density_kg_m3: float = 1060.0
-    contact_stiffness_N_m: float = 500.0
+    contact_stiffness_N_m: float = 200.0
     contact_damping_N_s_m: float = 0.5
     contact_smoothing_m: float = 5.0e-5
     friction_coefficient: float = 0.1

@@ -66,9 +66,9 @@ def _paper_segment_values(rng: np.random.Generator) -> np.ndarray:
     more variable after segment 20 (segments numbered from 1 as in the paper's Fig. 7)."""
     r = np.empty(30)
     r[:14] = 3.0e-3 - 0.08e-3 * np.abs(np.sin(np.arange(14) * 0.7))
-    r[14:20] = 2.15e-3 + 0.04e-3 * np.cos(np.arange(6))
-    r[20:] = 1.85e-3 + 0.18e-3 * rng.uniform(-1.0, 1.0, 10)
-    r[27] = 1.55e-3  # the second narrowing (collision peak at segment 28 in the paper's Fig. 8)
+    r[14:20] = 2.3e-3 + 0.03e-3 * np.cos(np.arange(6))
+    r[20:] = 1.95e-3 + 0.15e-3 * rng.uniform(-1.0, 1.0, 10)
+    r[27] = 1.6e-3  # the second narrowing (collision peak at segment 28 in the paper's Fig. 8)
     return r
 
 

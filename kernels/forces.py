@@ -1,0 +1,321 @@
+"""Warp kernels of the force model (equations: docs/model.md; NumPy twin: vascsim.core.forcemodel).
+
+Kernel arguments are grouped as model inputs (static vessel arrays), data inputs (``_in``) and data
+outputs (``_out``). A parameter set is a row of ``params_in`` (columns: core.forcemodel.PARAM_COLUMNS);
+step (b, t) uses row ``b % P``, or row ``b * T + t`` when there is one row per step (Jacobian rows in one
+reverse pass). Scalars are generic (float32 or float64).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from vascsim.core.forcemodel import COL, ORIENT_EPS_M
+
+wp.set_module_options({"enable_backward": True})
+
+C_ETA = wp.constant(COL["viscosity_Pa_s"])
+C_DP = wp.constant(COL["segment_pressure_drop_Pa"])
+C_Q = wp.constant(COL["flow_m3_s"])
+C_A = wp.constant(COL["catheter_radius_m"])
+C_RT = wp.constant(COL["tip_radius_m"])
+C_PHI = wp.constant(COL["tip_bend_rad"])
+C_LB = wp.constant(COL["tip_bend_length_m"])
+C_K = wp.constant(COL["shear_coefficient"])
+C_FD = wp.constant(COL["flow_direction"])
+C_RHO = wp.constant(COL["blood_density_kg_m3"])
+C_KC = wp.constant(COL["contact_stiffness_N_m"])
+C_CD = wp.constant(COL["contact_damping_N_s_m"])
+C_H = wp.constant(COL["contact_smoothing_m"])
+C_MU = wp.constant(COL["friction_coefficient"])
+C_VEPS = wp.constant(COL["friction_velocity_m_s"])
+C_OFF = wp.constant(COL["force_offset_N"])
+C_MU0 = wp.constant(COL["carreau_mu0_Pa_s"])
+C_LAM = wp.constant(COL["carreau_lambda_s"])
+C_NN = wp.constant(COL["carreau_n"])
+
+FLAG_OUT_OF_VESSEL = wp.constant(1)
+FLAG_CONTACT = wp.constant(2)
+FLAG_RE_OUT_OF_RANGE = wp.constant(4)
+
+
+@wp.func
+def find_interval(x: Any, edges: wp.array(dtype=Any), count: int):
+    """i with edges[i] <= x < edges[i + 1], clamped to [0, count - 2] (binary search, O(log count))."""
+    lo = int(0)
+    hi = count - 1
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if edges[mid] <= x:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+@wp.func
+def lerp_at(x: Any, xs: wp.array(dtype=Any), ys: wp.array(dtype=Any), count: int):
+    j = find_interval(x, xs, count)
+    w = (x - xs[j]) / (xs[j + 1] - xs[j])
+    w = wp.clamp(w, type(x)(0.0), type(x)(1.0))
+    return ys[j] + w * (ys[j + 1] - ys[j])
+
+
+@wp.kernel
+def segment_tables_kernel(
+    # Model:
+    seg_length: wp.array(dtype=Any),
+    radius0: wp.array(dtype=Any),
+    mode: int,
+    carreau: int,
+    # Data in:
+    params_in: wp.array2d(dtype=Any),
+    correction_in: wp.array2d(dtype=Any),
+    # Data out:
+    radius_out: wp.array2d(dtype=Any),
+    eta_out: wp.array2d(dtype=Any),
+    rh_out: wp.array2d(dtype=Any),
+    u_out: wp.array2d(dtype=Any),
+    alpha_out: wp.array2d(dtype=Any),
+    beta_out: wp.array2d(dtype=Any),
+    cum_rh_out: wp.array2d(dtype=Any),
+    cum_rh0_out: wp.array2d(dtype=Any),
+    cum_alpha_out: wp.array2d(dtype=Any),
+    cum_beta_out: wp.array2d(dtype=Any),
+):
+    """One thread per parameter set: per-segment tables and their prefix sums (N is small)."""
+    p = wp.tid()
+    n = seg_length.shape[0]
+    crow = p % correction_in.shape[0]
+    eta0 = params_in[p, C_ETA]
+    a = params_in[p, C_A]
+    fd = params_in[p, C_FD]
+    k = params_in[p, C_K]
+    q = params_in[p, C_Q]
+    one = type(eta0)(1.0)
+    pi = type(eta0)(wp.pi)
+    s_rh = eta0 * type(eta0)(0.0)
+    s_rh0 = s_rh
+    s_al = s_rh
+    s_be = s_rh
+    cum_rh_out[p, 0] = s_rh
+    cum_rh0_out[p, 0] = s_rh
+    cum_alpha_out[p, 0] = s_rh
+    cum_beta_out[p, 0] = s_rh
+    for i in range(n):
+        L = seg_length[i]
+        R = radius0[i] * (one + correction_in[crow, i])
+        R2 = R * R
+        R4 = R2 * R2
+        eta = eta0
+        rh = eta0 * type(eta0)(0.0)
+        rh0 = rh
+        u = rh
+        al = rh
+        be = rh
+        if mode == 0:
+            rh = type(eta0)(8.0) * eta * L / (pi * R4)
+            rh0 = rh
+            u = fd * params_in[p, C_DP] * (R2 - a * a) / (type(eta0)(4.0) * eta * L)
+            al = k * eta * u
+            be = -k * eta
+        else:
+            if carreau != 0:
+                gam = type(eta0)(4.0) * q / (pi * R2 * R)
+                lg = params_in[p, C_LAM] * gam
+                eta = eta0 + (params_in[p, C_MU0] - eta0) * wp.pow(one + lg * lg, (params_in[p, C_NN] - one) * type(eta0)(0.5))
+            lnk = wp.log(R / a)
+            a2 = a * a
+            D = R4 - a2 * a2 - (R2 - a2) * (R2 - a2) / lnk
+            rh = type(eta0)(8.0) * eta * L / (pi * D)
+            rh0 = type(eta0)(8.0) * eta * L / (pi * R4)
+            u = fd * type(eta0)(2.0) * q * (R2 - a2) / (pi * R4)
+            g = type(eta0)(0.5) * pi * (type(eta0)(-2.0) * a2 + (R2 - a2) / lnk)
+            qc = type(eta0)(2.0) * pi * ((R2 - a2) * type(eta0)(0.25) - a2 * lnk * type(eta0)(0.5)) / lnk
+            on = one
+            if k == type(eta0)(0.0):
+                on = type(eta0)(0.0)
+            al = on * type(eta0)(8.0) * eta * g * fd * q / (pi * D)
+            be = -on * (type(eta0)(8.0) * eta * g * qc / (pi * D) + type(eta0)(2.0) * pi * eta / lnk)
+        radius_out[p, i] = R
+        eta_out[p, i] = eta
+        rh_out[p, i] = rh
+        u_out[p, i] = u
+        alpha_out[p, i] = al
+        beta_out[p, i] = be
+        s_rh = s_rh + rh
+        s_rh0 = s_rh0 + rh0
+        s_al = s_al + L * al
+        s_be = s_be + L * be
+        cum_rh_out[p, i + 1] = s_rh
+        cum_rh0_out[p, i + 1] = s_rh0
+        cum_alpha_out[p, i + 1] = s_al
+        cum_beta_out[p, i + 1] = s_be
+
+
+@wp.func
+def contact_axial(params_in: wp.array2d(dtype=Any), p: int, R_loc: Any, dR: Any, k1: Any, k2: Any, ang: Any,
+                  v: Any):
+    """(axial contact force, normal force) of the tip ball on the wall (docs/model.md, "Contact")."""
+    zero = type(v)(0.0)
+    one = type(v)(1.0)
+    rt = params_in[p, C_RT]
+    phi = params_in[p, C_PHI]
+    lb = params_in[p, C_LB]
+    h = params_in[p, C_H]
+    kc = params_in[p, C_KC]
+    sp = wp.sin(phi)
+    ca = wp.cos(ang)
+    sa = wp.sin(ang)
+    ox = lb * sp * ca - type(v)(0.5) * lb * lb * k1
+    oy = lb * sp * sa - type(v)(0.5) * lb * lb * k2
+    eps = type(v)(ORIENT_EPS_M)
+    on = wp.sqrt(ox * ox + oy * oy + eps * eps)
+    delta = on + rt - R_loc
+    pen = zero
+    if delta > zero:
+        if delta < h:
+            pen = kc * delta * delta / (type(v)(2.0) * h)
+        else:
+            pen = kc * (delta - type(v)(0.5) * h)
+    act = wp.clamp(delta / h, zero, one)
+    fn = wp.max(pen + params_in[p, C_CD] * act * (-dR * v), zero)
+    ex = sp * ca - lb * k1
+    ey = sp * sa - lb * k2
+    cosang = (ox * ex + oy * ey) / on
+    axial = fn * (cosang - dR) / wp.sqrt(one + dR * dR) + params_in[p, C_MU] * fn * wp.tanh(v / params_in[p, C_VEPS])
+    return axial, fn
+
+
+@wp.kernel
+def rollout_kernel(
+    # Model:
+    seg_edges: wp.array(dtype=Any),
+    seg_mid: wp.array(dtype=Any),
+    cl_s: wp.array(dtype=Any),
+    cl_k1: wp.array(dtype=Any),
+    cl_k2: wp.array(dtype=Any),
+    mode: int,
+    param_per_step: int,
+    # Data in:
+    params_in: wp.array2d(dtype=Any),
+    radius_in: wp.array2d(dtype=Any),
+    eta_in: wp.array2d(dtype=Any),
+    rh_in: wp.array2d(dtype=Any),
+    u_in: wp.array2d(dtype=Any),
+    alpha_in: wp.array2d(dtype=Any),
+    beta_in: wp.array2d(dtype=Any),
+    cum_rh_in: wp.array2d(dtype=Any),
+    cum_rh0_in: wp.array2d(dtype=Any),
+    cum_alpha_in: wp.array2d(dtype=Any),
+    cum_beta_in: wp.array2d(dtype=Any),
+    depth_in: wp.array2d(dtype=Any),
+    velocity_in: wp.array2d(dtype=Any),
+    angle_in: wp.array2d(dtype=Any),
+    # Data out:
+    segment_out: wp.array2d(dtype=wp.int32),
+    flags_out: wp.array2d(dtype=wp.int32),
+    rh_out: wp.array2d(dtype=Any),
+    total_rh_out: wp.array2d(dtype=Any),
+    blood_u_out: wp.array2d(dtype=Any),
+    rel_u_out: wp.array2d(dtype=Any),
+    drag_out: wp.array2d(dtype=Any),
+    shear_out: wp.array2d(dtype=Any),
+    contact_out: wp.array2d(dtype=Any),
+    normal_out: wp.array2d(dtype=Any),
+    force_out: wp.array2d(dtype=Any),
+):
+    """One thread per insertion step: segment lookup, drag, shear (prefix sums), contact, total."""
+    b, t = wp.tid()
+    steps = depth_in.shape[1]
+    p = b % params_in.shape[0]
+    if param_per_step != 0:
+        p = b * steps + t
+    d = depth_in[b, t]
+    v = velocity_in[b, t]
+    ang = angle_in[b, t]
+    zero = type(d)(0.0)
+    n = seg_mid.shape[0]
+    length = seg_edges[n]
+    if not (d >= zero and d <= length and wp.isfinite(v) and wp.isfinite(ang)):
+        # outside the route (or NaN): a defined answer, no out-of-bounds read
+        segment_out[b, t] = -1
+        flags_out[b, t] = FLAG_OUT_OF_VESSEL
+        rh_out[b, t] = zero
+        total_rh_out[b, t] = zero
+        blood_u_out[b, t] = zero
+        rel_u_out[b, t] = zero
+        drag_out[b, t] = zero
+        shear_out[b, t] = zero
+        contact_out[b, t] = zero
+        normal_out[b, t] = zero
+        force_out[b, t] = zero
+        return
+    i = find_interval(d, seg_edges, n + 1)
+    a = params_in[p, C_A]
+    eta = eta_in[p, i]
+    u = u_in[p, i]
+    vrel = u - v
+    flags = int(0)
+    drag = type(d)(-6.0) * type(d)(wp.pi) * eta * a * vrel
+    if mode != 0:
+        re = params_in[p, C_RHO] * wp.abs(vrel) * type(d)(2.0) * a / eta
+        if re > type(d)(1000.0):
+            flags = flags | FLAG_RE_OUT_OF_RANGE
+        drag = drag * (type(d)(1.0) + type(d)(0.15) * wp.pow(re + type(d)(1.0e-30), type(d)(0.687)))
+    ls = d - seg_edges[i]
+    shear = -(cum_alpha_in[p, i] + cum_beta_in[p, i] * v + ls * (alpha_in[p, i] + beta_in[p, i] * v))
+    # local wall radius: linear between segment midpoints, constant beyond the end midpoints
+    j = find_interval(d, seg_mid, n)
+    w = (d - seg_mid[j]) / (seg_mid[j + 1] - seg_mid[j])
+    dR = (radius_in[p, j + 1] - radius_in[p, j]) / (seg_mid[j + 1] - seg_mid[j])
+    if w < zero or w > type(d)(1.0):
+        dR = zero
+    w = wp.clamp(w, zero, type(d)(1.0))
+    R_loc = radius_in[p, j] + w * (radius_in[p, j + 1] - radius_in[p, j])
+    m = cl_s.shape[0]
+    k1 = lerp_at(d, cl_s, cl_k1, m)
+    k2 = lerp_at(d, cl_s, cl_k2, m)
+    contact, fn = contact_axial(params_in, p, R_loc, dR, k1, k2, ang, v)
+    if fn > zero:
+        flags = flags | FLAG_CONTACT
+    segment_out[b, t] = i
+    flags_out[b, t] = flags
+    rh_out[b, t] = rh_in[p, i]
+    total_rh_out[b, t] = cum_rh_in[p, i + 1] + (cum_rh0_in[p, n] - cum_rh0_in[p, i + 1])
+    blood_u_out[b, t] = u
+    rel_u_out[b, t] = vrel
+    drag_out[b, t] = drag
+    shear_out[b, t] = shear
+    contact_out[b, t] = contact
+    normal_out[b, t] = fn
+    force_out[b, t] = drag + shear + contact + params_in[p, C_OFF]
+
+
+@wp.kernel
+def squared_error_kernel(
+    # Data in:
+    force_in: wp.array2d(dtype=Any),
+    measured_in: wp.array2d(dtype=Any),
+    weight_in: wp.array2d(dtype=Any),
+    # Data out:
+    partial_out: wp.array(dtype=Any),
+):
+    """Per-insertion partial sums of w (F - F_measured)^2 (one thread per insertion; no shared address)."""
+    b = wp.tid()
+    s = force_in[b, 0] * type(force_in[b, 0])(0.0)
+    for t in range(force_in.shape[1]):
+        r = force_in[b, t] - measured_in[b, t]
+        s = s + weight_in[b, t] * r * r
+    partial_out[b] = s
+
+
+@wp.kernel
+def sum_kernel(x_in: wp.array(dtype=Any), total_out: wp.array(dtype=Any)):
+    """Sum of the per-insertion partials by one thread: B additions, no atomics."""
+    s = x_in[0] * type(x_in[0])(0.0)
+    for i in range(x_in.shape[0]):
+        s = s + x_in[i]
+    total_out[0] = s

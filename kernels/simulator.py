@@ -1,0 +1,226 @@
+"""Python API of the kernels: ``Simulator(vessel, params, device).rollout(depth_m, ...) -> Forces``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+import warp as wp
+
+from vascsim.core.errors import InputError
+from vascsim.core.forcemodel import PARAM_COLUMNS, mode_id, pack_params
+from vascsim.core.motion import motion_profile, velocity_from_depth
+from vascsim.core.params import Params
+from vascsim.core.vessel import VesselModel
+from vascsim.kernels import forces as K
+
+wp.config.quiet = True
+
+TABLE_NAMES = ("radius", "eta", "rh", "u", "alpha", "beta", "cum_rh", "cum_rh0", "cum_alpha", "cum_beta")
+OUTPUT_NAMES = ("segment", "flags", "resistance_Pa_s_m3", "total_resistance_Pa_s_m3", "blood_velocity_m_s",
+                "relative_velocity_m_s", "drag_N", "shear_N", "contact_N", "contact_normal_N", "force_N")
+
+
+@dataclass
+class Forces:
+    """Per-step outputs, each (B, T). Forces in N, positive resisting insertion.
+
+    flags: bit 0 depth outside the route (all forces 0), bit 1 tip touching the wall, bit 2 Reynolds
+    number beyond the drag law's range (physical mode).
+    """
+
+    segment: np.ndarray
+    flags: np.ndarray
+    resistance_Pa_s_m3: np.ndarray
+    total_resistance_Pa_s_m3: np.ndarray
+    blood_velocity_m_s: np.ndarray
+    relative_velocity_m_s: np.ndarray
+    drag_N: np.ndarray
+    shear_N: np.ndarray
+    contact_N: np.ndarray
+    contact_normal_N: np.ndarray
+    force_N: np.ndarray
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+class Simulator:
+    """B catheter insertions of T steps through one vessel, on "cpu" or "cuda".
+
+    Args:
+      vessel: the segmented vessel. params: default parameter set. mode: "paper" or "physical".
+      device: Warp device. dtype: np.float32 (simulation) or np.float64 (checks, calibration).
+    """
+
+    def __init__(self, vessel: VesselModel, params: Params | None = None, mode: str = "paper",
+                 device: str | None = None, dtype=np.float32):
+        wp.init()
+        self.vessel = vessel
+        self.params = params or Params()
+        self.mode = mode
+        self.mode_id = mode_id(mode)
+        self.device = wp.get_device(device)
+        self.np_dtype = np.dtype(dtype)
+        self.wp_dtype = {np.dtype(np.float32): wp.float32, np.dtype(np.float64): wp.float64}[self.np_dtype]
+        v = vessel
+        mid = v.segment_start_m + 0.5 * v.segment_length_m
+        arr = lambda x: wp.array(np.ascontiguousarray(x, dtype=self.np_dtype), dtype=self.wp_dtype,  # noqa: E731
+                                 device=self.device)
+        # Model: static vessel arrays
+        self.seg_edges = arr(v.segment_edges_m)
+        self.seg_mid = arr(mid)
+        self.seg_length = arr(v.segment_length_m)
+        self.radius0 = arr(v.segment_radius_m)
+        self.cl_s = arr(v.centreline_s_m)
+        self.cl_k1 = arr(v.kappa_normal_1_m)
+        self.cl_k2 = arr(v.kappa_binormal_1_m)
+
+    # ---- parameters ---------------------------------------------------------------------------------
+    def pack(self, params=None) -> np.ndarray:
+        """(P, K) packed parameter rows from None (default), a Params, a list of Params or an array."""
+        if params is None:
+            params = self.params
+        if isinstance(params, Params):
+            return pack_params(params)[None, :]
+        if isinstance(params, (list, tuple)) and params and isinstance(params[0], Params):
+            return np.stack([pack_params(p) for p in params])
+        a = np.asarray(params, dtype=np.float64)
+        if a.ndim == 1:
+            a = a[None, :]
+        if a.ndim != 2 or a.shape[1] != len(PARAM_COLUMNS):
+            raise InputError(f"packed parameters must be (P, {len(PARAM_COLUMNS)}), got {a.shape}", field="params")
+        return a
+
+    def array(self, x, requires_grad=False, dtype=None):
+        return wp.array(np.ascontiguousarray(x, dtype=self.np_dtype if dtype is None else dtype),
+                        dtype=self.wp_dtype if dtype is None else wp.int32, device=self.device,
+                        requires_grad=requires_grad)
+
+    # ---- launchers ----------------------------------------------------------------------------------
+    def launch_tables(self, params_wp, correction_wp, requires_grad=False) -> dict:
+        """Run the per-segment table kernel: one thread per parameter set."""
+        P, n = params_wp.shape[0], self.vessel.segment_count
+        carreau = int(self.params.viscosity_model == "carreau")
+        tabs = {}
+        for name in TABLE_NAMES:
+            width = n + 1 if name.startswith("cum_") else n
+            tabs[name] = wp.zeros((P, width), dtype=self.wp_dtype, device=self.device, requires_grad=requires_grad)
+        wp.launch(K.segment_tables_kernel, dim=P,
+                  inputs=[self.seg_length, self.radius0, self.mode_id, carreau, params_wp, correction_wp],
+                  outputs=[tabs[k] for k in TABLE_NAMES], device=self.device)
+        return tabs
+
+    def launch_rollout(self, tabs, params_wp, depth_wp, velocity_wp, angle_wp, param_per_step=False,
+                       requires_grad=False) -> dict:
+        """Run the step kernel: one thread per (insertion, step)."""
+        B, T = depth_wp.shape
+        out = {}
+        for name in OUTPUT_NAMES:
+            if name in ("segment", "flags"):
+                out[name] = wp.zeros((B, T), dtype=wp.int32, device=self.device)
+            else:
+                out[name] = wp.zeros((B, T), dtype=self.wp_dtype, device=self.device, requires_grad=requires_grad)
+        wp.launch(K.rollout_kernel, dim=(B, T),
+                  inputs=[self.seg_edges, self.seg_mid, self.cl_s, self.cl_k1, self.cl_k2, self.mode_id,
+                          int(param_per_step), params_wp] + [tabs[k] for k in TABLE_NAMES]
+                         + [depth_wp, velocity_wp, angle_wp],
+                  outputs=[out[k] for k in OUTPUT_NAMES], device=self.device)
+        return out
+
+    # ---- user API -----------------------------------------------------------------------------------
+    def check_inputs(self, depth_m, velocity_m_s, angle_rad, dt_s):
+        d = np.asarray(depth_m, dtype=np.float64)
+        if d.ndim == 1:
+            d = d[None, :]
+        if d.ndim != 2:
+            raise InputError(f"depth must be (B, T), got shape {d.shape}", field="depth_m")
+        if velocity_m_s is None:
+            if dt_s is None:
+                raise InputError("give velocity_m_s or dt_s (to derive the velocity from depth)", field="dt_s")
+            if not dt_s > 0:
+                raise InputError(f"dt must be positive, got {dt_s!r}", field="dt_s")
+            v = velocity_from_depth(np.nan_to_num(d), dt_s) if d.shape[1] > 1 else np.zeros_like(d)
+        else:
+            v = np.broadcast_to(np.asarray(velocity_m_s, dtype=np.float64).reshape(d.shape if np.ndim(velocity_m_s) == 2 else (1, -1) if np.ndim(velocity_m_s) == 1 else d.shape), d.shape)
+        a = np.zeros_like(d) if angle_rad is None else np.asarray(angle_rad, dtype=np.float64)
+        if a.ndim == 1:
+            a = a[None, :]
+        for name, x in (("velocity_m_s", v), ("angle_rad", a)):
+            if x.shape != d.shape:
+                raise InputError(f"shape {x.shape} does not match depth {d.shape}", field=name)
+        return d, v, a
+
+    def rollout(self, depth_m, velocity_m_s=None, angle_rad=None, *, dt_s=None, params=None,
+                radius_correction=None) -> Forces:
+        """Forces of B insertions. depth_m, velocity_m_s, angle_rad: (B, T) or (T,); params: P rows that
+        broadcast over insertions (insertion b uses row b % P); radius_correction: (P, N) or (N,)."""
+        d, v, a = self.check_inputs(depth_m, velocity_m_s, angle_rad, dt_s)
+        pk = self.pack(params)
+        corr = self.correction(radius_correction, pk.shape[0])
+        pw, cw = self.array(pk), self.array(corr)
+        tabs = self.launch_tables(pw, cw)
+        out = self.launch_rollout(tabs, pw, self.array(d), self.array(v), self.array(a))
+        return Forces(**{k: out[k].numpy() for k in OUTPUT_NAMES})
+
+    def correction(self, radius_correction, P: int) -> np.ndarray:
+        n = self.vessel.segment_count
+        if radius_correction is None:
+            return np.zeros((1, n))
+        c = np.asarray(radius_correction, dtype=np.float64)
+        if c.ndim == 1:
+            c = c[None, :]
+        if c.ndim != 2 or c.shape[1] != n:
+            raise InputError(f"radius_correction must be (P, {n}), got {c.shape}", field="radius_correction")
+        if np.any(~np.isfinite(c)) or np.any(c <= -1.0):
+            raise InputError("radius corrections must be finite and > -1 (a positive radius)",
+                             field="radius_correction")
+        return c
+
+    def tape_rollout(self, depth_m, velocity_m_s=None, angle_rad=None, *, dt_s=None, params=None,
+                     radius_correction=None, param_per_step=False):
+        """Taped forward pass for gradients. Returns (tape, params_wp, correction_wp, outputs dict)."""
+        d, v, a = self.check_inputs(depth_m, velocity_m_s, angle_rad, dt_s)
+        pk = self.pack(params)
+        corr = self.correction(radius_correction, pk.shape[0])
+        pw = self.array(pk, requires_grad=True)
+        cw = self.array(corr, requires_grad=True)
+        dw, vw, aw = self.array(d), self.array(v), self.array(a)
+        tape = wp.Tape()
+        with tape:
+            tabs = self.launch_tables(pw, cw, requires_grad=True)
+            out = self.launch_rollout(tabs, pw, dw, vw, aw, param_per_step=param_per_step, requires_grad=True)
+        return tape, pw, cw, out
+
+    def loss_and_grad(self, depth_m, measured_force_N, velocity_m_s=None, angle_rad=None, *, dt_s=None,
+                      weight=None, params=None, radius_correction=None):
+        """Squared-error loss sum w (F - F_meas)^2 and its gradients.
+
+        Returns (loss, d loss / d packed params (P, K), d loss / d radius corrections (P, N)).
+        """
+        tape, pw, cw, out = self.tape_rollout(depth_m, velocity_m_s, angle_rad, dt_s=dt_s, params=params,
+                                              radius_correction=radius_correction)
+        B, T = out["force_N"].shape
+        meas = np.broadcast_to(np.asarray(measured_force_N, dtype=np.float64), (B, T))
+        w = np.ones((B, T)) if weight is None else np.broadcast_to(np.asarray(weight, dtype=np.float64), (B, T))
+        partial = wp.zeros(B, dtype=self.wp_dtype, device=self.device, requires_grad=True)
+        loss = wp.zeros(1, dtype=self.wp_dtype, device=self.device, requires_grad=True)
+        with tape:
+            wp.launch(K.squared_error_kernel, dim=B, inputs=[out["force_N"], self.array(meas), self.array(w)],
+                      outputs=[partial], device=self.device)
+            wp.launch(K.sum_kernel, dim=1, inputs=[partial], outputs=[loss], device=self.device)
+        tape.backward(loss=loss)
+        return float(loss.numpy()[0]), pw.grad.numpy().copy(), cw.grad.numpy().copy()
+
+
+def motion_batch(kind: str, batch: int, steps: int, dt_s: float, vessel: VesselModel, seed: int = 0,
+                 speed_m_s: float = 0.01):
+    """(depth_m, angle_rad), each (B, T), of B generated insertions with varied speeds (seeded)."""
+    rng = np.random.default_rng(seed)
+    depth = np.empty((batch, steps))
+    angle = np.empty((batch, steps))
+    for b in range(batch):
+        sp = speed_m_s * rng.uniform(0.5, 1.5)
+        depth[b], angle[b] = motion_profile(kind, steps, dt_s, vessel.route_length_m, speed_m_s=sp,
+                                            seed=seed * 100003 + b)
+    return depth, angle
