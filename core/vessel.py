@@ -119,7 +119,7 @@ class VesselModel:
         d = self.to_dict()
         for seg, r in zip(d["segments"], np.asarray(segment_radius_m, dtype=np.float64)):
             seg["radius_m"] = float(r)
-        return VesselModel.from_dict(d)
+        return VesselModel.from_dict(d, verify=False)
 
     # ---- validation ---------------------------------------------------------------------------------
     def validate(self, file: str | None = None) -> None:

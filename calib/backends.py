@@ -1,0 +1,208 @@
+"""Two autodiff bridges to the Warp rollout with one interface: residuals(theta) and jacobian(theta).
+
+torch: a ``torch.autograd.Function`` around the Warp tape. jax: ``jax.custom_vjp`` whose forward and
+backward call the Warp tape through ``jax.pure_callback``. The Jacobian comes from ONE reverse pass: every
+force sample gets its own copy of the parameter row (the kernels' per-step parameter dimension), every
+output is seeded with 1, and each copy's gradient is that sample's row of dF/d(row); the framework's own
+autodiff then chains it through the parameterisation theta -> row.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from vascsim.calib.problem import Problem
+from vascsim.core.forcemodel import COL, PARAM_COLUMNS
+
+K = len(PARAM_COLUMNS)
+
+
+class Backend:
+    name = "base"
+
+    def __init__(self, problem: Problem):
+        self.pb = problem
+        self.evaluations = 0
+        self.jacobians = 0
+
+    def residuals(self, theta) -> np.ndarray:
+        raise NotImplementedError
+
+    def jacobian(self, theta) -> np.ndarray:
+        raise NotImplementedError
+
+
+# ----------------------------------------------------------------------------------------------------
+class TorchBackend(Backend):
+    name = "torch"
+
+    def __init__(self, problem: Problem):
+        super().__init__(problem)
+        import torch
+
+        self.torch = torch
+        pb = problem
+
+        class WarpForces(torch.autograd.Function):
+            @staticmethod
+            def forward(ctx, rows, corr):
+                ctx.save_for_backward(rows, corr)
+                return torch.from_numpy(pb.forces_np(rows.detach().numpy(), corr.detach().numpy()).copy())
+
+            @staticmethod
+            def backward(ctx, g):
+                rows, corr = ctx.saved_tensors
+                gr, gc = pb.vjp_np(rows.detach().numpy(), corr.detach().numpy(), g.detach().numpy())
+                return torch.from_numpy(gr.copy()), torch.from_numpy(gc.copy())
+
+        self.WarpForces = WarpForces
+        base = torch.from_numpy(pb.base_row.copy())
+        r0 = torch.from_numpy(pb.R0.copy())
+        names = list(pb.names)
+
+        def rows_of(theta):
+            row = base.clone()
+            corr = torch.zeros(pb.vessel.segment_count, dtype=torch.float64)
+            row_parts = {}
+            for k, n in enumerate(names):
+                x = theta[k]
+                if n == "log_viscosity":
+                    row_parts[COL["viscosity_Pa_s"]] = torch.exp(x)
+                elif n.startswith("radius["):
+                    i = int(n[7:-1])
+                    corr = corr + torch.nn.functional.one_hot(torch.tensor(i), pb.vessel.segment_count).double() * (
+                        (pb.a + (r0[i] - pb.a) * torch.exp(x)) / r0[i] - 1.0)
+                elif n == "log_pressure_drop":
+                    row_parts[COL["segment_pressure_drop_Pa"]] = torch.exp(x)
+                elif n == "log_flow":
+                    row_parts[COL["flow_m3_s"]] = torch.exp(x)
+                elif n == "log_contact_stiffness":
+                    row_parts[COL["contact_stiffness_N_m"]] = torch.exp(x)
+                elif n == "force_offset_N":
+                    row_parts[COL["force_offset_N"]] = x
+            cols = [row_parts.get(c, row[c]) for c in range(K)]
+            return torch.cat([torch.stack(cols), corr])
+
+        self.rows_of = rows_of
+
+    def _split(self, x):
+        return x[..., :K], x[..., K:]
+
+    def residuals(self, theta) -> np.ndarray:
+        torch = self.torch
+        self.evaluations += 1
+        with torch.no_grad():
+            x = self.rows_of(torch.as_tensor(theta, dtype=torch.float64))
+            rows, corr = self._split(x[None, :])
+            f = self.WarpForces.apply(rows, corr)
+        r = f.numpy()[self.pb.data.mask] - self.pb.measured
+        return np.concatenate([r, self.pb.smooth_rows(theta)])
+
+    def jacobian(self, theta) -> np.ndarray:
+        torch = self.torch
+        self.jacobians += 1
+        th = torch.as_tensor(theta, dtype=torch.float64)
+        x = self.rows_of(th).detach()
+        S = self.pb.B * self.pb.T
+        X = x.expand(S, x.shape[0]).clone().requires_grad_(True)
+        rows, corr = self._split(X)
+        f = self.WarpForces.apply(rows, corr)
+        f.sum().backward()
+        M = torch.autograd.functional.jacobian(self.rows_of, th)  # (K + N, n_theta)
+        J = (X.grad @ M).numpy()
+        J = J[self.pb.data.mask.ravel()]
+        return np.concatenate([J, self.pb.smooth_jac()])
+
+
+# ----------------------------------------------------------------------------------------------------
+class JaxBackend(Backend):
+    name = "jax"
+
+    def __init__(self, problem: Problem):
+        super().__init__(problem)
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+        import jax.numpy as jnp
+
+        self.jax, self.jnp = jax, jnp
+        pb = problem
+        B, T = pb.B, pb.T
+
+        @jax.custom_vjp
+        def warp_forces(rows, corr):
+            return jax.pure_callback(lambda r, c: pb.forces_np(np.asarray(r), np.asarray(c)),
+                                     jax.ShapeDtypeStruct((B, T), jnp.float64), rows, corr)
+
+        def fwd(rows, corr):
+            return warp_forces(rows, corr), (rows, corr)
+
+        def bwd(res, g):
+            rows, corr = res
+            gr, gc = jax.pure_callback(
+                lambda r, c, gg: pb.vjp_np(np.asarray(r), np.asarray(c), np.asarray(gg)),
+                (jax.ShapeDtypeStruct(rows.shape, jnp.float64), jax.ShapeDtypeStruct(corr.shape, jnp.float64)),
+                rows, corr, g)
+            return gr, gc
+
+        warp_forces.defvjp(fwd, bwd)
+        self.warp_forces = warp_forces
+        base = jnp.asarray(pb.base_row)
+        r0 = jnp.asarray(pb.R0)
+        names = list(pb.names)
+        n_seg = pb.vessel.segment_count
+
+        def rows_of(theta):
+            row = base
+            corr = jnp.zeros(n_seg)
+            for k, n in enumerate(names):
+                x = theta[k]
+                if n == "log_viscosity":
+                    row = row.at[COL["viscosity_Pa_s"]].set(jnp.exp(x))
+                elif n.startswith("radius["):
+                    i = int(n[7:-1])
+                    corr = corr.at[i].set((pb.a + (r0[i] - pb.a) * jnp.exp(x)) / r0[i] - 1.0)
+                elif n == "log_pressure_drop":
+                    row = row.at[COL["segment_pressure_drop_Pa"]].set(jnp.exp(x))
+                elif n == "log_flow":
+                    row = row.at[COL["flow_m3_s"]].set(jnp.exp(x))
+                elif n == "log_contact_stiffness":
+                    row = row.at[COL["contact_stiffness_N_m"]].set(jnp.exp(x))
+                elif n == "force_offset_N":
+                    row = row.at[COL["force_offset_N"]].set(x)
+            return jnp.concatenate([row, corr])
+
+        self.rows_of = rows_of
+        self.jac_map = jax.jacfwd(rows_of)
+
+    def residuals(self, theta) -> np.ndarray:
+        self.evaluations += 1
+        x = self.rows_of(self.jnp.asarray(theta))
+        f = self.warp_forces(x[None, :K], x[None, K:])
+        r = np.asarray(f)[self.pb.data.mask] - self.pb.measured
+        return np.concatenate([r, self.pb.smooth_rows(theta)])
+
+    def jacobian(self, theta) -> np.ndarray:
+        jax, jnp = self.jax, self.jnp
+        self.jacobians += 1
+        th = jnp.asarray(theta)
+        x = self.rows_of(th)
+        S = self.pb.B * self.pb.T
+        X = jnp.broadcast_to(x, (S, x.shape[0]))
+        _, vjp = jax.vjp(lambda X: self.warp_forces(X[:, :K], X[:, K:]), X)
+        (gX,) = vjp(jnp.ones((self.pb.B, self.pb.T)))
+        J = np.asarray(gX @ self.jac_map(th))
+        J = J[self.pb.data.mask.ravel()]
+        return np.concatenate([J, self.pb.smooth_jac()])
+
+
+def make_backend(name: str, problem: Problem) -> Backend:
+    if name == "torch":
+        return TorchBackend(problem)
+    if name == "jax":
+        return JaxBackend(problem)
+    from vascsim.core.errors import InputError
+
+    raise InputError(f"unknown backend {name!r}; choose torch or jax", field="--backend")

@@ -1,0 +1,177 @@
+"""The least-squares problem: parameterisation, residuals, and the Warp force function with its VJP.
+
+Fitted vector theta (names in ``Problem.names``):
+  log_viscosity          viscosity_Pa_s = exp(theta)                  (always positive)
+  radius[i]              R_i = a + (R0_i - a) exp(theta_i)            (always wider than the catheter a)
+  log_pressure_drop / log_flow, log_contact_stiffness, force_offset_N (optional)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from vascsim.calib.data import Dataset
+from vascsim.core.errors import InputError
+from vascsim.core.forcemodel import COL, PARAM_COLUMNS, pack_params
+from vascsim.core.params import Params
+from vascsim.core.vessel import VesselModel
+from vascsim.kernels.simulator import Simulator
+
+FITTABLE = ("viscosity", "radius", "flow", "contact", "offset")
+MIN_SAMPLES_PER_SEGMENT = 5
+
+
+@dataclass
+class Problem:
+    vessel: VesselModel
+    params: Params
+    data: Dataset
+    mode: str = "paper"
+    fit: tuple[str, ...] = ("viscosity", "radius")
+    smoothness: float = 0.0
+    device: str = "cpu"
+    names: list[str] = field(init=False)
+    not_identifiable: dict[str, str] = field(init=False)
+
+    def __post_init__(self):
+        for f in self.fit:
+            if f not in FITTABLE:
+                raise InputError(f"cannot fit {f!r}; choose from {', '.join(FITTABLE)}", field="--fit")
+        self.sim = Simulator(self.vessel, self.params, self.mode, device=self.device, dtype=np.float64)
+        self.base_row = pack_params(self.params)
+        self.R0 = self.vessel.segment_radius_m.copy()
+        self.a = self.params.catheter_radius_m
+        if np.any(self.R0 <= self.a):
+            i = int(np.flatnonzero(self.R0 <= self.a)[0])
+            raise InputError(f"segment {i}: radius {self.R0[i]:.4g} m is not wider than the catheter "
+                             f"({self.a:.4g} m)", field="catheter_radius_m")
+        d = self.data
+        seg = self.vessel.segment_index(np.where(d.mask, d.depth_m, -1.0))
+        counts = np.bincount(seg[seg >= 0], minlength=self.vessel.segment_count)
+        self.segment_samples = counts
+        self.names, self.not_identifiable = [], {}
+        self.radius_index = []
+        if "viscosity" in self.fit:
+            self.names.append("log_viscosity")
+        if "radius" in self.fit:
+            for i, c in enumerate(counts):
+                if c >= MIN_SAMPLES_PER_SEGMENT:
+                    self.names.append(f"radius[{i}]")
+                    self.radius_index.append(i)
+                else:
+                    self.not_identifiable[f"radius[{i}]"] = (f"the tip spent {c} samples in segment {i} "
+                                                            f"(needs {MIN_SAMPLES_PER_SEGMENT}): kept at nominal")
+        if "flow" in self.fit:
+            self.names.append("log_pressure_drop" if self.mode == "paper" else "log_flow")
+        if "contact" in self.fit:
+            self.names.append("log_contact_stiffness")
+        if "offset" in self.fit:
+            self.names.append("force_offset_N")
+        self.B, self.T = d.depth_m.shape
+        self.measured = d.force_N[d.mask]
+        self.weight = d.mask.astype(np.float64)
+
+    # ---- parameterisation (numpy version; the backends have their own differentiable copies) --------
+    def theta0(self) -> np.ndarray:
+        th = []
+        for n in self.names:
+            if n == "log_viscosity":
+                th.append(math.log(self.params.viscosity_Pa_s))
+            elif n.startswith("radius["):
+                th.append(0.0)
+            elif n == "log_pressure_drop":
+                th.append(math.log(self.params.segment_pressure_drop_Pa))
+            elif n == "log_flow":
+                th.append(math.log(self.params.flow_m3_s))
+            elif n == "log_contact_stiffness":
+                th.append(math.log(max(self.params.contact_stiffness_N_m, 1e-9)))
+            elif n == "force_offset_N":
+                th.append(self.params.force_offset_N)
+        return np.array(th)
+
+    def rows_np(self, theta) -> tuple[np.ndarray, np.ndarray]:
+        """theta -> (packed parameter row (K,), radius correction row (N,))."""
+        row = self.base_row.copy()
+        corr = np.zeros(self.vessel.segment_count)
+        for k, n in enumerate(self.names):
+            x = theta[k]
+            if n == "log_viscosity":
+                row[COL["viscosity_Pa_s"]] = math.exp(x)
+            elif n.startswith("radius["):
+                i = int(n[7:-1])
+                corr[i] = (self.a + (self.R0[i] - self.a) * math.exp(x)) / self.R0[i] - 1.0
+            elif n == "log_pressure_drop":
+                row[COL["segment_pressure_drop_Pa"]] = math.exp(x)
+            elif n == "log_flow":
+                row[COL["flow_m3_s"]] = math.exp(x)
+            elif n == "log_contact_stiffness":
+                row[COL["contact_stiffness_N_m"]] = math.exp(x)
+            elif n == "force_offset_N":
+                row[COL["force_offset_N"]] = x
+        return row, corr
+
+    def physical(self, theta) -> dict[str, float]:
+        """Fitted values in SI units, by name."""
+        row, corr = self.rows_np(theta)
+        out = {}
+        for k, n in enumerate(self.names):
+            if n == "log_viscosity":
+                out["viscosity_Pa_s"] = row[COL["viscosity_Pa_s"]]
+            elif n.startswith("radius["):
+                i = int(n[7:-1])
+                out[f"radius_m[{i}]"] = self.R0[i] * (1 + corr[i])
+            elif n == "log_pressure_drop":
+                out["segment_pressure_drop_Pa"] = row[COL["segment_pressure_drop_Pa"]]
+            elif n == "log_flow":
+                out["flow_m3_s"] = row[COL["flow_m3_s"]]
+            elif n == "log_contact_stiffness":
+                out["contact_stiffness_N_m"] = row[COL["contact_stiffness_N_m"]]
+            elif n == "force_offset_N":
+                out["force_offset_N"] = row[COL["force_offset_N"]]
+        return out
+
+    # ---- the Warp force function -----------------------------------------------------------------
+    def forces_np(self, rows: np.ndarray, corr: np.ndarray, tiled: int = 1) -> np.ndarray:
+        """Forces (B * tiled, T) for P parameter rows; P == B*T gives one row per step."""
+        d = np.tile(self.data.depth_m, (tiled, 1)) if tiled > 1 else self.data.depth_m
+        v = np.tile(self.data.velocity_m_s, (tiled, 1)) if tiled > 1 else self.data.velocity_m_s
+        a = np.tile(self.data.angle_rad, (tiled, 1)) if tiled > 1 else self.data.angle_rad
+        per_step = rows.shape[0] == self.B * self.T and self.B * self.T > 1 and tiled == 1
+        if per_step:
+            tape, pw, cw, out = self.sim.tape_rollout(d, v, a, params=rows, radius_correction=corr,
+                                                      param_per_step=True)
+            return out["force_N"].numpy()
+        f = self.sim.rollout(d, v, a, params=rows, radius_correction=corr)
+        return f.force_N
+
+    def vjp_np(self, rows: np.ndarray, corr: np.ndarray, g: np.ndarray):
+        """(d<g, F>/d rows, d<g, F>/d corr) through the Warp tape; rows may be one per step."""
+        per_step = rows.shape[0] == self.B * self.T
+        tape, pw, cw, out = self.sim.tape_rollout(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad,
+                                                  params=rows, radius_correction=corr, param_per_step=per_step)
+        tape.zero()
+        tape.backward(grads={out["force_N"]: wp.array(np.ascontiguousarray(g, dtype=np.float64),
+                                                      dtype=wp.float64, device=self.sim.device)})
+        return pw.grad.numpy().copy(), cw.grad.numpy().copy()
+
+    def smooth_rows(self, theta) -> np.ndarray:
+        """Smoothness penalty residuals sqrt(lambda) (theta_{i+1} - theta_i) between adjacent fitted segments."""
+        if self.smoothness <= 0 or len(self.radius_index) < 2:
+            return np.zeros(0)
+        k0 = self.names.index(f"radius[{self.radius_index[0]}]")
+        r = theta[k0:k0 + len(self.radius_index)]
+        return math.sqrt(self.smoothness) * np.diff(r)
+
+    def smooth_jac(self) -> np.ndarray:
+        m = len(self.radius_index)
+        if self.smoothness <= 0 or m < 2:
+            return np.zeros((0, len(self.names)))
+        k0 = self.names.index(f"radius[{self.radius_index[0]}]")
+        J = np.zeros((m - 1, len(self.names)))
+        for j in range(m - 1):
+            J[j, k0 + j], J[j, k0 + j + 1] = -1.0, 1.0
+        return math.sqrt(self.smoothness) * J

@@ -1,0 +1,341 @@
+"""The ``vascsim`` command line. Heavy libraries are imported inside each verb, so that ``serve`` and
+``console`` stay lean. Bad input: a one-line message and exit code 2, no traceback."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+# Nothing phones home: switch off telemetry of every dependency before any is imported.
+os.environ.setdefault("RERUN_TELEMETRY", "0")
+os.environ.setdefault("RERUN_ANALYTICS", "0")
+os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("DO_NOT_TRACK", "1")
+
+from vascsim.core.errors import InputError  # noqa: E402
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        self.exit(2, f"vascsim: error: {message} (see --help)\n")
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+# ---- vessel -------------------------------------------------------------------------------------------
+def cmd_vessel_build(a):
+    from vascsim.geometry.build import build_vessel
+
+    if a.segments is not None and a.segment_length_m is not None:
+        raise InputError("give --segments or --segment-length-m, not both", field="--segments")
+    model = build_vessel(a.mesh, units=a.units, segment_count=a.segments if a.segment_length_m is None else None,
+                         segment_length_m=a.segment_length_m, start=a.from_, end=a.to)
+    model.save(a.output)
+    for r in model.build.get("repairs", []):
+        _say(f"note: {r}")
+    print(model.table())
+    _say(f"wrote {a.output}")
+
+
+def cmd_vessel_info(a):
+    from vascsim.core.vessel import VesselModel
+
+    print(VesselModel.load(a.vessel).table(a.viscosity_Pa_s))
+
+
+def cmd_vessel_openings(a):
+    from vascsim.geometry.build import load_mesh
+
+    m = load_mesh(a.mesh, a.units)
+    for r in m.repairs:
+        _say(f"note: {r}")
+    if not m.openings:
+        print("no openings: the mesh is a closed surface (a route needs two open ends)")
+    for o in m.openings:
+        print(o.describe())
+
+
+def cmd_vessel_synth(a):
+    from vascsim.core.jsonio import write_json
+    from vascsim.geometry.synth import synth_vessel
+
+    sv = synth_vessel(a.kind, ring_vertices=a.ring_vertices)
+    out = Path(a.output)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    sv.trimesh().export(out)
+    truth = Path(a.truth) if a.truth else out.with_suffix(".truth.json")
+    doc = sv.truth()
+    doc["segment_radius_m_30"] = sv.segment_radius_m(30).tolist()
+    write_json(truth, doc)
+    _say(f"wrote {out} and {truth}")
+
+
+# ---- simulate / synth / model build ------------------------------------------------------------------
+def _load_vp(a):
+    from vascsim.core.params import Params
+    from vascsim.core.vessel import VesselModel
+
+    vessel = VesselModel.load(a.vessel)
+    params = Params.load(a.params) if a.params else Params()
+    return vessel, params
+
+
+def cmd_simulate(a):
+    import numpy as np
+
+    from vascsim.kernels.simulator import Simulator, motion_batch
+
+    vessel, params = _load_vp(a)
+    sim = Simulator(vessel, params, a.mode, device=a.device)
+    ids = None
+    if a.trajectory:
+        from vascsim.core.session import read_session
+
+        s = read_session(a.trajectory, require_force=False)
+        d = s.depth_m[None, :]
+        bad = np.flatnonzero((d[0] < 0) | (d[0] > vessel.route_length_m))
+        if bad.size:
+            _say(f"note: {bad.size} rows lie outside the route (0..{vessel.route_length_m:.4g} m): flagged, force 0")
+        f = sim.rollout(d, s.velocity()[None, :], None if s.angle_rad is None else s.angle_rad[None, :])
+        t = s.time_s[None, :]
+        ids = s.insertion_id
+    else:
+        if not a.profile:
+            raise InputError("give --profile KIND (with --batch) or --trajectory session.csv", field="--profile")
+        d, ang = motion_batch(a.profile, a.batch, a.steps, a.dt_s, vessel, seed=a.seed)
+        f = sim.rollout(d, None, ang, dt_s=a.dt_s)
+        t = np.broadcast_to(np.arange(a.steps) * a.dt_s, d.shape)
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cols = {"time_s": t, "depth_m": d, "segment": f.segment, "resistance_Pa_s_m3": f.resistance_Pa_s_m3,
+            "drag_N": f.drag_N, "shear_N": f.shear_N, "contact_N": f.contact_N, "force_N": f.force_N}
+    if out.suffix == ".npz":
+        np.savez_compressed(out, **cols, **{k: v for k, v in f.as_dict().items() if k not in cols})
+    elif out.suffix == ".csv":
+        from vascsim.core.session import SessionWriter
+
+        names = list(cols) + (["insertion_id"] if ids is not None else [])
+        with SessionWriter(out, names, {"source": "vascsim simulate", "mode": a.mode}, block_rows=20000,
+                           fsync=False) as w:
+            B, T = d.shape
+            for b in range(B):
+                for k in range(T):
+                    row = [cols[c][b, k] for c in cols]
+                    if ids is not None:
+                        row.append(ids[k])
+                    w.write_row(row)
+    else:
+        raise InputError("--out must end in .npz or .csv", field="--out")
+    _say(f"wrote {out}: {d.shape[0]} insertions x {d.shape[1]} steps; peak force {np.abs(f.force_N).max():.4g} N")
+
+
+def cmd_synth(a):
+    from vascsim.calib.synth import synth_sessions
+
+    vessel, params = _load_vp(a)
+    truth = synth_sessions(vessel, params, a.out, mode=a.mode, insertions=a.insertions, sample_rate_hz=a.sample_rate_hz,
+                           noise_fraction=a.noise_fraction, offset_N=a.offset_N, quantum_N=a.quantum_N, seed=a.seed)
+    _say(f"wrote {len(truth['files'])} sessions and truth.json to {a.out}")
+
+
+def cmd_model_build(a):
+    from vascsim.core.modelfile import CalibratedModel
+
+    vessel, params = _load_vp(a)
+    CalibratedModel(vessel, params, a.mode).save(a.output)
+    _say(f"wrote {a.output} (nominal model, no fit)")
+
+
+def cmd_calibrate(a):
+    import glob
+
+    from vascsim.calib.data import load_sessions
+    from vascsim.calib.fit import calibrate
+    from vascsim.calib.problem import Problem
+    from vascsim.calib.report import calibrated_model, write_report
+
+    vessel, params = _load_vp(a)
+    files = []
+    for pat in a.data:
+        hits = sorted(glob.glob(pat))
+        files += hits if hits else [pat]
+    data = load_sessions(files)
+    for w in data.warnings:
+        _say(f"note: {w}")
+    pb = Problem(vessel, params, data, mode=a.mode, fit=tuple(x.strip() for x in a.fit.split(",") if x.strip()),
+                 smoothness=a.smoothness)
+    _say(f"calibrating {', '.join(pb.fit)} on {data.sample_count} samples from {len(files)} files "
+         f"({len(pb.names)} parameters, backend {a.backend})")
+    res = calibrate(pb, backend=a.backend, method=a.method, starts=a.starts, progress=True)
+    model = calibrated_model(pb, res)
+    model.save(a.out)
+    truth = None
+    tp = Path(files[0]).parent / "truth.json"
+    if tp.exists():
+        from vascsim.core.jsonio import read_json
+
+        truth = read_json(tp)
+    if a.report:
+        write_report(pb, res, model, a.report, truth)
+    vis = res.estimates.get("viscosity_Pa_s")
+    if vis and vis["ci95"]:
+        _say(f"viscosity {vis['estimate']:.5g} Pa s, 95% interval {vis['ci95'][0]:.5g} .. {vis['ci95'][1]:.5g}")
+    for k, v in res.not_identifiable.items():
+        _say(f"not identifiable: {k}: {v}")
+    _say(f"wrote {a.out}" + (f" and the report in {a.report}" if a.report else ""))
+    if not res.converged:
+        _say(f"warning: the fit did not converge: {res.message}")
+        return 3
+    return 0
+
+
+def cmd_serve(a):
+    from vascsim.runtime.cli import serve_main
+
+    return serve_main(a)
+
+
+def cmd_console(a):
+    from vascsim.hardware.cli import console_main
+
+    return console_main(a)
+
+
+def cmd_demo(a):
+    from vascsim.demo import run_demo
+
+    return run_demo(a.out, quick=a.quick)
+
+
+# ---- parser -------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="vascsim", description="Vascular interventional surgery training simulator (SI units).")
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+
+    v = sub.add_parser("vessel", help="build and inspect segmented vessel models")
+    vs = v.add_subparsers(dest="vcmd", required=True, parser_class=_Parser)
+    b = vs.add_parser("build", help="mesh (STL/OBJ/PLY) -> vessel.json")
+    b.add_argument("mesh")
+    b.add_argument("--units", choices=["mm", "m"], help="units of the mesh coordinates (default: guessed, said)")
+    b.add_argument("--segments", type=int, default=None, help="segment count (default 30, the paper's)")
+    b.add_argument("--segment-length-m", type=float, default=None, help="segment length in metres instead")
+    b.add_argument("--from", dest="from_", type=int, help="start opening index (see `vessel openings`)")
+    b.add_argument("--to", type=int, help="end opening index")
+    b.add_argument("-o", "--output", required=True, help="vessel.json to write")
+    b.set_defaults(func=cmd_vessel_build, _segments_default=30)
+    i = vs.add_parser("info", help="segment table of a vessel.json")
+    i.add_argument("vessel")
+    i.add_argument("--viscosity-Pa-s", type=float, default=3.5e-3, help="viscosity for the resistance column")
+    i.set_defaults(func=cmd_vessel_info)
+    o = vs.add_parser("openings", help="list the open ends of a mesh")
+    o.add_argument("mesh")
+    o.add_argument("--units", choices=["mm", "m"])
+    o.set_defaults(func=cmd_vessel_openings)
+    s = vs.add_parser("synth", help="synthetic vessel mesh with exact truth")
+    s.add_argument("kind", help="straight, tapered, stenosis, curved or paper")
+    s.add_argument("-o", "--output", required=True, help="mesh file to write (.stl, .ply, .obj), in metres")
+    s.add_argument("--ring-vertices", type=int, default=64)
+    s.add_argument("--truth", help="truth JSON (default: beside the mesh)")
+    s.set_defaults(func=cmd_vessel_synth)
+
+    def vp(x, params_required=False):
+        x.add_argument("--vessel", required=True, help="vessel.json")
+        x.add_argument("--params", required=params_required, help="params.json (flat SI values)")
+        x.add_argument("--mode", choices=["paper", "physical"], default="paper")
+
+    sm = sub.add_parser("simulate", help="batched insertions through the Warp kernels")
+    vp(sm)
+    sm.add_argument("--profile", help="push, strokes, rotate or random")
+    sm.add_argument("--batch", type=int, default=16, help="insertions B")
+    sm.add_argument("--steps", type=int, default=2000, help="steps T per insertion")
+    sm.add_argument("--dt-s", type=float, default=1e-3, help="time step in seconds")
+    sm.add_argument("--seed", type=int, default=0)
+    sm.add_argument("--trajectory", help="session CSV with time_s, depth_m[, angle_rad, velocity_m_s]")
+    sm.add_argument("--device", default=None, help="Warp device: cpu or cuda (default: Warp's)")
+    sm.add_argument("--out", required=True, help="forces.npz or forces.csv")
+    sm.set_defaults(func=cmd_simulate)
+
+    sy = sub.add_parser("synth", help="synthetic sessions with a sensor model, and their truth")
+    vp(sy)
+    sy.add_argument("--out", required=True, help="folder for session_*.csv and truth.json")
+    sy.add_argument("--insertions", type=int, default=10)
+    sy.add_argument("--sample-rate-hz", type=float, default=200.0)
+    sy.add_argument("--noise-fraction", type=float, default=0.05, help="noise sd / RMS of the true force")
+    sy.add_argument("--offset-N", type=float, default=0.0, help="sensor offset in N")
+    sy.add_argument("--quantum-N", type=float, default=0.0, help="sensor quantisation step in N")
+    sy.add_argument("--seed", type=int, default=0)
+    sy.set_defaults(func=cmd_synth)
+
+    ca = sub.add_parser("calibrate", help="fit viscosity and radius corrections to recorded forces")
+    vp(ca)
+    ca.add_argument("--data", nargs="+", required=True, help="session CSV files (globs allowed)")
+    ca.add_argument("--backend", choices=["torch", "jax"], default="torch")
+    ca.add_argument("--fit", default="viscosity,radius", help="comma list of viscosity,radius,flow,contact,offset")
+    ca.add_argument("--method", choices=["lm", "adam"], default="lm")
+    ca.add_argument("--starts", type=int, default=1, help="multi-start: starting points evaluated in one launch")
+    ca.add_argument("--smoothness", type=float, default=0.0, help="weight of the radius smoothness penalty")
+    ca.add_argument("--out", required=True, help="model.json to write")
+    ca.add_argument("--report", help="folder for report.md, report.json and plots")
+    ca.set_defaults(func=cmd_calibrate)
+
+    mo = sub.add_parser("model", help="model files")
+    ms = mo.add_subparsers(dest="mcmd", required=True, parser_class=_Parser)
+    mb = ms.add_parser("build", help="a model.json from fixed parameters (no fit)")
+    vp(mb)
+    mb.add_argument("-o", "--output", required=True)
+    mb.set_defaults(func=cmd_model_build)
+
+    sv = sub.add_parser("serve", help="serve a model to the console in real time")
+    sv.add_argument("--model", required=True)
+    g = sv.add_mutually_exclusive_group(required=True)
+    g.add_argument("--udp", help="HOST:PORT to listen on (default host 127.0.0.1)")
+    g.add_argument("--serial", help="serial device")
+    sv.add_argument("--console-profile", help="console profile JSON")
+    sv.add_argument("--record", help="session CSV to record to")
+    sv.add_argument("--gain", type=float, default=None, help="one haptic gain for every component (1: physical)")
+    sv.add_argument("--duration-s", type=float, default=None)
+    sv.add_argument("--status-interval-s", type=float, default=5.0)
+    sv.set_defaults(func=cmd_serve)
+
+    co = sub.add_parser("console", help="the virtual console (1 kHz) over UDP or serial")
+    g = co.add_mutually_exclusive_group(required=True)
+    g.add_argument("--udp", help="HOST:PORT of the host")
+    g.add_argument("--serial", help="serial device")
+    co.add_argument("--motion", help="session CSV to replay, or a script: push, strokes, rotate, random")
+    co.add_argument("--duration-s", type=float, default=5.0)
+    co.add_argument("--console-profile", help="console profile JSON")
+    co.add_argument("--record", help="session CSV to record to")
+    co.add_argument("--sensor-noise-N", type=float, default=0.0)
+    co.add_argument("--sensor-offset-N", type=float, default=0.0)
+    co.set_defaults(func=cmd_console)
+
+    de = sub.add_parser("demo", help="the end-to-end demo on bundled data")
+    de.add_argument("--out", default="out/demo")
+    de.add_argument("--quick", action="store_true", help="smaller sizes (for tests)")
+    de.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    if getattr(a, "func", None) is cmd_vessel_build and a.segments is None and a.segment_length_m is None:
+        a.segments = 30
+    try:
+        rc = a.func(a)
+        return int(rc or 0)
+    except InputError as e:
+        print(f"vascsim: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vascsim: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
