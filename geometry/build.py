@@ -240,7 +240,7 @@ def _band_centreline(mesh, a: Opening, b: Opening, da, pred) -> np.ndarray:
     path = np.array(path[::-1])
     el = mesh.edges_unique_length
     h = max(2.0 * np.percentile(el, 90), da[target] / 2000.0)
-    band = np.floor(da / h).astype(np.int64)
+    band = np.floor(np.where(np.isfinite(da), da, -h) / h).astype(np.int64)  # other pieces: band -1
     e = mesh.edges_unique
     same = band[e[:, 0]] == band[e[:, 1]]
     n = len(v)

@@ -142,7 +142,9 @@ class Simulator:
                 raise InputError(f"dt must be positive, got {dt_s!r}", field="dt_s")
             v = velocity_from_depth(np.nan_to_num(d), dt_s) if d.shape[1] > 1 else np.zeros_like(d)
         else:
-            v = np.broadcast_to(np.asarray(velocity_m_s, dtype=np.float64).reshape(d.shape if np.ndim(velocity_m_s) == 2 else (1, -1) if np.ndim(velocity_m_s) == 1 else d.shape), d.shape)
+            v = np.asarray(velocity_m_s, dtype=np.float64)
+            if v.ndim == 1:
+                v = v[None, :]
         a = np.zeros_like(d) if angle_rad is None else np.asarray(angle_rad, dtype=np.float64)
         if a.ndim == 1:
             a = a[None, :]

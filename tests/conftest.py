@@ -1,0 +1,50 @@
+import os
+
+os.environ.setdefault("RERUN_TELEMETRY", "0")
+os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+
+def _devices():
+    try:
+        import warp as wp
+
+        wp.config.quiet = True
+        wp.init()
+        return ["cpu"] + [str(d) for d in wp.get_cuda_devices()]
+    except Exception:
+        return ["cpu"]
+
+
+DEVICES = _devices()
+
+
+@pytest.fixture(params=DEVICES)
+def device(request):
+    """Each kernel test runs once per Warp device present (cpu here; cpu and cuda:0 on a GPU machine)."""
+    return request.param
+
+
+@pytest.fixture(scope="session")
+def paper_vessel():
+    from vascsim.core.vessel import VesselModel
+    from vascsim.geometry.synth import synth_vessel
+
+    sv = synth_vessel("paper")
+    return VesselModel.from_profile(sv.centreline_m, sv.segment_radius_m(30), name="paper")
+
+
+@pytest.fixture(scope="session")
+def curved_vessel():
+    from vascsim.core.vessel import VesselModel
+    from vascsim.geometry.synth import synth_vessel
+
+    sv = synth_vessel("curved")
+    return VesselModel.from_profile(sv.centreline_m, sv.segment_radius_m(30), name="curved")
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)
