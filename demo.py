@@ -1,0 +1,92 @@
+"""``vascsim demo``: every stage on bundled data, into one folder, with a summary at the end."""
+
+from __future__ import annotations
+
+import glob
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _step(msg):
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def run_demo(out_dir="out/demo", quick=False) -> int:
+    from vascsim.calib.data import load_sessions
+    from vascsim.calib.fit import calibrate
+    from vascsim.calib.problem import Problem
+    from vascsim.calib.report import calibrated_model, write_report
+    from vascsim.calib.synth import synth_sessions
+    from vascsim.core.params import Params
+    from vascsim.data import MESH_DIR
+    from vascsim.geometry.build import build_vessel
+    from vascsim.geometry.synth import synth_vessel
+    from vascsim.kernels.simulator import Simulator, motion_batch
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    _step("1/5 building the paper-like 30-segment vessel from its synthetic mesh")
+    sv = synth_vessel("paper")
+    sv.trimesh().export(out / "paper.stl")
+    vessel = build_vessel(out / "paper.stl", units="m", segment_count=30)
+    vessel.save(out / "vessel.json")
+    geo_err = float(np.max(np.abs(vessel.segment_radius_m / sv.segment_radius_m(30) - 1)))
+    (out / "vessel_table.txt").write_text(vessel.table())
+    print(vessel.table())
+    _step("2/5 building the bundled carotid mesh (LGPL, SOFA BeamAdapter)")
+    car = build_vessel(MESH_DIR / "carotids_beamadapter.stl", units="mm", segment_count=30)
+    car.save(out / "carotids_vessel.json")
+    _step("3/5 simulating a batch of insertions with the Warp kernels")
+    B, T = (16, 500) if quick else (256, 2000)
+    d, ang = motion_batch("strokes", B, T, 2e-3, vessel, seed=1)
+    sim = Simulator(vessel, Params(), "paper", device=None)
+    t1 = time.perf_counter()
+    f = sim.rollout(d, None, ang, dt_s=2e-3)
+    sim_s = time.perf_counter() - t1
+    np.savez_compressed(out / "forces.npz", **f.as_dict(), depth_m=d)
+    _step("4/5 recording synthetic sessions with a force-sensor model (5% noise) and calibrating")
+    truth_params = Params(tip_bend_rad=0.0, tip_radius_m=0.5e-3)  # tip clear of the wall: drag and shear only
+    truth = synth_sessions(vessel, truth_params, out / "sessions", insertions=4 if quick else 10,
+                           sample_rate_hz=200.0, noise_fraction=0.05, seed=3)
+    data = load_sessions(sorted(glob.glob(str(out / "sessions" / "session_*.csv"))))
+    start = truth_params.replace(viscosity_Pa_s=4.5e-3)
+    pb = Problem(vessel, start, data, mode="paper")
+    res = calibrate(pb, backend="torch", progress=True)
+    model = calibrated_model(pb, res)
+    model.save(out / "model.json")
+    write_report(pb, res, model, out / "report", truth)
+    vis = res.estimates["viscosity_Pa_s"]
+    rad = np.array([res.estimates[f"radius_m[{i}]"]["estimate"] if f"radius_m[{i}]" in res.estimates else np.nan
+                    for i in range(30)])
+    rad_err = np.nanmax(np.abs(rad / np.array(truth["radius_m"]) - 1))
+    _step("5/5 serving the model to the virtual console: the runtime is not built yet (issue 6); skipped")
+    summary = {
+        "geometry_max_radius_error": geo_err,
+        "carotid_route_length_m": car.route_length_m,
+        "simulated_insertion_steps": B * T,
+        "simulation_steps_per_s": B * T / sim_s,
+        "peak_force_N": float(np.abs(f.force_N).max()),
+        "fit": {"viscosity_true_Pa_s": truth_params.viscosity_Pa_s, "viscosity_fit_Pa_s": vis["estimate"],
+                "viscosity_ci95_Pa_s": vis["ci95"], "viscosity_rel_error": vis["estimate"] / truth_params.viscosity_Pa_s - 1,
+                "radius_max_rel_error": float(rad_err), "converged": res.converged, "seconds": res.seconds},
+        "served": None,
+        "total_seconds": time.perf_counter() - t0,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    print("\nvascsim demo summary")
+    print(f"  geometry: paper-like vessel rebuilt from its mesh, max radius error {geo_err:.3%}; carotid route "
+          f"{car.route_length_m * 1e3:.1f} mm")
+    print(f"  kernels: {B} x {T} insertion steps at {B * T / sim_s:.3g} steps/s on {sim.device}; "
+          f"peak force {summary['peak_force_N']:.3g} N")
+    print(f"  calibration: viscosity {vis['estimate'] * 1e3:.4f} mPa s (truth {truth_params.viscosity_Pa_s * 1e3:.2f}, "
+          f"95% CI {vis['ci95'][0] * 1e3:.4f}..{vis['ci95'][1] * 1e3:.4f}), radii within {rad_err:.2%} of the truth, "
+          f"{res.seconds:.1f} s")
+    print("  runtime/console: not available yet")
+    print(f"  outputs in {out}/ (vessel.json, forces.npz, model.json, report/, summary.json); "
+          f"{summary['total_seconds']:.0f} s in all")
+    return 0
