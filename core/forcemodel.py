@@ -105,8 +105,22 @@ def segment_tables(vessel: VesselModel, params: Params | np.ndarray, mode: str =
     return SegmentTables(R, eta, rh, rh0, u, alpha, beta, cz(rh), cz(rh0), cz(L * alpha), cz(L * beta))
 
 
-def _interp_centreline(vessel: VesselModel, d: np.ndarray, arr: np.ndarray) -> np.ndarray:
-    return np.interp(d, vessel.centreline_s_m, arr)
+def curvature_grid(vessel: VesselModel) -> tuple[float, np.ndarray, np.ndarray]:
+    """Bishop curvatures resampled on a uniform arc-length grid: (1 / spacing in 1/m, k1 (G,), k2 (G,)).
+
+    A uniform grid makes the per-step lookup O(1) (index = floor(depth / spacing)) in every evaluator.
+    """
+    g = max(64, 2 * len(vessel.centreline_s_m))
+    s = np.linspace(0.0, vessel.route_length_m, g)
+    return ((g - 1) / vessel.route_length_m, np.interp(s, vessel.centreline_s_m, vessel.kappa_normal_1_m),
+            np.interp(s, vessel.centreline_s_m, vessel.kappa_binormal_1_m))
+
+
+def _interp_grid(inv_ds: float, arr: np.ndarray, d: np.ndarray) -> np.ndarray:
+    x = d * inv_ds
+    j = np.clip(np.floor(x).astype(np.int64), 0, len(arr) - 2)
+    w = np.clip(x - j, 0.0, 1.0)
+    return arr[j] + w * (arr[j + 1] - arr[j])
 
 
 def local_radius(vessel: VesselModel, R: np.ndarray, d: np.ndarray):
@@ -162,8 +176,9 @@ def forces(vessel: VesselModel, params: Params, depth_m, velocity_m_s, angle_rad
         drag = drag * (1.0 + 0.15 * re ** 0.687)
     ls = dd - vessel.segment_start_m[i]
     shear = -(tb.cum_alpha[i] + tb.cum_beta[i] * vv + ls * (tb.shear_alpha_N_m[i] + tb.shear_beta_N_s_m2[i] * vv))
-    k1 = _interp_centreline(vessel, dd, vessel.kappa_normal_1_m)
-    k2 = _interp_centreline(vessel, dd, vessel.kappa_binormal_1_m)
+    inv_ds, g1, g2 = curvature_grid(vessel)
+    k1 = _interp_grid(inv_ds, g1, dd)
+    k2 = _interp_grid(inv_ds, g2, dd)
     R_loc, dR = local_radius(vessel, tb.radius_m, dd)
     contact, fn = contact_force(pv, R_loc, dR, k1, k2, ang, vv)
     total_rh = tb.cum_resistance[i + 1] + (tb.cum_resistance_free[-1] - tb.cum_resistance_free[i + 1])

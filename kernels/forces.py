@@ -55,12 +55,6 @@ def find_interval(x: Any, edges: wp.array(dtype=Any), count: int):
     return lo
 
 
-@wp.func
-def lerp_at(x: Any, xs: wp.array(dtype=Any), ys: wp.array(dtype=Any), count: int):
-    j = find_interval(x, xs, count)
-    w = (x - xs[j]) / (xs[j + 1] - xs[j])
-    w = wp.clamp(w, type(x)(0.0), type(x)(1.0))
-    return ys[j] + w * (ys[j + 1] - ys[j])
 
 
 @wp.kernel
@@ -167,6 +161,10 @@ def contact_axial(params_in: wp.array2d(dtype=Any), p: int, R_loc: Any, dR: Any,
     h = params_in[p, C_H]
     kc = params_in[p, C_KC]
     sp = wp.sin(phi)
+    # cheap bound first: a tip that cannot reach the wall needs no trigonometry (most steps)
+    reach = lb * wp.abs(sp) + type(v)(0.5) * lb * lb * (wp.abs(k1) + wp.abs(k2)) + type(v)(ORIENT_EPS_M) + rt
+    if reach <= R_loc:
+        return zero, zero
     ca = wp.cos(ang)
     sa = wp.sin(ang)
     ox = lb * sp * ca - type(v)(0.5) * lb * lb * k1
@@ -194,7 +192,7 @@ def rollout_kernel(
     # Model:
     seg_edges: wp.array(dtype=Any),
     seg_mid: wp.array(dtype=Any),
-    cl_s: wp.array(dtype=Any),
+    cl_inv_ds: Any,
     cl_k1: wp.array(dtype=Any),
     cl_k2: wp.array(dtype=Any),
     mode: int,
@@ -275,9 +273,12 @@ def rollout_kernel(
         dR = zero
     w = wp.clamp(w, zero, type(d)(1.0))
     R_loc = radius_in[p, j] + w * (radius_in[p, j + 1] - radius_in[p, j])
-    m = cl_s.shape[0]
-    k1 = lerp_at(d, cl_s, cl_k1, m)
-    k2 = lerp_at(d, cl_s, cl_k2, m)
+    # curvature on a uniform arc-length grid: O(1) lookup
+    x = d * cl_inv_ds
+    g = wp.min(int(x), cl_k1.shape[0] - 2)
+    wg = wp.clamp(x - type(d)(g), zero, type(d)(1.0))
+    k1 = cl_k1[g] + wg * (cl_k1[g + 1] - cl_k1[g])
+    k2 = cl_k2[g] + wg * (cl_k2[g + 1] - cl_k2[g])
     contact, fn = contact_axial(params_in, p, R_loc, dR, k1, k2, ang, v)
     if fn > zero:
         flags = flags | FLAG_CONTACT

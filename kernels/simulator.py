@@ -8,7 +8,7 @@ import numpy as np
 import warp as wp
 
 from vascsim.core.errors import InputError
-from vascsim.core.forcemodel import PARAM_COLUMNS, mode_id, pack_params
+from vascsim.core.forcemodel import PARAM_COLUMNS, curvature_grid, mode_id, pack_params
 from vascsim.core.motion import motion_profile, velocity_from_depth
 from vascsim.core.params import Params
 from vascsim.core.vessel import VesselModel
@@ -72,9 +72,10 @@ class Simulator:
         self.seg_mid = arr(mid)
         self.seg_length = arr(v.segment_length_m)
         self.radius0 = arr(v.segment_radius_m)
-        self.cl_s = arr(v.centreline_s_m)
-        self.cl_k1 = arr(v.kappa_normal_1_m)
-        self.cl_k2 = arr(v.kappa_binormal_1_m)
+        inv_ds, k1, k2 = curvature_grid(v)
+        self.cl_inv_ds = self.wp_dtype(inv_ds)
+        self.cl_k1 = arr(k1)
+        self.cl_k2 = arr(k2)
 
     # ---- parameters ---------------------------------------------------------------------------------
     def pack(self, params=None) -> np.ndarray:
@@ -122,7 +123,7 @@ class Simulator:
             else:
                 out[name] = wp.zeros((B, T), dtype=self.wp_dtype, device=self.device, requires_grad=requires_grad)
         wp.launch(K.rollout_kernel, dim=(B, T),
-                  inputs=[self.seg_edges, self.seg_mid, self.cl_s, self.cl_k1, self.cl_k2, self.mode_id,
+                  inputs=[self.seg_edges, self.seg_mid, self.cl_inv_ds, self.cl_k1, self.cl_k2, self.mode_id,
                           int(param_per_step), params_wp] + [tabs[k] for k in TABLE_NAMES]
                          + [depth_wp, velocity_wp, angle_wp],
                   outputs=[out[k] for k in OUTPUT_NAMES], device=self.device)
