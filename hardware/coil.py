@@ -1,0 +1,63 @@
+"""The force coil: force -> current -> command with saturation and slew limit, and the watchdog."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from vascsim.hardware.profile import ConsoleProfile
+
+
+@dataclass
+class CoilOutput:
+    current_A: float
+    force_N: float          # what the coil actually renders
+    saturated: bool
+    slew_limited: bool
+    watchdog: bool          # the watchdog is ramping the current to zero
+    velocity_limited: bool
+
+
+class Coil:
+    """Console-side safety, as real haptic devices do: clamp, slew limit, velocity cut-off, watchdog."""
+
+    def __init__(self, profile: ConsoleProfile):
+        self.p = profile
+        self.current_A = 0.0
+        self.target_A = 0.0
+        self.last_valid_s: float | None = None
+        self.watchdog_since_s: float | None = None
+        self.watchdog_from_A = 0.0
+
+    def command(self, force_N: float, now_s: float) -> None:
+        """A valid FORCE frame arrived at now_s with this force (N)."""
+        if not math.isfinite(force_N):
+            force_N = 0.0
+        self.target_A = force_N / self.p.coil_N_per_A
+        self.last_valid_s = now_s
+        self.watchdog_since_s = None
+
+    def step(self, now_s: float, dt_s: float, velocity_m_s: float = 0.0) -> CoilOutput:
+        p = self.p
+        sat = abs(self.target_A) > p.max_current_A
+        target = max(-p.max_current_A, min(p.max_current_A, self.target_A))
+        if abs(target * p.coil_N_per_A) > p.max_force_N:
+            target = math.copysign(p.max_force_N / p.coil_N_per_A, target)
+            sat = True
+        vel = abs(velocity_m_s) > p.max_velocity_m_s
+        if vel:
+            target = 0.0
+        wd = self.last_valid_s is None or (now_s - self.last_valid_s) > p.watchdog_timeout_s
+        if wd:
+            if self.watchdog_since_s is None:
+                self.watchdog_since_s = now_s
+                self.watchdog_from_A = self.current_A
+            frac = min(1.0, (now_s - self.watchdog_since_s) / p.watchdog_ramp_s)
+            self.current_A = self.watchdog_from_A * (1.0 - frac)
+            self.target_A = 0.0
+            return CoilOutput(self.current_A, self.current_A * p.coil_N_per_A, sat, False, True, vel)
+        max_step = p.max_slew_A_s * dt_s
+        d = target - self.current_A
+        slew = abs(d) > max_step
+        self.current_A += max(-max_step, min(max_step, d))
+        return CoilOutput(self.current_A, self.current_A * p.coil_N_per_A, sat, slew, False, vel)

@@ -1,0 +1,171 @@
+"""The virtual console: plays the master manipulator at 1 kHz over UDP or serial.
+
+Motion from a script (push, pull, strokes with re-grip, rotate, random), a recorded session (its depth_m and
+angle_rad replayed in time), or a hand model (mass-spring-damper pulled towards a target and pushed by the
+rendered force, for closed-loop tests). Sends STATE, applies FORCE frames through the coil model and its
+watchdog, logs what the trainee would feel, and can record a session with a force-sensor model.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vascsim.core.errors import InputError
+from vascsim.core.motion import PROFILES, motion_profile
+from vascsim.core.session import SessionWriter, read_session
+from vascsim.hardware.coil import Coil
+from vascsim.hardware.encoders import Clutch
+from vascsim.hardware.profile import ConsoleProfile
+from vascsim.hardware.protocol import CLUTCH, Force, State
+
+
+class Motion:
+    """Catheter depth (m), angle (rad) and grip over time; depth may exceed the slide (strokes)."""
+
+    def __init__(self, kind: str, duration_s: float, rate_hz: float = 1000.0, speed_m_s: float = 0.01,
+                 route_m: float = 0.045, seed: int = 0):
+        if kind not in PROFILES:
+            raise InputError(f"unknown motion {kind!r}; choose {', '.join(PROFILES)} or a session CSV",
+                             field="--motion")
+        n = max(2, int(duration_s * rate_hz) + 1)
+        self.t = np.arange(n) / rate_hz
+        self.depth, self.angle = motion_profile(kind, n, 1.0 / rate_hz, route_m, speed_m_s=speed_m_s, seed=seed)
+
+    @classmethod
+    def from_session(cls, path) -> "Motion":
+        s = read_session(path, require_force=False)
+        m = cls.__new__(cls)
+        m.t = s.time_s - s.time_s[0]
+        m.depth = s.depth_m
+        m.angle = s.angle_rad if s.angle_rad is not None else np.zeros(len(s))
+        return m
+
+    def at(self, t: float) -> tuple[float, float]:
+        return float(np.interp(t, self.t, self.depth)), float(np.interp(t, self.t, self.angle))
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t[-1])
+
+
+class HandModel:
+    """A hand holding the catheter: mass-spring-damper towards the scripted depth, pushed back by the coil."""
+
+    def __init__(self, mass_kg=0.3, stiffness_N_m=300.0, damping_N_s_m=15.0):
+        self.m, self.k, self.c = mass_kg, stiffness_N_m, damping_N_s_m
+        self.x = 0.0
+        self.v = 0.0
+
+    def step(self, target_m: float, force_N: float, dt: float) -> float:
+        a = (self.k * (target_m - self.x) - self.c * self.v - force_N) / self.m
+        self.v += a * dt
+        self.x += self.v * dt
+        return self.x
+
+
+@dataclass
+class ConsoleLog:
+    sent: int = 0
+    received: int = 0
+    answered_seq: list = field(default_factory=list)
+    rtt_s: list = field(default_factory=list)
+    late: int = 0
+    out_of_order: int = 0
+    watchdog_ticks: int = 0
+    zero_after_stop_s: float | None = None
+
+
+class VirtualConsole:
+    def __init__(self, transport, profile: ConsoleProfile | None = None, motion: Motion | None = None,
+                 hand: HandModel | None = None, record: str | None = None, sensor_noise_N: float = 0.0,
+                 sensor_offset_N: float = 0.0, seed: int = 0):
+        self.tr = transport
+        self.p = profile or ConsoleProfile()
+        self.motion = motion
+        self.hand = hand
+        self.coil = Coil(self.p)
+        self.clutch = Clutch(self.p.slide_length_m)
+        self.rng = np.random.default_rng(seed)
+        self.noise, self.offset = sensor_noise_N, sensor_offset_N
+        self.log = ConsoleLog()
+        self.seq = 0
+        self.sent_at: dict[int, float] = {}
+        self.last_answer = -1
+        self.writer = None
+        if record:
+            self.writer = SessionWriter(record, ["time_s", "depth_m", "angle_rad", "velocity_m_s", "force_N",
+                                                 "rendered_force_N", "coil_current_A", "watchdog"],
+                                        {"source": "vascsim console", "sample_rate_hz": f"{self.p.frame_rate_hz:g}",
+                                         "sensor_noise_N": f"{sensor_noise_N:g}",
+                                         "sensor_offset_N": f"{sensor_offset_N:g}"})
+        self.trace: list[tuple] = []
+
+    def run(self, duration_s: float, stop_host_at_s: float | None = None, on_tick=None) -> ConsoleLog:
+        """Play for duration_s at the profile's frame rate (busy-waits the last 0.3 ms of each period)."""
+        period = 1.0 / self.p.frame_rate_hz
+        t0 = time.perf_counter()
+        n = int(round(duration_s * self.p.frame_rate_hz))
+        prev_depth = 0.0
+        feel = 0.0
+        self.tr.send(self.p.hello())
+        for k in range(n):
+            target = t0 + k * period
+            while True:
+                now = time.perf_counter()
+                if now >= target:
+                    break
+                if target - now > 3e-4:
+                    time.sleep(target - now - 3e-4)
+            t = k * period
+            depth_cmd, angle = self.motion.at(t) if self.motion else (0.0, 0.0)
+            depth = self.hand.step(depth_cmd, feel, period) if self.hand else depth_cmd
+            vel = (depth - prev_depth) / period if k else 0.0
+            prev_depth = depth
+            counts_t = int(round(self.p.translation_direction * depth * self.p.counts_per_m))
+            counts_r = int(round(self.p.rotation_direction * angle * self.p.counts_per_rev / (2 * math.pi)))
+            st = State(CLUTCH, self.seq, int(t * 1e6), counts_t, counts_r)
+            if on_tick is not None:
+                on_tick(self, k, t)
+            self.tr.send(st)
+            self.sent_at[self.seq & 0xFFFF] = now
+            self.seq = (self.seq + 1) & 0xFFFF
+            self.log.sent += 1
+            # answers that came back since the last tick
+            for msg, _ in self.tr.recv(0.0):
+                if isinstance(msg, Force):
+                    self._on_force(msg, time.perf_counter() - t0)
+            out = self.coil.step(t, period, vel)
+            if out.watchdog:
+                self.log.watchdog_ticks += 1
+            feel = out.force_N
+            sensed = feel + self.offset + (self.rng.normal(0, self.noise) if self.noise > 0 else 0.0)
+            self.trace.append((t, depth, out.current_A, out.watchdog))
+            if self.writer is not None:
+                self.writer.write_row([t, depth, angle, vel, sensed, feel, out.current_A, int(out.watchdog)])
+            if stop_host_at_s is not None and t >= stop_host_at_s and self.log.zero_after_stop_s is None \
+                    and abs(out.current_A) == 0.0 and self.coil.last_valid_s is not None:
+                # time from the last valid FORCE frame to a zero coil command
+                self.log.zero_after_stop_s = t - self.coil.last_valid_s
+        # collect stragglers
+        for msg, _ in self.tr.recv(0.01):
+            if isinstance(msg, Force):
+                self._on_force(msg, time.perf_counter() - t0)
+        if self.writer is not None:
+            self.writer.close()
+        return self.log
+
+    def _on_force(self, msg: Force, now_rel: float):
+        self.log.received += 1
+        sent = self.sent_at.pop(msg.seq, None)
+        if sent is not None:
+            self.log.rtt_s.append(time.perf_counter() - sent)
+        if self.last_answer >= 0 and ((msg.seq - self.last_answer) & 0xFFFF) > 0x8000:
+            self.log.out_of_order += 1
+            return
+        self.last_answer = msg.seq
+        self.log.answered_seq.append(msg.seq)
+        self.coil.command(msg.force_N if msg.flags & 1 else 0.0, now_rel)

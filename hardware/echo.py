@@ -1,0 +1,38 @@
+"""A minimal host that answers every STATE with a FORCE (constant force): for tests and benchmarks."""
+
+from __future__ import annotations
+
+import threading
+
+from vascsim.hardware.protocol import FORCE_ENABLED, Force, State
+from vascsim.hardware.transport import UdpTransport
+
+
+class EchoHost:
+    def __init__(self, force_N: float = 0.5, bind=("127.0.0.1", 0)):
+        self.tr = UdpTransport(bind)
+        self.force_N = force_N
+        self.answered = 0
+        self.paused = False  # stop answering at once (a host that hangs)
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._loop, daemon=True)
+
+    @property
+    def address(self):
+        return self.tr.address
+
+    def start(self) -> "EchoHost":
+        self.thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.thread.join(timeout=1.0)
+        self.tr.close()
+
+    def _loop(self):
+        while not self._stop.is_set():
+            for msg, addr in self.tr.recv(0.01):
+                if isinstance(msg, State) and not self.paused:
+                    self.tr.send(Force(FORCE_ENABLED, msg.seq, self.force_N, int(self.force_N / 2.0 * 1000)), addr)
+                    self.answered += 1

@@ -1,0 +1,293 @@
+"""Wire protocol version 1 (docs/protocol.md): COBS framing, CRC-16/CCITT-FALSE, the frame types.
+
+Every frame: payload, then CRC-16/CCITT-FALSE of the payload as little-endian u16, the whole COBS-encoded and
+terminated by one 0x00. The same bytes go over serial or as one UDP datagram each.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+PROTOCOL_VERSION = 1
+MAX_PAYLOAD = 64
+T_STATE, T_FORCE, T_HELLO, T_ERROR, T_HEARTBEAT = 0x01, 0x02, 0x10, 0x11, 0x12
+
+# STATE flags
+CLUTCH = 0x01
+BUTTON = 0x02
+# FORCE flags
+FORCE_ENABLED = 0x01
+FORCE_CLAMPED = 0x02
+FORCE_FAULT = 0x04
+
+
+def _crc_table():
+    table = []
+    for i in range(256):
+        c = i << 8
+        for _ in range(8):
+            c = ((c << 1) ^ 0x1021) if c & 0x8000 else (c << 1)
+        table.append(c & 0xFFFF)
+    return tuple(table)
+
+
+_CRC_TABLE = _crc_table()
+
+
+def crc16_ccitt_false(data: bytes) -> int:
+    """CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, xorout 0 (check("123456789") = 0x29B1)."""
+    c = 0xFFFF
+    t = _CRC_TABLE
+    for b in data:
+        c = ((c << 8) & 0xFFFF) ^ t[((c >> 8) ^ b) & 0xFF]
+    return c
+
+
+def cobs_encode(data: bytes) -> bytes:
+    out = bytearray()
+    idx = 0
+    n = len(data)
+    while True:
+        block = bytearray()
+        while idx < n and data[idx] != 0 and len(block) < 254:
+            block.append(data[idx])
+            idx += 1
+        if idx < n and data[idx] == 0:
+            out.append(len(block) + 1)
+            out += block
+            idx += 1
+            if idx == n:
+                out.append(1)
+                break
+            continue
+        out.append(len(block) + 1)
+        out += block
+        if idx >= n:
+            break
+    return bytes(out)
+
+
+def cobs_decode(data: bytes) -> bytes | None:
+    """Decode one COBS block (without the 0x00 delimiter); None if malformed."""
+    out = bytearray()
+    i = 0
+    n = len(data)
+    while i < n:
+        code = data[i]
+        if code == 0 or i + code > n + (0 if code != 1 else 0):
+            return None
+        block = data[i + 1:i + code]
+        if len(block) != code - 1 or 0 in block:
+            return None
+        out += block
+        i += code
+        if code < 0xFF and i < n:
+            out.append(0)
+    return bytes(out)
+
+
+def frame(payload: bytes) -> bytes:
+    """payload -> COBS(payload + crc16 LE) + b'\\x00'."""
+    return cobs_encode(payload + struct.pack("<H", crc16_ccitt_false(payload))) + b"\x00"
+
+
+# ---- frame types --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class State:
+    """Console -> host, 16 bytes: flags (bit0 clutch, bit1 button), seq, console time (us), encoder counts."""
+
+    flags: int
+    seq: int
+    time_us: int
+    translation_count: int
+    rotation_count: int
+    FMT = struct.Struct("<BBHIii")
+    TYPE = T_STATE
+
+    def pack(self) -> bytes:
+        return self.FMT.pack(T_STATE, self.flags & 0xFF, self.seq & 0xFFFF, self.time_us & 0xFFFFFFFF,
+                             _i32(self.translation_count), _i32(self.rotation_count))
+
+    @classmethod
+    def unpack(cls, p: bytes) -> "State":
+        _, flags, seq, t, tr, rot = cls.FMT.unpack(p)
+        return cls(flags, seq, t, tr, rot)
+
+
+@dataclass(frozen=True)
+class Force:
+    """Host -> console, 12 bytes: flags (bit0 enabled, bit1 clamped, bit2 fault), seq answered, force (N), mA."""
+
+    flags: int
+    seq: int
+    force_N: float
+    current_mA: int
+    FMT = struct.Struct("<BBHfhH")
+    TYPE = T_FORCE
+
+    def pack(self) -> bytes:
+        ma = max(-32768, min(32767, int(self.current_mA)))
+        return self.FMT.pack(T_FORCE, self.flags & 0xFF, self.seq & 0xFFFF, self.force_N, ma, 0)
+
+    @classmethod
+    def unpack(cls, p: bytes) -> "Force":
+        _, flags, seq, f, ma, _r = cls.FMT.unpack(p)
+        return cls(flags, seq, f, ma)
+
+
+@dataclass(frozen=True)
+class Hello:
+    """Console -> host at start (and on request), 32 bytes: the console's encoders, coil and limits."""
+
+    counts_per_m: float
+    counts_per_rev: float
+    slide_length_m: float
+    coil_N_per_A: float
+    max_current_A: float
+    max_force_N: float
+    watchdog_timeout_us: int
+    translation_reversed: bool = False
+    rotation_reversed: bool = False
+    version: int = PROTOCOL_VERSION
+    FMT = struct.Struct("<BBBBffffffI")
+    TYPE = T_HELLO
+
+    def pack(self) -> bytes:
+        fl = (1 if self.translation_reversed else 0) | (2 if self.rotation_reversed else 0)
+        return self.FMT.pack(T_HELLO, self.version, fl, 0, self.counts_per_m, self.counts_per_rev,
+                             self.slide_length_m, self.coil_N_per_A, self.max_current_A, self.max_force_N,
+                             self.watchdog_timeout_us)
+
+    @classmethod
+    def unpack(cls, p: bytes) -> "Hello":
+        _, ver, fl, _r, cpm, cpr, sl, k, imax, fmax, wd = cls.FMT.unpack(p)
+        return cls(cpm, cpr, sl, k, imax, fmax, wd, bool(fl & 1), bool(fl & 2), ver)
+
+
+ERROR_CODES = {1: "watchdog expired", 2: "velocity limit", 3: "force clamp", 4: "bad frame", 5: "encoder error",
+               6: "model fault"}
+
+
+@dataclass(frozen=True)
+class Error:
+    """Either direction, 8 bytes: an error code (ERROR_CODES), the seq it refers to, a detail word."""
+
+    code: int
+    seq: int
+    detail: int = 0
+    FMT = struct.Struct("<BBHI")
+    TYPE = T_ERROR
+
+    def pack(self) -> bytes:
+        return self.FMT.pack(T_ERROR, self.code & 0xFF, self.seq & 0xFFFF, self.detail & 0xFFFFFFFF)
+
+    @classmethod
+    def unpack(cls, p: bytes) -> "Error":
+        _, code, seq, detail = cls.FMT.unpack(p)
+        return cls(code, seq, detail)
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    """Either direction, 8 bytes: keeps a link alive while no STATE/FORCE flows (e.g. clutch idle)."""
+
+    flags: int
+    seq: int
+    time_us: int
+    FMT = struct.Struct("<BBHI")
+    TYPE = T_HEARTBEAT
+
+    def pack(self) -> bytes:
+        return self.FMT.pack(T_HEARTBEAT, self.flags & 0xFF, self.seq & 0xFFFF, self.time_us & 0xFFFFFFFF)
+
+    @classmethod
+    def unpack(cls, p: bytes) -> "Heartbeat":
+        _, fl, seq, t = cls.FMT.unpack(p)
+        return cls(fl, seq, t)
+
+
+FRAME_TYPES = {c.TYPE: c for c in (State, Force, Hello, Error, Heartbeat)}
+
+
+def _i32(x: int) -> int:
+    x &= 0xFFFFFFFF
+    return x - (1 << 32) if x & 0x80000000 else x
+
+
+def encode(msg) -> bytes:
+    return frame(msg.pack())
+
+
+def parse_payload(payload: bytes):
+    """A frame object, or a string naming the error ('length', 'type')."""
+    if not payload:
+        return "length"
+    cls = FRAME_TYPES.get(payload[0])
+    if cls is None:
+        return "type"
+    if len(payload) != cls.FMT.size:
+        return "length"
+    return cls.unpack(payload)
+
+
+class StreamDecoder:
+    """Frames from bytes in any chunking. Resynchronises on 0x00; never raises; counts what it drops."""
+
+    def __init__(self, max_frame: int = 2 * MAX_PAYLOAD):
+        self.buf = bytearray()
+        self.max_frame = max_frame
+        self.stats = {"frames": 0, "cobs": 0, "crc": 0, "length": 0, "type": 0, "overflow": 0}
+
+    def feed(self, data: bytes) -> list:
+        out = []
+        data = bytes(data)
+        start = 0
+        while True:
+            z = data.find(b"\x00", start)
+            if z < 0:
+                self.buf += data[start:]
+                if len(self.buf) > self.max_frame:
+                    self.stats["overflow"] += 1
+                    self.buf.clear()
+                break
+            self.buf += data[start:z]
+            start = z + 1
+            block = bytes(self.buf)
+            self.buf.clear()
+            if not block:
+                continue
+            msg = self._decode_block(block)
+            if msg is not None:
+                out.append(msg)
+        return out
+
+    def _decode_block(self, block: bytes):
+        if len(block) > self.max_frame:
+            self.stats["overflow"] += 1
+            return None
+        raw = cobs_decode(block)
+        if raw is None:
+            self.stats["cobs"] += 1
+            return None
+        if len(raw) < 3:
+            self.stats["length"] += 1
+            return None
+        payload, crc = raw[:-2], raw[-2] | (raw[-1] << 8)
+        if crc16_ccitt_false(payload) != crc:
+            self.stats["crc"] += 1
+            return None
+        msg = parse_payload(payload)
+        if isinstance(msg, str):
+            self.stats[msg] += 1
+            return None
+        self.stats["frames"] += 1
+        return msg
+
+    def decode_datagram(self, data: bytes) -> list:
+        """One UDP datagram holds whole frames; a partial tail is dropped, not carried into the next one."""
+        out = self.feed(data)
+        if self.buf:
+            self.stats["length"] += 1
+            self.buf.clear()
+        return out

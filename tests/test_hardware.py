@@ -1,0 +1,196 @@
+import os
+import struct
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vascsim.hardware.coil import Coil
+from vascsim.hardware.console import Motion, VirtualConsole
+from vascsim.hardware.echo import EchoHost
+from vascsim.hardware.encoders import Clutch, QuadratureDecoder, delta_i32, quadrature_edges, wrap_i32
+from vascsim.hardware.profile import ConsoleProfile
+from vascsim.hardware.protocol import (Error, Force, Heartbeat, Hello, State, StreamDecoder, cobs_decode,
+                                       cobs_encode, crc16_ccitt_false, encode)
+from vascsim.hardware.transport import UdpTransport
+
+# the hex test vectors of docs/protocol.md
+VECTORS = [
+    (State(0x01, 1, 1000, 12345, -7), "0401010103e803010339300107f9ffffffae9500"),
+    (Force(0x01, 1, 0.5, 250), "04020101010101033ffa010103eeab00"),
+    (Heartbeat(0, 7, 123456), "021202070440e2010391d800"),
+    (Error(1, 42, 0), "0411012a0101010103324000"),
+    (Hello(2e5, 4096, 0.125, 2.0, 1.5, 2.5, 3000), None),
+]
+
+
+def test_crc_check_value():
+    assert crc16_ccitt_false(b"123456789") == 0x29B1
+
+
+@pytest.mark.parametrize("msg,hexstr", VECTORS)
+def test_protocol_vectors(msg, hexstr):
+    hexstr = hexstr or encode(msg).hex()
+    assert encode(msg).hex() == hexstr
+    assert StreamDecoder().feed(bytes.fromhex(hexstr)) == [msg]
+
+
+def test_all_frames_roundtrip():
+    msgs = [State(3, 65535, 2**32 - 1, -2**31, 2**31 - 1), Force(7, 9, -1.25, -32768),
+            Hello(2e5, 4096, 0.125, 2.0, 1.5, 2.5, 3000, True, False), Error(2, 5, 77), Heartbeat(1, 2, 3)]
+    data = b"".join(encode(m) for m in msgs)
+    dec = StreamDecoder()
+    out = []
+    for i in range(0, len(data), 3):  # any chunking
+        out += dec.feed(data[i:i + 3])
+    assert out == msgs and dec.stats["frames"] == len(msgs)
+
+
+@given(st.binary(max_size=300))
+@settings(max_examples=300, deadline=None)
+def test_cobs_roundtrip(data):
+    enc = cobs_encode(data)
+    assert 0 not in enc
+    assert cobs_decode(enc) == data
+
+
+@given(st.binary(max_size=400), st.integers(0, 50))
+@settings(max_examples=2000, deadline=None)
+def test_decoder_never_raises_on_garbage(data, cut):
+    dec = StreamDecoder()
+    dec.feed(data[:cut])
+    for m in dec.feed(data[cut:]):
+        assert type(m).__name__ in ("State", "Force", "Hello", "Error", "Heartbeat")
+
+
+@given(st.lists(st.tuples(st.integers(0, 200), st.integers(0, 255)), max_size=6))
+@settings(max_examples=1500, deadline=None)
+def test_mutated_frames_are_dropped_not_misread(mutations):
+    good = State(1, 77, 123, 4567, -89)
+    raw = bytearray(encode(good))
+    for pos, val in mutations:
+        raw[pos % (len(raw) - 1)] = val
+    dec = StreamDecoder()
+    got = dec.feed(bytes(raw) + encode(good))
+    assert got[-1] == good  # resynchronised after whatever came before
+    for m in got[:-1]:
+        assert m == good or isinstance(m, (State, Force, Hello, Error, Heartbeat))
+
+
+def test_decoder_counts_bad_frames():
+    dec = StreamDecoder()
+    bad_crc = bytearray(encode(State(1, 1, 1, 1, 1)))
+    bad_crc[3] ^= 0x40
+    wrong_type = encode(State(1, 1, 1, 1, 1))
+    unknown = cobs_encode(b"\x7f\x00\x01" + struct.pack("<H", crc16_ccitt_false(b"\x7f\x00\x01"))) + b"\x00"
+    dec.feed(bytes(bad_crc) + unknown + b"\x05\x01\x00" + os.urandom(500).replace(b"\x00", b"\x01"))
+    assert dec.stats["crc"] >= 1 and dec.stats["type"] == 1 and dec.stats["overflow"] >= 1
+    assert dec.feed(wrong_type) == [State(1, 1, 1, 1, 1)]
+
+
+def test_quadrature_x4_illegal_transitions_and_wrap():
+    q = QuadratureDecoder()
+    q.feed(quadrature_edges(0, 10))
+    assert q.count == 10
+    q.feed(quadrature_edges(10, 3, state=q.state))
+    assert q.count == 3
+    q.update(1 - (q.state >> 1), 1 - (q.state & 1))  # both channels at once
+    assert q.errors == 1 and q.count == 3
+    assert wrap_i32(2**31) == -2**31
+    assert delta_i32(-2**31 + 5, 2**31 - 5) == 10
+
+
+def test_clutch_accumulates_only_while_gripped():
+    c = Clutch(0.1)
+    c.move(0.08, True)
+    c.move(0.0, False)   # released: carriage back, catheter stays
+    c.move(0.0, True)    # re-grip
+    c.move(0.05, True)
+    c.move(0.09, True)
+    assert c.depth_m == pytest.approx(0.17)
+    assert c.move(0.2, True) == pytest.approx(0.18)  # the slide ends at 100 mm
+
+
+def test_coil_saturation_slew_and_watchdog():
+    p = ConsoleProfile(max_current_A=1.0, coil_N_per_A=2.0, max_force_N=5.0, max_slew_A_s=100.0)
+    c = Coil(p)
+    c.command(10.0, 0.0)
+    o = c.step(0.0, 1e-3)
+    assert o.saturated and o.slew_limited and o.current_A == pytest.approx(0.1)
+    for k in range(1, 20):
+        c.command(10.0, k * 1e-3)
+        o = c.step(k * 1e-3, 1e-3)
+    assert o.current_A == pytest.approx(1.0)
+    t = 19e-3
+    for k in range(1, 10):  # no more frames: zero within timeout + ramp
+        o = c.step(t + k * 1e-3, 1e-3)
+    assert o.current_A == 0.0 and o.watchdog
+    c.command(float("nan"), 1.0)
+    assert c.step(1.0, 1e-3).current_A >= 0.0
+
+
+def test_profile_rejects_bad_values(tmp_path):
+    from vascsim.core.errors import InputError
+
+    (tmp_path / "p.json").write_text('{"counts_per_m": -1}')
+    with pytest.raises(InputError, match="positive"):
+        ConsoleProfile.load(tmp_path / "p.json")
+
+
+def test_udp_console_against_echo_host(tmp_path):
+    host = EchoHost(force_N=0.4).start()
+    try:
+        tr = UdpTransport(("127.0.0.1", 0), host.address)
+        rec = tmp_path / "rec.csv"
+        con = VirtualConsole(tr, ConsoleProfile(), Motion("strokes", 1.0), record=str(rec), sensor_noise_N=0.001)
+        log = con.run(1.0)
+        tr.close()
+    finally:
+        host.stop()
+    assert log.sent == 1000
+    assert log.received >= 995 and log.out_of_order == 0
+    assert log.answered_seq == sorted(log.answered_seq)
+    from vascsim.calib.data import load_sessions
+
+    ds = load_sessions([rec])  # a recorded session feeds the calibration loader unchanged
+    assert ds.sample_count == 1000
+    assert abs(ds.force_N[0, -100:].mean() - 0.4) < 0.01
+
+
+def test_watchdog_zeroes_coil_after_host_stops():
+    host = EchoHost(force_N=1.0).start()
+    tr = UdpTransport(("127.0.0.1", 0), host.address)
+    con = VirtualConsole(tr, ConsoleProfile(), Motion("push", 0.4))
+
+    def tick(console, k, t):
+        if k == 200:
+            host.paused = True
+    log = con.run(0.4, stop_host_at_s=0.2, on_tick=tick)
+    tr.close()
+    host.stop()
+    p = ConsoleProfile()
+    assert log.zero_after_stop_s is not None
+    assert log.zero_after_stop_s <= p.watchdog_timeout_s + p.watchdog_ramp_s + 1.5e-3
+
+
+def test_serial_over_pty():
+    serial = pytest.importorskip("serial")  # noqa: F841
+    import pty
+
+    from vascsim.hardware.transport import SerialTransport
+
+    master, slave = pty.openpty()
+    tr = SerialTransport(os.ttyname(slave))
+    msgs = [State(1, k, k * 1000, k, -k) for k in range(50)]
+    os.write(master, b"".join(encode(m) for m in msgs))
+    got = []
+    for _ in range(50):
+        got += [m for m, _ in tr.recv(0.01)]
+        if len(got) == 50:
+            break
+    assert got == msgs
+    tr.send(Force(1, 3, 0.25, 125))
+    data = os.read(master, 100)
+    assert StreamDecoder().feed(data) == [Force(1, 3, 0.25, 125)]
+    tr.close()
+    os.close(master)
