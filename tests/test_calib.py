@@ -1,0 +1,106 @@
+import glob
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from vascsim.calib.data import load_sessions
+from vascsim.calib.fit import calibrate
+from vascsim.calib.problem import Problem
+from vascsim.calib.report import calibrated_model, write_report
+from vascsim.calib.synth import synth_sessions
+from vascsim.core.errors import InputError
+from vascsim.core.modelfile import CalibratedModel
+from vascsim.core.params import Params
+from vascsim.core.vessel import VesselModel
+
+CLEAR = Params(tip_bend_rad=0.0, tip_radius_m=0.5e-3)
+
+
+@pytest.fixture(scope="module")
+def small_case(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sessions")
+    v = VesselModel.straight(np.linspace(3e-3, 2.2e-3, 8), 12e-3)
+    truth = synth_sessions(v, CLEAR, d, insertions=3, sample_rate_hz=100.0, noise_fraction=0.02, seed=5)
+    return v, truth, sorted(glob.glob(str(d / "session_*.csv")))
+
+
+def test_recovery_and_backends_agree(small_case):
+    v, truth, files = small_case
+    data = load_sessions(files)
+    start = CLEAR.replace(viscosity_Pa_s=4.4e-3)
+    res = {}
+    for be in ("torch", "jax"):
+        res[be] = calibrate(Problem(v, start, data), backend=be)
+        assert res[be].converged
+    a, b = res["torch"], res["jax"]
+    np.testing.assert_allclose(a.theta, b.theta, rtol=1e-3, atol=1e-9)
+    vis = a.estimates["viscosity_Pa_s"]
+    assert vis["ci95"][0] < 3.5e-3 < vis["ci95"][1]
+    assert abs(vis["estimate"] / 3.5e-3 - 1) < 0.03
+    rad = np.array([a.estimates[f"radius_m[{i}]"]["estimate"] for i in range(8)])
+    np.testing.assert_allclose(rad, truth["radius_m"], rtol=0.02)
+
+
+def test_jacobian_matches_finite_differences(small_case):
+    v, truth, files = small_case
+    from vascsim.calib.backends import make_backend
+
+    pb = Problem(v, CLEAR, load_sessions(files))
+    be = make_backend("torch", pb)
+    th = pb.theta0() + 0.01
+    J = be.jacobian(th)
+    for k in (0, 3):
+        e = np.zeros_like(th)
+        e[k] = 1e-6
+        fd = (be.residuals(th + e) - be.residuals(th - e)) / 2e-6
+        np.testing.assert_allclose(J[:, k], fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
+
+
+def test_unvisited_segment_and_static_viscosity_are_not_identifiable(tmp_path):
+    v = VesselModel.straight(np.full(6, 3e-3), 9e-3)
+    from vascsim.core.forcemodel import forces
+    from vascsim.core.session import write_session
+
+    t = np.arange(400) * 1e-2
+    depth = np.full_like(t, 3.0e-3)  # catheter at rest in segment 2: no velocity variation
+    f = forces(v, CLEAR, depth, np.zeros_like(t))["force_N"]
+    f = f + np.random.default_rng(0).normal(0, 1e-7, f.shape)
+    write_session(tmp_path / "s.csv", {"time_s": t, "depth_m": depth, "force_N": f, "velocity_m_s": 0 * t})
+    pb = Problem(v, CLEAR, load_sessions([tmp_path / "s.csv"]))
+    assert "radius[5]" in pb.not_identifiable and "radius[2]" in pb.names
+    res = calibrate(pb, backend="torch")
+    assert "log_viscosity" in res.not_identifiable or res.estimates["viscosity_Pa_s"]["std_error"] is None \
+        or res.estimates["viscosity_Pa_s"]["std_error"] > res.estimates["viscosity_Pa_s"]["estimate"]
+
+
+def test_model_file_and_report(small_case, tmp_path):
+    v, truth, files = small_case
+    pb = Problem(v, CLEAR, load_sessions(files))
+    res = calibrate(pb, backend="torch")
+    model = calibrated_model(pb, res)
+    model.save(tmp_path / "model.json")
+    back = CalibratedModel.load(tmp_path / "model.json")
+    doc = json.loads((tmp_path / "model.json").read_text())
+    assert isinstance(doc["viscosity_Pa_s"], dict) and "ci95" in doc["viscosity_Pa_s"]
+    assert isinstance(doc["vessel"]["segments"][0]["radius_m"], dict)
+    assert back.params.viscosity_Pa_s == pytest.approx(res.estimates["viscosity_Pa_s"]["estimate"])
+    assert set(doc["fit"]["provenance"]["data_sha256"]) == set(files)
+    out = write_report(pb, res, model, tmp_path / "report", truth)
+    for f in ("report.md", "report.json", "radius.png", "resistance.png", "force.png", "residuals.png"):
+        assert (out / f).stat().st_size > 100
+
+
+def test_loader_errors_reach_the_cli_without_traceback(tmp_path, small_case):
+    v, truth, files = small_case
+    v.save(tmp_path / "v.json")
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time_s,depth_m,force_N\n0,0,0\n0.1,0.001,nan\n")
+    r = subprocess.run([sys.executable, "-m", "vascsim", "calibrate", "--vessel", str(tmp_path / "v.json"),
+                        "--data", str(bad), "--out", str(tmp_path / "m.json")], capture_output=True, text=True)
+    assert r.returncode == 2
+    assert f"{bad}:3" in r.stderr and "force_N" in r.stderr and "Traceback" not in r.stderr
+    with pytest.raises(InputError, match="no session files"):
+        load_sessions([])
