@@ -186,8 +186,9 @@ def choose_route(loaded: LoadedMesh, start: int | None, end: int | None):
                          "Cut the vessel's inlet and outlet open (e.g. clip planes in a mesh editor) and "
                          "build again", file=fname)
     if len(ops) == 1:
-        raise InputError("the mesh has only one opening: a route needs two open ends (no tube-like part)",
-                         file=fname)
+        # one open end: the route runs through the lumen to where it closes (a blind end)
+        loaded.repairs.append("one opening: the route follows the lumen from it to the closed end")
+        return ops[0], None, None, None, _vertex_graph(loaded.mesh)
     for name, i in (("--from", start), ("--to", end)):
         if i is not None and not (0 <= i < len(ops)):
             raise InputError(f"opening {i} does not exist (the mesh has openings 0..{len(ops) - 1}; "
@@ -220,10 +221,11 @@ def choose_route(loaded: LoadedMesh, start: int | None, end: int | None):
             start, end = (a, b) if ops[a].radius_m >= ops[b].radius_m else (b, a)
     oa, ob = ops[start], ops[end]
     if np.linalg.norm(oa.centroid_m - ob.centroid_m) < 0.5 * min(oa.radius_m, ob.radius_m):
-        raise InputError(f"openings {start} and {end} are concentric (radii {oa.radius_m * 1e3:.2f} and "
-                         f"{ob.radius_m * 1e3:.2f} mm around one centre): they are the outer and inner rim of "
-                         f"one end of a thick-walled phantom, not two ends of a lumen. vascsim needs the lumen "
-                         f"(inner) surface with both ends open", file=fname)
+        # two rims around one centre: the outer and inner rim of one end of a thick-walled phantom
+        inner = oa if oa.radius_m <= ob.radius_m else ob
+        loaded.repairs.append(f"openings {start} and {end} are concentric rims of one end (a thick-walled phantom): "
+                              f"the route follows the lumen from the inner rim ({inner.index}) to the closed end")
+        return inner, None, None, None, graph
     da, pred, _ = dijkstra(graph, indices=ops[start].vertex_ids, min_only=True, return_predecessors=True)
     if not np.isfinite(np.min(da[ops[end].vertex_ids])):
         raise InputError(f"openings {start} and {end} lie on disconnected pieces of the mesh", file=fname)
@@ -268,7 +270,7 @@ def _loop_normal(mesh, op: Opening) -> np.ndarray:
     return n / np.linalg.norm(n)
 
 
-def _march_centreline(mesh, slicer: Slicer, a: Opening, b: Opening) -> np.ndarray | None:
+def _march_centreline(mesh, slicer: Slicer, a: Opening, b: Opening | None) -> np.ndarray | None:
     """Centreline by marching cross-sections from opening A into the lumen until opening B.
 
     Used where the surface distance between the openings is short although the lumen between them is
@@ -278,8 +280,7 @@ def _march_centreline(mesh, slicer: Slicer, a: Opening, b: Opening) -> np.ndarra
     pts = [a.centroid_m]
     d = _loop_normal(mesh, a)
     p = a.centroid_m + step * d
-    reach = 4.0 * max(a.radius_m, b.radius_m)
-    bn = _loop_normal(mesh, b)
+    reach = 4.0 * max(a.radius_m, b.radius_m if b is not None else 0.0)
     misses = 0
     for _ in range(20000):
         sec = slicer.section(p, d, reach)
@@ -290,16 +291,25 @@ def _march_centreline(mesh, slicer: Slicer, a: Opening, b: Opening) -> np.ndarra
                 break
             p = p + step * d
             continue
-        misses = 0
         c = sec.centroid_m
         new_d = c - pts[-1]
-        if np.linalg.norm(new_d) > 0:
-            d = 0.5 * d + 0.5 * new_d / np.linalg.norm(new_d)
-            d /= np.linalg.norm(d)
+        nd = float(np.linalg.norm(new_d))
+        if nd == 0 or (new_d / nd) @ d < 0.7:
+            # the section's centre jumped sideways or back (a branch joins the lumen here): go straight on
+            misses += 1
+            if misses * step > 3.0 * a.radius_m:
+                break
+            p = p + step * d
+            continue
+        misses = 0
+        d = 0.5 * d + 0.5 * new_d / nd
+        d /= np.linalg.norm(d)
         pts.append(c)
-        if len(pts) > 8 and np.linalg.norm(c - b.centroid_m) < 1.5 * b.radius_m:
+        if b is not None and len(pts) > 8 and np.linalg.norm(c - b.centroid_m) < 1.5 * b.radius_m:
             break
         p = c + step * d
+    if b is None:  # a blind end: the lumen ends where the sections stop
+        return np.array(pts) if arc_length(np.array(pts))[-1] > 4.0 * a.radius_m else None
     if np.linalg.norm(pts[-1] - b.centroid_m) > 2.0 * max(b.radius_m, step):
         return None
     pts.append(b.centroid_m)
@@ -326,16 +336,21 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
     a, b, da, pred, _ = choose_route(loaded, start, end)
     mesh = loaded.mesh
     # orient normals outward (checked against the first centreline), as the cross-sections need
-    raw = _band_centreline(mesh, a, b, da, pred)
-    r_typ = float(np.median([a.radius_m, b.radius_m]))
+    if b is None:
+        raw = np.zeros((2, 3))
+        r_typ = a.radius_m
+    else:
+        raw = _band_centreline(mesh, a, b, da, pred)
+        r_typ = float(np.median([a.radius_m, b.radius_m]))
     method = "geodesic bands + perpendicular sections"
-    if arc_length(raw)[-1] < 2.0 * (a.radius_m + b.radius_m) or len(raw) < 4:
+    if b is None or arc_length(raw)[-1] < 2.0 * (a.radius_m + b.radius_m) or len(raw) < 4:
         # the openings are close on the surface: follow the lumen instead
         marched = _march_centreline(mesh, Slicer(mesh.vertices, mesh.faces, mesh.face_normals,
                                                  mesh.face_adjacency), a, b)
         if marched is None:
-            raise InputError(f"could not follow the lumen from opening {a.index} to opening {b.index}: "
-                             f"no tube-like part between them", file=loaded.path)
+            to = f"opening {b.index}" if b is not None else "its closed end"
+            raise InputError(f"could not follow the lumen from opening {a.index} to {to}: no tube-like part",
+                             file=loaded.path)
         raw = marched
         method = "marching sections + perpendicular sections"
 
@@ -355,7 +370,8 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
         new = pts.copy()
         for k in range(1, len(pts) - 1):
             sec = slicer.section(pts[k], t[k], reach)
-            if sec.valid:
+            # a centroid far off the point is a section through a branch zone: keep the point there
+            if sec.valid and np.linalg.norm(sec.centroid_m - pts[k]) < 0.3 * math.sqrt(sec.area_m2 / math.pi):
                 new[k] = sec.centroid_m
         pts = _smooth(new, spacing, 0.02 * r_typ)
     s = arc_length(pts)
@@ -386,7 +402,7 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
     ok = np.isfinite(area)
     if ok.mean() < 0.5:
         raise InputError(f"only {ok.mean():.0%} of the cross-sections along the route are closed loops around "
-                         f"the centreline: no tube-like part between openings {a.index} and {b.index}",
+                         f"the centreline: no tube-like part along the route from opening {a.index}",
                          file=loaded.path)
     if not ok.all():
         area[~ok] = np.interp(q[~ok], q[ok], area[ok])
@@ -399,7 +415,7 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
                         source={"mesh_sha256": loaded.sha256, "mesh_file": Path(mesh_path).name,
                                 "units": loaded.units},
                         build={"segment_count": segment_count, "segment_length_m": seg_len,
-                               "from_opening": a.index, "to_opening": b.index,
+                               "from_opening": a.index, "to_opening": None if b is None else b.index,
                                "samples_per_segment": sub, "refine_iterations": refine_iterations,
                                "repairs": loaded.repairs, "method": method})
     return model

@@ -105,7 +105,29 @@ def test_bundled_real_meshes_have_plausible_radii(name, lo, hi):
 
 
 @pytest.mark.skipif(not (SHARED / "aortic_arch_lowtort_cathsim.stl").exists(), reason="CathSim mesh absent")
-def test_cathsim_arch_is_explained():
+def test_cathsim_arch_follows_the_lumen_to_its_closed_end():
     # a thick-walled phantom: its two openings are the rims of one end (docs/geometry.md)
-    with pytest.raises(InputError, match="concentric"):
-        build_vessel(SHARED / "aortic_arch_lowtort_cathsim.stl", units="m")
+    m = build_vessel(SHARED / "aortic_arch_lowtort_cathsim.stl", units="m")
+    assert any("concentric" in r for r in m.build["repairs"])
+    assert 0.2 < m.route_length_m < 0.4
+    assert np.all(m.segment_radius_m > 8e-3) and np.all(m.segment_radius_m < 25e-3)
+
+
+def test_one_opening_gives_a_blind_ended_route(tmp_path):
+    import trimesh
+
+    sv = synth_vessel("straight", ring_vertices=32)
+    mesh = sv.trimesh()
+    mesh.merge_vertices()
+    v = np.asarray(mesh.vertices)
+    last = np.flatnonzero(np.isclose(v[:, 0], v[:, 0].max()))
+    ring = last[np.argsort(np.arctan2(v[last, 2], v[last, 1]))]
+    c = len(v)
+    caps = np.stack([ring, np.roll(ring, -1), np.full(len(ring), c)], 1)
+    capped = trimesh.Trimesh(np.vstack([v, [[v[:, 0].max(), 0, 0]]]), np.vstack([mesh.faces, caps]), process=False)
+    trimesh.repair.fix_winding(capped)
+    p = tmp_path / "blind.stl"
+    capped.export(p)
+    m = build_vessel(p, units="m", segment_count=10)
+    assert m.route_length_m == pytest.approx(sv.route_length_m, rel=0.1)
+    np.testing.assert_allclose(m.segment_radius_m[1:-1], 3e-3, rtol=0.02)
