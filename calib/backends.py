@@ -174,26 +174,33 @@ class JaxBackend(Backend):
                     row = row.at[COL["force_offset_N"]].set(x)
             return jnp.concatenate([row, corr])
 
-        self.rows_of = rows_of
-        self.jac_map = jax.jacfwd(rows_of)
+        self.rows_of = jax.jit(rows_of)
+        jac_map = jax.jacfwd(rows_of)
+        S = B * T
+
+        def jac_full(th):
+            x = rows_of(th)
+            X = jnp.broadcast_to(x, (S, x.shape[0]))
+            _, vjp = jax.vjp(lambda X: warp_forces(X[:, :K], X[:, K:]), X)
+            (gX,) = vjp(jnp.ones((B, T)))
+            return gX @ jac_map(th)
+
+        def forces_of(th):
+            x = rows_of(th)
+            return warp_forces(x[None, :K], x[None, K:])
+
+        self._jac = jax.jit(jac_full)
+        self._forces = jax.jit(forces_of)
 
     def residuals(self, theta) -> np.ndarray:
         self.evaluations += 1
-        x = self.rows_of(self.jnp.asarray(theta))
-        f = self.warp_forces(x[None, :K], x[None, K:])
+        f = self._forces(self.jnp.asarray(theta))
         r = np.asarray(f)[self.pb.data.mask] - self.pb.measured
         return np.concatenate([r, self.pb.smooth_rows(theta)])
 
     def jacobian(self, theta) -> np.ndarray:
-        jax, jnp = self.jax, self.jnp
         self.jacobians += 1
-        th = jnp.asarray(theta)
-        x = self.rows_of(th)
-        S = self.pb.B * self.pb.T
-        X = jnp.broadcast_to(x, (S, x.shape[0]))
-        _, vjp = jax.vjp(lambda X: self.warp_forces(X[:, :K], X[:, K:]), X)
-        (gX,) = vjp(jnp.ones((self.pb.B, self.pb.T)))
-        J = np.asarray(gX @ self.jac_map(th))
+        J = np.asarray(self._jac(self.jnp.asarray(theta)))
         J = J[self.pb.data.mask.ravel()]
         return np.concatenate([J, self.pb.smooth_jac()])
 

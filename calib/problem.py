@@ -153,7 +153,7 @@ class Problem:
         per_step = rows.shape[0] == self.B * self.T
         tape, pw, cw, out = self.sim.tape_rollout(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad,
                                                   params=rows, radius_correction=corr, param_per_step=per_step)
-        tape.zero()
+        # a fresh tape and fresh arrays each call: their gradients start at zero (no tape.zero() needed)
         tape.backward(grads={out["force_N"]: wp.array(np.ascontiguousarray(g, dtype=np.float64),
                                                       dtype=wp.float64, device=self.sim.device)})
         return pw.grad.numpy().copy(), cw.grad.numpy().copy()
