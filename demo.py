@@ -15,6 +15,41 @@ def _step(msg):
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
+def serve_to_console(model_path, record_path, seconds):
+    """``vascsim serve`` in its own process, the virtual console here; returns the measured figures."""
+    import os
+    import socket
+    import subprocess
+
+    from vascsim.core.session import read_session
+    from vascsim.hardware.console import Motion, VirtualConsole
+    from vascsim.hardware.profile import ConsoleProfile
+    from vascsim.hardware.transport import UdpTransport
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    proc = subprocess.Popen([sys.executable, "-m", "vascsim", "serve", "--model", str(model_path), "--udp",
+                             f"127.0.0.1:{port}", "--status-interval-s", "0"], stderr=subprocess.DEVNULL,
+                            env=dict(os.environ, RERUN_TELEMETRY="0"))
+    try:
+        time.sleep(1.0)
+        tr = UdpTransport(("127.0.0.1", 0), ("127.0.0.1", port))
+        con = VirtualConsole(tr, ConsoleProfile(), Motion("strokes", seconds, speed_m_s=0.02), record=str(record_path),
+                             sensor_noise_N=0.002)
+        log = con.run(seconds)
+        tr.close()
+    finally:
+        proc.terminate()
+        proc.wait()
+    rtt = np.array(log.rtt_s) * 1e6
+    rec = read_session(record_path)
+    return {"sent": log.sent, "received": log.received, "rtt_p50_us": float(np.percentile(rtt, 50)),
+            "rtt_p99_us": float(np.percentile(rtt, 99)), "rtt_max_us": float(rtt.max()),
+            "peak_rendered_N": float(np.abs(rec.extra["rendered_force_N"]).max()), "session": str(record_path)}
+
+
 def run_demo(out_dir="out/demo", quick=False) -> int:
     from vascsim.calib.data import load_sessions
     from vascsim.calib.fit import calibrate
@@ -64,7 +99,8 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
     rad = np.array([res.estimates[f"radius_m[{i}]"]["estimate"] if f"radius_m[{i}]" in res.estimates else np.nan
                     for i in range(30)])
     rad_err = np.nanmax(np.abs(rad / np.array(truth["radius_m"]) - 1))
-    _step("5/5 serving the model to the virtual console: the runtime is not built yet (issue 6); skipped")
+    _step("5/5 serving the calibrated model to the virtual console over UDP loopback")
+    served = serve_to_console(out / "model.json", out / "served_session.csv", 2.0 if quick else 5.0)
     summary = {
         "geometry_max_radius_error": geo_err,
         "carotid_route_length_m": car.route_length_m,
@@ -74,7 +110,7 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
         "fit": {"viscosity_true_Pa_s": truth_params.viscosity_Pa_s, "viscosity_fit_Pa_s": vis["estimate"],
                 "viscosity_ci95_Pa_s": vis["ci95"], "viscosity_rel_error": vis["estimate"] / truth_params.viscosity_Pa_s - 1,
                 "radius_max_rel_error": float(rad_err), "converged": res.converged, "seconds": res.seconds},
-        "served": None,
+        "served": served,
         "total_seconds": time.perf_counter() - t0,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -86,7 +122,9 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
     print(f"  calibration: viscosity {vis['estimate'] * 1e3:.4f} mPa s (truth {truth_params.viscosity_Pa_s * 1e3:.2f}, "
           f"95% CI {vis['ci95'][0] * 1e3:.4f}..{vis['ci95'][1] * 1e3:.4f}), radii within {rad_err:.2%} of the truth, "
           f"{res.seconds:.1f} s")
-    print("  runtime/console: not available yet")
+    print(f"  runtime: served {served['received']} of {served['sent']} frames at 1 kHz, round trip p50 "
+          f"{served['rtt_p50_us']:.0f} us, p99 {served['rtt_p99_us']:.0f} us, max {served['rtt_max_us']:.0f} us; "
+          f"peak rendered force {served['peak_rendered_N']:.3f} N")
     print(f"  outputs in {out}/ (vessel.json, forces.npz, model.json, report/, summary.json); "
           f"{summary['total_seconds']:.0f} s in all")
     return 0

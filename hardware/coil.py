@@ -47,12 +47,13 @@ class Coil:
         vel = abs(velocity_m_s) > p.max_velocity_m_s
         if vel:
             target = 0.0
-        wd = self.last_valid_s is None or (now_s - self.last_valid_s) > p.watchdog_timeout_s
+        wd = self.last_valid_s is None or (now_s - self.last_valid_s) >= p.watchdog_timeout_s
         if wd:
             if self.watchdog_since_s is None:
                 self.watchdog_since_s = now_s
                 self.watchdog_from_A = self.current_A
-            frac = min(1.0, (now_s - self.watchdog_since_s) / p.watchdog_ramp_s)
+            # the ramp's first step is taken at once: with a ramp of one frame the command is 0 on detection
+            frac = min(1.0, (now_s - self.watchdog_since_s + dt_s) / p.watchdog_ramp_s)
             self.current_A = self.watchdog_from_A * (1.0 - frac)
             self.target_A = 0.0
             return CoilOutput(self.current_A, self.current_A * p.coil_N_per_A, sat, False, True, vel)

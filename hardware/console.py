@@ -114,12 +114,17 @@ class VirtualConsole:
         self.tr.send(self.p.hello())
         for k in range(n):
             target = t0 + k * period
+            # wait for the tick, taking every answer the moment it arrives (select), spinning the last 0.15 ms
             while True:
                 now = time.perf_counter()
-                if now >= target:
+                rem = target - now
+                if rem <= 0:
                     break
-                if target - now > 3e-4:
-                    time.sleep(target - now - 3e-4)
+                if rem > 2.5e-4:
+                    for msg, _ in self.tr.recv(rem - 1.5e-4):
+                        if isinstance(msg, Force):
+                            self._on_force(msg, time.perf_counter() - t0)
+            now = time.perf_counter()
             t = k * period
             depth_cmd, angle = self.motion.at(t) if self.motion else (0.0, 0.0)
             depth = self.hand.step(depth_cmd, feel, period) if self.hand else depth_cmd

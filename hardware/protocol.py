@@ -6,6 +6,7 @@ terminated by one 0x00. The same bytes go over serial or as one UDP datagram eac
 
 from __future__ import annotations
 
+import binascii
 import struct
 from dataclasses import dataclass
 
@@ -22,49 +23,28 @@ FORCE_CLAMPED = 0x02
 FORCE_FAULT = 0x04
 
 
-def _crc_table():
-    table = []
-    for i in range(256):
-        c = i << 8
-        for _ in range(8):
-            c = ((c << 1) ^ 0x1021) if c & 0x8000 else (c << 1)
-        table.append(c & 0xFFFF)
-    return tuple(table)
-
-
-_CRC_TABLE = _crc_table()
-
-
 def crc16_ccitt_false(data: bytes) -> int:
-    """CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, xorout 0 (check("123456789") = 0x29B1)."""
-    c = 0xFFFF
-    t = _CRC_TABLE
-    for b in data:
-        c = ((c << 8) & 0xFFFF) ^ t[((c >> 8) ^ b) & 0xFF]
-    return c
+    """CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, xorout 0 (check("123456789") = 0x29B1).
+
+    binascii.crc_hqx is exactly this CRC when started at 0xFFFF (C speed, standard library).
+    """
+    return binascii.crc_hqx(data, 0xFFFF)
 
 
 def cobs_encode(data: bytes) -> bytes:
+    """COBS: every 0x00 replaced by the distance to the next; blocks of at most 254 data bytes."""
     out = bytearray()
-    idx = 0
-    n = len(data)
-    while True:
-        block = bytearray()
-        while idx < n and data[idx] != 0 and len(block) < 254:
-            block.append(data[idx])
-            idx += 1
-        if idx < n and data[idx] == 0:
-            out.append(len(block) + 1)
-            out += block
-            idx += 1
-            if idx == n:
-                out.append(1)
-                break
-            continue
+    parts = bytes(data).split(b"\x00")
+    last = len(parts) - 1
+    for j, block in enumerate(parts):
+        while len(block) >= 254:
+            out.append(0xFF)
+            out += block[:254]
+            block = block[254:]
+            if j == last and not block:
+                return bytes(out)
         out.append(len(block) + 1)
         out += block
-        if idx >= n:
-            break
     return bytes(out)
 
 
@@ -75,13 +55,14 @@ def cobs_decode(data: bytes) -> bytes | None:
     n = len(data)
     while i < n:
         code = data[i]
-        if code == 0 or i + code > n + (0 if code != 1 else 0):
+        end = i + code
+        if code == 0 or end > n:
             return None
-        block = data[i + 1:i + code]
-        if len(block) != code - 1 or 0 in block:
+        block = data[i + 1:end]
+        if 0 in block:
             return None
         out += block
-        i += code
+        i = end
         if code < 0xFF and i < n:
             out.append(0)
     return bytes(out)

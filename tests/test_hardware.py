@@ -170,7 +170,7 @@ def test_watchdog_zeroes_coil_after_host_stops():
     host.stop()
     p = ConsoleProfile()
     assert log.zero_after_stop_s is not None
-    assert log.zero_after_stop_s <= p.watchdog_timeout_s + p.watchdog_ramp_s + 1.5e-3
+    assert log.zero_after_stop_s <= p.watchdog_timeout_s + 1.0 / p.frame_rate_hz + 0.5e-3
 
 
 def test_serial_over_pty():
