@@ -79,10 +79,12 @@ def segment_tables_kernel(
     cum_alpha_out: wp.array2d(dtype=Any),
     cum_beta_out: wp.array2d(dtype=Any),
 ):
-    """One thread per parameter set: per-segment tables and their prefix sums (N is small)."""
-    p = wp.tid()
+    """One thread per table row g (a parameter set, or a replica of one: row g uses parameter row g % P):
+    per-segment tables and their prefix sums (N is small)."""
+    row = wp.tid()
+    p = row % params_in.shape[0]
     n = seg_length.shape[0]
-    crow = p % correction_in.shape[0]
+    crow = row % correction_in.shape[0]
     eta0 = params_in[p, C_ETA]
     a = params_in[p, C_A]
     fd = params_in[p, C_FD]
@@ -94,10 +96,10 @@ def segment_tables_kernel(
     s_rh0 = s_rh
     s_al = s_rh
     s_be = s_rh
-    cum_rh_out[p, 0] = s_rh
-    cum_rh0_out[p, 0] = s_rh
-    cum_alpha_out[p, 0] = s_rh
-    cum_beta_out[p, 0] = s_rh
+    cum_rh_out[row, 0] = s_rh
+    cum_rh0_out[row, 0] = s_rh
+    cum_alpha_out[row, 0] = s_rh
+    cum_beta_out[row, 0] = s_rh
     for i in range(n):
         L = seg_length[i]
         R = radius0[i] * (one + correction_in[crow, i])
@@ -133,20 +135,20 @@ def segment_tables_kernel(
                 on = type(eta0)(0.0)
             al = on * type(eta0)(8.0) * eta * g * fd * q / (pi * D)
             be = -on * (type(eta0)(8.0) * eta * g * qc / (pi * D) + type(eta0)(2.0) * pi * eta / lnk)
-        radius_out[p, i] = R
-        eta_out[p, i] = eta
-        rh_out[p, i] = rh
-        u_out[p, i] = u
-        alpha_out[p, i] = al
-        beta_out[p, i] = be
+        radius_out[row, i] = R
+        eta_out[row, i] = eta
+        rh_out[row, i] = rh
+        u_out[row, i] = u
+        alpha_out[row, i] = al
+        beta_out[row, i] = be
         s_rh = s_rh + rh
         s_rh0 = s_rh0 + rh0
         s_al = s_al + L * al
         s_be = s_be + L * be
-        cum_rh_out[p, i + 1] = s_rh
-        cum_rh0_out[p, i + 1] = s_rh0
-        cum_alpha_out[p, i + 1] = s_al
-        cum_beta_out[p, i + 1] = s_be
+        cum_rh_out[row, i + 1] = s_rh
+        cum_rh0_out[row, i + 1] = s_rh0
+        cum_alpha_out[row, i + 1] = s_al
+        cum_beta_out[row, i + 1] = s_be
 
 
 @wp.func
@@ -187,6 +189,84 @@ def contact_axial(params_in: wp.array2d(dtype=Any), p: int, R_loc: Any, dR: Any,
     return axial, fn
 
 
+@wp.func
+def step_forces(
+    seg_edges: wp.array(dtype=Any),
+    seg_mid: wp.array(dtype=Any),
+    cl_inv_ds: Any,
+    cl_k1: wp.array(dtype=Any),
+    cl_k2: wp.array(dtype=Any),
+    mode: int,
+    params_in: wp.array2d(dtype=Any),
+    radius_in: wp.array2d(dtype=Any),
+    eta_in: wp.array2d(dtype=Any),
+    rh_in: wp.array2d(dtype=Any),
+    u_in: wp.array2d(dtype=Any),
+    alpha_in: wp.array2d(dtype=Any),
+    beta_in: wp.array2d(dtype=Any),
+    cum_rh_in: wp.array2d(dtype=Any),
+    cum_rh0_in: wp.array2d(dtype=Any),
+    cum_alpha_in: wp.array2d(dtype=Any),
+    cum_beta_in: wp.array2d(dtype=Any),
+    p: int,
+    tp: int,
+    d: Any,
+    v: Any,
+    ang: Any,
+):
+    """Every output of one step: (segment, flags, resistance, total resistance, blood velocity, relative
+    velocity, drag, shear, contact, normal force, total force). Parameter row p, table row tp."""
+    zero = type(d)(0.0)
+    n = seg_mid.shape[0]
+    length = seg_edges[n]
+    if not (d >= zero and d <= length and wp.isfinite(v) and wp.isfinite(ang)):
+        # outside the route (or NaN): a defined answer, no out-of-bounds read
+        return -1, FLAG_OUT_OF_VESSEL, zero, zero, zero, zero, zero, zero, zero, zero, zero
+    i = find_interval(d, seg_edges, n + 1)
+    a = params_in[p, C_A]
+    eta = eta_in[tp, i]
+    u = u_in[tp, i]
+    vrel = u - v
+    flags = int(0)
+    drag = type(d)(-6.0) * type(d)(wp.pi) * eta * a * vrel
+    if mode != 0:
+        re = params_in[p, C_RHO] * wp.abs(vrel) * type(d)(2.0) * a / eta
+        if re > type(d)(1000.0):
+            flags = flags | FLAG_RE_OUT_OF_RANGE
+        drag = drag * (type(d)(1.0) + type(d)(0.15) * wp.pow(re + type(d)(1.0e-30), type(d)(0.687)))
+    ls = d - seg_edges[i]
+    shear = -(cum_alpha_in[tp, i] + cum_beta_in[tp, i] * v + ls * (alpha_in[tp, i] + beta_in[tp, i] * v))
+    # local wall radius: linear between segment midpoints, constant beyond the end midpoints
+    j = find_interval(d, seg_mid, n)
+    w = (d - seg_mid[j]) / (seg_mid[j + 1] - seg_mid[j])
+    dR = (radius_in[tp, j + 1] - radius_in[tp, j]) / (seg_mid[j + 1] - seg_mid[j])
+    if w < zero or w > type(d)(1.0):
+        dR = zero
+    w = wp.clamp(w, zero, type(d)(1.0))
+    R_loc = radius_in[tp, j] + w * (radius_in[tp, j + 1] - radius_in[tp, j])
+    # curvature on a uniform arc-length grid: O(1) lookup
+    x = d * cl_inv_ds
+    g = wp.min(int(x), cl_k1.shape[0] - 2)
+    wg = wp.clamp(x - type(d)(g), zero, type(d)(1.0))
+    k1 = cl_k1[g] + wg * (cl_k1[g + 1] - cl_k1[g])
+    k2 = cl_k2[g] + wg * (cl_k2[g + 1] - cl_k2[g])
+    contact, fn = contact_axial(params_in, p, R_loc, dR, k1, k2, ang, v)
+    if fn > zero:
+        flags = flags | FLAG_CONTACT
+    total = cum_rh_in[tp, i + 1] + (cum_rh0_in[tp, n] - cum_rh0_in[tp, i + 1])
+    force = drag + shear + contact + params_in[p, C_OFF]
+    return i, flags, rh_in[tp, i], total, u, vrel, drag, shear, contact, fn, force
+
+
+@wp.func
+def rows_of_step(b: int, t: int, steps: int, param_rows: int, table_rows: int, param_per_step: int):
+    """(parameter row, table row) of step (b, t): insertion b uses rows b % P and b % G (G replicas of the
+    tables spread the backward pass's accumulation over G addresses), or row b * T + t with one per step."""
+    if param_per_step != 0:
+        return b * steps + t, b * steps + t
+    return b % param_rows, b % table_rows
+
+
 @wp.kernel
 def rollout_kernel(
     # Model:
@@ -225,74 +305,62 @@ def rollout_kernel(
     normal_out: wp.array2d(dtype=Any),
     force_out: wp.array2d(dtype=Any),
 ):
-    """One thread per insertion step: segment lookup, drag, shear (prefix sums), contact, total."""
+    """One thread per insertion step: every force component (for views and per-component fits)."""
     b, t = wp.tid()
-    steps = depth_in.shape[1]
-    p = b % params_in.shape[0]
-    if param_per_step != 0:
-        p = b * steps + t
-    d = depth_in[b, t]
-    v = velocity_in[b, t]
-    ang = angle_in[b, t]
-    zero = type(d)(0.0)
-    n = seg_mid.shape[0]
-    length = seg_edges[n]
-    if not (d >= zero and d <= length and wp.isfinite(v) and wp.isfinite(ang)):
-        # outside the route (or NaN): a defined answer, no out-of-bounds read
-        segment_out[b, t] = -1
-        flags_out[b, t] = FLAG_OUT_OF_VESSEL
-        rh_out[b, t] = zero
-        total_rh_out[b, t] = zero
-        blood_u_out[b, t] = zero
-        rel_u_out[b, t] = zero
-        drag_out[b, t] = zero
-        shear_out[b, t] = zero
-        contact_out[b, t] = zero
-        normal_out[b, t] = zero
-        force_out[b, t] = zero
-        return
-    i = find_interval(d, seg_edges, n + 1)
-    a = params_in[p, C_A]
-    eta = eta_in[p, i]
-    u = u_in[p, i]
-    vrel = u - v
-    flags = int(0)
-    drag = type(d)(-6.0) * type(d)(wp.pi) * eta * a * vrel
-    if mode != 0:
-        re = params_in[p, C_RHO] * wp.abs(vrel) * type(d)(2.0) * a / eta
-        if re > type(d)(1000.0):
-            flags = flags | FLAG_RE_OUT_OF_RANGE
-        drag = drag * (type(d)(1.0) + type(d)(0.15) * wp.pow(re + type(d)(1.0e-30), type(d)(0.687)))
-    ls = d - seg_edges[i]
-    shear = -(cum_alpha_in[p, i] + cum_beta_in[p, i] * v + ls * (alpha_in[p, i] + beta_in[p, i] * v))
-    # local wall radius: linear between segment midpoints, constant beyond the end midpoints
-    j = find_interval(d, seg_mid, n)
-    w = (d - seg_mid[j]) / (seg_mid[j + 1] - seg_mid[j])
-    dR = (radius_in[p, j + 1] - radius_in[p, j]) / (seg_mid[j + 1] - seg_mid[j])
-    if w < zero or w > type(d)(1.0):
-        dR = zero
-    w = wp.clamp(w, zero, type(d)(1.0))
-    R_loc = radius_in[p, j] + w * (radius_in[p, j + 1] - radius_in[p, j])
-    # curvature on a uniform arc-length grid: O(1) lookup
-    x = d * cl_inv_ds
-    g = wp.min(int(x), cl_k1.shape[0] - 2)
-    wg = wp.clamp(x - type(d)(g), zero, type(d)(1.0))
-    k1 = cl_k1[g] + wg * (cl_k1[g + 1] - cl_k1[g])
-    k2 = cl_k2[g] + wg * (cl_k2[g + 1] - cl_k2[g])
-    contact, fn = contact_axial(params_in, p, R_loc, dR, k1, k2, ang, v)
-    if fn > zero:
-        flags = flags | FLAG_CONTACT
+    p, tp = rows_of_step(b, t, depth_in.shape[1], params_in.shape[0], radius_in.shape[0], param_per_step)
+    i, fl, rh, tot, u, vrel, drag, shear, contact, fn, force = step_forces(
+        seg_edges, seg_mid, cl_inv_ds, cl_k1, cl_k2, mode, params_in, radius_in, eta_in, rh_in, u_in, alpha_in,
+        beta_in, cum_rh_in, cum_rh0_in, cum_alpha_in, cum_beta_in, p, tp, depth_in[b, t], velocity_in[b, t],
+        angle_in[b, t])
     segment_out[b, t] = i
-    flags_out[b, t] = flags
-    rh_out[b, t] = rh_in[p, i]
-    total_rh_out[b, t] = cum_rh_in[p, i + 1] + (cum_rh0_in[p, n] - cum_rh0_in[p, i + 1])
+    flags_out[b, t] = fl
+    rh_out[b, t] = rh
+    total_rh_out[b, t] = tot
     blood_u_out[b, t] = u
     rel_u_out[b, t] = vrel
     drag_out[b, t] = drag
     shear_out[b, t] = shear
     contact_out[b, t] = contact
     normal_out[b, t] = fn
-    force_out[b, t] = drag + shear + contact + params_in[p, C_OFF]
+    force_out[b, t] = force
+
+
+@wp.kernel
+def rollout_force_kernel(
+    # Model:
+    seg_edges: wp.array(dtype=Any),
+    seg_mid: wp.array(dtype=Any),
+    cl_inv_ds: Any,
+    cl_k1: wp.array(dtype=Any),
+    cl_k2: wp.array(dtype=Any),
+    mode: int,
+    param_per_step: int,
+    # Data in:
+    params_in: wp.array2d(dtype=Any),
+    radius_in: wp.array2d(dtype=Any),
+    eta_in: wp.array2d(dtype=Any),
+    rh_in: wp.array2d(dtype=Any),
+    u_in: wp.array2d(dtype=Any),
+    alpha_in: wp.array2d(dtype=Any),
+    beta_in: wp.array2d(dtype=Any),
+    cum_rh_in: wp.array2d(dtype=Any),
+    cum_rh0_in: wp.array2d(dtype=Any),
+    cum_alpha_in: wp.array2d(dtype=Any),
+    cum_beta_in: wp.array2d(dtype=Any),
+    depth_in: wp.array2d(dtype=Any),
+    velocity_in: wp.array2d(dtype=Any),
+    angle_in: wp.array2d(dtype=Any),
+    # Data out:
+    force_out: wp.array2d(dtype=Any),
+):
+    """One thread per insertion step, the total force only (calibration and benchmarks: 16 bytes a step)."""
+    b, t = wp.tid()
+    p, tp = rows_of_step(b, t, depth_in.shape[1], params_in.shape[0], radius_in.shape[0], param_per_step)
+    i, fl, rh, tot, u, vrel, drag, shear, contact, fn, force = step_forces(
+        seg_edges, seg_mid, cl_inv_ds, cl_k1, cl_k2, mode, params_in, radius_in, eta_in, rh_in, u_in, alpha_in,
+        beta_in, cum_rh_in, cum_rh0_in, cum_alpha_in, cum_beta_in, p, tp, depth_in[b, t], velocity_in[b, t],
+        angle_in[b, t])
+    force_out[b, t] = force
 
 
 @wp.kernel

@@ -99,9 +99,12 @@ class Simulator:
                         requires_grad=requires_grad)
 
     # ---- launchers ----------------------------------------------------------------------------------
-    def launch_tables(self, params_wp, correction_wp, requires_grad=False) -> dict:
-        """Run the per-segment table kernel: one thread per parameter set."""
+    def launch_tables(self, params_wp, correction_wp, requires_grad=False, rows: int | None = None) -> dict:
+        """Run the per-segment table kernel: one thread per table row. ``rows`` (a multiple of P, default P)
+        replicates the tables so that a backward pass accumulates into many addresses, not P."""
         P, n = params_wp.shape[0], self.vessel.segment_count
+        if rows is not None:
+            P = max(P, -(-rows // P) * P)
         carreau = int(self.params.viscosity_model == "carreau")
         tabs = {}
         for name in TABLE_NAMES:
@@ -113,9 +116,16 @@ class Simulator:
         return tabs
 
     def launch_rollout(self, tabs, params_wp, depth_wp, velocity_wp, angle_wp, param_per_step=False,
-                       requires_grad=False) -> dict:
-        """Run the step kernel: one thread per (insertion, step)."""
+                       requires_grad=False, force_only=False) -> dict:
+        """Run the step kernel: one thread per (insertion, step); ``force_only`` writes the total alone."""
         B, T = depth_wp.shape
+        if force_only:
+            f = wp.zeros((B, T), dtype=self.wp_dtype, device=self.device, requires_grad=requires_grad)
+            wp.launch(K.rollout_force_kernel, dim=(B, T),
+                      inputs=[self.seg_edges, self.seg_mid, self.cl_inv_ds, self.cl_k1, self.cl_k2, self.mode_id,
+                              int(param_per_step), params_wp] + [tabs[k] for k in TABLE_NAMES]
+                             + [depth_wp, velocity_wp, angle_wp], outputs=[f], device=self.device)
+            return {"force_N": f}
         out = {}
         for name in OUTPUT_NAMES:
             if name in ("segment", "flags"):
@@ -181,7 +191,7 @@ class Simulator:
         return c
 
     def tape_rollout(self, depth_m, velocity_m_s=None, angle_rad=None, *, dt_s=None, params=None,
-                     radius_correction=None, param_per_step=False):
+                     radius_correction=None, param_per_step=False, force_only=False, replicas=None):
         """Taped forward pass for gradients. Returns (tape, params_wp, correction_wp, outputs dict)."""
         d, v, a = self.check_inputs(depth_m, velocity_m_s, angle_rad, dt_s)
         pk = self.pack(params)
@@ -191,18 +201,23 @@ class Simulator:
         dw, vw, aw = self.array(d), self.array(v), self.array(a)
         tape = wp.Tape()
         with tape:
-            tabs = self.launch_tables(pw, cw, requires_grad=True)
-            out = self.launch_rollout(tabs, pw, dw, vw, aw, param_per_step=param_per_step, requires_grad=True)
+            tabs = self.launch_tables(pw, cw, requires_grad=True, rows=replicas)
+            out = self.launch_rollout(tabs, pw, dw, vw, aw, param_per_step=param_per_step, requires_grad=True,
+                                      force_only=force_only)
         return tape, pw, cw, out
 
     def loss_and_grad(self, depth_m, measured_force_N, velocity_m_s=None, angle_rad=None, *, dt_s=None,
-                      weight=None, params=None, radius_correction=None):
+                      weight=None, params=None, radius_correction=None, replicas=None):
         """Squared-error loss sum w (F - F_meas)^2 and its gradients.
 
-        Returns (loss, d loss / d packed params (P, K), d loss / d radius corrections (P, N)).
+        Returns (loss, d loss / d packed params (P, K), d loss / d radius corrections (P, N)). ``replicas``:
+        table rows for the backward's accumulation (default: 1 per parameter set on CPU, 4096 on a GPU).
         """
+        if replicas is None and self.device.is_cuda:
+            replicas = min(4096, np.shape(depth_m)[0] if np.ndim(depth_m) == 2 else 1)
         tape, pw, cw, out = self.tape_rollout(depth_m, velocity_m_s, angle_rad, dt_s=dt_s, params=params,
-                                              radius_correction=radius_correction)
+                                              radius_correction=radius_correction, force_only=True,
+                                              replicas=replicas)
         B, T = out["force_N"].shape
         meas = np.broadcast_to(np.asarray(measured_force_N, dtype=np.float64), (B, T))
         w = np.ones((B, T)) if weight is None else np.broadcast_to(np.asarray(weight, dtype=np.float64), (B, T))

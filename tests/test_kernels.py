@@ -180,3 +180,15 @@ def test_parameter_batch_broadcasts(device, paper_vessel):
     f1 = sim.rollout(d[1:2], None, ang[1:2], dt_s=5e-3, params=rows[1])
     np.testing.assert_allclose(f.force_N[2], f0.force_N[0])
     np.testing.assert_allclose(f.force_N[1], f1.force_N[0])
+
+
+def test_table_replicas_give_the_same_gradients(device, paper_vessel):
+    d, ang = motion_batch("strokes", 6, 150, 5e-3, paper_vessel, seed=6)
+    sim = Simulator(paper_vessel, Params(), "paper", device=device, dtype=np.float64)
+    meas = np.zeros_like(d)
+    rows = [Params(viscosity_Pa_s=3e-3), Params(viscosity_Pa_s=4e-3)]
+    l1, gp1, gc1 = sim.loss_and_grad(d, meas, None, ang, dt_s=5e-3, params=rows, replicas=1)
+    l8, gp8, gc8 = sim.loss_and_grad(d, meas, None, ang, dt_s=5e-3, params=rows, replicas=6)
+    assert l1 == pytest.approx(l8, rel=1e-12)
+    np.testing.assert_allclose(gp8, gp1, rtol=1e-10, atol=1e-30)
+    np.testing.assert_allclose(gc8, gc1, rtol=1e-10, atol=1e-30)
