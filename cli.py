@@ -300,6 +300,7 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--gain", type=float, default=None, help="one haptic gain for every component (1: physical)")
     sv.add_argument("--duration-s", type=float, default=None)
     sv.add_argument("--status-interval-s", type=float, default=5.0)
+    sv.add_argument("--spin", action="store_true", help="poll the link without sleeping (lower latency, one busy core)")
     sv.set_defaults(func=cmd_serve)
 
     co = sub.add_parser("console", help="the virtual console (1 kHz) over UDP or serial")

@@ -137,16 +137,18 @@ def main():
         res["start_to_first_frame_s"] = first_frame(mp)
         print(f"start to first served frame: {res['start_to_first_frame_s']:.3f} s")
         # 3. 1 kHz for the full duration
-        res["udp_1khz"] = console_run(mp, 1000.0, a.duration_s)
-        r = res["udp_1khz"]
-        print(f"UDP 1 kHz {a.duration_s:.0f} s: rtt p50 {r['rtt_p50_us']:.0f} p99 {r['rtt_p99_us']:.0f} p99.9 "
-              f"{r['rtt_p999_us']:.0f} max {r['rtt_max_us']:.0f} us, >1 ms {r['share_over_1ms']:.4%}, lost {r['lost']}")
+        for key, extra in (("udp_1khz", ()), ("udp_1khz_spin", ("--spin",))):
+            res[key] = console_run(mp, 1000.0, a.duration_s, extra)
+            r = res[key]
+            print(f"UDP 1 kHz {a.duration_s:.0f} s {' '.join(extra) or '(select)'}: rtt p50 {r['rtt_p50_us']:.0f} p99 "
+                  f"{r['rtt_p99_us']:.0f} p99.9 {r['rtt_p999_us']:.0f} max {r['rtt_max_us']:.0f} us, >1 ms "
+                  f"{r['share_over_1ms']:.4%}, >2 ms {r['over_2ms']}, lost {r['lost']}")
         # 4. rate sweep
         res["sweep"] = []
         for rate in (1000.0, 2000.0, 5000.0, 10000.0):
-            r = console_run(mp, rate, a.sweep_s)
+            r = console_run(mp, rate, a.sweep_s, ("--spin",))
             res["sweep"].append(r)
-            print(f"  {rate:7.0f} Hz: rtt p99 {r['rtt_p99_us']:.0f} us, lost {r['lost']} of {r['sent']}")
+            print(f"sweep {rate:7.0f} Hz (--spin): rtt p99 {r['rtt_p99_us']:.0f} us, lost {r['lost']} of {r['sent']}")
         ok = [r["rate_hz"] for r in res["sweep"] if r["rtt_p99_us"] < 1000 and r["lost"] <= 0.001 * r["sent"]]
         res["highest_rate_with_p99_under_1ms_hz"] = max(ok) if ok else None
     write("runtime_latency", res, a.out)

@@ -382,9 +382,13 @@ def squared_error_kernel(
 
 
 @wp.kernel
-def sum_kernel(x_in: wp.array(dtype=Any), total_out: wp.array(dtype=Any)):
-    """Sum of the per-insertion partials by one thread: B additions, no atomics."""
+def chunk_sum_kernel(x_in: wp.array(dtype=Any), chunk: int, sums_out: wp.array(dtype=Any)):
+    """sums_out[c] = sum of x_in[c * chunk : (c + 1) * chunk]: one thread per chunk, no atomics. Two launches
+    (chunks, then their sum) reduce a million partials without any shared address."""
+    c = wp.tid()
     s = x_in[0] * type(x_in[0])(0.0)
-    for i in range(x_in.shape[0]):
+    start = c * chunk
+    stop = wp.min(start + chunk, x_in.shape[0])
+    for i in range(start, stop):
         s = s + x_in[i]
-    total_out[0] = s
+    sums_out[c] = s

@@ -206,6 +206,17 @@ class Simulator:
                                       force_only=force_only)
         return tape, pw, cw, out
 
+    def reduce_sum(self, x):
+        """Differentiable sum of a 1-D array in two chunked launches (no atomics, no shared address)."""
+        n = x.shape[0]
+        chunk = _chunks(n)
+        count = -(-n // chunk)
+        mid = wp.zeros(count, dtype=x.dtype, device=self.device, requires_grad=True)
+        out = wp.zeros(1, dtype=x.dtype, device=self.device, requires_grad=True)
+        wp.launch(K.chunk_sum_kernel, dim=count, inputs=[x, chunk], outputs=[mid], device=self.device)
+        wp.launch(K.chunk_sum_kernel, dim=1, inputs=[mid, count], outputs=[out], device=self.device)
+        return out
+
     def loss_and_grad(self, depth_m, measured_force_N, velocity_m_s=None, angle_rad=None, *, dt_s=None,
                       weight=None, params=None, radius_correction=None, replicas=None):
         """Squared-error loss sum w (F - F_meas)^2 and its gradients.
@@ -222,13 +233,16 @@ class Simulator:
         meas = np.broadcast_to(np.asarray(measured_force_N, dtype=np.float64), (B, T))
         w = np.ones((B, T)) if weight is None else np.broadcast_to(np.asarray(weight, dtype=np.float64), (B, T))
         partial = wp.zeros(B, dtype=self.wp_dtype, device=self.device, requires_grad=True)
-        loss = wp.zeros(1, dtype=self.wp_dtype, device=self.device, requires_grad=True)
         with tape:
             wp.launch(K.squared_error_kernel, dim=B, inputs=[out["force_N"], self.array(meas), self.array(w)],
                       outputs=[partial], device=self.device)
-            wp.launch(K.sum_kernel, dim=1, inputs=[partial], outputs=[loss], device=self.device)
+            loss = self.reduce_sum(partial)
         tape.backward(loss=loss)
         return float(loss.numpy()[0]), pw.grad.numpy().copy(), cw.grad.numpy().copy()
+
+
+def _chunks(n: int) -> int:
+    return max(1, int(np.ceil(np.sqrt(n))))
 
 
 def motion_batch(kind: str, batch: int, steps: int, dt_s: float, vessel: VesselModel, seed: int = 0,

@@ -18,7 +18,7 @@ def serve_main(a) -> int:
         tr = UdpTransport((host, port))
     else:
         tr = SerialTransport(a.serial)
-    srv = Server(model, tr, profile, gain=a.gain, record=a.record, model_path=a.model)
+    srv = Server(model, tr, profile, gain=a.gain, record=a.record, model_path=a.model, spin=a.spin)
     print(f"serve: model {a.model} ({model.mode} mode, {model.vessel.segment_count} segments) on "
           f"{a.udp or a.serial}", file=sys.stderr, flush=True)
     try:

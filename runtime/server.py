@@ -77,8 +77,10 @@ class Recorder:
 
 class Server:
     def __init__(self, model: CalibratedModel, transport, profile: ConsoleProfile | None = None,
-                 gain: float | None = None, record: str | None = None, model_path: str | None = None):
+                 gain: float | None = None, record: str | None = None, model_path: str | None = None,
+                 spin: bool = False):
         self.tr = transport
+        self.spin = spin  # poll without sleeping: lower latency, one core kept busy
         self.profile = profile or ConsoleProfile()
         self.gain = gain
         self._install(model)
@@ -208,7 +210,7 @@ class Server:
                     break
                 if stop is not None and stop.is_set():
                     break
-                for msg, addr in self.tr.recv(0.05):
+                for msg, addr in self.tr.recv(0.0 if self.spin else 0.05):
                     t_recv = time.perf_counter()
                     if isinstance(msg, State):
                         self.handle(msg, addr, t_recv)
