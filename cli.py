@@ -206,6 +206,14 @@ def cmd_console(a):
     return console_main(a)
 
 
+def cmd_view(a):
+    from vascsim.views.rerun_views import view_file
+
+    out = view_file(a.file, vessel_path=a.vessel, save=a.save, insertion=a.insertion, serve_web=a.web)
+    if out:
+        _say(f"wrote {out}")
+
+
 def cmd_demo(a):
     from vascsim.demo import run_demo
 
@@ -301,6 +309,9 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--duration-s", type=float, default=None)
     sv.add_argument("--status-interval-s", type=float, default=5.0)
     sv.add_argument("--spin", action="store_true", help="poll the link without sleeping (lower latency, one busy core)")
+    sv.add_argument("--view", action="store_true", help="stream to a local rerun viewer at --view-rate-hz")
+    sv.add_argument("--view-save", help="stream the live view into this .rrd instead")
+    sv.add_argument("--view-rate-hz", type=float, default=30.0)
     sv.set_defaults(func=cmd_serve)
 
     co = sub.add_parser("console", help="the virtual console (1 kHz) over UDP or serial")
@@ -314,6 +325,14 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--sensor-noise-N", type=float, default=0.0)
     co.add_argument("--sensor-offset-N", type=float, default=0.0)
     co.set_defaults(func=cmd_console)
+
+    vw = sub.add_parser("view", help="rerun view of vessel.json, model.json, forces.npz or a session CSV")
+    vw.add_argument("file")
+    vw.add_argument("--vessel", help="vessel.json (for forces.npz and session CSVs)")
+    vw.add_argument("--save", help="write a .rrd recording instead of spawning the viewer")
+    vw.add_argument("--insertion", type=int, default=0, help="which insertion of a simulation to show")
+    vw.add_argument("--web", action="store_true", help="serve a web viewer instead of spawning the native one")
+    vw.set_defaults(func=cmd_view)
 
     de = sub.add_parser("demo", help="the end-to-end demo on bundled data")
     de.add_argument("--out", default="out/demo")

@@ -15,6 +15,26 @@ def _step(msg):
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
+def write_recording(out, vessel, forces, depth, dt, session_csv):
+    """One .rrd with the operator layout: the vessel, insertion 1 of the simulation, the served session."""
+    import rerun as rr
+
+    from vascsim.core.session import read_session
+    from vascsim.views.rerun_views import blueprint, log_trace, log_vessel
+
+    path = out / "demo.rrd"
+    rr.init("vascsim_demo", spawn=False)
+    rr.save(str(path), default_blueprint=blueprint())
+    log_vessel(vessel)
+    t = np.arange(depth.shape[1]) * dt
+    log_trace(vessel, t, depth[0], {k: getattr(forces, k)[0] for k in ("drag_N", "shear_N", "contact_N", "force_N")})
+    s = read_session(session_csv)
+    idx = [rr.TimeColumn("console_step", sequence=np.arange(len(s))), rr.TimeColumn("console_time", duration=s.time_s)]
+    rr.send_columns("served/rendered_force_N", indexes=idx, columns=rr.Scalars.columns(scalars=s.extra["rendered_force_N"]))
+    rr.send_columns("served/depth_m", indexes=idx, columns=rr.Scalars.columns(scalars=s.depth_m))
+    return path
+
+
 def serve_to_console(model_path, record_path, seconds):
     """``vascsim serve`` in its own process, the virtual console here; returns the measured figures."""
     import os
@@ -78,7 +98,7 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
     car.save(out / "carotids_vessel.json")
     _step("3/5 simulating a batch of insertions with the Warp kernels")
     B, T = (16, 500) if quick else (256, 2000)
-    d, ang = motion_batch("strokes", B, T, 2e-3, vessel, seed=1)
+    d, ang = motion_batch("push", B, T, 2e-3, vessel, seed=1)
     sim = Simulator(vessel, Params(), "paper", device=None)
     t1 = time.perf_counter()
     f = sim.rollout(d, None, ang, dt_s=2e-3)
@@ -101,6 +121,8 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
     rad_err = np.nanmax(np.abs(rad / np.array(truth["radius_m"]) - 1))
     _step("5/5 serving the calibrated model to the virtual console over UDP loopback")
     served = serve_to_console(out / "model.json", out / "served_session.csv", 2.0 if quick else 5.0)
+    _step("writing the rerun recording (vessel, the simulated insertion, the served session)")
+    rrd = write_recording(out, vessel, f, d, 2e-3, out / "served_session.csv")
     summary = {
         "geometry_max_radius_error": geo_err,
         "carotid_route_length_m": car.route_length_m,
@@ -111,13 +133,14 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
                 "viscosity_ci95_Pa_s": vis["ci95"], "viscosity_rel_error": vis["estimate"] / truth_params.viscosity_Pa_s - 1,
                 "radius_max_rel_error": float(rad_err), "converged": res.converged, "seconds": res.seconds},
         "served": served,
+        "recording": str(rrd),
         "total_seconds": time.perf_counter() - t0,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     print("\nvascsim demo summary")
     print(f"  geometry: paper-like vessel rebuilt from its mesh, max radius error {geo_err:.3%}; carotid route "
           f"{car.route_length_m * 1e3:.1f} mm")
-    print(f"  kernels: {B} x {T} insertion steps at {B * T / sim_s:.3g} steps/s on {sim.device}; "
+    print(f"  kernels: {B} x {T} insertion steps at {B * T / sim_s:.3g} steps/s on {sim.device} (with transfers); "
           f"peak force {summary['peak_force_N']:.3g} N")
     print(f"  calibration: viscosity {vis['estimate'] * 1e3:.4f} mPa s (truth {truth_params.viscosity_Pa_s * 1e3:.2f}, "
           f"95% CI {vis['ci95'][0] * 1e3:.4f}..{vis['ci95'][1] * 1e3:.4f}), radii within {rad_err:.2%} of the truth, "
@@ -125,6 +148,6 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
     print(f"  runtime: served {served['received']} of {served['sent']} frames at 1 kHz, round trip p50 "
           f"{served['rtt_p50_us']:.0f} us, p99 {served['rtt_p99_us']:.0f} us, max {served['rtt_max_us']:.0f} us; "
           f"peak rendered force {served['peak_rendered_N']:.3f} N")
-    print(f"  outputs in {out}/ (vessel.json, forces.npz, model.json, report/, summary.json); "
+    print(f"  outputs in {out}/ (vessel.json, forces.npz, model.json, report/, demo.rrd, summary.json); "
           f"{summary['total_seconds']:.0f} s in all")
     return 0

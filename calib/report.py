@@ -96,8 +96,8 @@ def write_report(pb: Problem, res: FitResult, model: CalibratedModel, out_dir, t
     axs[0].legend(loc="upper right")
     for k, c in (("drag_N", "C1"), ("shear_N", "C2"), ("contact_N", "C3")):
         axs[1].plot(t, comp[k] * 1e3, color=c, lw=1, label=k.replace("_N", ""))
-    axs[1].set(xlabel="time (s)", ylabel="component (mN)", title="Force components")
-    axs[1].legend(loc="upper right")
+    axs[1].set(xlabel="time (s)", ylabel="component (mN)", title="Force components of the calibrated model")
+    axs[1].legend(loc="best", framealpha=0.8)
     fig.tight_layout()
     fig.savefig(out / "force.png", dpi=120)
     plt.close(fig)

@@ -12,7 +12,9 @@ from typing import Any
 
 import warp as wp
 
-from vascsim.core.forcemodel import COL, ORIENT_EPS_M
+wp.config.quiet = True  # no banner on stdout: the CLI's output is data
+
+from vascsim.core.forcemodel import COL, ORIENT_EPS_M  # noqa: E402
 
 wp.set_module_options({"enable_backward": True})
 

@@ -21,10 +21,17 @@ def serve_main(a) -> int:
     srv = Server(model, tr, profile, gain=a.gain, record=a.record, model_path=a.model, spin=a.spin)
     print(f"serve: model {a.model} ({model.mode} mode, {model.vessel.segment_count} segments) on "
           f"{a.udp or a.serial}", file=sys.stderr, flush=True)
+    live = None
+    if a.view or a.view_save:
+        from vascsim.views.rerun_views import LiveView  # imported only when asked for: the loop stays lean
+
+        live = LiveView(srv, model.vessel, a.view_rate_hz, save=a.view_save)
     try:
         stats = srv.serve(a.duration_s, a.status_interval_s)
     except KeyboardInterrupt:
         stats = srv.stats
+    if live is not None:
+        live.close()
     print(stats.line(tr.decoder.stats, 1.0).replace("frames/s", "frames"), file=sys.stderr)
     tr.close()
     return 0

@@ -95,6 +95,7 @@ class Server:
                                           model.to_dict()["content_sha256"][:16]}) if record else None
         self._pending: CalibratedModel | None = None
         self._older = 0
+        self.latest = None  # (time_s, depth_m, drag_N, shear_N, contact_N, rendered_N), for a live view
 
     def _restart(self):
         self.vel.reset()
@@ -196,6 +197,7 @@ class Server:
         s.latency_us.append((time.perf_counter() - t_recv) * 1e6)
         if len(s.latency_us) > 200_000:
             del s.latency_us[:100_000]
+        self.latest = (self.time_s, depth, drag, shear, contact, out)  # one tuple store: no locking needed
         if self.recorder is not None:
             self.recorder.put((self.time_s, depth, angle, v, out, drag, shear, contact, phys, seg, flags))
 
