@@ -214,6 +214,12 @@ def cmd_view(a):
         _say(f"wrote {out}")
 
 
+def cmd_sweep(a):
+    from vascsim.sweep.runner import sweep_main
+
+    return sweep_main(a)
+
+
 def cmd_demo(a):
     from vascsim.demo import run_demo
 
@@ -333,6 +339,13 @@ def build_parser() -> argparse.ArgumentParser:
     vw.add_argument("--insertion", type=int, default=0, help="which insertion of a simulation to show")
     vw.add_argument("--web", action="store_true", help="serve a web viewer instead of spawning the native one")
     vw.set_defaults(func=cmd_view)
+
+    sw = sub.add_parser("sweep", help="run a manifest of calibrations and simulations on Ray")
+    sw.add_argument("manifest", help="manifest.yaml or .json")
+    sw.add_argument("--out", required=True, help="results folder (resumes what is there)")
+    sw.add_argument("--address", help="Ray cluster address (default: a local Ray instance)")
+    sw.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray instance")
+    sw.set_defaults(func=cmd_sweep)
 
     de = sub.add_parser("demo", help="the end-to-end demo on bundled data")
     de.add_argument("--out", default="out/demo")

@@ -1,0 +1,1 @@
+"""Sweeps of calibrations and simulations on Ray (docs/scaling.md)."""

@@ -1,0 +1,135 @@
+"""``vascsim sweep manifest.yaml --out results/``: run every job on Ray, record, retry, resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from vascsim.core.errors import InputError
+from vascsim.sweep.jobs import run_job
+from vascsim.sweep.manifest import load_manifest
+
+os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # Ray reports usage statistics unless told not to
+
+
+def _done(job_dir: Path) -> dict | None:
+    p = job_dir / "result.json"
+    if p.exists():
+        try:
+            row = json.loads(p.read_text())
+            return row if row.get("status") == "ok" else None
+        except json.JSONDecodeError:
+            return None
+    return None
+
+
+def write_table(rows: list[dict], out: Path) -> None:
+    """results.parquet (and results.csv): one row per job, estimates flattened into columns."""
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+    import pyarrow.parquet as pq
+
+    flat = []
+    for r in rows:
+        f = {k: v for k, v in r.items() if k not in ("estimates", "inputs_sha256", "spec", "traceback")}
+        f["inputs_sha256"] = json.dumps(r.get("inputs_sha256", {}), sort_keys=True)
+        f["spec"] = json.dumps(r.get("spec", {}), sort_keys=True)
+        for k, st in (r.get("estimates") or {}).items():
+            f[f"{k}"] = st["estimate"]
+            f[f"{k}_std_error"] = st["std_error"]
+        flat.append(f)
+    keys = sorted({k for f in flat for k in f})
+    cols = {}
+    for k in keys:
+        vals = [f.get(k) for f in flat]
+        if all(v is None or isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
+            cols[k] = pa.array([None if v is None else float(v) for v in vals], type=pa.float64())
+        elif all(v is None or isinstance(v, bool) for v in vals):
+            cols[k] = pa.array(vals, type=pa.bool_())
+        else:
+            cols[k] = pa.array([None if v is None else str(v) for v in vals], type=pa.string())
+    table = pa.table(cols)
+    pq.write_table(table, out / "results.parquet", compression="zstd")
+    pacsv.write_csv(table, out / "results.csv")
+
+
+def run_sweep(manifest, out_dir, address=None, num_cpus=None, max_jobs=None, progress=True) -> list[dict]:
+    import ray
+
+    meta, jobs = load_manifest(manifest)
+    out = Path(out_dir)
+    (out / "jobs").mkdir(parents=True, exist_ok=True)
+    rows, todo = [], []
+    for j in jobs:
+        prev = _done(out / "jobs" / j.job_id)
+        if prev is not None:
+            rows.append(prev)
+        else:
+            todo.append(j)
+    if progress:
+        print(f"sweep {meta['name']}: {len(jobs)} jobs, {len(jobs) - len(todo)} already done", file=sys.stderr)
+    if not todo:
+        write_table(rows, out)
+        return rows
+    env = {"env_vars": {"RAY_USAGE_STATS_ENABLED": "0", "RERUN_TELEMETRY": "0",
+                        "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(Path.home() / ".cache" / "warp"))}}
+    if address:
+        ray.init(address=address, runtime_env=env, logging_level="ERROR", log_to_driver=False)
+    else:
+        ray.init(num_cpus=num_cpus, runtime_env=env, logging_level="ERROR", log_to_driver=False,
+                 include_dashboard=False)
+    try:
+        gpus = ray.cluster_resources().get("GPU", 0)
+        task = ray.remote(num_gpus=1 if gpus else 0, num_cpus=0 if gpus else 1)(run_job)
+        attempts = {j.job_id: 0 for j in todo}
+        by_ref = {}
+
+        def submit(j):
+            attempts[j.job_id] += 1
+            by_ref[task.remote(j.kind, j.spec, str(out / "jobs" / j.job_id))] = j
+
+        for j in todo:
+            submit(j)
+        finished = 0
+        t0 = time.perf_counter()
+        while by_ref:
+            ready, _ = ray.wait(list(by_ref), num_returns=1)
+            j = by_ref.pop(ready[0])
+            try:
+                row = ray.get(ready[0])
+            except Exception as e:  # the worker itself died
+                row = {"kind": j.kind, "status": "failed", "error": f"worker lost: {e}"}
+            row.update({"job_id": j.job_id, "spec": j.spec, "attempts": attempts[j.job_id]})
+            if row["status"] != "ok" and attempts[j.job_id] <= meta["retries"]:
+                submit(j)
+                continue
+            (out / "jobs" / j.job_id).mkdir(parents=True, exist_ok=True)
+            (out / "jobs" / j.job_id / "result.json").write_text(json.dumps(row, indent=1, default=str))
+            rows.append(row)
+            finished += 1
+            if progress:
+                print(f"  [{finished}/{len(todo)}] {j.job_id} {j.kind:11s} {row['status']:6s} "
+                      f"{row.get('seconds', 0):6.1f} s  {row.get('error') or ''}  ({time.perf_counter() - t0:.0f} s)",
+                      file=sys.stderr)
+            if max_jobs is not None and finished >= max_jobs:
+                break  # an interruption on purpose (tests): the rest runs on resume
+    except KeyboardInterrupt:
+        print("sweep interrupted: finished jobs are kept; run the same command again to resume", file=sys.stderr)
+        raise
+    finally:
+        write_table(rows, out)
+        ray.shutdown()
+    return rows
+
+
+def sweep_main(a) -> int:
+    if not Path(a.manifest).exists():
+        raise InputError("manifest not found", file=a.manifest)
+    rows = run_sweep(a.manifest, a.out, address=a.address, num_cpus=a.num_cpus)
+    failed = [r for r in rows if r.get("status") != "ok"]
+    print(f"sweep: {len(rows) - len(failed)} ok, {len(failed)} failed; table in {a.out}/results.parquet (and .csv)",
+          file=sys.stderr)
+    return 0 if not failed else 4
