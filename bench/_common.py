@@ -12,6 +12,24 @@ from pathlib import Path
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+def timed(fn, repeats: int = 5, sync=None) -> float:
+    """Median wall time of ``fn`` after one warm-up call; ``sync`` (e.g. wp.synchronize) runs before each clock read."""
+    import statistics
+    import time
+
+    fn()
+    if sync:
+        sync()
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        if sync:
+            sync()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
 def machine() -> dict:
     info = {"python": sys.version.split()[0], "platform": platform.platform(), "cpus": os.cpu_count(),
             "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import timed as _timed  # noqa: E402
 from _common import write  # noqa: E402
 
 import warp as wp  # noqa: E402
@@ -57,15 +58,7 @@ def vessel_with(n: int) -> VesselModel:
 
 
 def timed(fn, repeats=5):
-    fn()
-    wp.synchronize()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        wp.synchronize()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+    return _timed(fn, repeats, wp.synchronize)
 
 
 def copy_bandwidth(device, nbytes):

@@ -4,7 +4,6 @@ NumPy implementation of the same paper-mode model, in one run (B=1024, T=2048, 3
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -12,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import timed as _timed  # noqa: E402
 from _common import write  # noqa: E402
 
 import warp as wp  # noqa: E402
@@ -24,15 +24,8 @@ from vascsim.kernels import forces as K  # noqa: E402
 from vascsim.kernels.simulator import Simulator, motion_batch  # noqa: E402
 
 
-def timeit(fn, repeats):
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        wp.synchronize()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+def timeit(fn, repeats=5):
+    return _timed(fn, repeats, wp.synchronize)
 
 
 def main():

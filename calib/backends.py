@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from vascsim.calib.problem import Problem
-from vascsim.core.forcemodel import COL, PARAM_COLUMNS
+from vascsim.core.forcemodel import PARAM_COLUMNS
 
 K = len(PARAM_COLUMNS)
 
@@ -58,32 +58,9 @@ class TorchBackend(Backend):
                 return torch.from_numpy(gr.copy()), torch.from_numpy(gc.copy())
 
         self.WarpForces = WarpForces
-        base = torch.from_numpy(pb.base_row.copy())
-        r0 = torch.from_numpy(pb.R0.copy())
-        names = list(pb.names)
-
+        # the parameterisation theta -> row is Problem.rows, evaluated with torch ops (autograd chains it)
         def rows_of(theta):
-            row = base.clone()
-            corr = torch.zeros(pb.vessel.segment_count, dtype=torch.float64)
-            row_parts = {}
-            for k, n in enumerate(names):
-                x = theta[k]
-                if n == "log_viscosity":
-                    row_parts[COL["viscosity_Pa_s"]] = torch.exp(x)
-                elif n.startswith("radius["):
-                    i = int(n[7:-1])
-                    corr = corr + torch.nn.functional.one_hot(torch.tensor(i), pb.vessel.segment_count).double() * (
-                        (pb.a + (r0[i] - pb.a) * torch.exp(x)) / r0[i] - 1.0)
-                elif n == "log_pressure_drop":
-                    row_parts[COL["segment_pressure_drop_Pa"]] = torch.exp(x)
-                elif n == "log_flow":
-                    row_parts[COL["flow_m3_s"]] = torch.exp(x)
-                elif n == "log_contact_stiffness":
-                    row_parts[COL["contact_stiffness_N_m"]] = torch.exp(x)
-                elif n == "force_offset_N":
-                    row_parts[COL["force_offset_N"]] = x
-            cols = [row_parts.get(c, row[c]) for c in range(K)]
-            return torch.cat([torch.stack(cols), corr])
+            return pb.rows(theta, torch)
 
         self.rows_of = rows_of
 
@@ -149,30 +126,8 @@ class JaxBackend(Backend):
 
         warp_forces.defvjp(fwd, bwd)
         self.warp_forces = warp_forces
-        base = jnp.asarray(pb.base_row)
-        r0 = jnp.asarray(pb.R0)
-        names = list(pb.names)
-        n_seg = pb.vessel.segment_count
-
-        def rows_of(theta):
-            row = base
-            corr = jnp.zeros(n_seg)
-            for k, n in enumerate(names):
-                x = theta[k]
-                if n == "log_viscosity":
-                    row = row.at[COL["viscosity_Pa_s"]].set(jnp.exp(x))
-                elif n.startswith("radius["):
-                    i = int(n[7:-1])
-                    corr = corr.at[i].set((pb.a + (r0[i] - pb.a) * jnp.exp(x)) / r0[i] - 1.0)
-                elif n == "log_pressure_drop":
-                    row = row.at[COL["segment_pressure_drop_Pa"]].set(jnp.exp(x))
-                elif n == "log_flow":
-                    row = row.at[COL["flow_m3_s"]].set(jnp.exp(x))
-                elif n == "log_contact_stiffness":
-                    row = row.at[COL["contact_stiffness_N_m"]].set(jnp.exp(x))
-                elif n == "force_offset_N":
-                    row = row.at[COL["force_offset_N"]].set(x)
-            return jnp.concatenate([row, corr])
+        def rows_of(theta):  # Problem.rows with jax.numpy: jacfwd differentiates it
+            return pb.rows(theta, jnp)
 
         self.rows_of = jax.jit(rows_of)
         jac_map = jax.jacfwd(rows_of)

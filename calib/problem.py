@@ -22,6 +22,10 @@ from vascsim.core.vessel import VesselModel
 from vascsim.kernels.simulator import Simulator
 
 FITTABLE = ("viscosity", "radius", "flow", "contact", "offset")
+# scalar parameters of theta: (column in the packed row, fitted as a logarithm)
+SCALARS = {"log_viscosity": ("viscosity_Pa_s", True), "log_pressure_drop": ("segment_pressure_drop_Pa", True),
+           "log_flow": ("flow_m3_s", True), "log_contact_stiffness": ("contact_stiffness_N_m", True),
+           "force_offset_N": ("force_offset_N", False)}
 MIN_SAMPLES_PER_SEGMENT = 5
 
 
@@ -93,45 +97,57 @@ class Problem:
                 th.append(self.params.force_offset_N)
         return np.array(th)
 
+    def _layout(self):
+        """Constant matrices of the map theta -> (row, corr), shared by every backend."""
+        if getattr(self, "_lay", None) is None:
+            K, N, n = len(PARAM_COLUMNS), self.vessel.segment_count, len(self.names)
+            place = np.zeros((K, n))          # scalar parameters into their columns
+            is_log = np.zeros(n, dtype=bool)
+            keep = np.ones(K)
+            seg = np.zeros((N, n))            # radius parameters into their segments
+            for k, name in enumerate(self.names):
+                if name.startswith("radius["):
+                    seg[int(name[7:-1]), k] = 1.0
+                else:
+                    col, log = SCALARS[name]
+                    place[COL[col], k] = 1.0
+                    keep[COL[col]] = 0.0
+                    is_log[k] = log
+            is_radius = seg.sum(axis=0) > 0
+            r0 = seg.T @ self.R0 + ~is_radius  # R0 of each radius parameter (1 elsewhere, unused)
+            self._lay = (place, is_log, keep, seg, is_radius, r0)
+        return self._lay
+
+    def rows(self, theta, xp=np):
+        """theta -> concatenated (packed parameter row (K,), radius correction row (N,)), written once with
+        array operations only (exp, where, matmul), so that numpy, torch and jax evaluate and differentiate
+        the same code: ``xp`` is the array namespace."""
+        place, is_log, keep, seg, is_radius, r0 = (xp.asarray(x) for x in self._layout())
+        base = xp.asarray(self.base_row)
+        e = xp.exp(theta)
+        scalars = xp.where(is_log, e, theta)
+        scalars = xp.where(is_radius, 0.0 * theta, scalars)
+        row = base * keep + place @ scalars
+        rel = (self.a + (r0 - self.a) * e) / r0 - 1.0
+        corr = seg @ xp.where(is_radius, rel, 0.0 * theta)
+        return xp.concatenate([row, corr])
+
     def rows_np(self, theta) -> tuple[np.ndarray, np.ndarray]:
         """theta -> (packed parameter row (K,), radius correction row (N,))."""
-        row = self.base_row.copy()
-        corr = np.zeros(self.vessel.segment_count)
-        for k, n in enumerate(self.names):
-            x = theta[k]
-            if n == "log_viscosity":
-                row[COL["viscosity_Pa_s"]] = math.exp(x)
-            elif n.startswith("radius["):
-                i = int(n[7:-1])
-                corr[i] = (self.a + (self.R0[i] - self.a) * math.exp(x)) / self.R0[i] - 1.0
-            elif n == "log_pressure_drop":
-                row[COL["segment_pressure_drop_Pa"]] = math.exp(x)
-            elif n == "log_flow":
-                row[COL["flow_m3_s"]] = math.exp(x)
-            elif n == "log_contact_stiffness":
-                row[COL["contact_stiffness_N_m"]] = math.exp(x)
-            elif n == "force_offset_N":
-                row[COL["force_offset_N"]] = x
-        return row, corr
+        x = self.rows(np.asarray(theta, dtype=np.float64))
+        return x[:len(PARAM_COLUMNS)], x[len(PARAM_COLUMNS):]
 
     def physical(self, theta) -> dict[str, float]:
         """Fitted values in SI units, by name."""
         row, corr = self.rows_np(theta)
         out = {}
-        for k, n in enumerate(self.names):
-            if n == "log_viscosity":
-                out["viscosity_Pa_s"] = row[COL["viscosity_Pa_s"]]
-            elif n.startswith("radius["):
-                i = int(n[7:-1])
+        for name in self.names:
+            if name.startswith("radius["):
+                i = int(name[7:-1])
                 out[f"radius_m[{i}]"] = self.R0[i] * (1 + corr[i])
-            elif n == "log_pressure_drop":
-                out["segment_pressure_drop_Pa"] = row[COL["segment_pressure_drop_Pa"]]
-            elif n == "log_flow":
-                out["flow_m3_s"] = row[COL["flow_m3_s"]]
-            elif n == "log_contact_stiffness":
-                out["contact_stiffness_N_m"] = row[COL["contact_stiffness_N_m"]]
-            elif n == "force_offset_N":
-                out["force_offset_N"] = row[COL["force_offset_N"]]
+            else:
+                col = SCALARS[name][0]
+                out[col] = row[COL[col]]
         return out
 
     # ---- the Warp force function -----------------------------------------------------------------
