@@ -109,7 +109,8 @@ class Simulator:
         tabs = {}
         for name in TABLE_NAMES:
             width = n + 1 if name.startswith("cum_") else n
-            tabs[name] = wp.zeros((P, width), dtype=self.wp_dtype, device=self.device, requires_grad=requires_grad)
+            # every entry is written by the kernel: no need to clear the values (their gradients start at 0)
+            tabs[name] = wp.empty((P, width), dtype=self.wp_dtype, device=self.device, requires_grad=requires_grad)
         wp.launch(K.segment_tables_kernel, dim=P,
                   inputs=[self.seg_length, self.radius0, self.mode_id, carreau, params_wp, correction_wp],
                   outputs=[tabs[k] for k in TABLE_NAMES], device=self.device)
