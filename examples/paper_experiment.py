@@ -64,13 +64,13 @@ def main(out="out/paper_experiment"):
     drag_mean = float(np.mean(np.abs(f.drag_N[0][inside])))
     gain = 0.005 / drag_mean
     fig, axs = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    axs[0].plot(seg + 1 + (depth - vessel.segment_start_m[np.clip(seg, 0, 29)]) / vessel.segment_length_m[0],
-                f.force_N[0], label="total physical force")
-    axs[0].plot(seg + 1, f.contact_N[0], lw=0.8, label="contact (axial)")
+    pos = 1.0 + depth / vessel.segment_length_m[0]   # tip position in segments (segment k spans k .. k+1)
+    axs[0].plot(pos, f.force_N[0], label="total physical force")
+    axs[0].plot(pos, f.contact_N[0], lw=0.8, label="contact (axial)")
     axs[0].set(ylabel="force (N)", title="Force along the insertion (cf. seed paper Fig. 8), physical values")
     axs[0].legend()
-    axs[1].plot(seg + 1, f.drag_N[0] * 1e6, label="tip drag")
-    axs[1].plot(seg + 1, f.shear_N[0] * 1e6, label="shear drag")
+    axs[1].plot(pos, f.drag_N[0] * 1e6, label="tip drag")
+    axs[1].plot(pos, f.shear_N[0] * 1e6, label="shear drag")
     axs[1].set(xlabel="segment (tip position)", ylabel="viscous force (uN)",
                title=f"Viscous drag: about {drag_mean * 1e6:.0f} uN; a haptic gain of {gain:.0f} renders the paper's 0.005 N")
     axs[1].legend()
