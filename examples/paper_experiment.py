@@ -40,7 +40,9 @@ def main(out="out/paper_experiment"):
     sim = Simulator(vessel, params, "paper", dtype=np.float64)
     f = sim.rollout(depth, None, angle, dt_s=dt)
     seg = f.segment[0]
-    computed = vessel.poiseuille_resistance(params.viscosity_Pa_s)
+    # "computed": from the exact radius profile of the synthetic vessel; "read": what the simulated tip reads in
+    # the vessel rebuilt from its mesh (centreline, cross-sections, equal-volume cylinders)
+    computed = vessel.with_radii(sv.segment_radius_m(30)).poiseuille_resistance(params.viscosity_Pa_s)
     measured = np.array([f.resistance_Pa_s_m3[0][seg == i].mean() if np.any(seg == i) else np.nan for i in range(30)])
     idx = np.arange(1, 31)
     write_session(out / "resistance_per_segment.csv", {"time_s": idx.astype(float), "depth_m": vessel.segment_start_m,
@@ -48,8 +50,8 @@ def main(out="out/paper_experiment"):
                                                        "computed_resistance_Pa_s_m3": computed,
                                                        "simulated_resistance_Pa_s_m3": measured})
     fig, ax = plt.subplots(figsize=(8, 4))
-    ax.plot(idx, computed, "o-", label="computed from the reconstruction")
-    ax.plot(idx, measured, "x--", label="read by the simulated tip")
+    ax.plot(idx, computed, "o-", label="computed from the exact radius profile")
+    ax.plot(idx, measured, "x--", label="read by the simulated tip (vessel rebuilt from its mesh)")
     ax.set(xlabel="segment", ylabel="blood-flow resistance (Pa s / m^3)",
            title="Resistance per segment (cf. seed paper Fig. 7)")
     ax.legend()
