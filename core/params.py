@@ -6,6 +6,7 @@ silently. Values and their sources: docs/model.md, section "Parameters".
 
 from __future__ import annotations
 
+import difflib
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -106,8 +107,8 @@ class Params:
         known = set(cls.keys())
         for k in doc:
             if k not in known:
-                close = [c for c in known if c.split("_")[0] == str(k).split("_")[0]]
-                hint = f" (did you mean {sorted(close)[0]!r}?)" if close else ""
+                close = difflib.get_close_matches(str(k), sorted(known), n=1, cutoff=0.6)
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
                 raise InputError(f"unknown parameter{hint}; known: {', '.join(sorted(known))}", file=file,
                                  field=str(k))
         try:
