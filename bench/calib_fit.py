@@ -79,9 +79,10 @@ def main():
             start = TRUTH.replace(viscosity_Pa_s=TRUTH.viscosity_Pa_s * 1.3)
             row = {"sample_rate_hz": rate, "samples": data.sample_count}
             for be in ("torch", "jax"):
-                res = calibrate(Problem(v, start, data), backend=be)
+                cold = calibrate(Problem(v, start, data), backend=be)   # first fit: imports, jit, kernel loads
+                res = calibrate(Problem(v, start, data), backend=be)    # a warm process (a sweep's later jobs)
                 ve, re_ = errors(res, truth)
-                row[be] = {"seconds": res.seconds, "viscosity_rel_error": ve, "radius_max_rel_error": re_,
+                row[be] = {"seconds": res.seconds, "cold_seconds": cold.seconds, "viscosity_rel_error": ve, "radius_max_rel_error": re_,
                            "converged": res.converged, "jacobians": res.jacobians,
                            "viscosity_rel_std_error": res.estimates["viscosity_Pa_s"]["std_error"] / res.estimates["viscosity_Pa_s"]["estimate"],
                            "theta": res.theta.tolist()}
@@ -92,7 +93,7 @@ def main():
                                  "evaluations": nfev}
             row["torch_over_scipy_time"] = row["torch"]["seconds"] / t
             out["cases"].append(row)
-            print(f"{rate:6.0f} Hz  {data.sample_count:7d} samples | torch {row['torch']['seconds']:5.2f} s  jax "
+            print(f"{rate:6.0f} Hz  {data.sample_count:7d} samples | torch {row['torch']['seconds']:5.2f} s (cold {row['torch']['cold_seconds']:.2f})  jax "
                   f"{row['jax']['seconds']:5.2f} s  scipy peer {t:5.2f} s | viscosity err {row['torch']['viscosity_rel_error']:+.3%} "
                   f"radius max err {row['torch']['radius_max_rel_error']:.3%}")
         if a.trials:
