@@ -123,11 +123,14 @@ class Server:
             return
         if m != self._mtime:
             self._mtime = m
-            try:
-                self.request_swap(CalibratedModel.load(self.model_path))
-                print(f"serve: new model {self.model_path} loaded; switching between frames", file=sys.stderr)
-            except InputError as e:
-                print(f"serve: refused the changed model, still serving the old one: {e}", file=sys.stderr)
+            threading.Thread(target=self._load_changed_model, daemon=True).start()  # off the 1 kHz loop
+
+    def _load_changed_model(self):
+        try:
+            self.request_swap(CalibratedModel.load(self.model_path))
+            print(f"serve: new model {self.model_path} verified and loaded; switching between frames", file=sys.stderr)
+        except InputError as e:
+            print(f"serve: refused the changed model, still serving the old one: {e}", file=sys.stderr)
 
     # ---- one frame ----------------------------------------------------------------------------------
     def handle(self, st: State, addr, t_recv: float) -> None:

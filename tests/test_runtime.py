@@ -143,3 +143,27 @@ def test_serve_cli_refuses_bad_model(tmp_path):
     r = subprocess.run([sys.executable, "-m", "vascsim", "serve", "--model", str(p), "--udp", "127.0.0.1:0",
                         "--duration-s", "0.1"], capture_output=True, text=True)
     assert r.returncode == 2 and "version" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_changed_model_file_is_swapped_or_refused(paper_vessel, tmp_path):
+    import time
+
+    p = tmp_path / "model.json"
+    CalibratedModel(paper_vessel, Params(), "paper").save(p)
+    host = UdpTransport(("127.0.0.1", 0))
+    srv = Server(CalibratedModel.load(p), host, ConsoleProfile(), model_path=str(p))
+    raw = p.read_bytes().replace(b'"viscosity_Pa_s": 0.0035', b'"viscosity_Pa_s": 0.0036', 1)
+    p.write_bytes(raw)                       # altered without a new hash: refused
+    srv._mtime = -1
+    srv._check_model_file()
+    time.sleep(0.5)
+    assert srv._pending is None
+    CalibratedModel(paper_vessel, Params(segment_pressure_drop_Pa=1.2), "paper").save(p)
+    srv._mtime = -1
+    srv._check_model_file()
+    for _ in range(50):
+        if srv._pending is not None:
+            break
+        time.sleep(0.05)
+    assert srv._pending is not None
+    host.close()
