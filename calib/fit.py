@@ -78,7 +78,11 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
         return cache[key]
 
     if method == "lm":
-        res = least_squares(fun, theta0, jac=be.jacobian, method="lm", x_scale="jac",
+        # scale each parameter by its Jacobian column (as x_scale="jac" does), with a floor so that a
+        # parameter the data cannot see (a zero column) does not get an infinite scale
+        cn = np.linalg.norm(be.jacobian(theta0), axis=0)
+        cn = np.maximum(cn, 1e-9 * max(cn.max(), 1e-300))
+        res = least_squares(fun, theta0, jac=be.jacobian, method="lm", x_scale=1.0 / cn,
                             max_nfev=max_iterations, xtol=1e-10, ftol=1e-10, gtol=1e-10)
         theta, converged, msg, nit = res.x, res.status > 0, res.message, int(res.njev or res.nfev)
     elif method == "adam":

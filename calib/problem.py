@@ -76,6 +76,7 @@ class Problem:
         if "offset" in self.fit:
             self.names.append("force_offset_N")
         self.B, self.T = d.depth_m.shape
+        self._geometry = None
         self.measured = d.force_N[d.mask]
         self.weight = d.mask.astype(np.float64)
 
@@ -157,6 +158,8 @@ class Problem:
         v = np.tile(self.data.velocity_m_s, (tiled, 1)) if tiled > 1 else self.data.velocity_m_s
         a = np.tile(self.data.angle_rad, (tiled, 1)) if tiled > 1 else self.data.angle_rad
         per_step = rows.shape[0] == self.B * self.T and self.B * self.T > 1 and tiled == 1
+        if per_step and _all_equal(rows, corr):
+            rows, corr, per_step = rows[:1], corr[:1], False  # one set copied per step: one row does
         if per_step:
             tape, pw, cw, out = self.sim.tape_rollout(d, v, a, params=rows, radius_correction=corr,
                                                       param_per_step=True)
@@ -167,6 +170,15 @@ class Problem:
     def vjp_np(self, rows: np.ndarray, corr: np.ndarray, g: np.ndarray):
         """(d<g, F>/d rows, d<g, F>/d corr) through the Warp tape; rows may be one per step."""
         per_step = rows.shape[0] == self.B * self.T
+        if per_step and _all_equal(rows, corr):
+            # every step has the same copy (the Jacobian's case): exact per-step rows from the two small
+            # reverse passes of Simulator.step_jacobian, O(S + N^2) instead of O(S N)
+            if self._geometry is None:
+                self._geometry = self.sim.step_geometry(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad)
+            jp, jc = self.sim.step_jacobian(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad, rows[0],
+                                            corr[0], geometry=self._geometry)
+            gg = np.asarray(g, dtype=np.float64).reshape(-1, 1)
+            return jp * gg, jc * gg
         tape, pw, cw, out = self.sim.tape_rollout(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad,
                                                   params=rows, radius_correction=corr, param_per_step=per_step)
         # a fresh tape and fresh arrays each call: their gradients start at zero (no tape.zero() needed)
@@ -191,3 +203,7 @@ class Problem:
         for j in range(m - 1):
             J[j, k0 + j], J[j, k0 + j + 1] = -1.0, 1.0
         return math.sqrt(self.smoothness) * J
+
+
+def _all_equal(rows: np.ndarray, corr: np.ndarray) -> bool:
+    return bool(np.all(rows == rows[:1]) and np.all(corr == corr[:1]))

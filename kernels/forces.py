@@ -192,6 +192,93 @@ def contact_axial(params_in: wp.array2d(dtype=Any), p: int, R_loc: Any, dR: Any,
 
 
 @wp.func
+def forces_from_values(
+    mode: int,
+    params_in: wp.array2d(dtype=Any),
+    p: int,
+    d: Any,
+    v: Any,
+    ang: Any,
+    seg_start: Any,
+    eta: Any,
+    u: Any,
+    alpha: Any,
+    beta: Any,
+    cum_alpha: Any,
+    cum_beta: Any,
+    R0: Any,
+    R1: Any,
+    mid0: Any,
+    mid1: Any,
+    inside: int,
+    k1: Any,
+    k2: Any,
+):
+    """The forces of one step from the table values it reads (segment i; midpoints j, j+1):
+    (flags, relative velocity, drag, shear, contact, normal force, total). docs/model.md."""
+    zero = type(d)(0.0)
+    a = params_in[p, C_A]
+    vrel = u - v
+    flags = int(0)
+    drag = type(d)(-6.0) * type(d)(wp.pi) * eta * a * vrel
+    if mode != 0:
+        re = params_in[p, C_RHO] * wp.abs(vrel) * type(d)(2.0) * a / eta
+        if re > type(d)(1000.0):
+            flags = flags | FLAG_RE_OUT_OF_RANGE
+        drag = drag * (type(d)(1.0) + type(d)(0.15) * wp.pow(re + type(d)(1.0e-30), type(d)(0.687)))
+    ls = d - seg_start
+    shear = -(cum_alpha + cum_beta * v + ls * (alpha + beta * v))
+    # local wall radius: linear between segment midpoints, constant beyond the end midpoints
+    span = mid1 - mid0
+    w = wp.clamp((d - mid0) / span, zero, type(d)(1.0))
+    dR = (R1 - R0) / span
+    if inside == 0:
+        dR = zero
+    R_loc = R0 + w * (R1 - R0)
+    contact, fn = contact_axial(params_in, p, R_loc, dR, k1, k2, ang, v)
+    if fn > zero:
+        flags = flags | FLAG_CONTACT
+    force = drag + shear + contact + params_in[p, C_OFF]
+    return flags, vrel, drag, shear, contact, fn, force
+
+
+@wp.kernel
+def gathered_force_kernel(
+    # Model (per step, fixed by the data: segment start, midpoints, in-range flag, curvatures):
+    mode: int,
+    seg_start_in: wp.array2d(dtype=Any),
+    mid0_in: wp.array2d(dtype=Any),
+    mid1_in: wp.array2d(dtype=Any),
+    inside_in: wp.array2d(dtype=wp.int32),
+    k1_in: wp.array2d(dtype=Any),
+    k2_in: wp.array2d(dtype=Any),
+    # Data in: one parameter row per step and the table values each step reads, gathered
+    params_in: wp.array2d(dtype=Any),
+    values_in: wp.array3d(dtype=Any),
+    depth_in: wp.array2d(dtype=Any),
+    velocity_in: wp.array2d(dtype=Any),
+    angle_in: wp.array2d(dtype=Any),
+    # Data out:
+    force_out: wp.array2d(dtype=Any),
+):
+    """The total force per step from gathered table values (calibration Jacobians: the backward pass gives
+    each step's gradient with respect to exactly the values it read, with no shared address)."""
+    b, t = wp.tid()
+    d = depth_in[b, t]
+    v = velocity_in[b, t]
+    ang = angle_in[b, t]
+    if inside_in[b, t] < 0:
+        force_out[b, t] = d * type(d)(0.0)
+        return
+    p = b * depth_in.shape[1] + t
+    fl, vrel, drag, shear, contact, fn, force = forces_from_values(
+        mode, params_in, p, d, v, ang, seg_start_in[b, t], values_in[b, t, 0], values_in[b, t, 1], values_in[b, t, 2],
+        values_in[b, t, 3], values_in[b, t, 4], values_in[b, t, 5], values_in[b, t, 6], values_in[b, t, 7],
+        mid0_in[b, t], mid1_in[b, t], inside_in[b, t], k1_in[b, t], k2_in[b, t])
+    force_out[b, t] = force
+
+
+@wp.func
 def step_forces(
     seg_edges: wp.array(dtype=Any),
     seg_mid: wp.array(dtype=Any),
@@ -225,38 +312,23 @@ def step_forces(
         # outside the route (or NaN): a defined answer, no out-of-bounds read
         return -1, FLAG_OUT_OF_VESSEL, zero, zero, zero, zero, zero, zero, zero, zero, zero
     i = find_interval(d, seg_edges, n + 1)
-    a = params_in[p, C_A]
-    eta = eta_in[tp, i]
-    u = u_in[tp, i]
-    vrel = u - v
-    flags = int(0)
-    drag = type(d)(-6.0) * type(d)(wp.pi) * eta * a * vrel
-    if mode != 0:
-        re = params_in[p, C_RHO] * wp.abs(vrel) * type(d)(2.0) * a / eta
-        if re > type(d)(1000.0):
-            flags = flags | FLAG_RE_OUT_OF_RANGE
-        drag = drag * (type(d)(1.0) + type(d)(0.15) * wp.pow(re + type(d)(1.0e-30), type(d)(0.687)))
-    ls = d - seg_edges[i]
-    shear = -(cum_alpha_in[tp, i] + cum_beta_in[tp, i] * v + ls * (alpha_in[tp, i] + beta_in[tp, i] * v))
-    # local wall radius: linear between segment midpoints, constant beyond the end midpoints
     j = find_interval(d, seg_mid, n)
     w = (d - seg_mid[j]) / (seg_mid[j + 1] - seg_mid[j])
-    dR = (radius_in[tp, j + 1] - radius_in[tp, j]) / (seg_mid[j + 1] - seg_mid[j])
+    inside = int(1)
     if w < zero or w > type(d)(1.0):
-        dR = zero
-    w = wp.clamp(w, zero, type(d)(1.0))
-    R_loc = radius_in[tp, j] + w * (radius_in[tp, j + 1] - radius_in[tp, j])
+        inside = 0
     # curvature on a uniform arc-length grid: O(1) lookup
     x = d * cl_inv_ds
     g = wp.min(int(x), cl_k1.shape[0] - 2)
     wg = wp.clamp(x - type(d)(g), zero, type(d)(1.0))
     k1 = cl_k1[g] + wg * (cl_k1[g + 1] - cl_k1[g])
     k2 = cl_k2[g] + wg * (cl_k2[g + 1] - cl_k2[g])
-    contact, fn = contact_axial(params_in, p, R_loc, dR, k1, k2, ang, v)
-    if fn > zero:
-        flags = flags | FLAG_CONTACT
+    u = u_in[tp, i]
+    flags, vrel, drag, shear, contact, fn, force = forces_from_values(
+        mode, params_in, p, d, v, ang, seg_edges[i], eta_in[tp, i], u, alpha_in[tp, i], beta_in[tp, i],
+        cum_alpha_in[tp, i], cum_beta_in[tp, i], radius_in[tp, j], radius_in[tp, j + 1], seg_mid[j], seg_mid[j + 1],
+        inside, k1, k2)
     total = cum_rh_in[tp, i + 1] + (cum_rh0_in[tp, n] - cum_rh0_in[tp, i + 1])
-    force = drag + shear + contact + params_in[p, C_OFF]
     return i, flags, rh_in[tp, i], total, u, vrel, drag, shear, contact, fn, force
 
 

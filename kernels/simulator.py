@@ -207,6 +207,86 @@ class Simulator:
                                       force_only=force_only)
         return tape, pw, cw, out
 
+    def step_geometry(self, depth, velocity, angle):
+        """What each step reads that does not depend on the parameters: segment i, midpoint interval j, the
+        segment start, the midpoints, the in-range flag (-1: outside the route), the curvatures."""
+        from vascsim.core.forcemodel import _interp_grid, curvature_grid
+
+        v = self.vessel
+        d = np.asarray(depth, dtype=np.float64)
+        n = v.segment_count
+        edges = v.segment_edges_m
+        mid = v.segment_start_m + 0.5 * v.segment_length_m
+        ok = (d >= 0) & (d <= v.route_length_m) & np.isfinite(velocity) & np.isfinite(angle)
+        dd = np.where(ok, d, 0.0)
+        i = np.clip(np.searchsorted(edges, dd, side="right") - 1, 0, n - 1)
+        j = np.clip(np.searchsorted(mid, dd, side="right") - 1, 0, n - 2)
+        w = (dd - mid[j]) / (mid[j + 1] - mid[j])
+        inside = np.where(ok, ((w >= 0) & (w <= 1)).astype(np.int32), -1).astype(np.int32)
+        inv_ds, g1, g2 = curvature_grid(v)
+        return {"i": i, "j": j, "j1": j + 1, "seg_start": edges[i], "mid0": mid[j], "mid1": mid[j + 1],
+                "inside": inside, "k1": _interp_grid(inv_ds, g1, dd), "k2": _interp_grid(inv_ds, g2, dd)}
+
+    def step_jacobian(self, depth, velocity, angle, row, corr, geometry=None):
+        """Exact d F_s / d(parameter row) (S, K) and d F_s / d(radius corrections) (S, N) of every step s at
+        one parameter set, in two small reverse passes:
+        (A) the step kernel on gathered table values, all outputs seeded with 1: each step's gradient with
+            respect to the 8 table values and the parameter row it read (no shared address);
+        (B) the table kernel with one copy of the parameters per table entry, each entry seeded with 1:
+            d(table entry) / d(row, corr) for every entry (7 N rows of N-long loops).
+        Then J_s = dF_s/drow + sum_k dF_s/dvalue_k * d value_k / d(row, corr). Cost O(S + N^2)."""
+        d = np.asarray(depth, dtype=np.float64)
+        B, T = d.shape
+        S = B * T
+        ncol, n = len(PARAM_COLUMNS), self.vessel.segment_count
+        geo = geometry or self.step_geometry(d, velocity, angle)
+        row = np.asarray(row, dtype=np.float64).reshape(1, ncol)
+        corr = np.asarray(corr, dtype=np.float64).reshape(1, n)
+        tabs = {k: v.numpy()[0] for k, v in self.launch_tables(self.array(row), self.array(corr)).items()}
+        values = np.stack([tabs[t][geo[ix]] for t, ix in GATHERED], axis=-1)  # (B, T, 8)
+        vw = wp.array(np.ascontiguousarray(values, dtype=self.np_dtype), dtype=self.wp_dtype, device=self.device,
+                      requires_grad=True)
+        pw = self.array(np.repeat(row, S, 0), requires_grad=True)
+        f = wp.zeros((B, T), dtype=self.wp_dtype, device=self.device, requires_grad=True)
+        tape = wp.Tape()
+        with tape:
+            wp.launch(K.gathered_force_kernel, dim=(B, T),
+                      inputs=[self.mode_id, self.array(geo["seg_start"]), self.array(geo["mid0"]),
+                              self.array(geo["mid1"]), self.array(geo["inside"], dtype=np.int32),
+                              self.array(geo["k1"]), self.array(geo["k2"]), pw, vw, self.array(d),
+                              self.array(velocity), self.array(angle)], outputs=[f], device=self.device)
+        tape.backward(grads={f: wp.array(np.ones((B, T)), dtype=self.wp_dtype, device=self.device)})
+        g_values = vw.grad.numpy().reshape(S, len(GATHERED))
+        jp = pw.grad.numpy().copy()
+        # (B): one parameter copy per (table, segment) entry, that entry seeded
+        names = sorted({t for t, _ in GATHERED})
+        R = len(names) * n
+        prow = self.array(np.repeat(row, R, 0), requires_grad=True)
+        pcor = self.array(np.repeat(corr, R, 0), requires_grad=True)
+        tape2 = wp.Tape()
+        with tape2:
+            tb = self.launch_tables(prow, pcor, requires_grad=True)
+        seeds = {}
+        for t in TABLE_NAMES:
+            sd = np.zeros(tb[t].shape)
+            if t in names:
+                k = names.index(t)
+                sd[k * n + np.arange(n), np.arange(n)] = 1.0
+            seeds[tb[t]] = wp.array(sd, dtype=self.wp_dtype, device=self.device)
+        tape2.backward(grads=seeds)
+        dp = prow.grad.numpy().reshape(len(names), n, ncol)
+        dc = pcor.grad.numpy().reshape(len(names), n, n)
+        jc = np.zeros((S, n))
+        for k, (t, ix) in enumerate(GATHERED):
+            e = geo[ix].ravel()
+            gk = g_values[:, k:k + 1]
+            jp += gk * dp[names.index(t)][e]
+            jc += gk * dc[names.index(t)][e]
+        out = geo["inside"].ravel() < 0
+        jp[out] = 0.0
+        jc[out] = 0.0
+        return jp, jc
+
     def reduce_sum(self, x):
         """Differentiable sum of a 1-D array in two chunked launches (no atomics, no shared address)."""
         n = x.shape[0]
@@ -240,6 +320,11 @@ class Simulator:
             loss = self.reduce_sum(partial)
         tape.backward(loss=loss)
         return float(loss.numpy()[0]), pw.grad.numpy().copy(), cw.grad.numpy().copy()
+
+
+# the table values one step reads, in the order gathered_force_kernel takes them: (table, index of)
+GATHERED = (("eta", "i"), ("u", "i"), ("alpha", "i"), ("beta", "i"), ("cum_alpha", "i"), ("cum_beta", "i"),
+            ("radius", "j"), ("radius", "j1"))
 
 
 def _chunks(n: int) -> int:
