@@ -31,11 +31,12 @@ from vascsim.geometry.synth import synth_vessel  # noqa: E402
 TRUTH = Params(tip_bend_rad=0.0, tip_radius_m=0.5e-3)   # the tip stays clear of the wall: blood-flow forces only
 
 
-def case(seed, insertions, rate, tmp):
+def case(seed, insertions, rate, tmp, speed=0.01):
     sv = synth_vessel("paper")
     v = VesselModel.from_profile(sv.centreline_m, sv.segment_radius_m(30))
-    d = Path(tmp) / f"s{seed}"
-    truth = synth_sessions(v, TRUTH, d, insertions=insertions, sample_rate_hz=rate, noise_fraction=0.05, seed=seed)
+    d = Path(tmp) / f"s{seed}_{rate:g}_{speed:g}"
+    truth = synth_sessions(v, TRUTH, d, insertions=insertions, sample_rate_hz=rate, noise_fraction=0.05, seed=seed,
+                           speed_m_s=speed)
     return v, truth, load_sessions(sorted(glob.glob(str(d / "session_*.csv"))))
 
 
@@ -74,10 +75,10 @@ def main():
     a = ap.parse_args()
     out = {"insertions": a.insertions, "noise_fraction_of_rms": 0.05, "cases": []}
     with tempfile.TemporaryDirectory() as tmp:
-        for rate in a.rate_hz:
-            v, truth, data = case(1, a.insertions, rate, tmp)
+        for rate, speed in [(r, 0.01) for r in a.rate_hz]:
+            v, truth, data = case(1, a.insertions, rate, tmp, speed)
             start = TRUTH.replace(viscosity_Pa_s=TRUTH.viscosity_Pa_s * 1.3)
-            row = {"sample_rate_hz": rate, "samples": data.sample_count}
+            row = {"sample_rate_hz": rate, "insertion_speed_m_s": speed, "samples": data.sample_count}
             for be in ("torch", "jax"):
                 cold = calibrate(Problem(v, start, data), backend=be)   # first fit: imports, jit, kernel loads
                 res = calibrate(Problem(v, start, data), backend=be)    # a warm process (a sweep's later jobs)
@@ -93,7 +94,7 @@ def main():
                                  "evaluations": nfev}
             row["torch_over_scipy_time"] = row["torch"]["seconds"] / t
             out["cases"].append(row)
-            print(f"{rate:6.0f} Hz  {data.sample_count:7d} samples | torch {row['torch']['seconds']:5.2f} s (cold {row['torch']['cold_seconds']:.2f})  jax "
+            print(f"{rate:6.0f} Hz {speed * 1e3:4.0f} mm/s {data.sample_count:7d} samples | torch {row['torch']['seconds']:5.2f} s (cold {row['torch']['cold_seconds']:.2f})  jax "
                   f"{row['jax']['seconds']:5.2f} s  scipy peer {t:5.2f} s | viscosity err {row['torch']['viscosity_rel_error']:+.3%} "
                   f"radius max err {row['torch']['radius_max_rel_error']:.3%}")
         if a.trials:

@@ -192,3 +192,22 @@ def test_table_replicas_give_the_same_gradients(device, paper_vessel):
     assert l1 == pytest.approx(l8, rel=1e-12)
     np.testing.assert_allclose(gp8, gp1, rtol=1e-10, atol=1e-30)
     np.testing.assert_allclose(gc8, gc1, rtol=1e-10, atol=1e-30)
+
+
+@pytest.mark.parametrize("mode", ["paper", "physical"])
+def test_step_jacobian_matches_per_step_tape(device, paper_vessel, mode):
+    import warp as wp
+
+    d, ang = motion_batch("strokes", 2, 300, 5e-3, paper_vessel, seed=7)
+    vel = np.gradient(d, 5e-3, axis=1)
+    d[0, -5:] = 1.0  # a few steps beyond the route: zero rows
+    sim = Simulator(paper_vessel, Params(), mode, device=device, dtype=np.float64)
+    row, corr = FM.pack_params(Params()), np.linspace(-0.03, 0.03, 30)
+    jp, jc = sim.step_jacobian(d, vel, ang, row, corr)
+    S = d.size
+    tape, pw, cw, out = sim.tape_rollout(d, vel, ang, params=np.repeat(row[None], S, 0),
+                                         radius_correction=np.repeat(corr[None], S, 0), param_per_step=True)
+    tape.backward(grads={out["force_N"]: wp.array(np.ones(d.shape), dtype=wp.float64, device=sim.device)})
+    np.testing.assert_allclose(jp, pw.grad.numpy(), rtol=1e-9, atol=1e-12 * np.abs(jp).max())
+    np.testing.assert_allclose(jc, cw.grad.numpy(), rtol=1e-9, atol=1e-12 * np.abs(jc).max())
+    assert np.all(jp.reshape(2, 300, -1)[0, -5:] == 0)
