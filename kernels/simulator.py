@@ -274,14 +274,15 @@ class Simulator:
                 sd[k * n + np.arange(n), np.arange(n)] = 1.0
             seeds[tb[t]] = wp.array(sd, dtype=self.wp_dtype, device=self.device)
         tape2.backward(grads=seeds)
-        dp = prow.grad.numpy().reshape(len(names), n, ncol)
-        dc = pcor.grad.numpy().reshape(len(names), n, n)
-        jc = np.zeros((S, n))
-        for k, (t, ix) in enumerate(GATHERED):
-            e = geo[ix].ravel()
-            gk = g_values[:, k:k + 1]
-            jp += gk * dp[names.index(t)][e]
-            jc += gk * dc[names.index(t)][e]
+        from scipy.sparse import csr_matrix
+
+        dpc = np.concatenate([prow.grad.numpy(), pcor.grad.numpy()], axis=1)   # (R, K + N), entry r = (table, segment)
+        # W (S x R) holds each step's 8 value gradients at the entries it read: J = W @ dpc (sparse, in C)
+        cols = np.stack([names.index(t) * n + geo[ix].ravel() for t, ix in GATHERED], axis=1)
+        W = csr_matrix((g_values.ravel(), (np.repeat(np.arange(S), len(GATHERED)), cols.ravel())), shape=(S, R))
+        j = W @ dpc
+        jp += j[:, :ncol]
+        jc = np.ascontiguousarray(j[:, ncol:])
         out = geo["inside"].ravel() < 0
         jp[out] = 0.0
         jc[out] = 0.0
