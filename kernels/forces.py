@@ -351,7 +351,6 @@ def rollout_kernel(
     cl_k2: wp.array(dtype=Any),
     mode: int,
     param_per_step: int,
-    all_outputs: int,
     # Data in:
     params_in: wp.array2d(dtype=Any),
     radius_in: wp.array2d(dtype=Any),
@@ -367,7 +366,7 @@ def rollout_kernel(
     depth_in: wp.array2d(dtype=Any),
     velocity_in: wp.array2d(dtype=Any),
     angle_in: wp.array2d(dtype=Any),
-    # Data out (with all_outputs == 0 only force_out is written; the others may be 1 x 1 placeholders):
+    # Data out:
     segment_out: wp.array2d(dtype=wp.int32),
     flags_out: wp.array2d(dtype=wp.int32),
     rh_out: wp.array2d(dtype=Any),
@@ -380,17 +379,13 @@ def rollout_kernel(
     normal_out: wp.array2d(dtype=Any),
     force_out: wp.array2d(dtype=Any),
 ):
-    """One thread per insertion step: every force component (views, per-component fits), or with
-    all_outputs == 0 the total force alone (calibration and benchmarks: 16 bytes a step)."""
+    """One thread per insertion step: every force component (for views and per-component fits)."""
     b, t = wp.tid()
     p, tp = rows_of_step(b, t, depth_in.shape[1], params_in.shape[0], radius_in.shape[0], param_per_step)
     i, fl, rh, tot, u, vrel, drag, shear, contact, fn, force = step_forces(
         seg_edges, seg_mid, cl_inv_ds, cl_k1, cl_k2, mode, params_in, radius_in, eta_in, rh_in, u_in, alpha_in,
         beta_in, cum_rh_in, cum_rh0_in, cum_alpha_in, cum_beta_in, p, tp, depth_in[b, t], velocity_in[b, t],
         angle_in[b, t])
-    force_out[b, t] = force
-    if all_outputs == 0:
-        return
     segment_out[b, t] = i
     flags_out[b, t] = fl
     rh_out[b, t] = rh
@@ -401,6 +396,45 @@ def rollout_kernel(
     shear_out[b, t] = shear
     contact_out[b, t] = contact
     normal_out[b, t] = fn
+    force_out[b, t] = force
+
+
+@wp.kernel
+def rollout_force_kernel(
+    # Model:
+    seg_edges: wp.array(dtype=Any),
+    seg_mid: wp.array(dtype=Any),
+    cl_inv_ds: Any,
+    cl_k1: wp.array(dtype=Any),
+    cl_k2: wp.array(dtype=Any),
+    mode: int,
+    param_per_step: int,
+    # Data in:
+    params_in: wp.array2d(dtype=Any),
+    radius_in: wp.array2d(dtype=Any),
+    eta_in: wp.array2d(dtype=Any),
+    rh_in: wp.array2d(dtype=Any),
+    u_in: wp.array2d(dtype=Any),
+    alpha_in: wp.array2d(dtype=Any),
+    beta_in: wp.array2d(dtype=Any),
+    cum_rh_in: wp.array2d(dtype=Any),
+    cum_rh0_in: wp.array2d(dtype=Any),
+    cum_alpha_in: wp.array2d(dtype=Any),
+    cum_beta_in: wp.array2d(dtype=Any),
+    depth_in: wp.array2d(dtype=Any),
+    velocity_in: wp.array2d(dtype=Any),
+    angle_in: wp.array2d(dtype=Any),
+    # Data out:
+    force_out: wp.array2d(dtype=Any),
+):
+    """One thread per insertion step, the total force only (calibration and benchmarks: 16 bytes a step)."""
+    b, t = wp.tid()
+    p, tp = rows_of_step(b, t, depth_in.shape[1], params_in.shape[0], radius_in.shape[0], param_per_step)
+    i, fl, rh, tot, u, vrel, drag, shear, contact, fn, force = step_forces(
+        seg_edges, seg_mid, cl_inv_ds, cl_k1, cl_k2, mode, params_in, radius_in, eta_in, rh_in, u_in, alpha_in,
+        beta_in, cum_rh_in, cum_rh0_in, cum_alpha_in, cum_beta_in, p, tp, depth_in[b, t], velocity_in[b, t],
+        angle_in[b, t])
+    force_out[b, t] = force
 
 
 @wp.kernel

@@ -120,21 +120,24 @@ class Simulator:
                        requires_grad=False, force_only=False) -> dict:
         """Run the step kernel: one thread per (insertion, step); ``force_only`` writes the total alone."""
         B, T = depth_wp.shape
+        if force_only:
+            f = wp.zeros((B, T), dtype=self.wp_dtype, device=self.device, requires_grad=requires_grad)
+            wp.launch(K.rollout_force_kernel, dim=(B, T),
+                      inputs=[self.seg_edges, self.seg_mid, self.cl_inv_ds, self.cl_k1, self.cl_k2, self.mode_id,
+                              int(param_per_step), params_wp] + [tabs[k] for k in TABLE_NAMES]
+                             + [depth_wp, velocity_wp, angle_wp], outputs=[f], device=self.device)
+            return {"force_N": f}
         out = {}
         for name in OUTPUT_NAMES:
-            shape = (B, T) if (not force_only or name == "force_N") else (1, 1)
             if name in ("segment", "flags"):
-                out[name] = wp.zeros(shape, dtype=wp.int32, device=self.device)
+                out[name] = wp.zeros((B, T), dtype=wp.int32, device=self.device)
             else:
-                out[name] = wp.zeros(shape, dtype=self.wp_dtype, device=self.device,
-                                     requires_grad=requires_grad and (name == "force_N" or not force_only))
+                out[name] = wp.zeros((B, T), dtype=self.wp_dtype, device=self.device, requires_grad=requires_grad)
         wp.launch(K.rollout_kernel, dim=(B, T),
                   inputs=[self.seg_edges, self.seg_mid, self.cl_inv_ds, self.cl_k1, self.cl_k2, self.mode_id,
-                          int(param_per_step), int(not force_only), params_wp] + [tabs[k] for k in TABLE_NAMES]
+                          int(param_per_step), params_wp] + [tabs[k] for k in TABLE_NAMES]
                          + [depth_wp, velocity_wp, angle_wp],
                   outputs=[out[k] for k in OUTPUT_NAMES], device=self.device)
-        if force_only:
-            return {"force_N": out["force_N"]}
         return out
 
     # ---- user API -----------------------------------------------------------------------------------
