@@ -427,7 +427,9 @@ def rollout_force_kernel(
     # Data out:
     force_out: wp.array2d(dtype=Any),
 ):
-    """One thread per insertion step, the total force only (calibration and benchmarks: 16 bytes a step)."""
+    """One thread per insertion step, the total force only (calibration and benchmarks: 16 bytes a step).
+    A kernel of its own: a flag in rollout_kernel measured slower backward passes (its adjoint carries every
+    output)."""
     b, t = wp.tid()
     p, tp = rows_of_step(b, t, depth_in.shape[1], params_in.shape[0], radius_in.shape[0], param_per_step)
     i, fl, rh, tot, u, vrel, drag, shear, contact, fn, force = step_forces(
