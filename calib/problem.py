@@ -152,12 +152,10 @@ class Problem:
         return out
 
     # ---- the Warp force function -----------------------------------------------------------------
-    def forces_np(self, rows: np.ndarray, corr: np.ndarray, tiled: int = 1) -> np.ndarray:
-        """Forces (B * tiled, T) for P parameter rows; P == B*T gives one row per step."""
-        d = np.tile(self.data.depth_m, (tiled, 1)) if tiled > 1 else self.data.depth_m
-        v = np.tile(self.data.velocity_m_s, (tiled, 1)) if tiled > 1 else self.data.velocity_m_s
-        a = np.tile(self.data.angle_rad, (tiled, 1)) if tiled > 1 else self.data.angle_rad
-        per_step = rows.shape[0] == self.B * self.T and self.B * self.T > 1 and tiled == 1
+    def forces_np(self, rows: np.ndarray, corr: np.ndarray) -> np.ndarray:
+        """Forces (B, T) for P parameter rows; P == B*T gives one row per step."""
+        d, v, a = self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad
+        per_step = rows.shape[0] == self.B * self.T and self.B * self.T > 1
         if per_step and _all_equal(rows, corr):
             rows, corr, per_step = rows[:1], corr[:1], False  # one set copied per step: one row does
         if per_step:

@@ -47,7 +47,6 @@ def motion_profile(kind: str, steps: int, dt_s: float, route_length_m: float, *,
         knots = rng.uniform(start_m, end, k)
         knots[0] = start_m
         tk = np.linspace(0, t[-1], k)
-        from numpy.polynomial import polynomial as _  # noqa: F401  (numpy only)
         depth = np.interp(t, tk, knots)
         # smooth with a moving average (band-limit) and keep within the route
         w = max(1, steps // (4 * k))

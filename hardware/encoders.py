@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 # (previous AB, new AB) -> step; AB = (A << 1) | B, Gray order 00 -> 01 -> 11 -> 10 -> 00 is +1
 _STEP = {(0, 1): 1, (1, 3): 1, (3, 2): 1, (2, 0): 1, (1, 0): -1, (3, 1): -1, (2, 3): -1, (0, 2): -1}
 
@@ -73,7 +71,3 @@ class Clutch:
         self.carriage_m = carriage_m
         self.gripped = gripped
         return self.depth_m
-
-
-def angle_from_count(count: int, counts_per_rev: float) -> float:
-    return count * 2 * math.pi / counts_per_rev

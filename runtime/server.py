@@ -14,7 +14,6 @@ import numpy as np
 from vascsim.core.errors import InputError
 from vascsim.core.modelfile import CalibratedModel
 from vascsim.core.session import SessionWriter
-from vascsim.hardware.encoders import delta_i32
 from vascsim.hardware.profile import ConsoleProfile
 from vascsim.hardware.protocol import (CLUTCH, FORCE_CLAMPED, FORCE_ENABLED, FORCE_FAULT, Force, Hello,
                                        State)
@@ -247,5 +246,3 @@ def _profile_from_hello(p: ConsoleProfile, h: Hello) -> ConsoleProfile:
     except InputError:
         return p
 
-
-_ = delta_i32  # counts are absolute: the 32-bit wrap is handled by the console's signed counter
