@@ -97,6 +97,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration-s", type=float, default=60.0)
     ap.add_argument("--sweep-s", type=float, default=3.0)
+    ap.add_argument("--view-s", type=float, default=20.0, help="seconds with and without the live view")
+    ap.add_argument("--only-view", action="store_true", help="only the live-view comparison (merged into --out)")
     ap.add_argument("--out")
     a = ap.parse_args()
     sv = synth_vessel("paper")
@@ -106,6 +108,21 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         mp = Path(tmp) / "model.json"
         model.save(mp)
+        # the live view (30 Hz, its own thread, here into a .rrd) against none, same settings
+        res["live_view"] = {}
+        for key, extra in (("without", ()), ("with_view_30hz", ("--view-save", str(Path(tmp) / "live.rrd")))):
+            r = console_run(mp, 1000.0, a.view_s, extra)
+            res["live_view"][key] = r
+            print(f"live view {key}: rtt p50 {r['rtt_p50_us']:.0f} p99 {r['rtt_p99_us']:.0f} max {r['rtt_max_us']:.0f} us, "
+                  f"lost {r['lost']}")
+        if a.only_view:
+            import json as _json
+
+            path = Path(a.out) if a.out else Path(__file__).resolve().parent / "results" / "runtime_latency.json"
+            doc = _json.loads(path.read_text()) if path.exists() else {}
+            doc["live_view"] = res["live_view"]
+            path.write_text(_json.dumps(doc, indent=1))
+            return
         # 1. in-process: the evaluator alone, and the whole per-frame path (decode to encode, no socket)
         ev = Evaluator(model)
         rng = np.random.default_rng(0)

@@ -42,3 +42,31 @@ def test_view_cli_refuses_unknown_files(tmp_path):
     r = subprocess.run([sys.executable, "-m", "vascsim", "view", str(tmp_path / "x.json"), "--save",
                         str(tmp_path / "x.rrd")], capture_output=True, text=True)
     assert r.returncode == 2 and "not a vascsim" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_live_view_streams_from_outside_the_loop(tmp_path, paper_vessel):
+    import time
+
+    from vascsim.core.modelfile import CalibratedModel
+    from vascsim.core.params import Params
+    from vascsim.hardware.profile import ConsoleProfile
+    from vascsim.hardware.protocol import CLUTCH, State
+    from vascsim.runtime.server import Server
+    from vascsim.views.rerun_views import LiveView
+
+    class Sink:
+        def send(self, msg, to=None):
+            pass
+
+    srv = Server(CalibratedModel(paper_vessel, Params(), "paper"), Sink(), ConsoleProfile())
+    live = LiveView(srv, paper_vessel, rate_hz=50.0, save=tmp_path / "live.rrd")
+    t0 = time.perf_counter()
+    k = 0
+    while time.perf_counter() - t0 < 3.0:
+        srv.handle(State(CLUTCH, k & 0xFFFF, k * 1000, 1000 + 10 * k, 0), None, time.perf_counter())
+        k += 1
+        time.sleep(0.001)
+    live.close()
+    rows = rows_by_entity(tmp_path / "live.rrd")
+    assert rows["/vessel/mesh"] == 1
+    assert 10 <= rows["/forces/rendered/force_N"] <= 3.0 * 50 + 5  # bounded by the view's rate, not 1 kHz

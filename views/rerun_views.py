@@ -206,44 +206,72 @@ def view_file(path, *, vessel_path=None, save=None, insertion=0, serve_web=False
     return save
 
 
+def _live_process(shared, vessel_doc, period, save):
+    """The viewer side of LiveView, in its own process: rerun's logging never holds the server's GIL."""
+    import time
+
+    from vascsim.core.vessel import VesselModel
+
+    try:
+        os.nice(10)  # the view yields the CPU to the real-time loop
+    except OSError:
+        pass
+    rr = _rr()
+    vessel = VesselModel.from_dict(vessel_doc, verify=False)
+    rr.init("vascsim_serve", spawn=False)
+    if save:
+        rr.save(str(save), default_blueprint=blueprint())
+    else:
+        disable_viewer_analytics()
+        rr.spawn(default_blueprint=blueprint())
+    log_vessel(vessel)
+    last = -1.0
+    while shared[7] == 0.0:
+        time.sleep(period)
+        count, t, depth, drag, shear, contact, rendered = shared[:7]
+        if count == last:
+            continue
+        last = count
+        rr.set_time("time", duration=t)
+        rr.log("forces/physical/drag_N", rr.Scalars(drag))
+        rr.log("forces/physical/shear_N", rr.Scalars(shear))
+        rr.log("forces/physical/contact_N", rr.Scalars(contact))
+        rr.log("forces/rendered/force_N", rr.Scalars(rendered))
+        d = min(max(depth, 0.0), vessel.route_length_m)
+        rr.log("catheter/tip", rr.Points3D([_point_at(vessel, d)], radii=0.00125))
+    rr.disconnect() if hasattr(rr, "disconnect") else None
+
+
 class LiveView:
-    """Streams the served state to a viewer at a bounded rate from its own thread, outside the 1 kHz path."""
+    """Streams the served state to a viewer at a bounded rate, outside the 1 kHz path: a light thread copies
+    the server's latest state into shared memory at ``rate_hz``; a separate process does the rerun logging."""
 
     def __init__(self, server, vessel, rate_hz: float = 30.0, save=None):
+        import multiprocessing as mp
         import threading
 
-        rr = _rr()
-        self.rr = rr
-        self.server, self.vessel = server, vessel
+        ctx = mp.get_context("spawn")
+        self.shared = ctx.Array("d", 8, lock=False)  # count, time, depth, drag, shear, contact, rendered, stop
+        self.server = server
         self.period = 1.0 / rate_hz
         self.stop = threading.Event()
-        rr.init("vascsim_serve", spawn=False)
-        if save:
-            rr.save(str(save), default_blueprint=blueprint())
-        else:
-            disable_viewer_analytics()
-            rr.spawn(default_blueprint=blueprint())
-        log_vessel(vessel)
-        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.proc = ctx.Process(target=_live_process, args=(self.shared, vessel.to_dict(), self.period, save),
+                                daemon=True)
+        self.proc.start()
+        self.thread = threading.Thread(target=self._copy, daemon=True)
         self.thread.start()
 
-    def _run(self):
-        rr = self.rr
-        last = None
+    def _copy(self):
+        n = 0
         while not self.stop.wait(self.period):
             st = self.server.latest
-            if st is None or st is last:
-                continue
-            last = st
-            t, depth, drag, shear, contact, rendered = st
-            rr.set_time("time", duration=t)
-            rr.log("forces/physical/drag_N", rr.Scalars(drag))
-            rr.log("forces/physical/shear_N", rr.Scalars(shear))
-            rr.log("forces/physical/contact_N", rr.Scalars(contact))
-            rr.log("forces/rendered/force_N", rr.Scalars(rendered))
-            d = min(max(depth, 0.0), self.vessel.route_length_m)
-            rr.log("catheter/tip", rr.Points3D([_point_at(self.vessel, d)], radii=0.00125))
+            if st is not None:
+                n += 1
+                self.shared[1:7] = st
+                self.shared[0] = n
 
     def close(self):
         self.stop.set()
         self.thread.join(timeout=1)
+        self.shared[7] = 1.0
+        self.proc.join(timeout=10)
