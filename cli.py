@@ -220,6 +220,22 @@ def cmd_sweep(a):
     return sweep_main(a)
 
 
+def cmd_bench(a):
+    import subprocess
+
+    root = Path(__file__).resolve().parent / "bench"
+    scripts = sorted(p.stem for p in root.glob("*.py") if not p.stem.startswith("_")) if root.is_dir() else []
+    if not scripts:
+        raise InputError("the benchmark scripts live in the source checkout (bench/); this install has none",
+                         field="NAME")
+    if a.name is None:
+        print("benchmarks: " + ", ".join(scripts) + "  (vascsim bench NAME [args]; JSON to bench/results/)")
+        return 0
+    if a.name not in scripts:
+        raise InputError(f"unknown benchmark {a.name!r}; choose one of {', '.join(scripts)}", field="NAME")
+    return subprocess.call([sys.executable, str(root / f"{a.name}.py"), *a.args])
+
+
 def cmd_demo(a):
     from vascsim.demo import run_demo
 
@@ -346,6 +362,11 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--address", help="Ray cluster address (default: a local Ray instance)")
     sw.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray instance")
     sw.set_defaults(func=cmd_sweep)
+
+    be = sub.add_parser("bench", help="run a benchmark script of bench/ (JSON out)")
+    be.add_argument("name", nargs="?", help="benchmark name (none: list them)")
+    be.add_argument("args", nargs=argparse.REMAINDER, help="arguments passed to the script")
+    be.set_defaults(func=cmd_bench)
 
     de = sub.add_parser("demo", help="the end-to-end demo on bundled data")
     de.add_argument("--out", default="out/demo")
