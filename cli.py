@@ -346,6 +346,8 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--record", help="session CSV to record to")
     co.add_argument("--sensor-noise-N", type=float, default=0.0)
     co.add_argument("--sensor-offset-N", type=float, default=0.0)
+    co.add_argument("--hand", action="store_true",
+                    help="closed loop: a mass-spring-damper hand follows the motion and yields to the rendered force")
     co.set_defaults(func=cmd_console)
 
     vw = sub.add_parser("view", help="rerun view of vessel.json, model.json, forces.npz or a session CSV")

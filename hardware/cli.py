@@ -22,8 +22,10 @@ def console_main(a) -> int:
         motion = Motion.from_session(a.motion)
     else:
         motion = Motion(a.motion or "strokes", a.duration_s, profile.frame_rate_hz)
-    con = VirtualConsole(tr, profile, motion, record=a.record, sensor_noise_N=a.sensor_noise_N,
-                         sensor_offset_N=a.sensor_offset_N)
+    from vascsim.hardware.console import HandModel
+
+    con = VirtualConsole(tr, profile, motion, hand=HandModel() if a.hand else None, record=a.record,
+                         sensor_noise_N=a.sensor_noise_N, sensor_offset_N=a.sensor_offset_N)
     log = con.run(a.duration_s)
     rtt = np.array(log.rtt_s) * 1e6
     lost = log.sent - log.received

@@ -194,3 +194,19 @@ def test_serial_over_pty():
     assert StreamDecoder().feed(data) == [Force(1, 3, 0.25, 125)]
     tr.close()
     os.close(master)
+
+
+def test_hand_model_yields_to_the_rendered_force():
+    from vascsim.hardware.console import HandModel
+
+    host = EchoHost(force_N=1.0).start()
+    try:
+        tr = UdpTransport(("127.0.0.1", 0), host.address)
+        hand = HandModel(stiffness_N_m=300.0)
+        con = VirtualConsole(tr, ConsoleProfile(), Motion("push", 1.5, speed_m_s=0.0), hand=hand)
+        con.run(1.5)
+        tr.close()
+    finally:
+        host.stop()
+    # a constant 1 N resisting force holds the hand 1/300 m behind its target (static equilibrium)
+    assert con.trace[-1][1] == pytest.approx(-1.0 / 300.0, rel=0.05)
