@@ -131,3 +131,16 @@ def test_one_opening_gives_a_blind_ended_route(tmp_path):
     m = build_vessel(p, units="m", segment_count=10)
     assert m.route_length_m == pytest.approx(sv.route_length_m, rel=0.1)
     np.testing.assert_allclose(m.segment_radius_m[1:-1], 3e-3, rtol=0.02)
+
+
+def test_no_tube_like_part_is_rejected(tmp_path):
+    import trimesh
+
+    x, y = np.meshgrid(np.linspace(0, 0.02, 11), np.linspace(0, 0.02, 11))
+    v = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], 1)
+    idx = np.arange(121).reshape(11, 11)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    f = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    trimesh.Trimesh(v, f, process=False).export(tmp_path / "plate.stl")
+    with pytest.raises(InputError, match="no tube-like part"):
+        build_vessel(tmp_path / "plate.stl", units="m")
