@@ -28,7 +28,6 @@ class FitResult:
     not_identifiable: dict
     loss: float
     residual_std_N: float
-    chi2_per_dof: float
     dof: int
     iterations: int
     evaluations: int
@@ -67,7 +66,7 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
     if starts > 1:
         theta0 = _best_start(problem, theta0, starts, seed)
     show = _progress(progress)
-    cache = {}
+    cache, jcache = {}, {}
 
     def fun(th):
         key = th.tobytes()
@@ -77,12 +76,20 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
             show(be.evaluations, float(cache[key] @ cache[key]))
         return cache[key]
 
+    def jac(th):
+        # one entry: the scaling, the solver and the final uncertainty often ask at the same point
+        key = th.tobytes()
+        if key not in jcache:
+            jcache.clear()
+            jcache[key] = be.jacobian(th)
+        return jcache[key]
+
     if method == "lm":
         # scale each parameter by its Jacobian column (as x_scale="jac" does), with a floor so that a
         # parameter the data cannot see (a zero column) does not get an infinite scale
-        cn = np.linalg.norm(be.jacobian(theta0), axis=0)
+        cn = np.linalg.norm(jac(theta0), axis=0)
         cn = np.maximum(cn, 1e-9 * max(cn.max(), 1e-300))
-        res = least_squares(fun, theta0, jac=be.jacobian, method="lm", x_scale=1.0 / cn,
+        res = least_squares(fun, theta0, jac=jac, method="lm", x_scale=1.0 / cn,
                             max_nfev=max_iterations, xtol=1e-10, ftol=1e-10, gtol=1e-10)
         theta, converged, msg, nit = res.x, res.status > 0, res.message, int(res.njev or res.nfev)
     elif method == "adam":
@@ -93,8 +100,8 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
         raise InputError(f"unknown method {method!r}; choose lm or adam", field="--method")
     if progress:
         sys.stderr.write("\n")
-    r = be.residuals(theta)
-    J = be.jacobian(theta)
+    r = fun(np.asarray(theta, dtype=np.float64))
+    J = jac(np.asarray(theta, dtype=np.float64))
     m = problem.data.sample_count
     dof = max(1, m - n)
     loss = float(r @ r)
@@ -146,7 +153,7 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
                           "identifiable": True}
     return FitResult(
         names=problem.names, theta=theta, std_error=se, covariance=cov, correlation=corr, estimates=estimates,
-        not_identifiable=not_id, loss=loss, residual_std_N=math.sqrt(s2), chi2_per_dof=1.0, dof=dof,
+        not_identifiable=not_id, loss=loss, residual_std_N=math.sqrt(s2), dof=dof,
         iterations=nit, evaluations=be.evaluations, jacobians=be.jacobians, converged=bool(converged),
         message=str(msg), seconds=time.perf_counter() - t0, backend=be.name, method=method,
         condition_number=cond, eigenvalues=[float(e) for e in eig],

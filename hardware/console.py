@@ -73,7 +73,6 @@ class ConsoleLog:
     received: int = 0
     answered_seq: list = field(default_factory=list)
     rtt_s: list = field(default_factory=list)
-    late: int = 0
     out_of_order: int = 0
     watchdog_ticks: int = 0
     zero_after_stop_s: float | None = None

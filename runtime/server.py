@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import queue
 import sys
@@ -180,7 +181,7 @@ class Server:
         if fl & OUT_OF_VESSEL:
             s.out_of_vessel += 1
             over = depth - self.evaluator.length
-            rendered = END_STOP_N_M * over if over > 0 and np.isfinite(over) else 0.0
+            rendered = END_STOP_N_M * over if over > 0 and math.isfinite(over) else 0.0
         else:
             rendered = h.drag_gain * drag + h.shear_gain * shear + h.contact_gain * contact + h.offset_N
         if not st.flags & CLUTCH:

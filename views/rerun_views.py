@@ -164,10 +164,6 @@ def view_file(path, *, vessel_path=None, save=None, insertion=0, serve_web=False
         elif fmt == "vascsim.model":
             m = CalibratedModel.from_dict(doc, file=str(p))
             vessel = m.vessel
-            corr = None
-            if m.radius_stats:
-                nominal = np.array([(st or {}).get("estimate", r) for st, r in zip(m.radius_stats, vessel.segment_radius_m)])
-                corr = nominal / vessel.segment_radius_m
             log_vessel(vessel, m.params.viscosity_Pa_s)
             if m.fit:
                 rr.log("vessel/fit", rr.TextDocument(
