@@ -1,24 +1,42 @@
 """The ``vascsim`` command line. Heavy libraries are imported inside each verb, so that ``serve`` and
-``console`` stay lean. Bad input: a one-line message and exit code 2, no traceback."""
+``console`` stay lean. stdout carries results only (tables, summaries); progress and notes go to stderr.
+Bad input: a one-line message and exit code 2, no traceback (``--verbose`` shows dependencies' messages and,
+for an internal error, the traceback)."""
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
-# Nothing phones home: switch off telemetry of every dependency before any is imported.
-os.environ.setdefault("RERUN_TELEMETRY", "0")
-os.environ.setdefault("RERUN_ANALYTICS", "0")
-os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("DO_NOT_TRACK", "1")
+from vascsim import __version__
+from vascsim._env import apply_telemetry_env, is_verbose, quiet_libraries, set_verbose
+
+# Nothing phones home: the switches the installed dependencies read, before any is imported.
+apply_telemetry_env()
 
 from vascsim.core.errors import InputError  # noqa: E402
 
+# Verbs that run the Warp kernels: Warp is initialised quietly before them.
+_WARP_VERBS = {"simulate", "calibrate", "demo"}
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    """Help that shows each option's default (when it has one worth showing)."""
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        if "%(default)" in h or "default" in h.lower() or action.default in (None, False, argparse.SUPPRESS):
+            return h
+        if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
+            h += " (default: %(default)s)"
+        return h
 
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kw):
+        kw.setdefault("formatter_class", _Formatter)
+        super().__init__(*args, **kw)
+
     def error(self, message):
         self.exit(2, f"vascsim: error: {message} (see --help)\n")
 
@@ -85,53 +103,87 @@ def _load_vp(a):
     return vessel, params
 
 
+def _check_device(device):
+    """A Warp device that exists here, or InputError naming the ones that do."""
+    if device is None:
+        return None
+    from vascsim._env import warp_devices
+
+    devs = warp_devices()
+    if device in devs or (device == "cuda" and any(d.startswith("cuda") for d in devs)):
+        return device
+    raise InputError(f"Warp device {device!r} is not available here (devices: {', '.join(devs)})", field="--device")
+
+
+def _check_out(path, overwrite, suffixes):
+    out = Path(path)
+    if out.suffix.lower() not in suffixes:
+        raise InputError(f"must end in {' or '.join(suffixes)}", field="--out")
+    if out.exists() and not overwrite:
+        raise InputError(f"{out} exists; pass --overwrite", field="--out")
+    return out
+
+
 def cmd_simulate(a):
     import numpy as np
 
     from vascsim.kernels.simulator import Simulator, motion_batch
 
+    out = _check_out(a.out, a.overwrite, (".npz", ".csv", ".parquet"))
     vessel, params = _load_vp(a)
-    sim = Simulator(vessel, params, a.mode, device=a.device)
-    ids = None
+    sim = Simulator(vessel, params, a.mode, device=_check_device(a.device))
     if a.trajectory:
         from vascsim.core.session import read_session
 
         s = read_session(a.trajectory, require_force=False)
+        for w in s.warnings:
+            _say(f"note: {w}")
         d = s.depth_m[None, :]
         bad = np.flatnonzero((d[0] < 0) | (d[0] > vessel.route_length_m))
         if bad.size:
             _say(f"note: {bad.size} rows lie outside the route (0..{vessel.route_length_m:.4g} m): flagged, force 0")
         f = sim.rollout(d, s.velocity()[None, :], None if s.angle_rad is None else s.angle_rad[None, :])
         t = s.time_s[None, :]
-        ids = s.insertion_id
+        ids = (s.insertion_id if s.insertion_id is not None else np.zeros(len(s), dtype=np.int64))[None, :]
     else:
         if not a.profile:
             raise InputError("give --profile KIND (with --batch) or --trajectory session.csv", field="--profile")
         d, ang = motion_batch(a.profile, a.batch, a.steps, a.dt_s, vessel, seed=a.seed)
         f = sim.rollout(d, None, ang, dt_s=a.dt_s)
         t = np.broadcast_to(np.arange(a.steps) * a.dt_s, d.shape)
-    out = Path(a.out)
+        ids = np.broadcast_to(np.arange(d.shape[0])[:, None], d.shape)
     out.parent.mkdir(parents=True, exist_ok=True)
-    cols = {"time_s": t, "depth_m": d, "segment": f.segment, "resistance_Pa_s_m3": f.resistance_Pa_s_m3,
-            "drag_N": f.drag_N, "shear_N": f.shear_N, "contact_N": f.contact_N, "force_N": f.force_N}
-    if out.suffix == ".npz":
-        np.savez_compressed(out, **cols, **{k: v for k, v in f.as_dict().items() if k not in cols})
-    elif out.suffix == ".csv":
-        from vascsim.core.session import SessionWriter
+    from vascsim.core.hashing import file_sha256
 
-        names = list(cols) + (["insertion_id"] if ids is not None else [])
-        with SessionWriter(out, names, {"source": "vascsim simulate", "mode": a.mode}, block_rows=20000,
-                           fsync=False) as w:
-            B, T = d.shape
-            for b in range(B):
-                for k in range(T):
-                    row = [cols[c][b, k] for c in cols]
-                    if ids is not None:
-                        row.append(ids[k])
-                    w.write_row(row)
+    meta = {"source": "vascsim simulate", "mode": a.mode, "vessel_sha256": file_sha256(a.vessel),
+            "device": str(sim.device)}
+    if out.suffix == ".npz":
+        np.savez_compressed(out, **forces_npz(t, d, f))
     else:
-        raise InputError("--out must end in .npz or .csv", field="--out")
+        from vascsim.core.session import write_session
+
+        cols = {"insertion_id": ids, "time_s": t, "depth_m": d, "force_N": f.force_N, "drag_N": f.drag_N,
+                "shear_N": f.shear_N, "contact_N": f.contact_N, "segment": f.segment,
+                "resistance_Pa_s_m3": f.resistance_Pa_s_m3, "outside_route": (f.flags & 1).astype(np.int8)}
+        write_session(out, {k: np.ascontiguousarray(v).reshape(-1) for k, v in cols.items()},
+                      meta, overwrite=a.overwrite)
     _say(f"wrote {out}: {d.shape[0]} insertions x {d.shape[1]} steps; peak force {np.abs(f.force_N).max():.4g} N")
+
+
+def forces_npz(time_s, depth_m, forces) -> dict:
+    """The arrays of forces.npz (docs/formats.md), each (B, T): time_s, depth_m, every output of the
+    simulator, with its bit field ``flags`` split into named boolean arrays."""
+    import numpy as np
+
+    out = {"time_s": np.ascontiguousarray(np.broadcast_to(time_s, depth_m.shape)), "depth_m": depth_m}
+    for k, v in forces.as_dict().items():
+        if k == "flags":
+            out["outside_route"] = (v & 1) != 0
+            out["wall_contact"] = (v & 2) != 0
+            out["reynolds_out_of_range"] = (v & 4) != 0
+        else:
+            out[k] = v
+    return out
 
 
 def cmd_synth(a):
@@ -209,7 +261,8 @@ def cmd_console(a):
 def cmd_view(a):
     from vascsim.views.rerun_views import view_file
 
-    out = view_file(a.file, vessel_path=a.vessel, save=a.save, insertion=a.insertion, serve_web=a.web)
+    out = view_file(a.file, vessel_path=a.vessel, save=a.save, insertion=a.insertion, web=a.web,
+                    web_port=a.web_port, grpc_port=a.port, overwrite=a.overwrite)
     if out:
         _say(f"wrote {out}")
 
@@ -243,8 +296,44 @@ def cmd_demo(a):
 
 
 # ---- parser -------------------------------------------------------------------------------------------
+# Help for options whose block gives none (so that --help shows every default with its unit).
+_HELP = {
+    "mode": "force model: paper (the seed paper's equations) or physical (docs/model.md)",
+    "seed": "random seed",
+    "ring_vertices": "vertices per ring of the tube mesh",
+    "insertions": "insertions (one session file each)",
+    "sample_rate_hz": "sensor sample rate in Hz",
+    "backend": "autodiff bridge to the kernels",
+    "method": "optimiser: lm (Levenberg-Marquardt) or adam",
+    "output": "file to write",
+    "model": "model.json to serve",
+    "duration_s": "run time in seconds (none: until Ctrl-C)",
+    "status_interval_s": "seconds between status lines on stderr (0: none)",
+    "view_rate_hz": "live view update rate in Hz",
+    "sensor_noise_N": "force sensor noise sd in N",
+    "sensor_offset_N": "force sensor offset in N",
+    "out": "output folder",
+    "mesh": "surface mesh (STL, OBJ or PLY)",
+    "vessel": "vessel.json",
+    "units": "units of the mesh coordinates (default: guessed, said)",
+}
+
+
+def _fill_help(p: argparse.ArgumentParser) -> None:
+    for act in p._actions:
+        if isinstance(act, argparse._SubParsersAction):
+            for sp in act.choices.values():
+                _fill_help(sp)
+        elif act.help is None and act.dest in _HELP:
+            act.help = _HELP[act.dest]
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="vascsim", description="Vascular interventional surgery training simulator (SI units).")
+    p = _Parser(prog="vascsim", description="Vascular interventional surgery training simulator (SI units).",
+                epilog="Every verb has --help. Bad input: one line naming file, line and field; exit code 2.")
+    p.add_argument("--version", action="version", version=f"vascsim {__version__}")
+    p.add_argument("-v", "--verbose", action="store_true",
+                   help="let Warp, JAX, Ray and rerun print their own messages; tracebacks of internal errors")
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
 
     v = sub.add_parser("vessel", help="build and inspect segmented vessel models")
@@ -286,8 +375,9 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--dt-s", type=float, default=1e-3, help="time step in seconds")
     sm.add_argument("--seed", type=int, default=0)
     sm.add_argument("--trajectory", help="session CSV with time_s, depth_m[, angle_rad, velocity_m_s]")
-    sm.add_argument("--device", default=None, help="Warp device: cpu or cuda (default: Warp's)")
-    sm.add_argument("--out", required=True, help="forces.npz or forces.csv")
+    sm.add_argument("--device", default=None, help="Warp device: cpu, cuda or cuda:N (default: Warp's, a GPU if present)")
+    sm.add_argument("--out", required=True, help="forces.npz, or a session forces.csv / forces.parquet (docs/formats.md)")
+    sm.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     sm.set_defaults(func=cmd_simulate)
 
     sy = sub.add_parser("synth", help="synthetic sessions with a sensor model, and their truth")
@@ -350,12 +440,19 @@ def build_parser() -> argparse.ArgumentParser:
                     help="closed loop: a mass-spring-damper hand follows the motion and yields to the rendered force")
     co.set_defaults(func=cmd_console)
 
-    vw = sub.add_parser("view", help="rerun view of vessel.json, model.json, forces.npz or a session CSV")
-    vw.add_argument("file")
-    vw.add_argument("--vessel", help="vessel.json (for forces.npz and session CSVs)")
-    vw.add_argument("--save", help="write a .rrd recording instead of spawning the viewer")
-    vw.add_argument("--insertion", type=int, default=0, help="which insertion of a simulation to show")
-    vw.add_argument("--web", action="store_true", help="serve a web viewer instead of spawning the native one")
+    vw = sub.add_parser("view", help="open any recording: vessel.json, model.json, forces.npz, a session CSV/Parquet, "
+                                     "a report folder or a .rrd",
+                        description="Open any vascsim file in the rerun viewer (analytics off for that viewer only; "
+                                    "your own rerun setting is not changed), or --save it as a .rrd.")
+    vw.add_argument("file", help="vessel.json, model.json, forces.npz, session .csv/.parquet, report/ or .rrd")
+    vw.add_argument("--vessel", help="vessel.json (for forces.npz and session files)")
+    vw.add_argument("--save", help="write a .rrd recording instead of opening a viewer")
+    vw.add_argument("--overwrite", action="store_true", help="replace an existing --save file")
+    vw.add_argument("--insertion", type=int, default=0, help="which insertion of a simulation to show (0-based)")
+    vw.add_argument("--web", action="store_true",
+                    help="serve a web viewer on 127.0.0.1 until Ctrl-C, instead of a native window")
+    vw.add_argument("--web-port", type=int, default=9090, help="HTTP port of the web viewer (with --web)")
+    vw.add_argument("--port", type=int, default=9876, help="gRPC port of the viewer's data server (127.0.0.1)")
     vw.set_defaults(func=cmd_view)
 
     sw = sub.add_parser("sweep", help="run a manifest of calibrations and simulations on Ray")
@@ -374,23 +471,48 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--out", default="out/demo")
     de.add_argument("--quick", action="store_true", help="smaller sizes (for tests)")
     de.set_defaults(func=cmd_demo)
+    _fill_help(p)
     return p
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     a = parser.parse_args(argv)
+    set_verbose(a.verbose)
+    quiet_libraries()
     if getattr(a, "func", None) is cmd_vessel_build and a.segments is None and a.segment_length_m is None:
         a.segments = 30
     try:
+        if a.cmd in _WARP_VERBS:
+            import vascsim.kernels.simulator  # noqa: F401  (sets Warp's log level; then a quiet init)
+            from vascsim._env import init_warp
+
+            init_warp()
         rc = a.func(a)
         return int(rc or 0)
     except InputError as e:
-        print(f"vascsim: error: {e}", file=sys.stderr)
+        print(f"vascsim: error: {_one_line(e)}", file=sys.stderr)
+        return 2
+    except RecursionError:
+        print("vascsim: error: input nested too deeply", file=sys.stderr)
+        return 2
+    except OSError as e:
+        where = f"{e.filename}: " if getattr(e, "filename", None) else ""
+        print(f"vascsim: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("vascsim: interrupted", file=sys.stderr)
         return 130
+    except Exception as e:  # noqa: BLE001 - a bug: one line, the traceback only when asked for
+        if is_verbose():
+            raise
+        print(f"vascsim: internal error: {type(e).__name__}: {_one_line(e)} (run with --verbose for the traceback)",
+              file=sys.stderr)
+        return 1
+
+
+def _one_line(e) -> str:
+    return " ".join(str(e).split())
 
 
 if __name__ == "__main__":

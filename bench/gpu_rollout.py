@@ -30,7 +30,7 @@ from vascsim.core.vessel import VesselModel  # noqa: E402
 from vascsim.kernels import forces as K  # noqa: E402
 from vascsim.kernels.simulator import TABLE_NAMES, Simulator  # noqa: E402
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING
 
 
 @wp.kernel

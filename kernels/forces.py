@@ -12,7 +12,7 @@ from typing import Any
 
 import warp as wp
 
-wp.config.quiet = True  # no banner on stdout: the CLI's output is data
+wp.config.log_level = wp.LOG_WARNING  # no banner or module-load lines on stdout (vascsim._env: quiet init)
 
 from vascsim.core.forcemodel import COL, ORIENT_EPS_M  # noqa: E402
 

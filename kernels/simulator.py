@@ -14,7 +14,7 @@ from vascsim.core.params import Params
 from vascsim.core.vessel import VesselModel
 from vascsim.kernels import forces as K
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING
 
 TABLE_NAMES = ("radius", "eta", "rh", "u", "alpha", "beta", "cum_rh", "cum_rh0", "cum_alpha", "cum_beta")
 OUTPUT_NAMES = ("segment", "flags", "resistance_Pa_s_m3", "total_resistance_Pa_s_m3", "blood_velocity_m_s",

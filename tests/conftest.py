@@ -11,7 +11,7 @@ def _devices():
     try:
         import warp as wp
 
-        wp.config.quiet = True
+        wp.config.log_level = wp.LOG_WARNING
         wp.init()
         return ["cpu"] + [str(d) for d in wp.get_cuda_devices()]
     except Exception:
