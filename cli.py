@@ -452,7 +452,7 @@ def build_parser() -> argparse.ArgumentParser:
     vw.add_argument("--web", action="store_true",
                     help="serve a web viewer on 127.0.0.1 until Ctrl-C, instead of a native window")
     vw.add_argument("--web-port", type=int, default=9090, help="HTTP port of the web viewer (with --web)")
-    vw.add_argument("--port", type=int, default=9876, help="gRPC port of the viewer's data server (127.0.0.1)")
+    vw.add_argument("--port", type=int, default=0, help="gRPC port of the viewer's data server on 127.0.0.1 (0: a free port)")
     vw.set_defaults(func=cmd_view)
 
     sw = sub.add_parser("sweep", help="run a manifest of calibrations and simulations on Ray")

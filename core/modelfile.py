@@ -32,6 +32,10 @@ DEFAULT_HAPTIC = {
 
 @dataclass
 class CalibratedModel:
+    """What the runtime serves: a vessel, the force-model parameters (SI), the haptic mapping and, after a
+    fit, its estimates. ``radius_stats``: per segment ``{estimate, std_error, ci95}`` (m) or None;
+    ``viscosity_stats``: likewise in Pa s."""
+
     vessel: VesselModel
     params: Params
     mode: str = "paper"
@@ -62,25 +66,43 @@ class CalibratedModel:
         return seal(doc)
 
     def save(self, path: str | Path) -> dict:
+        """Write the sealed document atomically (mode 0644 under the usual umask); returns it."""
         doc = self.to_dict()
         write_json(path, doc)
         return doc
 
     @classmethod
     def from_dict(cls, doc: Any, file: str | None = None) -> "CalibratedModel":
+        """Validate a parsed model document; every problem is an InputError naming the file and field."""
+        try:
+            return cls._from_dict(doc, file)
+        except InputError:
+            raise
+        except (TypeError, AttributeError, ValueError, IndexError, OverflowError) as e:
+            raise InputError(f"malformed model document ({type(e).__name__}: {e})", file=file) from None
+
+    @classmethod
+    def _from_dict(cls, doc: Any, file: str | None = None) -> "CalibratedModel":
         check_header(doc, FORMAT, (VERSION,), file)
         verify_hash(doc, file)
         mode = doc.get("mode")
         if mode not in MODES:
             raise InputError(f"mode must be one of {list(MODES)}, got {mode!r}", file=file, field="mode")
         try:
+            for key, kind in (("parameters", dict), ("vessel", dict), ("haptic", (dict, type(None)))):
+                if key in doc and not isinstance(doc[key], kind):
+                    raise InputError(f"must be a JSON object, got {type(doc[key]).__name__}", file=file, field=key)
             pdoc = dict(doc["parameters"])
             vis = doc["viscosity_Pa_s"]
             pdoc["viscosity_Pa_s"] = _estimate(vis, file, "viscosity_Pa_s")
             params = Params.from_dict(pdoc, file=file)
             vdoc = copy.deepcopy(doc["vessel"])
             stats = []
+            if not isinstance(vdoc.get("segments", []), list):
+                raise InputError("must be a list", file=file, field="vessel.segments")
             for i, seg in enumerate(vdoc.get("segments", [])):
+                if not isinstance(seg, dict):
+                    raise InputError("must be a JSON object", file=file, field=f"vessel.segments[{i}]")
                 r = seg.get("radius_m")
                 stats.append(r if isinstance(r, dict) else None)
                 seg["radius_m"] = _estimate(r, file, f"vessel.segments[{i}].radius_m")
@@ -88,7 +110,7 @@ class CalibratedModel:
             haptic = dict(DEFAULT_HAPTIC)
             haptic.update(doc.get("haptic") or {})
             for k, v in haptic.items():
-                if not isinstance(v, (int, float)) or not np.isfinite(v):
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
                     raise InputError("must be a finite number", file=file, field=f"haptic.{k}")
         except KeyError as e:
             raise InputError(f"missing key {e.args[0]!r}", file=file) from None
@@ -97,6 +119,7 @@ class CalibratedModel:
 
     @classmethod
     def load(cls, path: str | Path) -> "CalibratedModel":
+        """Read and verify a model.json (format, version, content hash, every field)."""
         return cls.from_dict(read_json(path), file=str(path))
 
 

@@ -1,19 +1,32 @@
-"""rerun recordings of vessels, models, simulations and sessions (entity paths below ``/vessel``,
-``/catheter``, ``/forces``, ``/resistance``, ``/events``; timelines ``step`` (sequence) and ``time``
-(console time, a duration)). Nothing is sent anywhere: recordings are saved to .rrd files or shown in a
-locally spawned viewer whose analytics are switched off first."""
+"""rerun recordings of vessels, models, simulations, sessions and calibrations, and a local viewer.
+
+Entity paths: ``/vessel`` (3D mesh, centreline, segment points), ``/catheter`` (tip, body, depth),
+``/events/contact``, ``/forces/physical/<component>``, ``/forces/rendered/force_N``, ``/served/<column>`` (a
+served or console session), ``/resistance`` (bar chart, Pa s/m^3), ``/calibration/radius_mm/<series>`` (bar
+charts over the 0-based segment index: nominal, estimate, ci95_low, ci95_high, truth),
+``/calibration/residual_N/insertion_<k>``, ``/info/<name>`` (text documents). Timeline ``time`` is a duration
+in seconds everywhere. The blueprint shows only the panels that have data.
+
+Nothing is sent anywhere: the SDK writes .rrd files; a viewer is a local process bound to 127.0.0.1 whose
+analytics are off through a private config folder (vascsim._env.viewer_env); the user's rerun setting is
+never read or changed.
+"""
 
 from __future__ import annotations
 
 import math
 import os
+import socket
 import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
 
-os.environ.setdefault("RERUN_TELEMETRY", "0")
+# Entity roots logged so far in this process's recording (the blueprint's panels follow them).
+_LOGGED: set[str] = set()
 
 
 def _rr():
@@ -22,12 +35,8 @@ def _rr():
     return rr
 
 
-def disable_viewer_analytics() -> None:
-    """rerun's viewer collects anonymous usage data unless told not to: tell it (once per user)."""
-    try:
-        subprocess.run([sys.executable, "-m", "rerun", "analytics", "disable"], capture_output=True, timeout=20)
-    except Exception:
-        pass
+def _mark(root: str) -> None:
+    _LOGGED.add(root)
 
 
 def colormap(x: np.ndarray) -> np.ndarray:
@@ -64,23 +73,43 @@ def tube_mesh(vessel, values=None, ring: int = 24, per_segment: int = 4):
     return verts.reshape(-1, 3), faces, np.repeat(col, ring, axis=0)
 
 
-def blueprint():
+PANELS = (
+    # (root, kind, title)
+    ("/forces/physical", "series", "Physical force components (N)"),
+    ("/forces/rendered", "series", "Rendered force (N)"),
+    ("/served", "series", "Served session: force (N) and depth (m)"),
+    ("/calibration/residual_N", "series", "Residuals, fitted - measured (N), per insertion"),
+    ("/resistance", "bars", "Resistance per segment (Pa s/m^3), segments 0-based"),
+    ("/calibration/radius_mm", "bars", "Radius per segment (mm): nominal, estimate, 95% interval"),
+    ("/info", "text", "Notes"),
+)
+
+
+def blueprint(roots=None):
+    """The operator layout: the 3D view, then one panel per logged root (all panels if ``roots`` is None)."""
     import rerun.blueprint as rrb
 
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(name="Vessel and catheter", origin="/", contents=["/vessel/**", "/catheter/**",
-                                                                                   "/events/**"]),
-            rrb.Vertical(
-                rrb.TimeSeriesView(name="Physical force components (N)", origin="/forces/physical"),
-                rrb.TimeSeriesView(name="Rendered force (N)", origin="/forces/rendered"),
-                rrb.BarChartView(name="Resistance per segment (Pa s/m^3)", origin="/resistance"),
-                row_shares=[3, 2, 2],
-            ),
-            column_shares=[3, 2],
-        ),
-        collapse_panels=True,
-    )
+    have = set(PANELS[i][0] for i in range(len(PANELS))) if roots is None else set(roots)
+    series, bars = [], []
+    for root, kind, title in PANELS:
+        if root not in have:
+            continue
+        if kind == "series":
+            series.append(rrb.TimeSeriesView(name=title, origin=root))
+        elif kind == "bars":
+            bars.append(rrb.BarChartView(name=title, origin=root))
+        else:
+            bars.append(rrb.TextDocumentView(name=title, origin=root))
+    cols = [rrb.Spatial3DView(name="Vessel and catheter", origin="/",
+                              contents=["/vessel/**", "/catheter/tip", "/catheter/body", "/events/**"])]
+    cols += [rrb.Vertical(*series)] if series else []
+    cols += [rrb.Vertical(*bars)] if bars else []
+    return rrb.Blueprint(rrb.Horizontal(*cols, column_shares=[3] + [2] * (len(cols) - 1)), collapse_panels=True)
+
+
+def send_blueprint() -> None:
+    """Send the blueprint of what was logged (call once at the end of a recording)."""
+    _rr().send_blueprint(blueprint(_LOGGED), make_active=True, make_default=True)
 
 
 def log_vessel(vessel, viscosity_Pa_s: float = 3.5e-3, values=None, label="radius_m"):
@@ -90,13 +119,17 @@ def log_vessel(vessel, viscosity_Pa_s: float = 3.5e-3, values=None, label="radiu
     rr.log("vessel/centreline", rr.LineStrips3D([vessel.centreline_m], colors=[[200, 200, 200]]), static=True)
     mids = vessel.segment_start_m + 0.5 * vessel.segment_length_m
     pts = np.stack([np.interp(mids, vessel.centreline_s_m, vessel.centreline_m[:, j]) for j in range(3)], 1)
-    rr.log("vessel/segments", rr.Points3D(pts, radii=0.0004, labels=[f"S{i + 1}" for i in range(vessel.segment_count)],
+    rr.log("vessel/segments", rr.Points3D(pts, radii=0.0004, labels=[f"segment {i}" for i in range(vessel.segment_count)],
                                            show_labels=False), static=True)
-    rr.log("resistance", rr.BarChart(vessel.poiseuille_resistance(viscosity_Pa_s)), static=True)
-    rr.log("vessel/info", rr.TextDocument(
-        f"{vessel.segment_count} segments, route {vessel.route_length_m * 1e3:.1f} mm; colour: {label}, "
-        f"{np.min(values if values is not None else vessel.segment_radius_m):.4g} (blue) .. "
-        f"{np.max(values if values is not None else vessel.segment_radius_m):.4g} (yellow)"), static=True)
+    rr.log("resistance", rr.BarChart(vessel.poiseuille_resistance(viscosity_Pa_s),
+                                     abscissa=np.arange(vessel.segment_count)), static=True)
+    vals = values if values is not None else vessel.segment_radius_m
+    rr.log("info/vessel", rr.TextDocument(
+        f"{vessel.segment_count} segments (0-based), route {vessel.route_length_m * 1e3:.1f} mm; resistance at "
+        f"viscosity {viscosity_Pa_s:.4g} Pa s; tube colour: {label}, {np.min(vals):.4g} (blue) .. "
+        f"{np.max(vals):.4g} (yellow)"), static=True)
+    for root in ("/vessel", "/resistance", "/info"):
+        _mark(root)
 
 
 def _point_at(vessel, d):
@@ -104,14 +137,20 @@ def _point_at(vessel, d):
 
 
 def log_trace(vessel, time_s, depth_m, components: dict, rendered=None, tip_radius_m=1.25e-3, max_points=5000):
-    """One insertion over time: tip ball, catheter, each force component, contact events."""
+    """One insertion over time (``time_s``, ``depth_m``: (T,)): tip ball, catheter body, each force component
+    (N) of ``components``, the ``rendered`` force (N) if given, contact events."""
     rr = _rr()
     n = len(depth_m)
     stride = max(1, n // max_points)
     sel = np.arange(0, n, stride)
     t = np.asarray(time_s)[sel]
     d = np.clip(np.nan_to_num(np.asarray(depth_m)[sel]), 0, vessel.route_length_m)
-    idx = [rr.TimeColumn("step", sequence=sel), rr.TimeColumn("time", duration=t)]
+    idx = [rr.TimeColumn("time", duration=t)]
+    _mark("/catheter")
+    if components:
+        _mark("/forces/physical")
+    if rendered is not None:
+        _mark("/forces/rendered")
     for name, val in components.items():
         rr.send_columns(f"forces/physical/{name}", indexes=idx, columns=rr.Scalars.columns(scalars=np.asarray(val)[sel]))
     if rendered is not None:
@@ -124,20 +163,90 @@ def log_trace(vessel, time_s, depth_m, components: dict, rendered=None, tip_radi
         c = np.asarray(components["contact_N"])[sel]
         on = np.flatnonzero(np.abs(c) > 0)
         if on.size:
-            rr.send_columns("events/contact", indexes=[rr.TimeColumn("step", sequence=sel[on]),
-                                                       rr.TimeColumn("time", duration=t[on])],
+            rr.send_columns("events/contact", indexes=[rr.TimeColumn("time", duration=t[on])],
                             columns=rr.Points3D.columns(positions=tip[on], radii=np.full(on.size, 2 * tip_radius_m),
                                                         colors=np.tile([[230, 60, 40]], (on.size, 1))))
     # the catheter body: the centreline up to the tip, at a bounded number of instants
     for k in np.linspace(0, len(sel) - 1, min(len(sel), 200)).astype(int):
-        rr.set_time("step", sequence=int(sel[k]))
         rr.set_time("time", duration=float(t[k]))
         s = np.linspace(0, d[k], 40)
         rr.log("catheter/body", rr.LineStrips3D([_point_at(vessel, s)], colors=[[240, 240, 255]], radii=0.0004))
 
 
-def view_file(path, *, vessel_path=None, save=None, insertion=0, serve_web=False):
-    """Build a recording from any vascsim file; save it (``save``) or show it in a local viewer."""
+def log_session(session, prefix="served") -> None:
+    """Every numeric column of a recorded session under ``/<prefix>/<column>`` against time (s)."""
+    rr = _rr()
+    for rows in session.insertions():
+        idx = [rr.TimeColumn("time", duration=session.time_s[rows])]
+        cols = {"depth_m": session.depth_m, "force_N": session.force_N, **session.extra}
+        for k, v in cols.items():
+            if v is None or k in ("row_crc32",):
+                continue
+            name = k if len(session.insertions()) == 1 else f"insertion_{int(session.insertion_id[rows[0]])}/{k}"
+            rr.send_columns(f"{prefix}/{name}", indexes=idx, columns=rr.Scalars.columns(scalars=np.asarray(v)[rows]))
+    _mark(f"/{prefix}")
+
+
+def log_calibration(model, truth=None, nominal_radius_m=None, residuals=None, data=None) -> None:
+    """Calibration results: radii per segment (mm) with 95% intervals (and the nominal radii and the truth
+    where known), the viscosity with its interval, and residuals (fitted - measured, N) per insertion
+    against time when ``residuals`` ((samples,), in ``data.mask`` order) and the ``data`` are given."""
+    rr = _rr()
+    fit = model.fit or {}
+    n = model.vessel.segment_count
+    seg = np.arange(n)
+    est = model.vessel.segment_radius_m * 1e3
+    series = {"estimate": est}
+    if nominal_radius_m is not None:
+        series["nominal"] = np.asarray(nominal_radius_m) * 1e3
+    if model.radius_stats:
+        lo = np.array([st["ci95"][0] if st and st.get("ci95") else np.nan for st in model.radius_stats]) * 1e3
+        hi = np.array([st["ci95"][1] if st and st.get("ci95") else np.nan for st in model.radius_stats]) * 1e3
+        series["ci95_low"], series["ci95_high"] = lo, hi
+    if truth is not None and "radius_m" in truth and len(truth["radius_m"]) == n:
+        series["truth"] = np.asarray(truth["radius_m"]) * 1e3
+    colours = {"nominal": [150, 150, 150], "estimate": [31, 119, 180], "ci95_low": [174, 199, 232],
+               "ci95_high": [174, 199, 232], "truth": [214, 39, 40]}
+    for k, v in series.items():
+        rr.log(f"calibration/radius_mm/{k}", rr.BarChart(np.nan_to_num(v), abscissa=seg, color=colours[k]),
+               static=True)
+    _mark("/calibration/radius_mm")
+    lines = ["Calibration", ""]
+    vis = model.viscosity_stats
+    if vis:
+        ci = vis.get("ci95")
+        lines.append(f"viscosity {vis['estimate']:.6g} Pa s, std error "
+                     f"{vis['std_error'] if vis.get('std_error') is None else format(vis['std_error'], '.3g')}, "
+                     f"95% interval {'not identifiable' if not ci else f'{ci[0]:.6g} .. {ci[1]:.6g}'}")
+    else:
+        lines.append(f"viscosity {model.params.viscosity_Pa_s:.6g} Pa s (not fitted)")
+    if truth is not None and "parameters" in truth:
+        lines.append(f"truth: viscosity {truth['parameters'].get('viscosity_Pa_s')} Pa s")
+    if fit:
+        lines.append(f"converged: {fit.get('converged')} ({fit.get('message')}); residual sd "
+                     f"{fit.get('residual_std_N')} N; backend {fit.get('backend')}")
+        for k, v in (fit.get("not_identifiable") or {}).items():
+            lines.append(f"not identifiable: {k}: {v}")
+    lines.append("radius bars: segment index 0-based; ci95_low/high bound the 95% interval")
+    rr.log("info/calibration", rr.TextDocument("\n".join(lines), media_type="text/markdown"), static=True)
+    _mark("/info")
+    if residuals is not None and data is not None:
+        r = np.asarray(residuals)
+        k0 = 0
+        for b in range(data.mask.shape[0]):
+            m = data.mask[b]
+            cnt = int(m.sum())
+            if k0 + cnt > r.size:
+                break
+            rr.send_columns(f"calibration/residual_N/insertion_{b}", indexes=[rr.TimeColumn("time", duration=data.time_s[b, m])],
+                            columns=rr.Scalars.columns(scalars=r[k0:k0 + cnt]))
+            k0 += cnt
+        _mark("/calibration/residual_N")
+
+
+def build_recording(path, out_rrd, *, vessel_path=None, insertion=0) -> Path:
+    """Write a .rrd recording of any vascsim file (vessel.json, model.json, forces.npz, session .csv or
+    .parquet) to ``out_rrd``; returns its path."""
     rr = _rr()
     from vascsim.core.errors import InputError
     from vascsim.core.jsonio import read_json
@@ -145,15 +254,11 @@ def view_file(path, *, vessel_path=None, save=None, insertion=0, serve_web=False
     from vascsim.core.vessel import VesselModel
 
     p = Path(path)
+    if not p.exists():
+        raise InputError("file not found", file=str(p))
+    _LOGGED.clear()
     rr.init("vascsim", spawn=False)
-    if save:
-        rr.save(str(save), default_blueprint=blueprint())
-    else:
-        disable_viewer_analytics()
-        if serve_web:
-            rr.serve_web_viewer(open_browser=False)
-        else:
-            rr.spawn(default_blueprint=blueprint())
+    rr.save(str(out_rrd))
     vessel = VesselModel.load(vessel_path) if vessel_path else None
     if p.suffix == ".json":
         doc = read_json(p)
@@ -163,43 +268,163 @@ def view_file(path, *, vessel_path=None, save=None, insertion=0, serve_web=False
             log_vessel(vessel)
         elif fmt == "vascsim.model":
             m = CalibratedModel.from_dict(doc, file=str(p))
-            vessel = m.vessel
-            log_vessel(vessel, m.params.viscosity_Pa_s)
+            log_vessel(m.vessel, m.params.viscosity_Pa_s)
             if m.fit:
-                rr.log("vessel/fit", rr.TextDocument(
-                    "\n".join(f"{k}: {v['estimate']:.5g} +- {v['std_error'] if v['std_error'] is None else format(v['std_error'], '.3g')}"
-                              for k, v in m.fit["estimates"].items())), static=True)
+                log_calibration(m)
         else:
             raise InputError(f"not a vascsim vessel or model file (format {fmt!r})", file=str(p))
     elif p.suffix == ".npz":
         if vessel is None:
             raise InputError("a simulation output needs --vessel vessel.json", field="--vessel")
         with np.load(p, allow_pickle=False) as z:  # never unpickle
-            b = min(insertion, z["depth_m"].shape[0] - 1)
-            comps = {k: z[k][b] for k in ("drag_N", "shear_N", "contact_N", "force_N") if k in z}
-            t = z["time_s"][b] if "time_s" in z else np.arange(z["depth_m"].shape[1]) * 1e-3
+            if "depth_m" not in z:
+                raise InputError("not a vascsim forces.npz (no depth_m array)", file=str(p))
+            n_ins = z["depth_m"].shape[0]
+            if not 0 <= insertion < n_ins:
+                raise InputError(f"insertion {insertion} does not exist (0..{n_ins - 1})", field="--insertion")
+            comps = {k: z[k][insertion] for k in ("drag_N", "shear_N", "contact_N", "force_N") if k in z}
+            if "time_s" in z:
+                t = z["time_s"][insertion]
+            else:
+                t = np.arange(z["depth_m"].shape[1]) * 1e-3
+                print("note: this forces.npz has no time_s: time assumes 1 ms steps", file=sys.stderr)
             log_vessel(vessel)
-            log_trace(vessel, t, z["depth_m"][b], comps)
-    elif p.suffix == ".csv":
+            log_trace(vessel, t, z["depth_m"][insertion], comps)
+    elif p.suffix in (".csv", ".parquet"):
         from vascsim.core.session import read_session
 
         s = read_session(p, require_force=False)
-        comps = {k: s.extra[k] for k in ("drag_N", "shear_N", "contact_N", "physical_force_N") if k in s.extra}
-        rendered = s.force_N
+        for w in s.warnings:
+            print(f"note: {w}", file=sys.stderr)
         if vessel is not None:
+            comps = {k: s.extra[k] for k in ("drag_N", "shear_N", "contact_N", "physical_force_N") if k in s.extra}
+            rows = s.insertions()[min(max(insertion, 0), len(s.insertions()) - 1)]
+            rendered = s.extra.get("rendered_force_N")
             log_vessel(vessel)
-            log_trace(vessel, s.time_s, s.depth_m, comps or {"force_N": s.force_N}, rendered if comps else None)
-        else:
-            idx = [rr.TimeColumn("step", sequence=np.arange(len(s))), rr.TimeColumn("time", duration=s.time_s)]
-            if s.force_N is not None:
-                rr.send_columns("forces/rendered/force_N", indexes=idx, columns=rr.Scalars.columns(scalars=s.force_N))
-            rr.send_columns("catheter/depth_m", indexes=idx, columns=rr.Scalars.columns(scalars=s.depth_m))
-            for k, val in comps.items():
-                rr.send_columns(f"forces/physical/{k}", indexes=idx, columns=rr.Scalars.columns(scalars=val))
+            log_trace(vessel, s.time_s[rows], s.depth_m[rows], {k: v[rows] for k, v in comps.items()} or
+                      ({"force_N": s.force_N[rows]} if s.force_N is not None else {}),
+                      None if rendered is None else rendered[rows])
+        log_session(s, "served")
     else:
-        raise InputError("view reads vessel.json, model.json, forces.npz or a session CSV", file=str(p))
-    rr.disconnect() if hasattr(rr, "disconnect") else None
-    return save
+        raise InputError("view reads vessel.json, model.json, forces.npz, a session .csv/.parquet or a .rrd",
+                         file=str(p))
+    send_blueprint()
+    rr.disconnect()
+    return Path(out_rrd)
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_port(port: int, proc, timeout_s: float = 20.0) -> bool:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s and proc.poll() is None:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return True
+        time.sleep(0.1)
+    return False
+
+
+def open_viewer(rrd, *, web=False, web_port=9090, grpc_port=0, shown_name=None) -> int:
+    """Open a .rrd in a local rerun viewer (native window, or ``web``: served on 127.0.0.1 until Ctrl-C),
+    with analytics off for that viewer only. Returns the viewer's exit code."""
+    from vascsim._env import has_display, is_verbose, rerun_executable, viewer_env
+    from vascsim.core.errors import InputError
+
+    name = shown_name or str(rrd)
+    if not web and not has_display():
+        raise InputError(f"no display here (DISPLAY and WAYLAND_DISPLAY are unset): run `vascsim view {name} --web` "
+                         f"and open http://127.0.0.1:{web_port} in a browser, or --save a .rrd", field="view")
+    exe = rerun_executable()
+    grpc_port = grpc_port or _free_port()
+    args = [exe, str(rrd), "--bind", "127.0.0.1", "--port", str(grpc_port)]
+    if web:
+        args += ["--web-viewer", "--web-viewer-port", str(web_port)]
+    with tempfile.TemporaryDirectory(prefix="vascsim-viewer-") as priv:
+        env = viewer_env(priv)
+        if web:
+            env["BROWSER"] = env.get("BROWSER", "true")  # print the address instead of opening a browser
+        log = open(Path(priv) / "viewer.log", "wb")
+        proc = subprocess.Popen(args, env=env, stdout=None if is_verbose() else log,
+                                stderr=None if is_verbose() else subprocess.STDOUT, start_new_session=True)
+        try:
+            if web:
+                if not _wait_port(web_port, proc):
+                    proc.terminate()
+                    proc.wait(10)
+                    raise InputError(f"the web viewer did not start ({_last_line(priv)})", field="--web")
+                url = (f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy")
+                print(url, flush=True)
+                print(f"serving {name} at {url} (127.0.0.1 only) until Ctrl-C", file=sys.stderr, flush=True)
+            rc = proc.wait()
+        except KeyboardInterrupt:
+            proc.terminate()
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+            rc = 0
+        finally:
+            log.close()
+        if rc not in (0, None) and not web:
+            raise InputError(f"the viewer exited with code {rc} ({_last_line(priv)})", field="view")
+        return int(rc or 0)
+
+
+def _last_line(priv) -> str:
+    try:
+        lines = [x for x in (Path(priv) / "viewer.log").read_text(errors="replace").splitlines() if x.strip()]
+        return lines[-1].strip()[:200] if lines else "no output"
+    except OSError:
+        return "no output"
+
+
+def view_file(path, *, vessel_path=None, save=None, insertion=0, web=False, web_port=9090, grpc_port=0,
+              overwrite=False, serve_web=None):
+    """Record any vascsim file (or take a .rrd as is); write it to ``save``, or open a local viewer on it.
+    Returns the saved path (None when a viewer was opened)."""
+    from vascsim.core.errors import InputError
+
+    web = web or bool(serve_web)
+    p = Path(path)
+    if save:
+        if Path(save).exists() and not overwrite:
+            raise InputError(f"{save} exists; pass --overwrite", field="--save")
+        if p.suffix == ".rrd":
+            raise InputError("already a .rrd recording: open it without --save", file=str(p))
+        return build_recording(p, save, vessel_path=vessel_path, insertion=insertion)
+    if p.suffix == ".rrd":
+        if not p.exists():
+            raise InputError("file not found", file=str(p))
+        open_viewer(p, web=web, web_port=web_port, grpc_port=grpc_port)
+        return None
+    with tempfile.TemporaryDirectory(prefix="vascsim-view-") as d:
+        rrd = build_recording(p, Path(d) / (p.stem + ".rrd"), vessel_path=vessel_path, insertion=insertion)
+        open_viewer(rrd, web=web, web_port=web_port, grpc_port=grpc_port, shown_name=str(p))
+    return None
+
+
+def spawn_live_viewer(blueprint_) -> None:
+    """A native viewer process for a live stream, bound to 127.0.0.1 with analytics off (private config
+    folder, left in the temporary directory), then connect the current recording to it."""
+    from vascsim._env import is_verbose, rerun_executable, viewer_env
+
+    port = _free_port()
+    priv = tempfile.mkdtemp(prefix="vascsim-viewer-")
+    subprocess.Popen([rerun_executable(), "--bind", "127.0.0.1", "--port", str(port), "--expect-data-soon"],
+                     env=viewer_env(priv), stdout=None if is_verbose() else subprocess.DEVNULL,
+                     stderr=None if is_verbose() else subprocess.DEVNULL, start_new_session=True)
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        for _ in range(100):
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                break
+            time.sleep(0.1)
+    _rr().connect_grpc(f"rerun+http://127.0.0.1:{port}/proxy", default_blueprint=blueprint_)
 
 
 def _live_process(shared, vessel_doc, period, save):
@@ -215,11 +440,11 @@ def _live_process(shared, vessel_doc, period, save):
     rr = _rr()
     vessel = VesselModel.from_dict(vessel_doc, verify=False)
     rr.init("vascsim_serve", spawn=False)
+    live_roots = ("/forces/physical", "/forces/rendered", "/resistance", "/info")
     if save:
-        rr.save(str(save), default_blueprint=blueprint())
+        rr.save(str(save), default_blueprint=blueprint(live_roots))
     else:
-        disable_viewer_analytics()
-        rr.spawn(default_blueprint=blueprint())
+        spawn_live_viewer(blueprint(live_roots))
     log_vessel(vessel)
     last = -1.0
     while shared[7] == 0.0:
@@ -235,7 +460,7 @@ def _live_process(shared, vessel_doc, period, save):
         rr.log("forces/rendered/force_N", rr.Scalars(rendered))
         d = min(max(depth, 0.0), vessel.route_length_m)
         rr.log("catheter/tip", rr.Points3D([_point_at(vessel, d)], radii=0.00125))
-    rr.disconnect() if hasattr(rr, "disconnect") else None
+    rr.disconnect()
 
 
 class LiveView:
