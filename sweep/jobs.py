@@ -12,13 +12,12 @@ from vascsim.core.hashing import file_sha256
 
 
 def inputs_sha256(spec: dict) -> dict:
+    """sha256 of every input file of a job spec, keyed by its path (a missing file: None)."""
     out = {}
-    for k in ("vessel", "params"):
-        if isinstance(spec.get(k), str) and Path(spec[k]).exists():
-            out[k] = file_sha256(spec[k])
-    for f in spec.get("sessions", []) or []:
-        if Path(f).exists():
-            out[Path(f).name] = file_sha256(f)
+    files = [spec[k] for k in ("vessel", "params") if isinstance(spec.get(k), str)]
+    files += list(spec.get("sessions", []) or [])
+    for f in files:
+        out[str(f)] = file_sha256(f) if Path(f).is_file() else None
     return out
 
 
@@ -32,6 +31,9 @@ def run_job(kind: str, spec: dict, out_dir: str) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         if kind == "calibration":
             row.update(_calibration(spec, out))
+            if not row.get("converged"):
+                row["status"] = "not_converged"
+                row["error"] = f"the fit did not converge: {row.get('message')}"
         else:
             row.update(_simulation(spec, out))
     except BaseException as e:  # noqa: BLE001 - a job's failure is data, not a crash of the sweep
@@ -63,7 +65,7 @@ def _calibration(spec: dict, out: Path) -> dict:
     model.save(out / "model.json")
     if st.get("report", True):
         write_report(pb, res, model, out / "report")
-    row = {"loss_N2": res.loss, "converged": res.converged, "iterations": res.iterations,
+    row = {"loss_N2": res.loss, "converged": res.converged, "message": res.message, "iterations": res.iterations,
            "model": str(out / "model.json"), "estimates": res.estimates}
     vis = res.estimates.get("viscosity_Pa_s")
     if vis:
@@ -81,6 +83,8 @@ def _simulation(spec: dict, out: Path) -> dict:
     params = Params.from_dict(spec.get("params") or {})
     d, ang = motion_batch(spec["profile"], spec["batch"], spec["steps"], spec["dt_s"], vessel)
     f = Simulator(vessel, params, spec.get("mode", "paper")).rollout(d, None, ang, dt_s=spec["dt_s"])
-    np.savez_compressed(out / "forces.npz", depth_m=d, **f.as_dict())
+    from vascsim.cli import forces_npz
+
+    np.savez_compressed(out / "forces.npz", **forces_npz(np.arange(d.shape[1]) * spec["dt_s"], d, f))
     return {"peak_force_N": float(np.abs(f.force_N).max()), "mean_force_N": float(f.force_N.mean()),
             "peak_contact_N": float(np.abs(f.contact_N).max()), "output": str(out / "forces.npz")}

@@ -31,12 +31,20 @@ from vascsim.core.hashing import canonical_json
 
 @dataclass
 class Job:
+    """One job. ``job_id``: sha256 (16 hex digits) of the kind, the spec and the content hashes of its input
+    files, so that a job whose input changed is a new job (a resumed sweep never reuses a stale result)."""
+
     kind: str                       # "calibration" or "simulation"
     spec: dict
     job_id: str = field(init=False)
+    inputs_sha256: dict = field(init=False)
 
     def __post_init__(self):
-        self.job_id = hashlib.sha256(canonical_json({"kind": self.kind, **self.spec})).hexdigest()[:16]
+        from vascsim.sweep.jobs import inputs_sha256
+
+        self.inputs_sha256 = inputs_sha256(self.spec)
+        self.job_id = hashlib.sha256(canonical_json({"kind": self.kind, **self.spec,
+                                                     "inputs_sha256": self.inputs_sha256})).hexdigest()[:16]
 
 
 def load_manifest(path) -> tuple[dict, list[Job]]:

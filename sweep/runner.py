@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -12,7 +13,12 @@ from vascsim.core.errors import InputError
 from vascsim.sweep.jobs import run_job
 from vascsim.sweep.manifest import load_manifest
 
-os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # Ray reports usage statistics unless told not to
+from vascsim._env import apply_telemetry_env  # noqa: E402
+
+apply_telemetry_env()  # Ray reports usage statistics unless RAY_USAGE_STATS_ENABLED=0
+
+
+FINISHED = ("ok", "not_converged")  # a fit that did not converge is a result (rerunning gives the same)
 
 
 def _done(job_dir: Path) -> dict | None:
@@ -20,10 +26,18 @@ def _done(job_dir: Path) -> dict | None:
     if p.exists():
         try:
             row = json.loads(p.read_text())
-            return row if row.get("status") == "ok" else None
+            return row if row.get("status") in FINISHED else None
         except json.JSONDecodeError:
             return None
     return None
+
+
+def _natural(key: str):
+    """Sort key that puts radius_m[2] before radius_m[10]."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", key)]
+
+
+FIRST = ("job_id", "kind", "status", "error", "attempts", "seconds", "converged", "loss_N2")
 
 
 def write_table(rows: list[dict], out: Path) -> None:
@@ -41,7 +55,8 @@ def write_table(rows: list[dict], out: Path) -> None:
             f[f"{k}"] = st["estimate"]
             f[f"{k}_std_error"] = st["std_error"]
         flat.append(f)
-    keys = sorted({k for f in flat for k in f})
+    allk = {k for f in flat for k in f}
+    keys = [k for k in FIRST if k in allk] + sorted(allk - set(FIRST), key=_natural)
     cols = {}
     for k in keys:
         vals = [f.get(k) for f in flat]
@@ -74,7 +89,7 @@ def run_sweep(manifest, out_dir, address=None, num_cpus=None, max_jobs=None, pro
     if not todo:
         write_table(rows, out)
         return rows
-    env = {"env_vars": {"RAY_USAGE_STATS_ENABLED": "0", "RERUN_TELEMETRY": "0",
+    env = {"env_vars": {"RAY_USAGE_STATS_ENABLED": "0",
                         "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(Path.home() / ".cache" / "warp"))}}
     if address:
         ray.init(address=address, runtime_env=env, logging_level="ERROR", log_to_driver=False)
@@ -103,7 +118,7 @@ def run_sweep(manifest, out_dir, address=None, num_cpus=None, max_jobs=None, pro
             except Exception as e:  # the worker itself died
                 row = {"kind": j.kind, "status": "failed", "error": f"worker lost: {e}"}
             row.update({"job_id": j.job_id, "spec": j.spec, "attempts": attempts[j.job_id]})
-            if row["status"] != "ok" and attempts[j.job_id] <= meta["retries"]:
+            if row["status"] not in FINISHED and attempts[j.job_id] <= meta["retries"]:
                 submit(j)
                 continue
             (out / "jobs" / j.job_id).mkdir(parents=True, exist_ok=True)
@@ -129,7 +144,8 @@ def sweep_main(a) -> int:
     if not Path(a.manifest).exists():
         raise InputError("manifest not found", file=a.manifest)
     rows = run_sweep(a.manifest, a.out, address=a.address, num_cpus=a.num_cpus)
-    failed = [r for r in rows if r.get("status") != "ok"]
-    print(f"sweep: {len(rows) - len(failed)} ok, {len(failed)} failed; table in {a.out}/results.parquet (and .csv)",
-          file=sys.stderr)
-    return 0 if not failed else 4
+    failed = [r for r in rows if r.get("status") not in FINISHED]
+    unconv = [r for r in rows if r.get("status") == "not_converged"]
+    print(f"sweep: {len(rows) - len(failed) - len(unconv)} ok, {len(unconv)} not converged, {len(failed)} failed; "
+          f"table in {a.out}/results.parquet (and .csv)", file=sys.stderr)
+    return 0 if not failed and not unconv else 4
