@@ -52,6 +52,12 @@ def _calibrated_params(problem, result):
     return problem.params.replace(**{k: v for k, v in fitted.items() if hasattr(problem.params, k)})
 
 
+def _force_unit(values):
+    """(scale, unit) that shows forces of this size readably: N, mN or uN."""
+    m = float(np.nanmax(np.abs(values))) if np.size(values) else 1.0
+    return (1.0, "N") if m >= 1 else (1e3, "mN") if m >= 1e-3 else (1e6, "uN")
+
+
 def _save(fig, path):
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -111,17 +117,18 @@ def write_plots(problem, result, out_dir, truth=None) -> list[Path]:
     cols = min(3, shown)
     rows_ = math.ceil(shown / cols)
     vcal = v0.with_radii(est)
+    fs, fu = _force_unit(d.force_N[d.mask])
     fig, axs = plt.subplots(rows_, cols, figsize=(4 * cols, 2.8 * rows_), squeeze=False, sharey=True)
     for b in range(shown):
         ax = axs[b // cols][b % cols]
         m = d.mask[b]
         dep = d.depth_m[b, m]
         comp = forces(vcal, params, dep, d.velocity_m_s[b, m], d.angle_rad[b, m], mode=problem.mode)
-        ax.plot(dep * 1e3, d.force_N[b, m] * 1e3, ".", ms=1.5, color="0.55", label="measured")
-        ax.plot(dep * 1e3, comp["force_N"] * 1e3, color="C0", lw=0.8, label="calibrated model")
+        ax.plot(dep * 1e3, d.force_N[b, m] * fs, ".", ms=1.5, color="0.55", label="measured")
+        ax.plot(dep * 1e3, comp["force_N"] * fs, color="C0", lw=0.8, label="calibrated model")
         ax.set(title=f"insertion {b}", xlabel="depth (mm)")
         if b % cols == 0:
-            ax.set_ylabel("axial force (mN)")
+            ax.set_ylabel(f"axial force ({fu})")
     for k in range(shown, rows_ * cols):
         axs[k // cols][k % cols].axis("off")
     axs[0][0].legend(fontsize=7, loc="best")
@@ -135,15 +142,17 @@ def write_plots(problem, result, out_dir, truth=None) -> list[Path]:
     dep_all = d.depth_m[d.mask]
     m_ = min(len(r), len(ins))
     r, ins, dep_all = r[:m_], ins[:m_], dep_all[:m_]
+    rs, ru = _force_unit(r)
     fig, axs = plt.subplots(1, 3, figsize=(13, 3.6))
     if m_:
-        axs[0].boxplot([r[ins == b] * 1e3 for b in range(B)], positions=np.arange(B), widths=0.6, showfliers=False)
-        axs[1].plot(dep_all * 1e3, r * 1e3, ".", ms=1.2, color="C0", alpha=0.5)
-        axs[2].hist(r * 1e3, bins=60, color="C0")
-    axs[0].set(xlabel="insertion (0-based)", ylabel="residual (mN)", title="Residuals per insertion")
+        axs[0].boxplot([r[ins == b] * rs for b in range(B)], positions=np.arange(B), widths=0.6, showfliers=False)
+        axs[1].plot(dep_all * 1e3, r * rs, ".", ms=1.2, color="C0", alpha=0.5)
+        axs[2].hist(r * rs, bins=60, color="C0")
+    axs[0].set(xlabel="insertion (0-based)", ylabel=f"residual, fitted - measured ({ru})",
+               title="Residuals per insertion")
     axs[1].axhline(0, color="0.3", lw=0.6)
-    axs[1].set(xlabel="depth (mm)", ylabel="residual (mN)", title="Residuals against depth")
-    axs[2].set(xlabel="residual (mN)", ylabel="count", title="Residual histogram")
+    axs[1].set(xlabel="depth (mm)", ylabel=f"residual ({ru})", title="Residuals against depth")
+    axs[2].set(xlabel=f"residual ({ru})", ylabel="count", title="Residual histogram")
     paths.append(_save(fig, out / "residuals.png"))
 
     # Q-Q plot
