@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import glob
-import json
 import sys
 import time
 from pathlib import Path
@@ -15,29 +14,39 @@ def _step(msg):
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
-def write_recording(out, vessel, forces, depth, dt, session_csv):
-    """One .rrd with the operator layout: the vessel, insertion 1 of the simulation, the served session."""
+def write_recording(out, vessel, forces, depth, dt, session_csv, model=None, truth=None, result=None, data=None):
+    """One .rrd with the operator layout: the vessel, insertion 0 of the simulation (time in s), the served
+    session (its rendered force in the "Rendered force" panel, every column under /served) and the
+    calibration (radii with 95% intervals against the nominal and true radii, viscosity, residuals)."""
     import rerun as rr
 
     from vascsim.core.session import read_session
-    from vascsim.views.rerun_views import blueprint, log_trace, log_vessel
+    from vascsim.views import rerun_views as rv
 
     path = out / "demo.rrd"
+    if path.exists():
+        path.unlink()  # the demo owns its output folder
+    rv._LOGGED.clear()
     rr.init("vascsim_demo", spawn=False)
-    rr.save(str(path), default_blueprint=blueprint())
-    log_vessel(vessel)
+    rr.save(str(path))
+    rv.log_vessel(vessel)
     t = np.arange(depth.shape[1]) * dt
-    log_trace(vessel, t, depth[0], {k: getattr(forces, k)[0] for k in ("drag_N", "shear_N", "contact_N", "force_N")})
+    rv.log_trace(vessel, t, depth[0], {k: getattr(forces, k)[0] for k in ("drag_N", "shear_N", "contact_N", "force_N")})
     s = read_session(session_csv)
-    idx = [rr.TimeColumn("console_step", sequence=np.arange(len(s))), rr.TimeColumn("console_time", duration=s.time_s)]
-    rr.send_columns("served/rendered_force_N", indexes=idx, columns=rr.Scalars.columns(scalars=s.extra["rendered_force_N"]))
-    rr.send_columns("served/depth_m", indexes=idx, columns=rr.Scalars.columns(scalars=s.depth_m))
+    rr.send_columns("forces/rendered/force_N", indexes=[rr.TimeColumn("time", duration=s.time_s)],
+                    columns=rr.Scalars.columns(scalars=s.extra["rendered_force_N"]))
+    rv._mark("/forces/rendered")
+    rv.log_session(s, "served")
+    if model is not None:
+        rv.log_calibration(model, truth=truth, nominal_radius_m=vessel.segment_radius_m,
+                           residuals=None if result is None else result.residuals, data=data)
+    rv.send_blueprint()
+    rr.disconnect()
     return path
 
 
 def serve_to_console(model_path, record_path, seconds):
     """``vascsim serve`` in its own process, the virtual console here; returns the measured figures."""
-    import os
     import socket
     import subprocess
 
@@ -46,13 +55,15 @@ def serve_to_console(model_path, record_path, seconds):
     from vascsim.hardware.profile import ConsoleProfile
     from vascsim.hardware.transport import UdpTransport
 
+    for p in (Path(record_path), Path(str(record_path) + ".json")):
+        if p.exists():
+            p.unlink()  # the demo owns its output folder: a second run replaces the recording
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
     s.close()
     proc = subprocess.Popen([sys.executable, "-m", "vascsim", "serve", "--model", str(model_path), "--udp",
-                             f"127.0.0.1:{port}", "--status-interval-s", "0"], stderr=subprocess.DEVNULL,
-                            env=dict(os.environ, RERUN_TELEMETRY="0"))
+                             f"127.0.0.1:{port}", "--status-interval-s", "0"], stderr=subprocess.DEVNULL)
     try:
         time.sleep(1.0)
         tr = UdpTransport(("127.0.0.1", 0), ("127.0.0.1", port))
@@ -103,9 +114,14 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
     t1 = time.perf_counter()
     f = sim.rollout(d, None, ang, dt_s=2e-3)
     sim_s = time.perf_counter() - t1
-    np.savez_compressed(out / "forces.npz", **f.as_dict(), depth_m=d)
+    from vascsim.cli import forces_npz
+
+    np.savez_compressed(out / "forces.npz", **forces_npz(np.arange(T) * 2e-3, d, f))
     _step("4/5 recording synthetic sessions with a force-sensor model (5% noise) and calibrating")
     truth_params = Params(tip_bend_rad=0.0, tip_radius_m=0.5e-3)  # tip clear of the wall: drag and shear only
+    import shutil
+
+    shutil.rmtree(out / "sessions", ignore_errors=True)  # the demo owns its output folder
     truth = synth_sessions(vessel, truth_params, out / "sessions", insertions=4 if quick else 10,
                            sample_rate_hz=200.0, noise_fraction=0.05, seed=3)
     data = load_sessions(sorted(glob.glob(str(out / "sessions" / "session_*.csv"))))
@@ -121,8 +137,9 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
     rad_err = np.nanmax(np.abs(rad / np.array(truth["radius_m"]) - 1))
     _step("5/5 serving the calibrated model to the virtual console over UDP loopback")
     served = serve_to_console(out / "model.json", out / "served_session.csv", 2.0 if quick else 5.0)
-    _step("writing the rerun recording (vessel, the simulated insertion, the served session)")
-    rrd = write_recording(out, vessel, f, d, 2e-3, out / "served_session.csv")
+    _step("writing the rerun recording (vessel, the simulated insertion, the served session, the calibration)")
+    rrd = write_recording(out, vessel, f, d, 2e-3, out / "served_session.csv", model=model, truth=truth, result=res,
+                          data=data)
     summary = {
         "geometry_max_radius_error": geo_err,
         "carotid_route_length_m": car.route_length_m,
@@ -136,7 +153,9 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
         "recording": str(rrd),
         "total_seconds": time.perf_counter() - t0,
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    from vascsim.core.jsonio import write_json
+
+    write_json(out / "summary.json", summary)
     print("\nvascsim demo summary")
     print(f"  geometry: paper-like vessel rebuilt from its mesh, max radius error {geo_err:.3%}; carotid route "
           f"{car.route_length_m * 1e3:.1f} mm")
@@ -150,4 +169,5 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
           f"peak rendered force {served['peak_rendered_N']:.3f} N")
     print(f"  outputs in {out}/ (vessel.json, forces.npz, model.json, report/, demo.rrd, summary.json); "
           f"{summary['total_seconds']:.0f} s in all")
+    print(f"  open the recording with: vascsim view {rrd}")
     return 0

@@ -520,6 +520,21 @@ class SessionWriter:
         self.close()
 
 
+def write_csv_table(path: str | Path, columns: dict[str, np.ndarray], *, overwrite: bool = False) -> Path:
+    """A plain CSV table (header first, no check column, no sidecar) of whole columns, e.g. per-segment
+    values; integers written as integers, floats so that they round-trip."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise InputError(f"{path} exists; pass --overwrite", file=str(path))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = [np.asarray(v) for v in columns.values()]
+    with open(path, "w", encoding="utf-8", newline="\n") as f:
+        f.write(",".join(columns) + "\n")
+        for row in zip(*(a.tolist() for a in arrays)):
+            f.write(format_row(row) + "\n")
+    return path
+
+
 def write_session(path: str | Path, columns: dict[str, np.ndarray], metadata: dict | None = None, *,
                   overwrite: bool = False) -> Path:
     """Write whole columns at once (``columns`` in order, each (N,); time_s and depth_m required) as CSV
