@@ -16,6 +16,6 @@ demo: setup
 	$(BIN)/vascsim demo --out out/demo
 
 test: setup
-	RERUN_TELEMETRY=0 $(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q tests
 
 .PHONY: setup demo test
