@@ -83,18 +83,173 @@ def test_session_loader_errors_name_line_and_column(tmp_path, body, line, field)
     assert e.value.field == field
 
 
-def test_session_roundtrip_and_partial_row(tmp_path):
+def test_session_roundtrip_and_torn_last_row(tmp_path):
     p = tmp_path / "s.csv"
     t = np.arange(5) * 1e-3
     write_session(p, {"time_s": t, "depth_m": t * 0.01, "force_N": t * 2, "insertion_id": np.zeros(5, int)},
                   {"sensor": "test"})
     s = read_session(p)
     np.testing.assert_array_equal(s.time_s, t)
-    assert s.metadata["sensor"] == "test"
+    assert s.metadata["sensor"] == "test" and s.metadata["version"] == 2 and s.version == 2
+    good = p.read_text()
     with open(p, "a") as f:
         f.write("0.006,0.0")  # a recording killed mid-row
     s = read_session(p)
-    assert len(s) == 5 and "partial row" in s.warnings[0]
+    assert len(s) == 5 and "row_crc32" in s.warnings[0] and "line 7" in s.warnings[0].replace("lines", "line")
+
+
+def _rows(text):
+    return text.splitlines(keepends=True)
+
+
+def test_torn_or_corrupted_rows_are_dropped_never_misread(tmp_path):
+    p = tmp_path / "s.csv"
+    t = np.arange(6) * 0.125
+    write_session(p, {"time_s": t, "depth_m": t * 0.01, "force_N": 0.25 + t})
+    full = p.read_text()
+    lines = _rows(full)
+    # a cut inside the last field of the last row (its check): dropped, the 5 rows before it kept
+    for cut in range(2, len(lines[-1]) - 1):  # 1 would cut only the newline (below)
+        p.write_text("".join(lines[:-1]) + lines[-1][:-cut])
+        s = read_session(p)
+        assert len(s) == 5 and s.warnings, cut
+        np.testing.assert_array_equal(s.force_N, 0.25 + t[:5])
+    # the last row complete but for its newline: verified by its check and kept
+    p.write_text(full[:-1])
+    s = read_session(p)
+    assert len(s) == 6 and not s.warnings
+    # a corrupted digit in a middle row: that row is dropped, the others kept
+    bad = lines[3].replace("0.01", "0.02", 1) if "0.01" in lines[3] else lines[3].replace("2", "3", 1)
+    p.write_text("".join(lines[:3] + [bad] + lines[4:]))
+    s = read_session(p)
+    assert len(s) == 5 and "line" in s.warnings[0] and "4" in s.warnings[0]
+    assert 0.25 + t[2] not in s.force_N
+    # a file without the check column: an unterminated last line is dropped with a warning
+    q = tmp_path / "plain.csv"
+    q.write_text("time_s,depth_m,force_N\n0,0,0.5\n0.1,0.001,0.25")  # the last value might be 0.25... or cut
+    s = read_session(q)
+    assert len(s) == 1 and "partial row" in s.warnings[0]
+
+
+def test_session_v2_is_read_by_standard_tools(tmp_path):
+    import csv
+
+    pacsv = pytest.importorskip("pyarrow.csv")
+    p = tmp_path / "s.csv"
+    t = np.arange(7) * 1e-3
+    cols = {"insertion_id": np.array([0, 0, 0, 1, 1, 1, 1]), "time_s": t, "depth_m": t * 0.5, "force_N": -t}
+    write_session(p, cols, {"source": "test"})
+    check_standard_csv(p, cols)
+    assert list(csv.DictReader(open(p)))[0]["time_s"] == "0.0"
+    assert pacsv.read_csv(p).num_rows == 7
+
+
+def check_standard_csv(path, expected=None):
+    """numpy, pyarrow and csv read ``path`` with default options (expected: {column: values})."""
+    import csv
+
+    pacsv = pytest.importorskip("pyarrow.csv")
+    g = np.genfromtxt(path, names=True, delimiter=",")
+    with open(path, newline="") as f:
+        header = next(csv.reader(f))
+    rows = list(csv.DictReader(open(path, newline="")))
+    table = pacsv.read_csv(path)
+    plain = np.loadtxt(path, skiprows=1, delimiter=",", ndmin=2)
+    assert table.column_names == header and list(rows[0]) == header
+    assert plain.shape == (len(rows), len(header)) and table.num_rows == len(rows) == np.atleast_1d(g).shape[0]
+    for k, v in (expected or {}).items():
+        np.testing.assert_allclose(np.atleast_1d(g[k]), v)
+        np.testing.assert_allclose(table.column(k).to_numpy(), v)
+        np.testing.assert_allclose([float(r[k]) for r in rows], v)
+    return header
+
+
+def test_session_v1_still_loads(tmp_path):
+    p = _write(tmp_path, "# format: vascsim.session 1\n# sensor: old\ntime_s,depth_m,force_N\n0,0,0\n0.1,0.01,0.5\n")
+    s = read_session(p)
+    assert s.version == 1 and s.metadata["sensor"] == "old" and len(s) == 2 and s.force_N[1] == 0.5
+
+
+def test_several_insertions_need_insertion_id(tmp_path):
+    p = _write(tmp_path, "time_s,depth_m,force_N\n0,0,0\n0.1,0.01,0\n0,0,0\n0.1,0.01,0\n")
+    with pytest.raises(InputError, match="insertion_id"):
+        read_session(p)
+    p = _write(tmp_path, "time_s,depth_m,force_N,insertion_id\n0,0,0,0\n0.1,0.01,0,0\n0,0,0,1\n0.1,0.01,0,1\n",
+               "ids.csv")
+    assert len(read_session(p).insertions()) == 2
+
+
+def test_writer_refuses_existing_file_and_a_second_writer(tmp_path):
+    p = tmp_path / "rec.csv"
+    write_session(p, {"time_s": [0.0], "depth_m": [0.0], "force_N": [0.0]})
+    with pytest.raises(InputError, match="exists; pass --overwrite"):
+        write_session(p, {"time_s": [0.0], "depth_m": [0.0], "force_N": [0.0]})
+    w = SessionWriter(p, ["time_s", "depth_m", "force_N"], overwrite=True)
+    with pytest.raises(InputError, match="locked"):
+        SessionWriter(p, ["time_s", "depth_m", "force_N"], overwrite=True)
+    w.write_row([0.0, 0.0, 0.0])
+    w.close()
+    assert len(read_session(p)) == 1
+
+
+def test_parquet_sessions(tmp_path):
+    pytest.importorskip("pyarrow")
+    p = tmp_path / "s.parquet"
+    t = np.arange(50) * 1e-3
+    write_session(p, {"insertion_id": np.repeat([0, 1], 25), "time_s": np.tile(t[:25], 2), "depth_m": t * 0.1,
+                      "force_N": t}, {"source": "test"})
+    s = read_session(p)
+    assert len(s) == 50 and len(s.insertions()) == 2 and s.metadata["source"] == "test"
+    np.testing.assert_array_equal(s.force_N, t)
+
+
+def test_streaming_reader_memory_within_3x_file_size(tmp_path):
+    import tracemalloc
+
+    p = tmp_path / "big.csv"
+    n = 60_000
+    rng = np.random.default_rng(0)
+    t = np.arange(n) * 1e-3
+    write_session(p, {"time_s": t, "depth_m": rng.uniform(0, 0.1, n), "force_N": rng.normal(0, 0.01, n),
+                      "angle_rad": rng.uniform(-1, 1, n), "velocity_m_s": rng.normal(0, 0.01, n),
+                      "drag_N": rng.normal(0, 1e-5, n)})
+    size = p.stat().st_size
+    tracemalloc.start()
+    s = read_session(p)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert len(s) == n
+    assert peak < 3 * size, (peak, size)
+
+
+def test_json_rejects_overflow_nesting_and_bad_types(tmp_path, paper_vessel):
+    import os
+    import stat
+
+    from vascsim.core.jsonio import read_json, write_json
+    from vascsim.core.modelfile import CalibratedModel
+
+    for text, match in (('{"a": 1e400}', "out of range"), ("[" * 5000 + "]" * 5000, "nested"),
+                        ('{"a": NaN}', "NaN"), ('{"a": 1' + "0" * 400 + "}", "out of range")):
+        p = _write(tmp_path, text, "x.json")
+        with pytest.raises(InputError, match=match) as e:
+            read_json(p)
+        assert e.value.file == str(p)
+    m = tmp_path / "m.json"
+    doc = CalibratedModel(paper_vessel, Params(), "paper").save(m)
+    old = os.umask(0o022)
+    try:
+        write_json(tmp_path / "mode.json", {"a": 1})
+        assert stat.S_IMODE((tmp_path / "mode.json").stat().st_mode) == 0o644
+    finally:
+        os.umask(old)
+    from vascsim.core.jsonio import seal
+
+    for key, value in (("parameters", 5), ("vessel", []), ("haptic", {"drag_gain": "x"})):
+        bad = seal({**doc, key: value})
+        with pytest.raises(InputError) as e:
+            CalibratedModel.from_dict(bad, file="m.json")
+        assert e.value.file == "m.json"
 
 
 def test_session_writer_blocks_are_readable_before_close(tmp_path):
