@@ -68,7 +68,20 @@ def write_table(rows: list[dict], out: Path) -> None:
             cols[k] = pa.array([None if v is None else str(v) for v in vals], type=pa.string())
     table = pa.table(cols)
     pq.write_table(table, out / "results.parquet", compression="zstd")
-    pacsv.write_csv(table, out / "results.csv")
+    # the CSV: plain, so numpy, pyarrow and csv read it with default options: no JSON columns (they stay in the
+    # Parquet table and jobs/<id>/result.json), text on one line without commas or quotes, nothing quoted
+    keep = [k for k in table.column_names if k not in ("spec", "inputs_sha256")]
+    plain = {}
+    for k in keep:
+        col = table.column(k)
+        if pa.types.is_string(col.type):
+            col = pa.array([None if v is None else _plain_text(v) for v in col.to_pylist()], type=pa.string())
+        plain[k] = col
+    pacsv.write_csv(pa.table(plain), out / "results.csv", write_options=pacsv.WriteOptions(quoting_style="none"))
+
+
+def _plain_text(v: str) -> str:
+    return " ".join(str(v).split()).replace(",", ";").replace('"', "'")
 
 
 def run_sweep(manifest, out_dir, address=None, num_cpus=None, max_jobs=None, progress=True) -> list[dict]:

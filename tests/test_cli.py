@@ -1,9 +1,13 @@
+import os
+import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from tests.test_core import check_standard_csv
 from vascsim.core.session import read_session, write_session
 
 
@@ -59,3 +63,180 @@ def test_model_build_and_unknown_param(tmp_path, paper_vessel):
     r = run("model", "build", "--vessel", str(tmp_path / "v.json"), "--params", str(tmp_path / "p.json"),
             "-o", str(tmp_path / "m2.json"))
     assert r.returncode == 2 and "viscocity_Pa_s" in r.stderr and "did you mean" in r.stderr
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def vascsim_run(*args, cwd=None, timeout=600):
+    return subprocess.run([sys.executable, "-m", "vascsim", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=timeout)
+
+
+def test_version_help_defaults_and_one_line_errors(tmp_path, paper_vessel):
+    from vascsim import __version__
+
+    r = vascsim_run("--version")
+    assert r.returncode == 0 and r.stdout.strip() == f"vascsim {__version__}"
+    r = vascsim_run("simulate", "--help")
+    assert "(default: 2000)" in r.stdout and "(default: paper)" in r.stdout and "seconds" in r.stdout
+    paper_vessel.save(tmp_path / "v.json")
+    (tmp_path / "big.json").write_text((tmp_path / "v.json").read_text().replace('"radius_m": ', '"radius_m": 1e400, "x": ', 1))
+    (tmp_path / "deep.json").write_text("[" * 100000 + "]" * 100000)
+    (tmp_path / "p.json").write_text('{"viscosity_Pa_s": "thick"}')
+    cases = [
+        (["vessel", "info", str(tmp_path / "big.json")], "out of range"),
+        (["vessel", "info", str(tmp_path / "deep.json")], "nested"),
+        (["model", "build", "--vessel", str(tmp_path / "v.json"), "--params", str(tmp_path / "p.json"), "-o",
+          str(tmp_path / "m.json")], "viscosity_Pa_s"),
+        (["serve", "--model", str(tmp_path / "deep.json"), "--udp", "127.0.0.1:0", "--duration-s", "0.1"], "nested"),
+    ]
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+    if not wp.get_cuda_device_count():
+        cases.append((["simulate", "--vessel", str(tmp_path / "v.json"), "--profile", "push", "--batch", "1",
+                       "--steps", "10", "--device", "cuda", "--out", str(tmp_path / "f.npz")], "not available"))
+    for args, match in cases:
+        r = vascsim_run(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        assert r.stderr.startswith("vascsim: error:") and len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert match in r.stderr and "Traceback" not in r.stderr
+
+
+def test_simulate_stdout_is_quiet_and_csv_has_insertion_id(tmp_path, paper_vessel):
+    paper_vessel.save(tmp_path / "v.json")
+    r = vascsim_run("simulate", "--vessel", str(tmp_path / "v.json"), "--profile", "strokes", "--batch", "3",
+                    "--steps", "200", "--out", str(tmp_path / "f.csv"))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == "" and "Warp" not in r.stderr and "CUDA" not in r.stderr and "Module" not in r.stderr
+    s = read_session(tmp_path / "f.csv")  # vascsim reads its own multi-insertion file
+    assert len(s.insertions()) == 3 and len(s) == 600
+    check_standard_csv(tmp_path / "f.csv")
+    r = vascsim_run("simulate", "--vessel", str(tmp_path / "v.json"), "--trajectory", str(tmp_path / "f.csv"),
+                    "--out", str(tmp_path / "g.parquet"))
+    assert r.returncode == 0, r.stderr
+    assert len(read_session(tmp_path / "g.parquet").insertions()) == 3
+    r = vascsim_run("simulate", "--vessel", str(tmp_path / "v.json"), "--profile", "push", "--batch", "2",
+                    "--steps", "50", "--out", str(tmp_path / "f.csv"))
+    assert r.returncode == 2 and "--overwrite" in r.stderr
+    r = vascsim_run("simulate", "--vessel", str(tmp_path / "v.json"), "--profile", "push", "--batch", "2",
+                    "--steps", "50", "--out", str(tmp_path / "f.npz"))
+    z = np.load(tmp_path / "f.npz")
+    assert z["time_s"].shape == (2, 50) and z["time_s"][0, 1] == pytest.approx(1e-3)
+    assert "flags" not in z and z["outside_route"].dtype == bool
+
+
+def test_telemetry_switches_are_the_ones_installed_versions_read():
+    import importlib.util
+
+    from vascsim._env import TELEMETRY_ENV, rerun_executable
+
+    ray_spec = importlib.util.find_spec("ray")
+    if ray_spec is not None:
+        src = Path(ray_spec.origin).parent / "_common" / "usage" / "usage_constants.py"
+        assert 'USAGE_STATS_ENABLED_ENV_VAR = "RAY_USAGE_STATS_ENABLED"' in src.read_text()
+        assert TELEMETRY_ENV["RAY_USAGE_STATS_ENABLED"] == "0"
+    binary = Path(rerun_executable()).read_bytes()
+    # the viewer's analytics switch is the analytics_enabled field of its analytics.json (re_analytics)
+    for s in (b"analytics_enabled", b"analytics.json", b"FORCE_RERUN_ANALYTICS"):
+        assert s in binary
+    for s in (b"RERUN_ANALYTICS=", b"RERUN_TELEMETRY=0"):
+        assert s not in binary  # the names vascsim used to set: nothing reads them
+    r = subprocess.run([sys.executable, "-c", "import os, vascsim.cli; print(os.environ.get('RAY_USAGE_STATS_ENABLED'))"],
+                       capture_output=True, text=True, env={k: v for k, v in os.environ.items()
+                                                            if k != "RAY_USAGE_STATS_ENABLED"})
+    assert r.stdout.strip() == "0"
+
+
+def test_example_scripts_run(tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "examples" / "quickstart.py"), str(tmp_path / "q")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "converged True" in r.stdout and (tmp_path / "q" / "report" / "resistance.png").exists()
+    assert "Warp" not in r.stdout + r.stderr
+    r = subprocess.run([sys.executable, str(ROOT / "examples" / "paper_experiment.py"), str(tmp_path / "p")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    for f in ("resistance_per_segment.csv", "force_trace.csv"):
+        check_standard_csv(tmp_path / "p" / f)
+    assert read_session(tmp_path / "p" / "force_trace.csv").force_N is not None
+
+
+def _readme_commands():
+    text = (ROOT / "README.md").read_text()
+    block = text.split("## Command line", 1)[1].split("\n\n", 2)[1]
+    cmds = []
+    for line in block.splitlines():
+        line = line.split("  #", 1)[0].strip()
+        if line:
+            cmds.append(line)
+    return cmds
+
+
+def test_readme_command_list_end_to_end(tmp_path):
+    """Every command of the README's list, in order, with its default flags (optional parts included, except
+    --view, which needs a display), in a fresh folder; then every CSV written is read by numpy, pyarrow and csv."""
+    import shlex
+    import socket
+    import time
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    # the sweep's calibration: sessions of a tip clear of the wall (made once the vessel exists, below)
+    (tmp_path / "clear.json").write_text('{"tip_bend_rad": 0.0, "tip_radius_m": 0.0005}')
+    (tmp_path / "manifest.yaml").write_text(
+        "name: readme\ncalibrations:\n  - vessel: vessel.json\n    params: clear.json\n    sessions: ['clear/*.csv']\n"
+        "    settings: [{report: false}]\nsimulations:\n  - vessel: vessel.json\n    batch: 2\n    steps: 100\n")
+    cmds = _readme_commands()
+    assert len(cmds) >= 15
+    server = None
+    for line in cmds:
+        line = line.replace("127.0.0.1:9000", f"127.0.0.1:{port}").replace("[--view]", "")
+        line = line.replace("[NAME]", "").replace("[", "").replace("]", "")
+        args = shlex.split(line)
+        args = [str(ROOT / a) if a.startswith(("data/", "examples/")) else a for a in args]
+        if args[0] == "python":
+            assert Path(args[1]).exists(), line  # run by test_example_scripts_run
+            continue
+        assert args[0] == "vascsim"
+        rest = args[1:]
+        if rest[0] == "serve":
+            server = subprocess.Popen([sys.executable, "-m", "vascsim", *rest], cwd=tmp_path, stdout=subprocess.PIPE,
+                                      stderr=subprocess.PIPE, text=True)
+            time.sleep(2.0)
+            continue
+        if rest[0] == "view" and rest[1] == "out/demo/demo.rrd":
+            r = vascsim_run("view", "model.json", "--save", "out/demo/demo.rrd", cwd=tmp_path)
+            assert r.returncode == 0, r.stderr
+            if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+                continue  # would open a window
+            r = vascsim_run(*rest, cwd=tmp_path)
+            assert r.returncode == 2 and "--web" in r.stderr and "http://127.0.0.1:9090" in r.stderr, r.stderr
+            continue
+        if rest[0] == "sweep":
+            r = vascsim_run("synth", "--vessel", "vessel.json", "--params", "clear.json", "--insertions", "2",
+                            "--out", "clear", cwd=tmp_path)
+            assert r.returncode == 0, r.stderr
+        r = vascsim_run(*rest, cwd=tmp_path)
+        if rest[0] == "calibrate" and r.returncode == 3:
+            # exit 3: the fit said honestly that it did not converge (the README's default synthetic sessions
+            # include wall contact); the model and the report are still written
+            assert "did not converge" in r.stderr
+        else:
+            assert r.returncode == 0, (line, r.stdout, r.stderr)
+        assert "Warp 1." not in r.stdout and "load on device" not in r.stdout, line
+        if rest[0] == "console":
+            server.send_signal(signal.SIGINT)
+            out, err = server.communicate(timeout=30)
+            assert server.returncode in (0, 130), err
+    for name in ("vessel.json", "forces.npz", "model.json", "report/report.md", "served.csv", "session.csv",
+                 "model.rrd", "results/results.csv"):
+        assert (tmp_path / name).exists(), name
+    csvs = sorted(tmp_path.rglob("*.csv"))
+    assert len(csvs) >= 13
+    for p in csvs:
+        check_standard_csv(p)
+        if p.name not in ("results.csv", "resistance_per_segment.csv"):
+            read_session(p, require_force=False)

@@ -154,14 +154,23 @@ def check_standard_csv(path, expected=None):
         header = next(csv.reader(f))
     rows = list(csv.DictReader(open(path, newline="")))
     table = pacsv.read_csv(path)
-    plain = np.loadtxt(path, skiprows=1, delimiter=",", ndmin=2)
-    assert table.column_names == header and list(rows[0]) == header
-    assert plain.shape == (len(rows), len(header)) and table.num_rows == len(rows) == np.atleast_1d(g).shape[0]
+    assert table.column_names == header and list(rows[0]) == header and len(g.dtype.names) == len(header)
+    assert table.num_rows == len(rows) == np.atleast_1d(g).shape[0]
+    assert all(len(r) == len(header) and None not in r.values() for r in rows)
+    if all(pa_type_is_numeric(table.schema.field(k).type) for k in header):
+        plain = np.loadtxt(path, skiprows=1, delimiter=",", ndmin=2)
+        assert plain.shape == (len(rows), len(header))
     for k, v in (expected or {}).items():
         np.testing.assert_allclose(np.atleast_1d(g[k]), v)
         np.testing.assert_allclose(table.column(k).to_numpy(), v)
         np.testing.assert_allclose([float(r[k]) for r in rows], v)
     return header
+
+
+def pa_type_is_numeric(t):
+    import pyarrow as pa
+
+    return pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_null(t)
 
 
 def test_session_v1_still_loads(tmp_path):

@@ -257,6 +257,7 @@ def build_recording(path, out_rrd, *, vessel_path=None, insertion=0) -> Path:
     if not p.exists():
         raise InputError("file not found", file=str(p))
     _LOGGED.clear()
+    Path(out_rrd).parent.mkdir(parents=True, exist_ok=True)
     rr.init("vascsim", spawn=False)
     rr.save(str(out_rrd))
     vessel = VesselModel.load(vessel_path) if vessel_path else None
