@@ -53,3 +53,60 @@ def test_sweep_records_failures_and_resumes(manifest, tmp_path):
     # a third run has nothing left but the failed job
     rows = run_sweep(manifest / "manifest.json", out, num_cpus=2, progress=False)
     assert sum(r["status"] == "ok" for r in rows) == 4 and len(status) == 5
+
+
+def test_jobs_are_keyed_by_input_content(manifest, tmp_path):
+    import shutil
+
+    from vascsim.sweep.manifest import load_manifest
+
+    d = tmp_path / "m"
+    shutil.copytree(manifest, d)
+    _, jobs = load_manifest(d / "manifest.json")
+    before = {j.job_id for j in jobs}
+    f = sorted((d / "p0").glob("session_*.csv"))[0]
+    f.write_text(f.read_text().replace("0.0,", "0.0,", 1) + "")  # same bytes: same jobs
+    assert {j.job_id for j in load_manifest(d / "manifest.json")[1]} == before
+    text = f.read_text().splitlines(keepends=True)
+    f.write_text("".join(text[:-1]))  # one row fewer: the jobs reading it are new jobs
+    after = {j.job_id for j in load_manifest(d / "manifest.json")[1]}
+    assert len(before - after) == 1 and len(after - before) == 1
+
+
+def test_a_fit_that_did_not_converge_is_reported_and_fails_the_sweep(manifest, tmp_path, monkeypatch):
+    import argparse
+
+    import vascsim.calib.fit as fit
+    from vascsim.sweep import runner
+    from vascsim.sweep.jobs import run_job
+    from vascsim.sweep.manifest import load_manifest
+
+    real = fit.calibrate
+
+    def stalled(*a, **k):
+        res = real(*a, **k)
+        res.converged, res.message = False, "iteration limit"
+        return res
+
+    monkeypatch.setattr(fit, "calibrate", stalled)
+    job = [j for j in load_manifest(manifest / "manifest.json")[1] if j.kind == "calibration"][0]
+    row = run_job(job.kind, {**job.spec, "settings": {"report": False}}, str(tmp_path / "job"))
+    assert row["status"] == "not_converged" and "iteration limit" in row["error"]
+    monkeypatch.setattr(runner, "run_sweep", lambda *a, **k: [row, {"status": "ok"}])
+    rc = runner.sweep_main(argparse.Namespace(manifest=str(manifest / "manifest.json"), out=str(tmp_path / "o"),
+                                              address=None, num_cpus=1))
+    assert rc == 4
+
+
+def test_results_csv_is_plain_and_in_natural_order(tmp_path):
+    from tests.test_core import check_standard_csv
+    from vascsim.sweep.runner import write_table
+
+    rows = [{"job_id": "a", "kind": "calibration", "status": "failed", "error": 'ValueError: x, "y"\nz',
+             "spec": {"a": 1, "b": [1, 2]}, "estimates": {f"radius_m[{i}]": {"estimate": i * 1e-3, "std_error": 1e-5}
+                                                           for i in range(12)}}]
+    write_table(rows, tmp_path)
+    header = check_standard_csv(tmp_path / "results.csv")
+    r = [h for h in header if h.startswith("radius_m[") and not h.endswith("error")]
+    assert r == [f"radius_m[{i}]" for i in range(12)]
+    assert header[:3] == ["job_id", "kind", "status"]

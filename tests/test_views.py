@@ -70,3 +70,150 @@ def test_live_view_streams_from_outside_the_loop(tmp_path, paper_vessel):
     rows = rows_by_entity(tmp_path / "live.rrd")
     assert rows["/vessel/mesh"] == 1
     assert 10 <= rows["/forces/rendered/force_N"] <= 3.0 * 50 + 5  # bounded by the view's rate, not 1 kHz
+
+
+def _files_under(d):
+    import os
+
+    return sorted(os.path.join(r, f) for r, _, fs in os.walk(d) for f in fs)
+
+
+def _start_and_stop(cmd, env, port, timeout_s=60.0):
+    """Start ``cmd``, wait until something listens on 127.0.0.1:port, then interrupt it; returns (rc, out, err)."""
+    import signal
+    import socket
+    import time
+
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    t0 = time.monotonic()
+    up = False
+    while time.monotonic() - t0 < timeout_s and proc.poll() is None:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                up = True
+                break
+        time.sleep(0.2)
+    time.sleep(1.5)  # let the viewer initialise its analytics, if it were going to
+    listeners = _listeners(port)
+    proc.send_signal(signal.SIGINT)
+    try:
+        out, err = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+    assert up, err
+    return proc.returncode, out, err, listeners
+
+
+def _listeners(port):
+    """Local addresses (hex, /proc/net/tcp) listening on ``port``; None where /proc is not there."""
+    import os
+
+    if not os.path.exists("/proc/net/tcp"):
+        return None
+    found = []
+    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = open(name).read().splitlines()[1:]
+        except OSError:
+            continue
+        for ln in lines:
+            parts = ln.split()
+            addr, p = parts[1].split(":")
+            if int(p, 16) == port and parts[3] == "0A":
+                found.append(addr)
+    return found
+
+
+def _free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_viewing_writes_no_analytics_state_in_a_scratch_home(tmp_path, paper_vessel):
+    """`vascsim view --web` in a scratch HOME leaves HOME empty; the same viewer started plainly writes its
+    analytics config there (so the test can fail), and vascsim's viewer listens on 127.0.0.1 only."""
+    import os
+
+    from vascsim._env import rerun_executable
+
+    vp = tmp_path / "v.json"
+    paper_vessel.save(vp)
+    rrd = tmp_path / "v.rrd"
+    assert subprocess.run([sys.executable, "-m", "vascsim", "view", str(vp), "--save", str(rrd)]).returncode == 0
+    base = {k: v for k, v in os.environ.items() if not k.startswith(("XDG_", "RERUN", "FORCE_RERUN"))}
+    home = tmp_path / "home_plain"
+    home.mkdir()
+    web = _free_port()
+    rc, out, err, _ = _start_and_stop([rerun_executable(), str(rrd), "--web-viewer", "--bind", "127.0.0.1",
+                                       "--port", str(_free_port()), "--web-viewer-port", str(web)],
+                                      dict(base, HOME=str(home), BROWSER="true"), web)
+    assert any(f.endswith("analytics.json") for f in _files_under(home)), "control: rerun wrote no analytics state"
+    home = tmp_path / "home_vascsim"
+    home.mkdir()
+    web = _free_port()
+    rc, out, err, listeners = _start_and_stop([sys.executable, "-m", "vascsim", "view", str(rrd), "--web",
+                                               "--web-port", str(web)], dict(base, HOME=str(home)), web)
+    assert rc in (0, -2, 130), err
+    assert out.strip().startswith(f"http://127.0.0.1:{web}/") and "Traceback" not in err
+    assert _files_under(home) == []
+    if listeners is not None:
+        assert listeners and all(a in ("0100007F", "00000000000000000000000001000000") for a in listeners), listeners
+
+
+def test_view_without_display_says_how_to_use_web(tmp_path, paper_vessel):
+    import os
+
+    vp = tmp_path / "v.json"
+    paper_vessel.save(vp)
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    r = subprocess.run([sys.executable, "-m", "vascsim", "view", str(vp)], capture_output=True, text=True, env=env)
+    assert r.returncode == 2 and "--web" in r.stderr and "127.0.0.1" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_model_and_session_recordings_have_every_panel_filled(tmp_path, paper_vessel):
+    from vascsim.calib.data import load_sessions
+    from vascsim.calib.fit import calibrate
+    from vascsim.calib.problem import Problem
+    from vascsim.calib.report import calibrated_model
+    from vascsim.calib.synth import synth_sessions
+    from vascsim.core.params import Params
+    from vascsim.core.vessel import VesselModel
+    from vascsim.views import rerun_views as rv
+
+    v = VesselModel.straight(np.linspace(3e-3, 2.4e-3, 5), 8e-3)
+    clear = Params(tip_bend_rad=0.0, tip_radius_m=0.5e-3)
+    truth = synth_sessions(v, clear, tmp_path / "s", insertions=2, sample_rate_hz=60.0, seed=2)
+    data = load_sessions(truth["files"])
+    pb = Problem(v, clear.replace(viscosity_Pa_s=4e-3), data)
+    res = calibrate(pb)
+    model = calibrated_model(pb, res)
+    model.save(tmp_path / "m.json")
+    rv.view_file(tmp_path / "m.json", save=tmp_path / "m.rrd")
+    rows = rows_by_entity(tmp_path / "m.rrd")
+    for s in ("nominal", "estimate", "ci95_low", "ci95_high"):
+        assert rows.get(f"/calibration/radius_mm/{s}", 0) == 1 or s == "nominal"
+    assert rows["/info/calibration"] == 1 and rows["/info/vessel"] == 1
+    # the demo's layout: every panel of the blueprint has data
+    import rerun as rr
+
+    rv._LOGGED.clear()
+    rr.init("t", spawn=False)
+    rr.save(str(tmp_path / "d.rrd"))
+    rv.log_vessel(v)
+    s = __import__("vascsim.core.session", fromlist=["read_session"]).read_session(truth["files"][0])
+    rv.log_trace(v, s.time_s, s.depth_m, {"force_N": s.force_N}, rendered=s.force_N)
+    rv.log_session(s, "served")
+    rv.log_calibration(model, truth=truth, nominal_radius_m=v.segment_radius_m, residuals=res.residuals, data=data)
+    rv.send_blueprint()
+    rr.disconnect()
+    rows = rows_by_entity(tmp_path / "d.rrd")
+    assert {p[0] for p in rv.PANELS} <= rv._LOGGED
+    for root, _, _ in rv.PANELS:
+        assert sum(n for e, n in rows.items() if e.startswith(root + "/") or e == root) > 0, root
+    assert rows["/calibration/residual_N/insertion_1"] == int(data.mask[1].sum())
