@@ -4,7 +4,7 @@
   radius.png       radius per segment: nominal, calibrated with 95% intervals, truth where known
   resistance.png   Poiseuille resistance per segment with calibrated vs nominal radii at the same (fitted)
                    viscosity, truth where known, intervals from the radius intervals
-  force_depth.png  force against depth per insertion, measured points with the calibrated model on top
+  force.png  force against depth per insertion, measured points with the calibrated model on top
   residuals.png    residuals (fitted - measured) per insertion and against depth, and their histogram
   qq.png           normal Q-Q plot of the standardised residuals
   correlation.png  the parameters' correlation matrix as a heat map
@@ -134,7 +134,7 @@ def write_plots(problem, result, out_dir, truth=None) -> list[Path]:
     axs[0][0].legend(fontsize=7, loc="best")
     if B > shown:
         fig.suptitle(f"first {shown} of {B} insertions", fontsize=9)
-    paths.append(_save(fig, out / "force_depth.png"))
+    paths.append(_save(fig, out / "force.png"))
 
     # residuals per insertion and against depth
     r = np.asarray(result.residuals if result.residuals is not None else np.zeros(0), dtype=float)

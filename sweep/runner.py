@@ -160,5 +160,5 @@ def sweep_main(a) -> int:
     failed = [r for r in rows if r.get("status") not in FINISHED]
     unconv = [r for r in rows if r.get("status") == "not_converged"]
     print(f"sweep: {len(rows) - len(failed) - len(unconv)} ok, {len(unconv)} not converged, {len(failed)} failed; "
-          f"table in {a.out}/results.parquet (and .csv)", file=sys.stderr)
+          f"table in {Path(a.out) / 'results.parquet'} (and .csv)", file=sys.stderr)
     return 0 if not failed and not unconv else 4
