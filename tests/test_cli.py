@@ -240,3 +240,15 @@ def test_readme_command_list_end_to_end(tmp_path):
         check_standard_csv(p)
         if p.name not in ("results.csv", "resistance_per_segment.csv"):
             read_session(p, require_force=False)
+
+
+def test_import_vascsim_stays_light_and_exports_the_api():
+    code = ("import sys, vascsim; heavy = [m for m in ('warp', 'torch', 'jax', 'trimesh', 'rerun', 'matplotlib', "
+            "'pyarrow', 'ray') if m in sys.modules]; print(heavy); "
+            "missing = [n for n in vascsim.__all__ if not getattr(vascsim, n).__doc__ and n != '__version__']; "
+            "print(missing)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    heavy, missing = r.stdout.strip().splitlines()
+    assert heavy == "[]" and missing == "[]", r.stdout
+    assert "Warp" not in r.stdout + r.stderr  # resolving Simulator initialised Warp quietly
