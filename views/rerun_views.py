@@ -100,11 +100,14 @@ def blueprint(roots=None):
             bars.append(rrb.BarChartView(name=title, origin=root))
         else:
             bars.append(rrb.TextDocumentView(name=title, origin=root))
-    cols = [rrb.Spatial3DView(name="Vessel and catheter", origin="/",
-                              contents=["/vessel/**", "/catheter/tip", "/catheter/body", "/events/**"])]
+    cols = []
+    if roots is None or "/vessel" in have:
+        cols.append(rrb.Spatial3DView(name="Vessel and catheter", origin="/",
+                                      contents=["/vessel/**", "/catheter/tip", "/catheter/body", "/events/**"]))
     cols += [rrb.Vertical(*series)] if series else []
     cols += [rrb.Vertical(*bars)] if bars else []
-    return rrb.Blueprint(rrb.Horizontal(*cols, column_shares=[3] + [2] * (len(cols) - 1)), collapse_panels=True)
+    return rrb.Blueprint(rrb.Horizontal(*cols, column_shares=[3 if k == 0 else 2 for k in range(len(cols))]),
+                         collapse_panels=True)
 
 
 def send_blueprint() -> None:
@@ -438,6 +441,12 @@ def _live_process(shared, vessel_doc, period, save):
         os.nice(10)  # the view yields the CPU to the real-time loop
     except OSError:
         pass
+    from vascsim._env import has_display
+
+    if not save and not has_display():
+        print("vascsim: no display here: the live view is off (use --view-save live.rrd, then vascsim view "
+              "live.rrd --web)", file=sys.stderr, flush=True)
+        return
     rr = _rr()
     vessel = VesselModel.from_dict(vessel_doc, verify=False)
     rr.init("vascsim_serve", spawn=False)
