@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.test_core import check_standard_csv
+from vascsim.tests.test_core import check_standard_csv
 from vascsim.core.session import read_session, write_session
 
 

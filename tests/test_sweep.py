@@ -99,7 +99,7 @@ def test_a_fit_that_did_not_converge_is_reported_and_fails_the_sweep(manifest, t
 
 
 def test_results_csv_is_plain_and_in_natural_order(tmp_path):
-    from tests.test_core import check_standard_csv
+    from vascsim.tests.test_core import check_standard_csv
     from vascsim.sweep.runner import write_table
 
     rows = [{"job_id": "a", "kind": "calibration", "status": "failed", "error": 'ValueError: x, "y"\nz',
