@@ -26,7 +26,8 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
 
     def _get_help_string(self, action):
         h = action.help or ""
-        if "%(default)" in h or "default" in h.lower() or action.default in (None, False, argparse.SUPPRESS):
+        if ("%(default)" in h or "default" in h.lower() or action.default is None or action.default is False
+                or action.default is argparse.SUPPRESS or isinstance(action, argparse._HelpAction)):
             return h
         if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
             h += " (default: %(default)s)"
@@ -440,11 +441,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="closed loop: a mass-spring-damper hand follows the motion and yields to the rendered force")
     co.set_defaults(func=cmd_console)
 
-    vw = sub.add_parser("view", help="open any recording: vessel.json, model.json, forces.npz, a session CSV/Parquet, "
-                                     "a report folder or a .rrd",
+    vw = sub.add_parser("view", help="open any recording: vessel.json, model.json, forces.npz, a session CSV/Parquet "
+                                     "or a .rrd",
                         description="Open any vascsim file in the rerun viewer (analytics off for that viewer only; "
                                     "your own rerun setting is not changed), or --save it as a .rrd.")
-    vw.add_argument("file", help="vessel.json, model.json, forces.npz, session .csv/.parquet, report/ or .rrd")
+    vw.add_argument("file", help="vessel.json, model.json, forces.npz, session .csv/.parquet or .rrd")
     vw.add_argument("--vessel", help="vessel.json (for forces.npz and session files)")
     vw.add_argument("--save", help="write a .rrd recording instead of opening a viewer")
     vw.add_argument("--overwrite", action="store_true", help="replace an existing --save file")
