@@ -481,7 +481,7 @@ class SessionWriter:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        table = pa.table({c: pa.array(np.asarray(a)) for c, a in zip(self.columns, arrays)})
+        table = pa.table({c: pa.array(np.ascontiguousarray(a)) for c, a in zip(self.columns, arrays)})
         if self._pq is None:
             self._pq = pq.ParquetWriter(self._f, table.schema, compression="zstd")
         self._pq.write_table(table)
