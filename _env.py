@@ -113,7 +113,10 @@ def viewer_env(private_dir: str | Path) -> dict[str, str]:
     kept between views. Rust log lines are cut to warnings unless verbose.
     """
     d = Path(private_dir)
-    cfg, data, cache = d / "config", d / "data", d / "cache"
+    if sys.platform == "darwin":  # rerun's ProjectDirs: ~/Library/Application Support/rerun, from HOME
+        cfg = data = cache = d / "Library" / "Application Support"
+    else:
+        cfg, data, cache = d / "config", d / "data", d / "cache"
     (cfg / "rerun").mkdir(parents=True, exist_ok=True)
     data.mkdir(parents=True, exist_ok=True)
     doc = {"analytics_enabled": False, "analytics_id": "vascsim-disabled", "metadata": {},
@@ -122,6 +125,11 @@ def viewer_env(private_dir: str | Path) -> dict[str, str]:
     (cfg / "rerun" / "analytics.json").write_text(json.dumps(doc))
     env = dict(os.environ)
     env.update({"XDG_CONFIG_HOME": str(cfg), "XDG_DATA_HOME": str(data), "XDG_CACHE_HOME": str(cache)})
+    if sys.platform == "darwin":
+        env["HOME"] = str(d)
+    elif os.name == "nt":  # Windows: rerun's config folder comes from the Known Folder API, not the environment
+        print("note: on Windows vascsim cannot give the viewer a private config: it uses your rerun analytics "
+              "setting (`rerun analytics disable` turns it off for good)", file=sys.stderr)
     env.pop("FORCE_RERUN_ANALYTICS", None)  # the one variable that would switch analytics back on
     if not is_verbose():
         env.setdefault("RUST_LOG", "warn")
