@@ -47,9 +47,14 @@ def apply_telemetry_env() -> None:
 
 
 def quiet_libraries() -> None:
-    """Python-logging libraries (JAX, absl, Ray, matplotlib) at WARNING unless verbose."""
+    """Python-logging libraries (JAX, absl, Ray, matplotlib) at WARNING unless verbose, and dependencies'
+    deprecation notices (meant for vascsim's developers, not its users) off."""
     if is_verbose():
         return
+    import warnings
+
+    for cat in (DeprecationWarning, FutureWarning):
+        warnings.filterwarnings("ignore", category=cat, module=r"(?!vascsim)")
     for name in ("jax", "jax._src.xla_bridge", "absl", "ray", "matplotlib", "trimesh", "PIL"):
         logging.getLogger(name).setLevel(logging.ERROR if name.startswith(("jax", "absl")) else logging.WARNING)
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
