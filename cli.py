@@ -206,6 +206,22 @@ def cmd_console(a):
     return console_main(a)
 
 
+def cmd_keygen(a):
+    from vascsim.hardware.keys import write_new_key
+
+    write_new_key(a.file, overwrite=a.overwrite)
+    _say(f"wrote {a.file} (keep it private; give the same file to serve and console)")
+
+
+def cmd_model_sign(a):
+    from vascsim.hardware.keys import load_key
+    from vascsim.runtime.modelload import key_id, sign_model_file
+
+    key = load_key(a.key)
+    out = sign_model_file(a.model, key, a.output)
+    _say(f"signed {out} (key id {key_id(key)})")
+
+
 def cmd_view(a):
     from vascsim.views.rerun_views import view_file
 
@@ -319,36 +335,61 @@ def build_parser() -> argparse.ArgumentParser:
     vp(mb)
     mb.add_argument("-o", "--output", required=True)
     mb.set_defaults(func=cmd_model_build)
+    mg = ms.add_parser("sign", help="sign a model.json with a local key (HMAC-SHA256; serve --require-signature)")
+    mg.add_argument("model")
+    mg.add_argument("--key", required=True, help="key file (vascsim keygen)")
+    mg.add_argument("-o", "--output", help="signed model to write (default: in place)")
+    mg.set_defaults(func=cmd_model_sign)
 
     sv = sub.add_parser("serve", help="serve a model to the console in real time")
     sv.add_argument("--model", required=True)
     g = sv.add_mutually_exclusive_group(required=True)
-    g.add_argument("--udp", help="HOST:PORT to listen on (default host 127.0.0.1)")
+    g.add_argument("--udp", help="HOST:PORT or [IPv6]:PORT to listen on (default host 127.0.0.1)")
     g.add_argument("--serial", help="serial device")
-    sv.add_argument("--console-profile", help="console profile JSON")
-    sv.add_argument("--record", help="session CSV to record to")
+    sv.add_argument("--console-profile", help="console profile JSON (the hard force, current and slew limits)")
+    sv.add_argument("--record", help="session CSV to record to (force_N physical, rendered_force_N rendered)")
+    sv.add_argument("--overwrite", action="store_true", help="let --record replace an existing file")
     sv.add_argument("--gain", type=float, default=None, help="one haptic gain for every component (1: physical)")
     sv.add_argument("--duration-s", type=float, default=None)
     sv.add_argument("--status-interval-s", type=float, default=5.0)
-    sv.add_argument("--spin", action="store_true", help="poll the link without sleeping (lower latency, one busy core)")
+    lp = sv.add_mutually_exclusive_group()
+    lp.add_argument("--spin", action="store_true", help="always poll without sleeping (default: spin while frames "
+                    "flow, block when idle)")
+    lp.add_argument("--block", action="store_true", help="always block between frames (saves a core, slower)")
+    sv.add_argument("--key", help="key file (vascsim keygen): keyed link (HMAC tag per frame) and model signatures")
+    sv.add_argument("--model-key", help="key file for model signatures only (default: --key)")
+    sv.add_argument("--require-signature", action="store_true", help="refuse models (and hot swaps) not signed "
+                    "with the key (vascsim model sign)")
+    sv.add_argument("--insecure", action="store_true", help="allow a non-loopback address without --key")
+    sv.add_argument("--session-timeout-s", type=float, default=1.0,
+                    help="a silent peer's session ends after this many seconds; then a new console may bind")
+    sv.add_argument("--rebind", action="store_true", help="let a HELLO from a new address take over the session")
     sv.add_argument("--view", action="store_true", help="stream to a local rerun viewer at --view-rate-hz")
     sv.add_argument("--view-save", help="stream the live view into this .rrd instead")
     sv.add_argument("--view-rate-hz", type=float, default=30.0)
     sv.set_defaults(func=cmd_serve)
 
-    co = sub.add_parser("console", help="the virtual console (1 kHz) over UDP or serial")
+    co = sub.add_parser("console", help="the virtual console (1 kHz) over UDP or serial; exit 1 if it lost its host")
     g = co.add_mutually_exclusive_group(required=True)
-    g.add_argument("--udp", help="HOST:PORT of the host")
+    g.add_argument("--udp", help="HOST:PORT or [IPv6]:PORT of the host")
     g.add_argument("--serial", help="serial device")
     co.add_argument("--motion", help="session CSV to replay, or a script: push, strokes, rotate, random")
     co.add_argument("--duration-s", type=float, default=5.0)
     co.add_argument("--console-profile", help="console profile JSON")
     co.add_argument("--record", help="session CSV to record to")
+    co.add_argument("--overwrite", action="store_true", help="let --record replace an existing file")
+    co.add_argument("--key", help="key file of the keyed link (the same file as the server's --key)")
+    co.add_argument("--insecure", action="store_true", help="allow a non-loopback host without --key")
     co.add_argument("--sensor-noise-N", type=float, default=0.0)
     co.add_argument("--sensor-offset-N", type=float, default=0.0)
     co.add_argument("--hand", action="store_true",
                     help="closed loop: a mass-spring-damper hand follows the motion and yields to the rendered force")
     co.set_defaults(func=cmd_console)
+
+    kg = sub.add_parser("keygen", help="write a new random key file (32 bytes, hex, mode 0600)")
+    kg.add_argument("file")
+    kg.add_argument("--overwrite", action="store_true")
+    kg.set_defaults(func=cmd_keygen)
 
     vw = sub.add_parser("view", help="rerun view of vessel.json, model.json, forces.npz or a session CSV")
     vw.add_argument("file")

@@ -197,11 +197,13 @@ class SessionWriter:
     """
 
     def __init__(self, path: str | Path, columns: list[str], metadata: dict[str, str] | None = None,
-                 block_rows: int = 500, fsync: bool = True):
+                 block_rows: int = 500, fsync: bool = True, *, overwrite: bool = False):
         for c in ("time_s", "depth_m"):
             if c not in columns:
                 raise InputError(f"a session needs the column {c!r}", field=c)
         self.path = Path(path)
+        if self.path.exists() and not overwrite:  # minimal version (link); tool's SessionWriter replaces it
+            raise InputError("exists; pass --overwrite", file=str(self.path))
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.columns = list(columns)
         self.block_rows = block_rows
@@ -250,6 +252,6 @@ def write_session(path: str | Path, columns: dict[str, np.ndarray], metadata: di
     """Write whole columns at once (``columns`` in order; time_s and depth_m required)."""
     names = list(columns)
     arrays = [np.asarray(columns[n]) for n in names]
-    with SessionWriter(path, names, metadata, block_rows=10_000, fsync=False) as w:
+    with SessionWriter(path, names, metadata, block_rows=10_000, fsync=False, overwrite=True) as w:
         for row in zip(*arrays):
             w.write_row(row)

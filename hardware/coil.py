@@ -18,8 +18,18 @@ class CoilOutput:
     velocity_limited: bool
 
 
+CORRUPT_MARGIN = 0.1  # a FORCE more than 10% beyond the console's own force limit is corrupt, not a command
+
+
 class Coil:
-    """Console-side safety, as real haptic devices do: clamp, slew limit, velocity cut-off, watchdog."""
+    """Console-side safety, as real haptic devices do: clamp, slew limit, velocity cut-off, watchdog.
+
+    This is the firmware-side clamp: whatever the host sends, the current never exceeds the profile's
+    ``max_current_A`` nor the force ``max_force_N``, and the slew never ``max_slew_A_s``. A commanded force that
+    is not finite or lies beyond ``max_force_N * (1 + CORRUPT_MARGIN)`` (or a current beyond the same margin on
+    ``max_current_A``) is physically impossible from a healthy host: ``command`` rejects it as corrupt (returns
+    False) and it does not feed the watchdog.
+    """
 
     def __init__(self, profile: ConsoleProfile):
         self.p = profile
@@ -29,13 +39,20 @@ class Coil:
         self.watchdog_since_s: float | None = None
         self.watchdog_from_A = 0.0
 
-    def command(self, force_N: float, now_s: float) -> None:
-        """A valid FORCE frame arrived at now_s with this force (N)."""
-        if not math.isfinite(force_N):
-            force_N = 0.0
+    def plausible(self, force_N: float, current_mA: float | None = None) -> bool:
+        p = self.p
+        if not (math.isfinite(force_N) and abs(force_N) <= p.max_force_N * (1.0 + CORRUPT_MARGIN)):
+            return False
+        return current_mA is None or abs(current_mA) <= p.max_current_A * 1000.0 * (1.0 + CORRUPT_MARGIN) + 1.0
+
+    def command(self, force_N: float, now_s: float, current_mA: float | None = None) -> bool:
+        """A FORCE frame arrived at now_s with this force (N): True if taken, False if rejected as corrupt."""
+        if not self.plausible(force_N, current_mA):
+            return False
         self.target_A = force_N / self.p.coil_N_per_A
         self.last_valid_s = now_s
         self.watchdog_since_s = None
+        return True
 
     def step(self, now_s: float, dt_s: float, velocity_m_s: float = 0.0) -> CoilOutput:
         p = self.p

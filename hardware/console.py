@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -76,13 +76,29 @@ class ConsoleLog:
     out_of_order: int = 0
     watchdog_ticks: int = 0
     zero_after_stop_s: float | None = None
+    foreign: int = 0        # FORCE frames from an address other than the host: dropped
+    unsolicited: int = 0    # FORCE answering no recent STATE of ours (or, keyed, with the wrong counter)
+    corrupt: int = 0        # FORCE beyond physical limits or not finite: rejected, not clamped
+    host_lost: bool = False  # no valid FORCE during the last HOST_LOST_S of the run (or none at all)
+
+    def summary(self) -> str:
+        return (f"sent {self.sent} STATE, got {self.received} FORCE ({self.sent - self.received} missing), "
+                f"{self.out_of_order} out of order, watchdog active {self.watchdog_ticks} ticks; dropped "
+                f"{self.foreign} foreign, {self.unsolicited} unsolicited, {self.corrupt} corrupt")
+
+
+HOST_LOST_S = 0.25
+ANSWER_WINDOW = 64  # a FORCE must answer one of our last 64 STATE frames
 
 
 class VirtualConsole:
     def __init__(self, transport, profile: ConsoleProfile | None = None, motion: Motion | None = None,
                  hand: HandModel | None = None, record: str | None = None, sensor_noise_N: float = 0.0,
-                 sensor_offset_N: float = 0.0, seed: int = 0):
+                 sensor_offset_N: float = 0.0, seed: int = 0, overwrite: bool = False):
         self.tr = transport
+        self.keyed = getattr(transport, "key", None) is not None
+        # keyed mode: a u64 frame counter that never repeats, started from the wall clock in microseconds
+        self.ctr = time.time_ns() // 1000
         self.p = profile or ConsoleProfile()
         self.motion = motion
         self.hand = hand
@@ -92,7 +108,7 @@ class VirtualConsole:
         self.noise, self.offset = sensor_noise_N, sensor_offset_N
         self.log = ConsoleLog()
         self.seq = 0
-        self.sent_at: dict[int, float] = {}
+        self.sent_at: dict[int, tuple[float, int]] = {}
         self.last_answer = -1
         self.writer = None
         if record:
@@ -100,7 +116,10 @@ class VirtualConsole:
                                                  "rendered_force_N", "coil_current_A", "watchdog"],
                                         {"source": "vascsim console", "sample_rate_hz": f"{self.p.frame_rate_hz:g}",
                                          "sensor_noise_N": f"{sensor_noise_N:g}",
-                                         "sensor_offset_N": f"{sensor_offset_N:g}"})
+                                         "sensor_offset_N": f"{sensor_offset_N:g}",
+                                         "force_N": "force sensor reading (rendered force + offset + noise)",
+                                         "rendered_force_N": "force the coil renders into the hand"},
+                                        overwrite=overwrite)
         self.trace: list[tuple] = []
 
     def run(self, duration_s: float, stop_host_at_s: float | None = None, on_tick=None) -> ConsoleLog:
@@ -110,7 +129,8 @@ class VirtualConsole:
         n = int(round(duration_s * self.p.frame_rate_hz))
         prev_depth = 0.0
         feel = 0.0
-        self.tr.send(self.p.hello())
+        self.ctr += 1
+        self.tr.send(replace(self.p.hello(), ctr=self.ctr))
         for k in range(n):
             target = t0 + k * period
             # wait for the tick, taking every answer the moment it arrives (select), spinning the last 0.15 ms
@@ -120,9 +140,9 @@ class VirtualConsole:
                 if rem <= 0:
                     break
                 if rem > 2.5e-4:
-                    for msg, _ in self.tr.recv(rem - 1.5e-4):
+                    for msg, addr in self.tr.recv(rem - 1.5e-4):
                         if isinstance(msg, Force):
-                            self._on_force(msg, time.perf_counter() - t0)
+                            self._on_force(msg, time.perf_counter() - t0, addr)
             now = time.perf_counter()
             t = k * period
             depth_cmd, angle = self.motion.at(t) if self.motion else (0.0, 0.0)
@@ -131,17 +151,19 @@ class VirtualConsole:
             prev_depth = depth
             counts_t = int(round(self.p.translation_direction * depth * self.p.counts_per_m))
             counts_r = int(round(self.p.rotation_direction * angle * self.p.counts_per_rev / (2 * math.pi)))
-            st = State(CLUTCH, self.seq, int(t * 1e6), counts_t, counts_r)
+            self.ctr += 1
+            st = State(CLUTCH, self.seq, int(t * 1e6), counts_t, counts_r, ctr=self.ctr)
             if on_tick is not None:
                 on_tick(self, k, t)
             self.tr.send(st)
-            self.sent_at[self.seq & 0xFFFF] = now
+            self.sent_at[self.seq & 0xFFFF] = (now, self.ctr)
+            self.sent_at.pop((self.seq - ANSWER_WINDOW) & 0xFFFF, None)
             self.seq = (self.seq + 1) & 0xFFFF
             self.log.sent += 1
             # answers that came back since the last tick
-            for msg, _ in self.tr.recv(0.0):
+            for msg, addr in self.tr.recv(0.0):
                 if isinstance(msg, Force):
-                    self._on_force(msg, time.perf_counter() - t0)
+                    self._on_force(msg, time.perf_counter() - t0, addr)
             out = self.coil.step(t, period, vel)
             if out.watchdog:
                 self.log.watchdog_ticks += 1
@@ -154,22 +176,36 @@ class VirtualConsole:
                     and abs(out.current_A) == 0.0 and self.coil.last_valid_s is not None:
                 # time from the last valid FORCE frame to a zero coil command
                 self.log.zero_after_stop_s = t - self.coil.last_valid_s
+        end_t = n * period
+        lv = self.coil.last_valid_s
+        self.log.host_lost = n > 0 and (lv is None or end_t - lv > max(HOST_LOST_S, 2 * self.p.watchdog_timeout_s))
         # collect stragglers
-        for msg, _ in self.tr.recv(0.01):
+        for msg, addr in self.tr.recv(0.01):
             if isinstance(msg, Force):
-                self._on_force(msg, time.perf_counter() - t0)
+                self._on_force(msg, time.perf_counter() - t0, addr)
         if self.writer is not None:
             self.writer.close()
         return self.log
 
-    def _on_force(self, msg: Force, now_rel: float):
+    def _on_force(self, msg: Force, now_rel: float, addr=None):
+        """Only the host's answer to one of our recent STATE frames, within physical limits, feeds the coil."""
+        peer = getattr(self.tr, "peer", None)
+        if addr is not None and peer is not None and addr != peer:
+            self.log.foreign += 1
+            return
+        sent = self.sent_at.get(msg.seq)
+        if sent is None or (self.keyed and sent[1] != msg.ctr):
+            self.log.unsolicited += 1
+            return
+        if not self.coil.plausible(msg.force_N, msg.current_mA):
+            self.log.corrupt += 1
+            return
+        del self.sent_at[msg.seq]
         self.log.received += 1
-        sent = self.sent_at.pop(msg.seq, None)
-        if sent is not None:
-            self.log.rtt_s.append(time.perf_counter() - sent)
+        self.log.rtt_s.append(time.perf_counter() - sent[0])
         if self.last_answer >= 0 and ((msg.seq - self.last_answer) & 0xFFFF) > 0x8000:
             self.log.out_of_order += 1
             return
         self.last_answer = msg.seq
         self.log.answered_seq.append(msg.seq)
-        self.coil.command(msg.force_N if msg.flags & 1 else 0.0, now_rel)
+        self.coil.command(msg.force_N if msg.flags & 1 else 0.0, now_rel, msg.current_mA)

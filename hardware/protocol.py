@@ -7,11 +7,19 @@ terminated by one 0x00. The same bytes go over serial or as one UDP datagram eac
 from __future__ import annotations
 
 import binascii
+import hmac
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 PROTOCOL_VERSION = 1
-MAX_PAYLOAD = 64
+MAX_PAYLOAD = 32            # the largest frame payload (HELLO)
+TAG_BYTES = 16              # keyed mode: HMAC-SHA256 truncated to 128 bits
+CTR_BYTES = 8               # keyed mode: the sender's u64 frame counter
+TRAILER_BYTES = CTR_BYTES + TAG_BYTES
+# The largest frame on the wire: keyed HELLO 32 + 24 trailer + 2 CRC + 1 COBS + 1 delimiter = 60 bytes.
+# Anything longer is not a frame: a datagram (or a run between delimiters) over MAX_WIRE bytes is dropped
+# before any decoding ("oversize"), so bad input costs at most a length check per byte it brings.
+MAX_WIRE = 64
 T_STATE, T_FORCE, T_HELLO, T_ERROR, T_HEARTBEAT = 0x01, 0x02, 0x10, 0x11, 0x12
 
 # STATE flags
@@ -83,6 +91,7 @@ class State:
     time_us: int
     translation_count: int
     rotation_count: int
+    ctr: int = field(default=0, compare=False, repr=False, kw_only=True)  # keyed mode only
     FMT = struct.Struct("<BBHIii")
     TYPE = T_STATE
 
@@ -91,9 +100,9 @@ class State:
                              _i32(self.translation_count), _i32(self.rotation_count))
 
     @classmethod
-    def unpack(cls, p: bytes) -> "State":
+    def unpack(cls, p: bytes, ctr: int = 0) -> "State":
         _, flags, seq, t, tr, rot = cls.FMT.unpack(p)
-        return cls(flags, seq, t, tr, rot)
+        return cls(flags, seq, t, tr, rot, ctr=ctr)
 
 
 @dataclass(frozen=True)
@@ -104,6 +113,7 @@ class Force:
     seq: int
     force_N: float
     current_mA: int
+    ctr: int = field(default=0, compare=False, repr=False, kw_only=True)  # keyed: the answered STATE's ctr
     FMT = struct.Struct("<BBHfhH")
     TYPE = T_FORCE
 
@@ -112,9 +122,9 @@ class Force:
         return self.FMT.pack(T_FORCE, self.flags & 0xFF, self.seq & 0xFFFF, self.force_N, ma, 0)
 
     @classmethod
-    def unpack(cls, p: bytes) -> "Force":
+    def unpack(cls, p: bytes, ctr: int = 0) -> "Force":
         _, flags, seq, f, ma, _r = cls.FMT.unpack(p)
-        return cls(flags, seq, f, ma)
+        return cls(flags, seq, f, ma, ctr=ctr)
 
 
 @dataclass(frozen=True)
@@ -131,6 +141,7 @@ class Hello:
     translation_reversed: bool = False
     rotation_reversed: bool = False
     version: int = PROTOCOL_VERSION
+    ctr: int = field(default=0, compare=False, repr=False, kw_only=True)
     FMT = struct.Struct("<BBBBffffffI")
     TYPE = T_HELLO
 
@@ -141,9 +152,9 @@ class Hello:
                              self.watchdog_timeout_us)
 
     @classmethod
-    def unpack(cls, p: bytes) -> "Hello":
+    def unpack(cls, p: bytes, ctr: int = 0) -> "Hello":
         _, ver, fl, _r, cpm, cpr, sl, k, imax, fmax, wd = cls.FMT.unpack(p)
-        return cls(cpm, cpr, sl, k, imax, fmax, wd, bool(fl & 1), bool(fl & 2), ver)
+        return cls(cpm, cpr, sl, k, imax, fmax, wd, bool(fl & 1), bool(fl & 2), ver, ctr=ctr)
 
 
 ERROR_CODES = {1: "watchdog expired", 2: "velocity limit", 3: "force clamp", 4: "bad frame", 5: "encoder error",
@@ -157,6 +168,7 @@ class Error:
     code: int
     seq: int
     detail: int = 0
+    ctr: int = field(default=0, compare=False, repr=False, kw_only=True)
     FMT = struct.Struct("<BBHI")
     TYPE = T_ERROR
 
@@ -164,9 +176,9 @@ class Error:
         return self.FMT.pack(T_ERROR, self.code & 0xFF, self.seq & 0xFFFF, self.detail & 0xFFFFFFFF)
 
     @classmethod
-    def unpack(cls, p: bytes) -> "Error":
+    def unpack(cls, p: bytes, ctr: int = 0) -> "Error":
         _, code, seq, detail = cls.FMT.unpack(p)
-        return cls(code, seq, detail)
+        return cls(code, seq, detail, ctr=ctr)
 
 
 @dataclass(frozen=True)
@@ -176,6 +188,7 @@ class Heartbeat:
     flags: int
     seq: int
     time_us: int
+    ctr: int = field(default=0, compare=False, repr=False, kw_only=True)
     FMT = struct.Struct("<BBHI")
     TYPE = T_HEARTBEAT
 
@@ -183,9 +196,9 @@ class Heartbeat:
         return self.FMT.pack(T_HEARTBEAT, self.flags & 0xFF, self.seq & 0xFFFF, self.time_us & 0xFFFFFFFF)
 
     @classmethod
-    def unpack(cls, p: bytes) -> "Heartbeat":
+    def unpack(cls, p: bytes, ctr: int = 0) -> "Heartbeat":
         _, fl, seq, t = cls.FMT.unpack(p)
-        return cls(fl, seq, t)
+        return cls(fl, seq, t, ctr=ctr)
 
 
 FRAME_TYPES = {c.TYPE: c for c in (State, Force, Hello, Error, Heartbeat)}
@@ -196,11 +209,48 @@ def _i32(x: int) -> int:
     return x - (1 << 32) if x & 0x80000000 else x
 
 
-def encode(msg) -> bytes:
-    return frame(msg.pack())
+class LinkKey:
+    """Keyed mode: every frame carries ``ctr`` (u64 LE) and ``tag`` = HMAC-SHA256(key, dir + payload + ctr)[:16]
+    after its payload, inside the CRC and the COBS encoding. ``dir`` is b"C" for console -> host and b"H" for
+    host -> console, so a frame cannot be reflected back to its sender. ``send_dir`` is this end's direction.
+    """
+
+    def __init__(self, key: bytes, send_dir: bytes):
+        if len(key) < 16:
+            raise ValueError("a link key has at least 16 bytes")
+        if send_dir not in (b"C", b"H"):
+            raise ValueError("send_dir is b'C' (console) or b'H' (host)")
+        self.key = bytes(key)
+        self.send_dir = send_dir
+        self.recv_dir = b"H" if send_dir == b"C" else b"C"
+
+    def tag(self, direction: bytes, payload: bytes, ctr8: bytes) -> bytes:
+        return hmac.digest(self.key, direction + payload + ctr8, "sha256")[:TAG_BYTES]
+
+    def seal(self, payload: bytes, ctr: int) -> bytes:
+        c = _CTR.pack(ctr & 0xFFFFFFFFFFFFFFFF)
+        return payload + c + self.tag(self.send_dir, payload, c)
+
+    def open(self, body: bytes):
+        """(payload, ctr) if the tag verifies, else None. ``body`` = payload + ctr + tag."""
+        if len(body) < TRAILER_BYTES + 1:
+            return None
+        payload, c, tag = body[:-TRAILER_BYTES], body[-TRAILER_BYTES:-TAG_BYTES], body[-TAG_BYTES:]
+        if not hmac.compare_digest(tag, self.tag(self.recv_dir, payload, c)):
+            return None
+        return payload, _CTR.unpack(c)[0]
 
 
-def parse_payload(payload: bytes):
+_CTR = struct.Struct("<Q")
+
+
+def encode(msg, key: LinkKey | None = None) -> bytes:
+    """A frame on the wire; keyed when ``key`` is given (``msg.ctr`` is sent and authenticated)."""
+    p = msg.pack()
+    return frame(key.seal(p, msg.ctr) if key is not None else p)
+
+
+def parse_payload(payload: bytes, ctr: int = 0):
     """A frame object, or a string naming the error ('length', 'type')."""
     if not payload:
         return "length"
@@ -209,38 +259,54 @@ def parse_payload(payload: bytes):
         return "type"
     if len(payload) != cls.FMT.size:
         return "length"
-    return cls.unpack(payload)
+    return cls.unpack(payload, ctr)
 
 
 class StreamDecoder:
-    """Frames from bytes in any chunking. Resynchronises on 0x00; never raises; counts what it drops."""
+    """Frames from bytes in any chunking. Resynchronises on 0x00; never raises; counts what it drops.
 
-    def __init__(self, max_frame: int = 2 * MAX_PAYLOAD):
+    With ``key`` (a LinkKey) only keyed frames whose tag verifies are returned (others count as 'auth').
+    Cost is bounded per byte: runs between delimiters are split in C (bytes.split) and anything over
+    ``max_frame`` bytes is dropped unread.
+    """
+
+    def __init__(self, max_frame: int = MAX_WIRE, key: LinkKey | None = None):
         self.buf = bytearray()
         self.max_frame = max_frame
-        self.stats = {"frames": 0, "cobs": 0, "crc": 0, "length": 0, "type": 0, "overflow": 0}
+        self.key = key
+        self.stats = {"frames": 0, "cobs": 0, "crc": 0, "length": 0, "type": 0, "overflow": 0, "auth": 0,
+                      "oversize": 0}
 
-    def feed(self, data: bytes) -> list:
+    def bad(self) -> int:
+        """Every datagram or block dropped so far."""
+        st = self.stats
+        return st["cobs"] + st["crc"] + st["length"] + st["type"] + st["overflow"] + st["auth"] + st["oversize"]
+
+    def feed(self, data) -> list:
         out = []
-        data = bytes(data)
-        start = 0
-        while True:
-            z = data.find(b"\x00", start)
-            if z < 0:
-                self.buf += data[start:]
-                if len(self.buf) > self.max_frame:
+        parts = bytes(data).split(b"\x00")
+        tail = parts.pop()                      # after the last delimiter (or everything, if none)
+        if parts:
+            first = parts[0]
+            if self.buf:
+                if len(self.buf) + len(first) <= self.max_frame:
+                    first = bytes(self.buf) + first
+                else:
                     self.stats["overflow"] += 1
-                    self.buf.clear()
-                break
-            self.buf += data[start:z]
-            start = z + 1
-            block = bytes(self.buf)
-            self.buf.clear()
-            if not block:
-                continue
-            msg = self._decode_block(block)
-            if msg is not None:
-                out.append(msg)
+                    first = b""
+                self.buf.clear()
+            parts[0] = first
+            for block in parts:
+                if block:
+                    msg = self._decode_block(block)
+                    if msg is not None:
+                        out.append(msg)
+        if tail:
+            if len(self.buf) + len(tail) > self.max_frame:
+                self.stats["overflow"] += 1
+                self.buf.clear()
+            else:
+                self.buf += tail
         return out
 
     def _decode_block(self, block: bytes):
@@ -258,17 +324,30 @@ class StreamDecoder:
         if crc16_ccitt_false(payload) != crc:
             self.stats["crc"] += 1
             return None
-        msg = parse_payload(payload)
+        ctr = 0
+        if self.key is not None:
+            opened = self.key.open(payload)
+            if opened is None:
+                self.stats["auth"] += 1
+                return None
+            payload, ctr = opened
+        msg = parse_payload(payload, ctr)
         if isinstance(msg, str):
             self.stats[msg] += 1
             return None
         self.stats["frames"] += 1
         return msg
 
-    def decode_datagram(self, data: bytes) -> list:
-        """One UDP datagram holds whole frames; a partial tail is dropped, not carried into the next one."""
-        out = self.feed(data)
-        if self.buf:
-            self.stats["length"] += 1
-            self.buf.clear()
-        return out
+    def decode_datagram(self, data) -> list:
+        """One UDP datagram holds one whole frame: longer than MAX_WIRE, no 0x00 at its end, or a 0x00 inside is
+        dropped (counted) before decoding; nothing is carried into the next datagram."""
+        n = len(data)
+        if n > self.max_frame + 1:
+            self.stats["oversize"] += 1
+            return []
+        data = bytes(data)
+        if n < 2 or data[-1] != 0 or data.find(b"\x00", 0, n - 1) >= 0:
+            self.stats["length" if n < 2 or data[-1] != 0 else "cobs"] += 1
+            return []
+        msg = self._decode_block(data[:-1])
+        return [] if msg is None else [msg]

@@ -4,23 +4,46 @@ from __future__ import annotations
 
 import sys
 
-from vascsim.core.modelfile import CalibratedModel
+from vascsim.core.errors import InputError
+from vascsim.hardware.keys import LINK_LABEL, load_key, subkey
 from vascsim.hardware.profile import ConsoleProfile
-from vascsim.hardware.transport import SerialTransport, UdpTransport, parse_hostport
+from vascsim.hardware.protocol import LinkKey
+from vascsim.hardware.transport import SerialTransport, UdpTransport, is_loopback, parse_hostport
+from vascsim.runtime.modelload import load_model
 from vascsim.runtime.server import Server
 
 
 def serve_main(a) -> int:
-    model = CalibratedModel.load(a.model)  # refuses a model whose format, version or hash does not verify
+    key = load_key(a.key) if a.key else None
+    model_key = load_key(a.model_key, "--model-key") if a.model_key else key
+    if a.require_signature and model_key is None:
+        raise InputError("--require-signature needs --key FILE or --model-key FILE", field="--require-signature")
+    model = load_model(a.model, model_key, a.require_signature)
     profile = ConsoleProfile.load(a.console_profile)
+    link_key = LinkKey(subkey(key, LINK_LABEL), b"H") if key else None
     if a.udp:
         host, port = parse_hostport(a.udp)
-        tr = UdpTransport((host, port))
+        if not is_loopback(host) and link_key is None and not a.insecure:
+            raise InputError(f"{host} is not a loopback address: anyone on the network could steer the force; "
+                             "give --key FILE (keyed link) or --insecure", field="--udp")
+        tr = UdpTransport((host, port), key=link_key, timestamps=True)
     else:
-        tr = SerialTransport(a.serial)
-    srv = Server(model, tr, profile, gain=a.gain, record=a.record, model_path=a.model, spin=a.spin)
-    print(f"serve: model {a.model} ({model.mode} mode, {model.vessel.segment_count} segments) on "
-          f"{a.udp or a.serial}", file=sys.stderr, flush=True)
+        tr = SerialTransport(a.serial, key=link_key)
+    try:
+        srv = Server(model, tr, profile, gain=a.gain, record=a.record, model_path=a.model,
+                     spin=True if a.spin else (False if a.block else None), session_timeout_s=a.session_timeout_s,
+                     rebind=a.rebind, model_key=model_key, require_signature=a.require_signature,
+                     overwrite=a.overwrite)
+    except BaseException:
+        tr.close()
+        raise
+    where = a.udp or a.serial
+    if a.udp:
+        h, p = tr.address[:2]
+        where = f"[{h}]:{p}" if ":" in h else f"{h}:{p}"
+    print(f"serve: model {a.model} ({model.mode} mode, {model.vessel.segment_count} segments) on {where}"
+          f"{' keyed' if link_key else ''}; limits {srv.hmap.max_force_N:g} N, {srv.hmap.max_slew_N_s:g} N/s",
+          file=sys.stderr, flush=True)
     live = None
     if a.view or a.view_save:
         from vascsim.views.rerun_views import LiveView  # imported only when asked for: the loop stays lean

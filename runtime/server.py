@@ -1,28 +1,63 @@
-"""The real-time loop: STATE in -> depth, angle -> velocity -> forces -> haptic map -> safety -> FORCE out."""
+"""The real-time loop: STATE in -> depth, angle -> velocity -> forces -> haptic map -> safety -> FORCE out.
+
+One bound peer per session (the first HELLO, or the first valid STATE); frames from anyone else are dropped,
+counted and logged with their address. Limits come from the console profile; the model can only lower them.
+Default loop: spin while frames flow, block when idle; gc frozen and disabled inside the loop.
+"""
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import queue
 import sys
 import threading
 import time
+from array import array
 from dataclasses import dataclass, field
-
-import numpy as np
 
 from vascsim.core.errors import InputError
 from vascsim.core.modelfile import CalibratedModel
 from vascsim.core.session import SessionWriter
 from vascsim.hardware.profile import ConsoleProfile
-from vascsim.hardware.protocol import (CLUTCH, FORCE_CLAMPED, FORCE_ENABLED, FORCE_FAULT, Force, Hello,
+from vascsim.hardware.protocol import (CLUTCH, FORCE_CLAMPED, FORCE_ENABLED, FORCE_FAULT, Force, Heartbeat, Hello,
                                        State)
 from vascsim.runtime.evaluator import OUT_OF_VESSEL, Evaluator
-from vascsim.runtime.haptics import HapticMap, Safety
+from vascsim.runtime.haptics import HapticMap, HardLimits, Safety
 from vascsim.runtime.velocity import VelocityFilter
 
 END_STOP_N_M = 200.0   # a virtual end stop beyond the route's end (N/m of overshoot), before the clamp
+SPIN_WINDOW_S = 0.05   # adaptive loop: keep spinning this long after the last frame, then block
+BLOCK_TIMEOUT_S = 0.02
+
+
+class Ring:
+    """The last ``n`` floats, preallocated (no allocation per sample)."""
+
+    def __init__(self, n: int = 20000):
+        self.a = array("d", bytes(8 * n))
+        self.n = n
+        self.i = 0
+        self.count = 0
+
+    def add(self, x: float) -> None:
+        self.a[self.i] = x
+        self.i = (self.i + 1) % self.n
+        self.count += 1
+
+    def values(self) -> list:
+        return list(self.a[:min(self.count, self.n)])
+
+    def __len__(self):
+        return min(self.count, self.n)
+
+
+def _pct(vals: list, q: float) -> float:
+    if not vals:
+        return float("nan")
+    s = sorted(vals)
+    return s[min(len(s) - 1, int(round(q / 100.0 * (len(s) - 1))))]
 
 
 @dataclass
@@ -36,39 +71,64 @@ class Stats:
     out_of_vessel: int = 0
     restarts: int = 0
     swaps: int = 0
-    latency_us: list = field(default_factory=list)
+    swaps_refused: int = 0
+    foreign: int = 0        # frames from an address other than the bound peer
+    replays: int = 0        # keyed mode: a frame counter that did not advance
+    bindings: int = 0
+    latency_us: Ring = field(default_factory=Ring)       # user-space receive -> FORCE sent
+    server_share_us: Ring = field(default_factory=Ring)  # kernel receive time stamp -> FORCE sent
 
-    def line(self, decoder_stats: dict, elapsed_s: float) -> str:
-        lat = np.array(self.latency_us[-20000:]) if self.latency_us else np.zeros(1)
-        return (f"serve: {self.frames / max(elapsed_s, 1e-9):7.1f} frames/s  latency p50 {np.percentile(lat, 50):.1f} "
-                f"p99 {np.percentile(lat, 99):.1f} max {lat.max():.1f} us  dup {self.duplicates} ooo "
-                f"{self.out_of_order} stale {self.stale}  crc {decoder_stats.get('crc', 0)} bad "
-                f"{sum(v for k, v in decoder_stats.items() if k != 'frames' and k != 'crc')}  clamps {self.clamps} "
-                f"faults {self.faults} outside {self.out_of_vessel} swaps {self.swaps}")
+    def bad(self, decoder_stats: dict) -> int:
+        st = decoder_stats
+        return (sum(v for k, v in st.items() if k != "frames") + self.foreign + self.replays)
+
+    def line(self, decoder_stats: dict, elapsed_s: float, bad_rate: float | None = None) -> str:
+        lat = self.latency_us.values()
+        share = self.server_share_us.values()
+        rate = f" ({bad_rate:.0f}/s now)" if bad_rate is not None else ""
+        txt = (f"serve: {self.frames / max(elapsed_s, 1e-9):7.1f} frames/s  latency p50 {_pct(lat, 50):.1f} "
+               f"p99 {_pct(lat, 99):.1f} max {max(lat) if lat else float('nan'):.1f} us")
+        if share:
+            txt += f" (from kernel receive p50 {_pct(share, 50):.1f} p99 {_pct(share, 99):.1f} us)"
+        return (txt + f"  dup {self.duplicates} ooo {self.out_of_order} stale {self.stale}  bad "
+                f"{self.bad(decoder_stats)}{rate} [crc {decoder_stats.get('crc', 0)} oversize "
+                f"{decoder_stats.get('oversize', 0)} auth {decoder_stats.get('auth', 0)} foreign {self.foreign}"
+                f" replay {self.replays}]  clamps {self.clamps} faults {self.faults} outside {self.out_of_vessel} "
+                f"swaps {self.swaps}")
 
 
 class Recorder:
-    """Session CSV written by a thread from a queue, so the loop never waits on the disk."""
+    """Session CSV written by a thread from a queue, so the loop never waits on the disk.
 
-    COLUMNS = ["time_s", "depth_m", "angle_rad", "velocity_m_s", "force_N", "drag_N", "shear_N", "contact_N",
-               "physical_force_N", "segment", "flags"]
+    ``force_N`` is the physical model force at the catheter (what ``vascsim calibrate`` fits);
+    ``rendered_force_N`` the force sent to the hand (after haptic gains, clamp and slew limit)."""
 
-    def __init__(self, path: str, metadata: dict):
+    COLUMNS = ["time_s", "depth_m", "angle_rad", "velocity_m_s", "force_N", "rendered_force_N", "drag_N", "shear_N",
+               "contact_N", "segment", "flags"]
+
+    def __init__(self, path: str, metadata: dict, overwrite: bool = False, log=None):
         self.q: queue.SimpleQueue = queue.SimpleQueue()
-        self.writer = SessionWriter(path, self.COLUMNS, metadata, block_rows=1000)
+        self.writer = SessionWriter(path, self.COLUMNS, metadata, overwrite=overwrite)
+        self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+        self.failed = False
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
 
     def put(self, row) -> None:
-        self.q.put(row)
+        if not self.failed:
+            self.q.put(row)
 
     def _run(self):
-        while True:
-            row = self.q.get()
-            if row is None:
-                break
-            self.writer.write_row(row)
-        self.writer.close()
+        try:
+            while True:
+                row = self.q.get()
+                if row is None:
+                    break
+                self.writer.write_row(row)
+            self.writer.close()
+        except Exception as e:  # a full disk must not stop the loop; say so once
+            self.failed = True
+            self.log(f"serve: recording stopped: {type(e).__name__}: {e}")
 
     def close(self):
         self.q.put(None)
@@ -76,25 +136,51 @@ class Recorder:
 
 
 class Server:
+    """``spin``: None (default) spins while frames flow and blocks when idle; True always spins; False blocks."""
+
     def __init__(self, model: CalibratedModel, transport, profile: ConsoleProfile | None = None,
                  gain: float | None = None, record: str | None = None, model_path: str | None = None,
-                 spin: bool = False):
+                 spin: bool | None = None, *, session_timeout_s: float = 1.0, rebind: bool = False,
+                 model_key: bytes | None = None, require_signature: bool = False, overwrite: bool = False,
+                 log=None):
         self.tr = transport
-        self.spin = spin  # poll without sleeping: lower latency, one core kept busy
-        self.profile = profile or ConsoleProfile()
+        self.spin = spin
+        self.base_profile = profile or ConsoleProfile()
+        self.profile = self.base_profile
         self.gain = gain
+        self.session_timeout_s = session_timeout_s
+        self.rebind = rebind
+        self.model_key = model_key
+        self.require_signature = require_signature
+        self.keyed = getattr(transport, "key", None) is not None
+        self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+        self.limits = HardLimits.from_profile(self.profile)
         self._install(model)
         self.stats = Stats()
         self.model_path = model_path
-        self._mtime = os.path.getmtime(model_path) if model_path else None
+        self._mtime = _mtime(model_path)
         self.vel = VelocityFilter()
         self.last_seq: int | None = None
         self.last_time_us: int | None = None
         self.time_s = 0.0
         self.recorder = Recorder(record, {"source": "vascsim serve", "model_sha256":
-                                          model.to_dict()["content_sha256"][:16]}) if record else None
-        self._pending: CalibratedModel | None = None
+                                          model.to_dict()["content_sha256"][:16],
+                                          "force_N": "physical model force at the catheter",
+                                          "rendered_force_N": "force sent to the hand (gains, clamp, slew)"},
+                                 overwrite=overwrite, log=self.log) if record else None
+        self._pending = None
+        self._swapping = False
         self._older = 0
+        self._stale_run = 0
+        # session binding
+        self.bound = False
+        self.peer = None
+        self.peer_seen = 0.0
+        self.peer_ctr = -1
+        self.ctr_floor = -1            # keyed: the highest counter ever accepted (a new session must exceed it)
+        self._foreign_seen: dict = {}
+        self._foreign_logged_at = -1e9
+        self._last_rx = -1e9
         self.latest = None  # (time_s, depth_m, drag_N, shear_N, contact_N, rendered_N), for a live view
 
     def _restart(self):
@@ -104,8 +190,80 @@ class Server:
 
     def _install(self, model: CalibratedModel):
         self.evaluator = Evaluator(model)
-        self.hmap = HapticMap.from_model(model.haptic, self.gain)
+        self._hmap_model = HapticMap.from_model(model.haptic, self.gain)
+        self.hmap = self._hmap_model.limited(self.limits)
         self.safety = Safety(self.hmap)
+
+    def _set_limits(self, profile: ConsoleProfile):
+        self.profile = profile
+        self.limits = HardLimits.from_profile(profile)
+        self.hmap = self._hmap_model.limited(self.limits)
+        self.safety.h = self.hmap
+
+    # ---- session binding -----------------------------------------------------------------------------
+    def _bind(self, addr, msg, now: float, why: str) -> None:
+        old = self.peer if self.bound else None
+        self.bound, self.peer, self.peer_seen = True, addr, now
+        self.peer_ctr = msg.ctr - 1 if self.keyed else -1
+        self.stats.bindings += 1
+        self.last_seq = None
+        self._older = self._stale_run = 0
+        self._restart()
+        if self.profile is not self.base_profile:
+            self._set_limits(self.base_profile)
+        if addr is not None:
+            self.log(f"serve: session bound to {_fmt(addr)} ({why})" + (f"; was {_fmt(old)}" if old else ""))
+
+    def admit(self, msg, addr, now: float) -> bool:
+        """True if ``msg`` from ``addr`` belongs to the session (binding it if none is bound)."""
+        if self.bound and addr == self.peer:
+            if self.keyed:
+                if msg.ctr <= self.peer_ctr:
+                    self.stats.replays += 1
+                    return False
+                self.peer_ctr = msg.ctr
+                if msg.ctr > self.ctr_floor:
+                    self.ctr_floor = msg.ctr
+            self.peer_seen = now
+            return True
+        if not isinstance(msg, (State, Hello)):
+            self._foreign(addr, now)
+            return False
+        if self.keyed and msg.ctr <= self.ctr_floor:
+            self.stats.replays += 1   # an old frame of an earlier session, replayed
+            return False
+        if not self.bound:
+            self._bind(addr, msg, now, "first HELLO" if isinstance(msg, Hello) else "first valid STATE")
+        elif now - self.peer_seen > self.session_timeout_s:
+            self._bind(addr, msg, now, f"the previous peer was silent for more than {self.session_timeout_s:g} s")
+        elif self.rebind and isinstance(msg, Hello):
+            self._bind(addr, msg, now, "HELLO with --rebind")
+        else:
+            self._foreign(addr, now)
+            return False
+        if self.keyed:
+            self.peer_ctr = self.ctr_floor = msg.ctr
+        return True
+
+    def _foreign(self, addr, now: float) -> None:
+        self.stats.foreign += 1
+        seen = self._foreign_seen
+        n = seen.get(addr, 0) + 1
+        if len(seen) < 256 or addr in seen:
+            seen[addr] = n
+        if n == 1 or now - self._foreign_logged_at >= 1.0:  # each new address, then at most one line a second
+            self._foreign_logged_at = now
+            bound = _fmt(self.peer) if self.bound else "nobody yet"
+            self.log(f"serve: dropped a frame from {_fmt(addr)} (session bound to {bound}; "
+                     f"{self.stats.foreign} foreign so far)")
+
+    def on_message(self, msg, addr, t_recv: float) -> None:
+        if not self.admit(msg, addr, t_recv):
+            return
+        if isinstance(msg, State):
+            self.handle(msg, addr, t_recv)
+        elif isinstance(msg, Hello):
+            self._set_limits(_profile_from_hello(self.base_profile, msg))
 
     # ---- model swap ---------------------------------------------------------------------------------
     def request_swap(self, model: CalibratedModel) -> None:
@@ -115,30 +273,36 @@ class Server:
         self._pending = (ev, hm)
 
     def _check_model_file(self):
-        if not self.model_path:
+        if not self.model_path or self._swapping:
             return
-        try:
-            m = os.path.getmtime(self.model_path)
-        except OSError:
-            return
-        if m != self._mtime:
+        m = _mtime(self.model_path)
+        if m is not None and m != self._mtime:
             self._mtime = m
+            self._swapping = True
             threading.Thread(target=self._load_changed_model, daemon=True).start()  # off the 1 kHz loop
 
     def _load_changed_model(self):
+        from vascsim.runtime.modelload import load_model
+
         try:
-            self.request_swap(CalibratedModel.load(self.model_path))
-            print(f"serve: new model {self.model_path} verified and loaded; switching between frames", file=sys.stderr)
+            self.request_swap(load_model(self.model_path, self.model_key, self.require_signature))
+            self.log(f"serve: new model {self.model_path} verified and loaded; switching between frames")
         except InputError as e:
-            print(f"serve: refused the changed model, still serving the old one: {e}", file=sys.stderr)
+            self.stats.swaps_refused += 1
+            self.log(f"serve: refused the changed model, still serving the old one: {e}")
+        except Exception as e:  # noqa: BLE001 - nothing in this thread may crash the server or print a traceback
+            self.stats.swaps_refused += 1
+            self.log(f"serve: refused the changed model, still serving the old one: {self.model_path}: "
+                     f"{type(e).__name__}: {str(e)[:160]}")
+        finally:
+            self._swapping = False
 
     # ---- one frame ----------------------------------------------------------------------------------
     def handle(self, st: State, addr, t_recv: float) -> None:
         if self._pending is not None:
-            self.evaluator, self.hmap = self._pending
-            last = self.safety.last
-            self.safety = Safety(self.hmap)
-            self.safety.last = last
+            self.evaluator, self._hmap_model = self._pending
+            self.hmap = self._hmap_model.limited(self.limits)
+            self.safety.h = self.hmap
             self._pending = None
             self.stats.swaps += 1
         s = self.stats
@@ -162,14 +326,22 @@ class Server:
         if self.last_time_us is not None:
             dtu = (st.time_us - self.last_time_us) & 0xFFFFFFFF
             if dtu > 0x80000000:
-                s.stale += 1
-                return
-            if dtu > 100_000:  # a gap of more than 0.1 s: a stale link came back
-                dtu = 1000
-            self.time_s += dtu * 1e-6
-            dt = dtu * 1e-6
+                # behind the last time stamp: stale, unless it keeps happening (the last one was a far jump)
+                self._stale_run += 1
+                if self._stale_run < 3:
+                    s.stale += 1
+                    return
+                s.restarts += 1
+                self._restart()
+                dt = 1e-3
+            else:
+                if dtu > 100_000:  # a gap of more than 0.1 s: a stale link came back
+                    dtu = 1000
+                self.time_s += dtu * 1e-6
+                dt = dtu * 1e-6
         else:
             dt = 1e-3
+        self._stale_run = 0
         self.last_seq, self.last_time_us = st.seq, st.time_us
         p = self.profile
         depth = p.depth_m(st.translation_count)
@@ -194,56 +366,93 @@ class Server:
         if fault:
             s.faults += 1
             flags = FORCE_FAULT
-        ma = int(round(out / p.coil_N_per_A * 1000.0))
-        self.tr.send(Force(flags, st.seq, out, ma), addr)
+        lim = self.limits
+        ma = out / lim.coil_N_per_A * 1000.0
+        ima = lim.max_current_A * 1000.0
+        ma = int(round(ima if ma > ima else (-ima if ma < -ima else ma)))
+        self.tr.send(Force(flags, st.seq, out, ma, ctr=st.ctr), addr)
         s.frames += 1
-        s.latency_us.append((time.perf_counter() - t_recv) * 1e6)
-        if len(s.latency_us) > 200_000:
-            del s.latency_us[:100_000]
+        s.latency_us.add((time.perf_counter() - t_recv) * 1e6)
         self.latest = (self.time_s, depth, drag, shear, contact, out)  # one tuple store: no locking needed
         if self.recorder is not None:
-            self.recorder.put((self.time_s, depth, angle, v, out, drag, shear, contact, phys, seg, flags))
+            self.recorder.put((self.time_s, depth, angle, v, phys, out, drag, shear, contact, seg, flags))
 
     def serve(self, duration_s: float | None = None, status_interval_s: float = 5.0, stop: threading.Event | None = None):
-        t0 = time.perf_counter()
+        pc = time.perf_counter
+        tr = self.tr
+        stamps = getattr(tr, "timestamps", False)
+        t0 = pc()
         next_status = t0 + status_interval_s
+        last_status, last_bad = t0, 0
         next_check = t0 + 1.0
+        always = self.spin is True
+        never = self.spin is False
+        gc.collect()
+        gc.freeze()          # everything built so far is never scanned again
+        gc_was = gc.isenabled()
+        gc.disable()         # no collector pauses inside the loop (a young collection once a second instead)
         try:
             while True:
-                now = time.perf_counter()
+                now = pc()
                 if duration_s is not None and now - t0 >= duration_s:
                     break
                 if stop is not None and stop.is_set():
                     break
-                for msg, addr in self.tr.recv(0.0 if self.spin else 0.05):
-                    t_recv = time.perf_counter()
-                    if isinstance(msg, State):
-                        self.handle(msg, addr, t_recv)
-                    elif isinstance(msg, Hello):
-                        self.profile = _profile_from_hello(self.profile, msg)
-                if now >= next_status and status_interval_s > 0:
-                    print(self.stats.line(self.tr.decoder.stats, now - t0), file=sys.stderr, flush=True)
+                spinning = always or (not never and now - self._last_rx < SPIN_WINDOW_S)
+                batch = tr.recv(0.0 if spinning else BLOCK_TIMEOUT_S)
+                if batch:
+                    t_recv = pc()
+                    self._last_rx = t_recv
+                    for msg, addr in batch:
+                        self.on_message(msg, addr, t_recv)
+                    if stamps and len(batch) == 1 and tr.rx_ns:
+                        self.stats.server_share_us.add((time.time_ns() - tr.rx_ns) * 1e-3)
+                if status_interval_s > 0 and now >= next_status:
+                    bad = self.stats.bad(tr.decoder.stats)
+                    rate = (bad - last_bad) / max(now - last_status, 1e-9)
+                    self.log(self.stats.line(tr.decoder.stats, now - t0, rate))
+                    last_status, last_bad = now, bad
                     next_status = now + status_interval_s
                 if now >= next_check:
                     self._check_model_file()
+                    gc.collect(0)
                     next_check = now + 1.0
         finally:
+            if gc_was:
+                gc.enable()
+            gc.unfreeze()
             if self.recorder is not None:
                 self.recorder.close()
         return self.stats
 
 
+def _mtime(path):
+    if not path:
+        return None
+    try:
+        return os.stat(path).st_mtime_ns
+    except OSError:
+        return None
+
+
+def _fmt(addr) -> str:
+    if addr is None:
+        return "the serial line"
+    return f"[{addr[0]}]:{addr[1]}" if ":" in str(addr[0]) else f"{addr[0]}:{addr[1]}"
+
+
 def _profile_from_hello(p: ConsoleProfile, h: Hello) -> ConsoleProfile:
-    """The console says what it is: adopt its encoder resolutions and directions."""
+    """The bound console says what it is: adopt its encoder resolutions and directions; its limits can only
+    lower the profile's (a HELLO never raises a force, current or slew limit)."""
     try:
         return ConsoleProfile(counts_per_m=h.counts_per_m, counts_per_rev=h.counts_per_rev,
                               translation_direction=-1 if h.translation_reversed else 1,
                               rotation_direction=-1 if h.rotation_reversed else 1,
                               slide_length_m=h.slide_length_m, coil_N_per_A=h.coil_N_per_A,
-                              max_current_A=h.max_current_A, max_force_N=h.max_force_N,
+                              max_current_A=min(h.max_current_A, p.max_current_A),
+                              max_force_N=min(h.max_force_N, p.max_force_N),
                               watchdog_timeout_s=max(h.watchdog_timeout_us, 1) * 1e-6,
                               max_slew_A_s=p.max_slew_A_s, max_velocity_m_s=p.max_velocity_m_s,
                               watchdog_ramp_s=p.watchdog_ramp_s, frame_rate_hz=p.frame_rate_hz)
     except InputError:
         return p
-

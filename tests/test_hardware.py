@@ -114,19 +114,30 @@ def test_clutch_accumulates_only_while_gripped():
 def test_coil_saturation_slew_and_watchdog():
     p = ConsoleProfile(max_current_A=1.0, coil_N_per_A=2.0, max_force_N=5.0, max_slew_A_s=100.0)
     c = Coil(p)
-    c.command(10.0, 0.0)
+    assert c.command(4.0, 0.0)          # within the force limit, twice the current limit: saturates
     o = c.step(0.0, 1e-3)
     assert o.saturated and o.slew_limited and o.current_A == pytest.approx(0.1)
     for k in range(1, 20):
-        c.command(10.0, k * 1e-3)
+        c.command(4.0, k * 1e-3)
         o = c.step(k * 1e-3, 1e-3)
     assert o.current_A == pytest.approx(1.0)
     t = 19e-3
     for k in range(1, 10):  # no more frames: zero within timeout + ramp
         o = c.step(t + k * 1e-3, 1e-3)
     assert o.current_A == 0.0 and o.watchdog
-    c.command(float("nan"), 1.0)
-    assert c.step(1.0, 1e-3).current_A >= 0.0
+    assert not c.command(float("nan"), 1.0)
+    assert c.step(1.0, 1e-3).current_A == 0.0
+
+
+def test_coil_rejects_impossible_force_as_corrupt_not_clamped():
+    p = ConsoleProfile(max_force_N=2.5, max_current_A=1.5, coil_N_per_A=2.0)
+    c = Coil(p)
+    for bad in (5.5e10, -3.0, float("inf"), float("nan")):
+        assert not c.command(bad, 0.0)
+    assert c.last_valid_s is None and c.step(0.0, 1e-3).watchdog
+    assert not c.command(1.0, 0.0, current_mA=32767)     # a current field no healthy host sends
+    assert c.command(2.6, 0.0, current_mA=1300)           # within the 10% margin: a command, then clamped
+    assert c.step(0.0, 1e-3).current_A <= p.max_current_A
 
 
 def test_profile_rejects_bad_values(tmp_path):

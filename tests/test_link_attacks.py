@@ -1,0 +1,156 @@
+"""The attacks of issue 14, reproduced against a real server/console over UDP loopback, then required to fail."""
+
+import socket
+import threading
+import time
+
+import pytest
+
+from vascsim.core.modelfile import CalibratedModel
+from vascsim.core.params import Params
+from vascsim.hardware.console import Motion, VirtualConsole
+from vascsim.hardware.profile import ConsoleProfile
+from vascsim.hardware.protocol import CLUTCH, FORCE_ENABLED, Force, Hello, State, encode
+from vascsim.hardware.transport import UdpTransport
+from vascsim.runtime.server import Server
+
+
+def _serve(srv, seconds=10.0):
+    stop = threading.Event()
+    th = threading.Thread(target=srv.serve, kwargs={"duration_s": seconds, "status_interval_s": 0, "stop": stop},
+                          daemon=True)
+    th.start()
+    return th, stop
+
+
+def _attacker():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    return s
+
+
+def _collect(tr, n, timeout_s=1.0):
+    got = []
+    t0 = time.monotonic()
+    while len(got) < n and time.monotonic() - t0 < timeout_s:
+        got += [m for m, _ in tr.recv(0.02) if isinstance(m, Force)]
+    return got
+
+
+@pytest.fixture
+def served(paper_vessel):
+    host = UdpTransport(("127.0.0.1", 0))
+    srv = Server(CalibratedModel(paper_vessel, Params(), "paper"), host, ConsoleProfile())
+    th, stop = _serve(srv)
+    yield srv, host
+    stop.set()
+    th.join()
+    host.close()
+
+
+def test_second_peer_hello_does_not_take_the_session(served):
+    srv, host = served
+    con = UdpTransport(("127.0.0.1", 0), host.address)
+    con.send(ConsoleProfile().hello())
+    for k in range(20):
+        con.send(State(CLUTCH, k, k * 1000, 4000, 0))
+    base = _collect(con, 20)
+    assert len(base) == 20
+    evil = _attacker()
+    evil.sendto(encode(Hello(1.0, 4096, 0.1, 2.0, 1.5, 2.5, 3000)), host.address)           # 1 count/m
+    evil.sendto(encode(Hello(2e5, 4096, 0.1, 2.0, 1.5, 2.5, 3000, True, True)), host.address)  # reversed
+    time.sleep(0.05)
+    for k in range(20, 40):
+        con.send(State(CLUTCH, k, k * 1000, 4000, 0))
+    after = _collect(con, 20)
+    assert len(after) == 20
+    assert after[-1].force_N == pytest.approx(base[-1].force_N, rel=1e-6, abs=1e-9)
+    assert srv.profile.counts_per_m == ConsoleProfile().counts_per_m
+    assert srv.stats.foreign == 2 and srv.peer == con.address
+    con.close()
+    evil.close()
+
+
+def test_spoofed_far_ahead_state_does_not_stall_the_real_console(served):
+    srv, host = served
+    con = UdpTransport(("127.0.0.1", 0), host.address)
+    evil = _attacker()
+    got = []
+    for k in range(300):
+        con.send(State(CLUTCH, k, k * 1000, 4000 + k, 0))
+        if k % 50 == 10:
+            evil.sendto(encode(State(CLUTCH, (k + 1) & 0xFFFF, 0x7FFFFFFF, 0, 0)), host.address)
+        got += [m for m, _ in con.recv(0.002) if isinstance(m, Force)]
+    got += _collect(con, 300 - len(got))
+    assert len(got) == 300
+    assert srv.stats.stale == 0 and srv.stats.foreign == 6
+    con.close()
+    evil.close()
+
+
+def test_first_valid_state_binds_without_hello(served):
+    srv, host = served
+    a = UdpTransport(("127.0.0.1", 0), host.address)
+    b = UdpTransport(("127.0.0.1", 0), host.address)
+    a.send(State(CLUTCH, 0, 0, 100, 0))
+    assert len(_collect(a, 1)) == 1
+    b.send(State(CLUTCH, 1, 1000, 100, 0))
+    assert _collect(b, 1, 0.2) == []
+    assert srv.peer == a.address and srv.stats.foreign == 1
+    a.close()
+    b.close()
+
+
+def test_new_peer_only_after_the_session_timed_out(paper_vessel):
+    host = UdpTransport(("127.0.0.1", 0))
+    srv = Server(CalibratedModel(paper_vessel, Params(), "paper"), host, ConsoleProfile(), session_timeout_s=0.2)
+    th, stop = _serve(srv)
+    a = UdpTransport(("127.0.0.1", 0), host.address)
+    b = UdpTransport(("127.0.0.1", 0), host.address)
+    a.send(State(CLUTCH, 0, 0, 100, 0))
+    assert len(_collect(a, 1)) == 1
+    b.send(State(CLUTCH, 0, 0, 100, 0))
+    assert _collect(b, 1, 0.1) == []
+    time.sleep(0.3)                   # a went silent: the session ended
+    b.send(State(CLUTCH, 1, 1000, 100, 0))
+    assert len(_collect(b, 1)) == 1 and srv.peer == b.address
+    stop.set()
+    th.join()
+    for t in (a, b, host):
+        t.close()
+
+
+def test_explicit_rebind_flag_lets_a_new_hello_take_over(paper_vessel):
+    host = UdpTransport(("127.0.0.1", 0))
+    srv = Server(CalibratedModel(paper_vessel, Params(), "paper"), host, ConsoleProfile(), rebind=True)
+    th, stop = _serve(srv)
+    a = UdpTransport(("127.0.0.1", 0), host.address)
+    b = UdpTransport(("127.0.0.1", 0), host.address)
+    a.send(State(CLUTCH, 0, 0, 100, 0))
+    assert len(_collect(a, 1)) == 1
+    b.send(ConsoleProfile().hello())
+    b.send(State(CLUTCH, 0, 0, 100, 0))
+    assert len(_collect(b, 1)) == 1 and srv.peer == b.address
+    stop.set()
+    th.join()
+    for t in (a, b, host):
+        t.close()
+
+
+def test_forged_force_from_elsewhere_never_feeds_the_console_watchdog():
+    dead = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)   # the host: bound, never answers
+    dead.bind(("127.0.0.1", 0))
+    tr = UdpTransport(("127.0.0.1", 0), dead.getsockname())
+    evil = _attacker()
+    p = ConsoleProfile()
+    con = VirtualConsole(tr, p, Motion("push", 0.3))
+
+    def tick(c, k, t):               # a forged FORCE at the coil limit answering every STATE
+        evil.sendto(encode(Force(FORCE_ENABLED, (c.seq - 1) & 0xFFFF, 2.4, 1200)), tr.address)
+        evil.sendto(encode(Force(FORCE_ENABLED, c.seq & 0xFFFF, 2.4, 1200)), tr.address)
+    con.run(0.3, on_tick=tick)
+    assert con.coil.last_valid_s is None
+    assert max(abs(x[2]) for x in con.trace) == 0.0
+    assert con.log.host_lost
+    for s in (tr, dead, evil):
+        s.close()
