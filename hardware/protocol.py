@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import binascii
 import hmac
+import re
 import struct
 from dataclasses import dataclass, field
 
@@ -242,6 +243,7 @@ class LinkKey:
 
 
 _CTR = struct.Struct("<Q")
+_DELIMS = re.compile(b"\x00+")
 
 
 def encode(msg, key: LinkKey | None = None) -> bytes:
@@ -284,30 +286,38 @@ class StreamDecoder:
 
     def feed(self, data) -> list:
         out = []
-        parts = bytes(data).split(b"\x00")
-        tail = parts.pop()                      # after the last delimiter (or everything, if none)
-        if parts:
-            first = parts[0]
-            if self.buf:
-                if len(self.buf) + len(first) <= self.max_frame:
-                    first = bytes(self.buf) + first
-                else:
-                    self.stats["overflow"] += 1
-                    first = b""
-                self.buf.clear()
-            parts[0] = first
-            for block in parts:
-                if block:
-                    msg = self._decode_block(block)
-                    if msg is not None:
-                        out.append(msg)
-        if tail:
-            if len(self.buf) + len(tail) > self.max_frame:
-                self.stats["overflow"] += 1
-                self.buf.clear()
+        data = bytes(data)
+        z = data.find(b"\x00")
+        if z < 0:
+            self._keep(data)
+            return out
+        head = data[:z]
+        if self.buf:
+            if len(self.buf) + len(head) <= self.max_frame:
+                head = bytes(self.buf) + head
             else:
-                self.buf += tail
+                self.stats["overflow"] += 1
+                head = b""
+            self.buf.clear()
+        last = data.rfind(b"\x00")
+        blocks = [head] if head else []
+        if last > z:
+            blocks += filter(None, _DELIMS.split(data[z + 1:last]))  # runs of 0x00 split in C, not per byte
+        for block in blocks:
+            msg = self._decode_block(block)
+            if msg is not None:
+                out.append(msg)
+        self._keep(data[last + 1:])
         return out
+
+    def _keep(self, tail: bytes) -> None:
+        if not tail:
+            return
+        if len(self.buf) + len(tail) > self.max_frame:
+            self.stats["overflow"] += 1
+            self.buf.clear()
+        else:
+            self.buf += tail
 
     def _decode_block(self, block: bytes):
         if len(block) > self.max_frame:

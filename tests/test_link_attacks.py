@@ -154,3 +154,50 @@ def test_forged_force_from_elsewhere_never_feeds_the_console_watchdog():
     assert con.log.host_lost
     for s in (tr, dead, evil):
         s.close()
+
+
+def test_zero_flood_is_dropped_unread_and_the_console_is_still_answered(served):
+    srv, host = served
+    stop = threading.Event()
+    sent = [0]
+
+    def flood():                         # 2,048-byte datagrams of zeros at 2,000/s from another address
+        s = _attacker()
+        junk = bytes(2048)
+        t0 = time.perf_counter()
+        while not stop.is_set():
+            s.sendto(junk, host.address)
+            sent[0] += 1
+            while time.perf_counter() - t0 < sent[0] / 2000.0 and not stop.is_set():
+                time.sleep(0.0002)
+        s.close()
+    th = threading.Thread(target=flood, daemon=True)
+    th.start()
+    tr = UdpTransport(("127.0.0.1", 0), host.address)
+    log = VirtualConsole(tr, ConsoleProfile(), Motion("push", 1.0)).run(1.0)
+    stop.set()
+    th.join()
+    tr.close()
+    assert sent[0] > 1000
+    assert log.received >= 0.95 * log.sent          # bench/runtime_latency.py measures the 99% target
+    assert host.decoder.stats["oversize"] >= 0.9 * sent[0] - 50
+    line = srv.stats.line(host.decoder.stats, 1.0, 2000.0)
+    assert f"bad {srv.stats.bad(host.decoder.stats)} (2000/s now)" in line and "oversize" in line
+
+
+def test_decoding_cost_is_bounded_per_byte_whatever_the_content():
+    import os as _os
+
+    from vascsim.hardware.protocol import StreamDecoder
+
+    def cost(data, reps=200):
+        dec = StreamDecoder()
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            dec.feed(data)
+            dec.decode_datagram(data)
+        return (time.perf_counter() - t0) / reps
+    zeros, rand, ones = bytes(2048), _os.urandom(2048), b"\x01" * 2048
+    c = [cost(x) for x in (zeros, rand, ones)]
+    assert max(c) < 100e-6                      # was 560 us for the zeros
+    assert max(c) < 8 * min(c) + 20e-6
