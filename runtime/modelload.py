@@ -122,6 +122,10 @@ def check_signature(doc: dict, key: bytes | None, required: bool, file: str | No
 def load_model(path: str | Path, key: bytes | None = None, require_signature: bool = False) -> CalibratedModel:
     f = str(path)
     doc = read_model_json(path)
+    for k, types, what in (("parameters", dict, "an object"), ("vessel", dict, "an object"),
+                           ("fit", (dict, type(None)), "an object or null")):
+        if k in doc and not isinstance(doc[k], types):
+            raise InputError(f"must be {what}, got {_jtype(doc[k])}", file=f, field=k)
     validate_haptic(doc.get("haptic"), f)
     check_signature(doc, key, require_signature, f)
     try:
@@ -132,6 +136,11 @@ def load_model(path: str | Path, key: bytes | None = None, require_signature: bo
         raise InputError("JSON nested too deeply", file=f) from None
     except (TypeError, ValueError, KeyError, AttributeError, IndexError, OverflowError) as e:
         raise InputError(f"malformed model ({type(e).__name__}: {str(e)[:120]})", file=f) from None
+
+
+def _jtype(v) -> str:
+    return {dict: "an object", list: "a list", str: "a string", bool: "true/false", type(None): "null"}.get(
+        type(v), "a number")
 
 
 def sign_model_file(path: str | Path, key: bytes, out: str | Path | None = None) -> Path:

@@ -201,3 +201,16 @@ def test_decoding_cost_is_bounded_per_byte_whatever_the_content():
     c = [cost(x) for x in (zeros, rand, ones)]
     assert max(c) < 100e-6                      # was 560 us for the zeros
     assert max(c) < 8 * min(c) + 20e-6
+
+
+def test_console_rejects_an_impossible_force_as_corrupt():
+    from vascsim.hardware.echo import EchoHost
+
+    host = EchoHost(force_N=5.5e10).start()   # the CRC-16 residual case of the issue: a FORCE of 5.5e10 N
+    tr = UdpTransport(("127.0.0.1", 0), host.address)
+    con = VirtualConsole(tr, ConsoleProfile(), Motion("push", 0.2))
+    log = con.run(0.2)
+    tr.close()
+    host.stop()
+    assert log.corrupt >= 150 and log.received == 0
+    assert max(abs(x[2]) for x in con.trace) == 0.0 and log.host_lost
