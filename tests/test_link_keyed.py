@@ -1,0 +1,140 @@
+"""Keyed link mode (issue 14): HMAC-SHA256 tag per frame, replay window, --insecure, test vectors."""
+
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from vascsim.core.modelfile import CalibratedModel
+from vascsim.core.params import Params
+from vascsim.hardware.console import Motion, VirtualConsole
+from vascsim.hardware.keys import LINK_LABEL, subkey
+from vascsim.hardware.profile import ConsoleProfile
+from vascsim.hardware.protocol import CLUTCH, Force, LinkKey, State, StreamDecoder, encode
+from vascsim.hardware.transport import UdpTransport
+from vascsim.runtime.server import Server
+
+KEY = bytes(range(32))
+# docs/protocol.md, keyed mode test vectors (link key = bytes 00..1f)
+KEYED_VECTORS = [
+    (State(0x01, 1, 1000, 12345, -7, ctr=1), b"C"),
+    (Force(0x01, 1, 0.5, 250, ctr=1), b"H"),
+]
+
+
+def test_keyed_vectors_match_the_docs():
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "protocol.md").read_text()
+    for msg, d in KEYED_VECTORS:
+        wire = encode(msg, LinkKey(KEY, d)).hex()
+        assert wire in doc
+        rx = StreamDecoder(key=LinkKey(KEY, b"H" if d == b"C" else b"C"))
+        (got,) = rx.feed(bytes.fromhex(wire))
+        assert got == msg and got.ctr == msg.ctr
+    assert subkey(bytes.fromhex("00" * 32), LINK_LABEL).hex() in doc
+
+
+def test_tag_checks_direction_key_and_every_bit():
+    tx = LinkKey(KEY, b"C")
+    wire = encode(State(1, 5, 5000, 100, 0, ctr=99), tx)
+    assert StreamDecoder(key=LinkKey(KEY, b"H")).feed(wire)            # host receives console frames
+    assert not StreamDecoder(key=LinkKey(KEY, b"C")).feed(wire)        # a reflected frame is refused
+    other = StreamDecoder(key=LinkKey(bytes(32), b"H"))
+    assert not other.feed(wire) and other.stats["auth"] == 1
+    plain = StreamDecoder(key=LinkKey(KEY, b"H"))
+    assert not plain.feed(encode(State(1, 5, 5000, 100, 0))) and plain.stats["auth"] + plain.stats["length"] >= 1
+    from vascsim.hardware.protocol import cobs_decode, crc16_ccitt_false, frame
+    raw = cobs_decode(wire[:-1])[:-2]
+    for i in range(len(raw) * 8):                      # flip any bit, even with a correct CRC: refused
+        b = bytearray(raw)
+        b[i // 8] ^= 1 << (i % 8)
+        dec = StreamDecoder(key=LinkKey(KEY, b"H"))
+        assert dec.feed(frame(bytes(b))) == [] and crc16_ccitt_false(bytes(b)) is not None
+
+
+def _keyed_pair(paper_vessel, **kw):
+    host = UdpTransport(("127.0.0.1", 0), key=LinkKey(KEY, b"H"))
+    srv = Server(CalibratedModel(paper_vessel, Params(), "paper"), host, ConsoleProfile(), **kw)
+    stop = threading.Event()
+    th = threading.Thread(target=srv.serve, kwargs={"duration_s": 10, "status_interval_s": 0, "stop": stop},
+                          daemon=True)
+    th.start()
+    return srv, host, stop, th
+
+
+def test_keyed_session_end_to_end_and_replays_refused(paper_vessel):
+    srv, host, stop, th = _keyed_pair(paper_vessel)
+    tr = UdpTransport(("127.0.0.1", 0), host.address, key=LinkKey(KEY, b"C"))
+    sent_raw = []
+    orig = tr.send_raw
+
+    def capture(data, to=None):
+        sent_raw.append(data)
+        orig(data, to)
+    tr.send_raw = capture
+    log = VirtualConsole(tr, ConsoleProfile(), Motion("push", 0.5)).run(0.5)
+    assert log.received >= 0.97 * log.sent and not log.host_lost
+    time.sleep(0.1)
+    n = srv.stats.frames
+    for raw in sent_raw[-50:]:                  # replayed from the console's own address
+        orig(raw)
+    time.sleep(0.2)
+    assert srv.stats.frames == n and srv.stats.replays == 50
+    plain = UdpTransport(("127.0.0.1", 0), host.address)   # unkeyed frames: refused
+    plain.send(State(CLUTCH, 1, 1000, 100, 0))
+    time.sleep(0.1)
+    assert host.decoder.stats["auth"] >= 1 and srv.stats.frames == n
+    stop.set()
+    th.join()
+    for t in (tr, plain, host):
+        t.close()
+
+
+def test_replayed_old_session_cannot_bind_after_timeout(paper_vessel):
+    srv, host, stop, th = _keyed_pair(paper_vessel, session_timeout_s=0.1)
+    tx = LinkKey(KEY, b"C")
+    old = UdpTransport(("127.0.0.1", 0), host.address, key=tx)
+    for k in range(5):
+        old.send(State(CLUTCH, k, k * 1000, 100, 0, ctr=1000 + k))
+    time.sleep(0.3)                            # the session timed out
+    evil = UdpTransport(("127.0.0.1", 0), host.address, key=tx)
+    evil.send_raw(encode(State(CLUTCH, 2, 2000, 100, 0, ctr=1002), tx))  # a recorded frame of that session
+    time.sleep(0.1)
+    assert srv.peer == old.address and srv.stats.replays == 1
+    stop.set()
+    th.join()
+    for t in (old, evil, host):
+        t.close()
+
+
+def test_console_refuses_replayed_force_with_the_right_seq():
+    from vascsim.hardware.echo import EchoHost
+
+    host = EchoHost(force_N=1.0)
+    host.tr.close()
+    host.tr = UdpTransport(("127.0.0.1", 0), key=LinkKey(KEY, b"H"))
+    host.paused = True
+    host.start()
+    tr = UdpTransport(("127.0.0.1", 0), host.address, key=LinkKey(KEY, b"C"))
+    con = VirtualConsole(tr, ConsoleProfile(), Motion("push", 0.2))
+
+    def tick(c, k, t):   # a FORCE with the right seq but the counter of an older STATE (a replay)
+        host.tr.send(Force(1, c.seq, 2.0, 1000, ctr=c.ctr - 70000), tr.address)
+    log = con.run(0.2, on_tick=tick)
+    host.stop()
+    tr.close()
+    assert log.unsolicited >= 150 and log.received == 0 and con.coil.last_valid_s is None
+
+
+def test_non_loopback_bind_needs_key_or_insecure(paper_vessel, tmp_path):
+    mp = tmp_path / "m.json"
+    CalibratedModel(paper_vessel, Params(), "paper").save(mp)
+    base = [sys.executable, "-m", "vascsim", "serve", "--model", str(mp), "--duration-s", "0.1",
+            "--status-interval-s", "0"]
+    r = subprocess.run(base + ["--udp", "0.0.0.0:0"], capture_output=True, text=True)
+    assert r.returncode == 2 and "--insecure" in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run(base + ["--udp", "0.0.0.0:0", "--insecure"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
