@@ -12,7 +12,7 @@ from vascsim.hardware.console import Motion, VirtualConsole
 from vascsim.hardware.keys import LINK_LABEL, load_key, subkey
 from vascsim.hardware.profile import ConsoleProfile
 from vascsim.hardware.protocol import LinkKey
-from vascsim.hardware.transport import SerialTransport, UdpTransport, is_loopback, parse_hostport
+from vascsim.hardware.transport import SerialTransport, UdpTransport, is_loopback, parse_hostport, resolve
 
 
 def console_main(a) -> int:
@@ -20,6 +20,7 @@ def console_main(a) -> int:
     key = LinkKey(subkey(load_key(a.key), LINK_LABEL), b"C") if a.key else None
     if a.udp:
         host, port = parse_hostport(a.udp)
+        resolve(host, port)  # a clear error for a name that does not resolve
         if not is_loopback(host) and key is None and not a.insecure:
             raise InputError(f"{host} is not a loopback address: give --key FILE (keyed link) or --insecure",
                              field="--udp")

@@ -8,7 +8,7 @@ from vascsim.core.errors import InputError
 from vascsim.hardware.keys import LINK_LABEL, load_key, subkey
 from vascsim.hardware.profile import ConsoleProfile
 from vascsim.hardware.protocol import LinkKey
-from vascsim.hardware.transport import SerialTransport, UdpTransport, is_loopback, parse_hostport
+from vascsim.hardware.transport import SerialTransport, UdpTransport, is_loopback, parse_hostport, resolve
 from vascsim.runtime.modelload import load_model
 from vascsim.runtime.server import Server
 
@@ -23,6 +23,7 @@ def serve_main(a) -> int:
     link_key = LinkKey(subkey(key, LINK_LABEL), b"H") if key else None
     if a.udp:
         host, port = parse_hostport(a.udp)
+        resolve(host, port)  # a clear error for a name that does not resolve
         if not is_loopback(host) and link_key is None and not a.insecure:
             raise InputError(f"{host} is not a loopback address: anyone on the network could steer the force; "
                              "give --key FILE (keyed link) or --insecure", field="--udp")

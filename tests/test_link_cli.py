@@ -1,0 +1,118 @@
+"""One line and exit 2 for every bad input of issue 14; recordings; the console's exit code."""
+
+import socket
+import subprocess
+import sys
+import threading
+
+import pytest
+
+from vascsim.core.errors import InputError
+from vascsim.core.modelfile import CalibratedModel
+from vascsim.core.params import Params
+from vascsim.hardware.transport import UdpTransport, parse_hostport
+
+
+def _run(*args, timeout=60):
+    return subprocess.run([sys.executable, "-m", "vascsim", *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture
+def model_path(paper_vessel, tmp_path):
+    p = tmp_path / "m.json"
+    CalibratedModel(paper_vessel, Params(), "paper").save(p)
+    return str(p)
+
+
+def _one_line_exit_2(r, *words):
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    for w in words:
+        assert w in r.stderr
+
+
+def test_parse_hostport_ipv6_and_errors():
+    assert parse_hostport("[::1]:5000") == ("::1", 5000)
+    assert parse_hostport(":7") == ("127.0.0.1", 7)
+    for bad in ("::1:5000", "[::1]5000", "host:http", "h:70000"):
+        with pytest.raises(InputError):
+            parse_hostport(bad)
+
+
+def test_ipv6_loopback_link_works():
+    if not socket.has_ipv6:
+        pytest.skip("no IPv6")
+    try:
+        a = UdpTransport(("::1", 0))
+    except InputError:
+        pytest.skip("no IPv6 loopback here")
+    from vascsim.hardware.protocol import State
+    b = UdpTransport(("", 0), a.address)
+    b.send(State(1, 2, 3, 4, 5))
+    got = a.recv(0.5)
+    assert got and got[0][0] == State(1, 2, 3, 4, 5) and got[0][1] == b.address
+    a.close()
+    b.close()
+
+
+def test_serve_bad_addresses_one_line_exit_2(model_path):
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(("127.0.0.1", 0))
+    port = busy.getsockname()[1]
+    common = ["serve", "--model", model_path, "--duration-s", "0.1", "--status-interval-s", "0"]
+    _one_line_exit_2(_run(*common, "--udp", f"127.0.0.1:{port}"), "in use")
+    busy.close()
+    _one_line_exit_2(_run(*common, "--udp", "no-such-host.invalid:5000"), "cannot resolve")
+    _one_line_exit_2(_run(*common, "--udp", "192.0.2.1:5000", "--insecure"), "not an address of this machine")
+    _one_line_exit_2(_run(*common, "--udp", "[::]:0"), "--insecure")       # all interfaces: needs a key
+    _one_line_exit_2(_run(*common, "--udp", "::1:5000"), "brackets")
+    r = _run(*common, "--udp", "[::]:0", "--insecure")
+    assert r.returncode in (0, 2) and "Traceback" not in r.stderr        # 2 only where IPv6 is off
+
+
+def test_record_refuses_to_overwrite(model_path, tmp_path):
+    rec = tmp_path / "served.csv"
+    rec.write_text("precious\n" * 10)
+    _one_line_exit_2(_run("serve", "--model", model_path, "--udp", "127.0.0.1:0", "--record", str(rec),
+                          "--duration-s", "0.1"), "exists", "--overwrite")
+    assert rec.read_text() == "precious\n" * 10
+    r = _run("serve", "--model", model_path, "--udp", "127.0.0.1:0", "--record", str(rec), "--overwrite",
+             "--duration-s", "0.2", "--status-interval-s", "0")
+    assert r.returncode == 0, r.stderr
+    _one_line_exit_2(_run("console", "--udp", "127.0.0.1:9", "--record", str(rec), "--duration-s", "0.1"), "exists")
+
+
+def test_console_exits_non_zero_when_it_lost_its_host():
+    dead = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    dead.bind(("127.0.0.1", 0))
+    r = _run("console", "--udp", f"127.0.0.1:{dead.getsockname()[1]}", "--duration-s", "0.3")
+    dead.close()
+    assert r.returncode == 1 and "lost the host" in r.stderr and "Traceback" not in r.stderr
+    _one_line_exit_2(_run("console", "--udp", "no-such-host.invalid:5000", "--duration-s", "0.1"), "cannot resolve")
+
+
+def test_served_recording_has_physical_and_rendered_force(paper_vessel, tmp_path):
+    from vascsim.core.session import read_session
+    from vascsim.hardware.console import Motion, VirtualConsole
+    from vascsim.hardware.profile import ConsoleProfile
+    from vascsim.runtime.evaluator import Evaluator
+    from vascsim.runtime.server import Server
+
+    model = CalibratedModel(paper_vessel, Params(), "paper")
+    host = UdpTransport(("127.0.0.1", 0))
+    srv = Server(model, host, ConsoleProfile(), record=str(tmp_path / "served.csv"))   # default gains (300)
+    stop = threading.Event()
+    th = threading.Thread(target=srv.serve, kwargs={"duration_s": 5, "status_interval_s": 0, "stop": stop})
+    th.start()
+    tr = UdpTransport(("127.0.0.1", 0), host.address)
+    VirtualConsole(tr, ConsoleProfile(), Motion("push", 0.5, speed_m_s=0.02)).run(0.5)
+    stop.set()
+    th.join()
+    tr.close()
+    host.close()
+    s = read_session(tmp_path / "served.csv")
+    ev = Evaluator(model)
+    phys = [ev.evaluate(d, v, a)[3] for d, v, a in zip(s.depth_m, s.velocity_m_s, s.angle_rad)]
+    assert s.force_N == pytest.approx(phys, rel=1e-6, abs=1e-12)
+    rendered = s.extra["rendered_force_N"]
+    assert abs(rendered).max() > 50 * abs(s.force_N).max()   # gains of 300 on the blood-flow forces
