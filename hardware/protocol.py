@@ -59,18 +59,17 @@ def cobs_encode(data: bytes) -> bytes:
 
 def cobs_decode(data: bytes) -> bytes | None:
     """Decode one COBS block (without the 0x00 delimiter); None if malformed."""
+    if 0 in data:           # one C-speed scan instead of one per block
+        return None
     out = bytearray()
     i = 0
     n = len(data)
     while i < n:
         code = data[i]
         end = i + code
-        if code == 0 or end > n:
+        if end > n:
             return None
-        block = data[i + 1:end]
-        if 0 in block:
-            return None
-        out += block
+        out += data[i + 1:end]
         i = end
         if code < 0xFF and i < n:
             out.append(0)

@@ -12,13 +12,15 @@ import ipaddress
 import select
 import socket
 import struct
+import sys
 import time
 
 from vascsim.core.errors import InputError
 from vascsim.hardware.protocol import MAX_WIRE, LinkKey, StreamDecoder, encode
 
 DEFAULT_BAUD = 921_600
-_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", None)
+# kernel receive time stamps (Linux: SO_TIMESTAMPNS = SCM_TIMESTAMPNS = 35, struct timespec; Python lacks the name)
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 _TS = struct.Struct("@qq")
 
 

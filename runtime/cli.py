@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 
 from vascsim.core.errors import InputError
 from vascsim.hardware.keys import LINK_LABEL, load_key, subkey
@@ -50,8 +52,13 @@ def serve_main(a) -> int:
         from vascsim.views.rerun_views import LiveView  # imported only when asked for: the loop stays lean
 
         live = LiveView(srv, model.vessel, a.view_rate_hz, save=a.view_save)
+    stop = threading.Event()
     try:
-        stats = srv.serve(a.duration_s, a.status_interval_s)
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())  # terminate: stop between frames, print the summary
+    except ValueError:
+        pass  # not the main thread
+    try:
+        stats = srv.serve(a.duration_s, a.status_interval_s, stop)
     except KeyboardInterrupt:
         stats = srv.stats
     if live is not None:

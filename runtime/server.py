@@ -28,7 +28,12 @@ from vascsim.runtime.haptics import HapticMap, HardLimits, Safety
 from vascsim.runtime.velocity import VelocityFilter
 
 END_STOP_N_M = 200.0   # a virtual end stop beyond the route's end (N/m of overshoot), before the clamp
-SPIN_WINDOW_S = 0.05   # adaptive loop: keep spinning this long after the last frame, then block
+# Adaptive loop (default): the console sends at a steady rate, so the next STATE is expected one period after the
+# last. Block (select) until SPIN_LEAD before that, then spin until it comes or SPIN_TAIL after the expected time
+# has passed, then block again. A frame that comes early wakes the select at once. A core is busy only around
+# each expected frame (a fraction of the period), not all the time.
+SPIN_LEAD_S = 150e-6
+SPIN_TAIL_S = 300e-6
 BLOCK_TIMEOUT_S = 0.02
 
 
@@ -387,6 +392,8 @@ class Server:
         next_check = t0 + 1.0
         always = self.spin is True
         never = self.spin is False
+        period = 1e-3          # estimated frame period (s), an average of the last intervals
+        last_frame = -1e9
         gc.collect()
         gc.freeze()          # everything built so far is never scanned again
         gc_was = gc.isenabled()
@@ -398,15 +405,32 @@ class Server:
                     break
                 if stop is not None and stop.is_set():
                     break
-                spinning = always or (not never and now - self._last_rx < SPIN_WINDOW_S)
-                batch = tr.recv(0.0 if spinning else BLOCK_TIMEOUT_S)
+                if always:
+                    timeout = 0.0
+                elif never:
+                    timeout = BLOCK_TIMEOUT_S
+                else:
+                    expect = last_frame + period
+                    wait = expect - SPIN_LEAD_S - now
+                    if wait > 0.0:
+                        timeout = wait if wait < BLOCK_TIMEOUT_S else BLOCK_TIMEOUT_S
+                    elif now < expect + SPIN_TAIL_S:
+                        timeout = 0.0                      # spin around the expected arrival
+                    else:
+                        timeout = BLOCK_TIMEOUT_S          # late or idle: block
+                batch = tr.recv(timeout)
                 if batch:
                     t_recv = pc()
-                    self._last_rx = t_recv
+                    n_before = self.stats.frames
                     for msg, addr in batch:
                         self.on_message(msg, addr, t_recv)
-                    if stamps and len(batch) == 1 and tr.rx_ns:
-                        self.stats.server_share_us.add((time.time_ns() - tr.rx_ns) * 1e-3)
+                    if self.stats.frames != n_before:      # a STATE of the session was answered
+                        gap = t_recv - last_frame
+                        if 2e-5 < gap < 0.05:
+                            period += 0.1 * (gap - period)
+                        last_frame = t_recv
+                        if stamps and len(batch) == 1 and tr.rx_ns:
+                            self.stats.server_share_us.add((time.time_ns() - tr.rx_ns) * 1e-3)
                 if status_interval_s > 0 and now >= next_status:
                     bad = self.stats.bad(tr.decoder.stats)
                     rate = (bad - last_bad) / max(now - last_status, 1e-9)
