@@ -74,6 +74,24 @@ def main():
     res["watchdog_bound_s"] = p.watchdog_timeout_s + 1.0 / p.frame_rate_hz
     print(f"coil zero after the last FORCE: {[round(x * 1e3, 2) for x in wd]} ms (bound: timeout + one frame = "
           f"{res['watchdog_bound_s'] * 1e3:.1f} ms)")
+    # forged FORCE frames from another address to a console whose host is gone (issue 14: coil held at 1.2 A)
+    dead = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    dead.bind(("127.0.0.1", 0))
+    evil = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    from vascsim.hardware.protocol import FORCE_ENABLED, Force, encode
+    tr = UdpTransport(("127.0.0.1", 0), dead.getsockname())
+    con = VirtualConsole(tr, ConsoleProfile(), Motion("push", 1.0))
+
+    def forge(c, k, t):
+        for s_ in (c.seq - 1, c.seq):
+            evil.sendto(encode(Force(FORCE_ENABLED, s_ & 0xFFFF, 2.4, 1200)), tr.address)
+    log = con.run(1.0, on_tick=forge)
+    res["forged_force"] = {"forged_frames": 2 * log.sent, "taken": log.received,
+                           "max_coil_current_A": max(abs(x[2]) for x in con.trace), "host_lost": log.host_lost}
+    print(f"forged FORCE from another address: {log.received} of {2 * log.sent} taken, coil max "
+          f"{res['forged_force']['max_coil_current_A']} A, host lost: {log.host_lost}")
+    for x in (tr, dead, evil):
+        x.close()
     write("protocol_udp", res, a.out)
 
 

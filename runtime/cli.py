@@ -16,6 +16,8 @@ from vascsim.runtime.server import Server
 
 
 def serve_main(a) -> int:
+    if not a.session_timeout_s > 0:
+        raise InputError("must be positive", field="--session-timeout-s")
     key = load_key(a.key) if a.key else None
     model_key = load_key(a.model_key, "--model-key") if a.model_key else key
     if a.require_signature and model_key is None:
