@@ -108,6 +108,7 @@ class Checker:
         self.n = self.exceptions = self.false_frames = self.frames = self.valid_found = 0
         self.keyed_frames = self.server_answers = self.false_answers = 0
         self.first_exception = None
+        self.first_false = None
 
     def __call__(self, data: bytes) -> None:
         self.n += 1
@@ -117,6 +118,11 @@ class Checker:
             self.exceptions += 1
             if self.first_exception is None:
                 self.first_exception = f"{type(e).__name__}: {e} on {data[:80].hex()}"
+
+    def _false(self, data: bytes, where: str, m) -> None:
+        self.false_frames += 1
+        if self.first_false is None:
+            self.first_false = f"{where}: {m!r} from {data.hex()}"
 
     def _check(self, data: bytes) -> None:
         ref = ref_frames(data)
@@ -130,15 +136,15 @@ class Checker:
         for m in got:
             hit = next((i for i, p in enumerate(pool) if _same(m, p)), None)
             if hit is None:
-                self.false_frames += 1
+                self._false(data, "stream", m)
             else:
                 pool.pop(hit)
         # (2) one datagram, unkeyed and keyed
         dg = self.SD().decode_datagram(data)
-        dref = ref_frames(data) if data.count(0) == 1 and data.endswith(b"\x00") and len(data) <= 65 else []
+        dref = ref_frames(data) if data.count(0) == 1 and data.endswith(b"\x00") and len(data) <= 64 else []
         for m in dg:
             if not any(_same(m, p) for p in dref):
-                self.false_frames += 1
+                self._false(data, "datagram", m)
         kd = self.keyed_dec.decode_datagram(data)
         self.keyed_frames += len(kd)
         for m in kd:   # a keyed frame must hold a payload + trailer whose tag verifies: check independently
@@ -149,7 +155,7 @@ class Checker:
                 if hmac.compare_digest(hmac.digest(KEY, b"C" + body + c, "sha256")[:16], tag) and _same(m, body):
                     ok = True
             if not ok:
-                self.false_frames += 1
+                self._false(data, "keyed", m)
         # (3) the server's input path: what the transport hands over, then binding and handling
         before = self.answers
         t = time.perf_counter()
@@ -217,7 +223,7 @@ def main():
                "false_frames": ck.false_frames, "false_server_answers": ck.false_answers,
                "frames_decoded": ck.frames, "valid_frames_in_inputs": ck.valid_found,
                "keyed_frames_accepted": ck.keyed_frames, "server_answers": ck.server_answers,
-               "first_exception": ck.first_exception}
+               "first_exception": ck.first_exception, "first_false_frame": ck.first_false}
         print(f"{engine}: {ck.n} inputs in {res['seconds']:.0f} s: {ck.exceptions} exceptions, {ck.false_frames} false "
               f"frames, {ck.false_answers} false answers; {ck.frames} frames decoded ({ck.valid_found} valid frames "
               f"really in the inputs), {ck.keyed_frames} keyed accepted, {ck.server_answers} server answers")

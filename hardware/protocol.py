@@ -21,6 +21,7 @@ TRAILER_BYTES = CTR_BYTES + TAG_BYTES
 # Anything longer is not a frame: a datagram (or a run between delimiters) over MAX_WIRE bytes is dropped
 # before any decoding ("oversize"), so bad input costs at most a length check per byte it brings.
 MAX_WIRE = 64
+MIN_BLOCK = 11  # the smallest frame between delimiters: 8-byte payload + 2 CRC + 1 COBS
 T_STATE, T_FORCE, T_HELLO, T_ERROR, T_HEARTBEAT = 0x01, 0x02, 0x10, 0x11, 0x12
 
 # STATE flags
@@ -273,8 +274,10 @@ class StreamDecoder:
 
     def __init__(self, max_frame: int = MAX_WIRE, key: LinkKey | None = None):
         self.buf = bytearray()
-        self.max_frame = max_frame
+        self.max_frame = max_frame          # the longest frame on the wire, its 0x00 included
+        self.max_block = max_frame - 1
         self.key = key
+        self._skip = False                  # inside an over-long run: discard up to the next 0x00
         self.stats = {"frames": 0, "cobs": 0, "crc": 0, "length": 0, "type": 0, "overflow": 0, "auth": 0,
                       "oversize": 0}
 
@@ -291,18 +294,27 @@ class StreamDecoder:
             self._keep(data)
             return out
         head = data[:z]
-        if self.buf:
-            if len(self.buf) + len(head) <= self.max_frame:
+        if self._skip:                      # the end of an over-long run: never decode a suffix of it
+            head = b""
+            self._skip = False
+        elif self.buf:
+            if len(self.buf) + len(head) <= self.max_block:
                 head = bytes(self.buf) + head
             else:
                 self.stats["overflow"] += 1
                 head = b""
-            self.buf.clear()
+        self.buf.clear()
         last = data.rfind(b"\x00")
         blocks = [head] if head else []
         if last > z:
-            blocks += filter(None, _DELIMS.split(data[z + 1:last]))  # runs of 0x00 split in C, not per byte
+            mid = data[z + 1:last]
+            # split in C, not per byte: a regular expression where 0x00 is dense (runs), bytes.split elsewhere
+            blocks += _DELIMS.split(mid) if mid.count(0) * 8 > len(mid) else mid.split(b"\x00")
         for block in blocks:
+            if len(block) < MIN_BLOCK:      # shorter than the smallest frame: no decoding
+                if block:
+                    self.stats["length"] += 1
+                continue
             msg = self._decode_block(block)
             if msg is not None:
                 out.append(msg)
@@ -310,16 +322,17 @@ class StreamDecoder:
         return out
 
     def _keep(self, tail: bytes) -> None:
-        if not tail:
+        if not tail or self._skip:
             return
-        if len(self.buf) + len(tail) > self.max_frame:
+        if len(self.buf) + len(tail) > self.max_block:
             self.stats["overflow"] += 1
             self.buf.clear()
+            self._skip = True
         else:
             self.buf += tail
 
     def _decode_block(self, block: bytes):
-        if len(block) > self.max_frame:
+        if len(block) > self.max_block:
             self.stats["overflow"] += 1
             return None
         raw = cobs_decode(block)
@@ -351,7 +364,7 @@ class StreamDecoder:
         """One UDP datagram holds one whole frame: longer than MAX_WIRE, no 0x00 at its end, or a 0x00 inside is
         dropped (counted) before decoding; nothing is carried into the next datagram."""
         n = len(data)
-        if n > self.max_frame + 1:
+        if n > self.max_frame:
             self.stats["oversize"] += 1
             return []
         data = bytes(data)

@@ -82,9 +82,11 @@ def test_decoder_counts_bad_frames():
     bad_crc = bytearray(encode(State(1, 1, 1, 1, 1)))
     bad_crc[3] ^= 0x40
     wrong_type = encode(State(1, 1, 1, 1, 1))
-    unknown = cobs_encode(b"\x7f\x00\x01" + struct.pack("<H", crc16_ccitt_false(b"\x7f\x00\x01"))) + b"\x00"
+    body = b"\x7f\x00\x01\x02\x03\x04\x05\x06"
+    unknown = cobs_encode(body + struct.pack("<H", crc16_ccitt_false(body))) + b"\x00"
     dec.feed(bytes(bad_crc) + unknown + b"\x05\x01\x00" + os.urandom(500).replace(b"\x00", b"\x01"))
     assert dec.stats["crc"] >= 1 and dec.stats["type"] == 1 and dec.stats["overflow"] >= 1
+    assert dec.feed(wrong_type) == []          # glued to the over-long run: discarded up to its 0x00
     assert dec.feed(wrong_type) == [State(1, 1, 1, 1, 1)]
 
 

@@ -214,3 +214,23 @@ def test_console_rejects_an_impossible_force_as_corrupt():
     host.stop()
     assert log.corrupt >= 150 and log.received == 0
     assert max(abs(x[2]) for x in con.trace) == 0.0 and log.host_lost
+
+
+def test_no_frame_is_read_out_of_the_tail_of_an_over_long_run():
+    """Found by bench/fuzz_link.py: after an overflow the rest of the run, up to the next 0x00, is discarded."""
+    from vascsim.hardware.protocol import StreamDecoder, cobs_encode, crc16_ccitt_false
+
+    good = State(1, 2, 3, 4, 5)
+    raw = encode(good)
+    for chunk in (1, 3, 64, 70, 1000):
+        dec = StreamDecoder()
+        data = b"\x01" * 100 + raw
+        got = []
+        for i in range(0, len(data), chunk):
+            got += dec.feed(data[i:i + chunk])
+        assert got == [] and dec.stats["overflow"] >= 1
+        assert dec.feed(raw) == [good]          # resynchronised at the delimiter
+    block = cobs_encode(bytes(61) + b"\x00\x00")   # a 64-byte block: one more than the largest frame
+    assert len(block) == 64
+    assert StreamDecoder().decode_datagram(block + b"\x00") == []
+    assert crc16_ccitt_false(b"") == 0xFFFF
