@@ -253,10 +253,10 @@ class Server:
     def _foreign(self, addr, now: float) -> None:
         self.stats.foreign += 1
         seen = self._foreign_seen
-        n = seen.get(addr, 0) + 1
-        if len(seen) < 256 or addr in seen:
-            seen[addr] = n
-        if n == 1 or now - self._foreign_logged_at >= 1.0:  # each new address, then at most one line a second
+        new = addr not in seen and len(seen) < 256   # past 256 addresses: only the once-a-second line
+        if new or addr in seen:
+            seen[addr] = seen.get(addr, 0) + 1
+        if new or now - self._foreign_logged_at >= 1.0:  # each new address, then at most one line a second
             self._foreign_logged_at = now
             bound = _fmt(self.peer) if self.bound else "nobody yet"
             self.log(f"serve: dropped a frame from {_fmt(addr)} (session bound to {bound}; "

@@ -234,3 +234,17 @@ def test_no_frame_is_read_out_of_the_tail_of_an_over_long_run():
     assert len(block) == 64
     assert StreamDecoder().decode_datagram(block + b"\x00") == []
     assert crc16_ccitt_false(b"") == 0xFFFF
+
+
+def test_foreign_frames_are_logged_per_new_address_then_once_a_second(paper_vessel):
+    lines = []
+    srv = Server(CalibratedModel(paper_vessel, Params(), "paper"), UdpTransport(("127.0.0.1", 0)), ConsoleProfile(),
+                 log=lines.append)
+    st = State(CLUTCH, 0, 0, 100, 0)
+    assert srv.admit(st, ("127.0.0.1", 1), 0.0)
+    for k in range(1000):                      # 1000 spoofed source ports within half a second
+        assert not srv.admit(st, ("127.0.0.1", 2 + k), 0.5 * k / 1000)
+    assert srv.stats.foreign == 1000
+    assert sum("dropped a frame from 127.0.0.1:" in x for x in lines) <= 256 + 1
+    assert "127.0.0.1:2 " in lines[1] and "session bound to 127.0.0.1:1" in lines[1]
+    srv.tr.close()
