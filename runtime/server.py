@@ -35,6 +35,7 @@ END_STOP_N_M = 200.0   # a virtual end stop beyond the route's end (N/m of overs
 SPIN_LEAD_S = 150e-6
 SPIN_TAIL_S = 300e-6
 BLOCK_TIMEOUT_S = 0.02
+MAX_HAND_SPEED_M_S = 2.0   # 4x the console's force cut-off speed: no catheter is pushed faster
 
 
 class Ring:
@@ -79,6 +80,7 @@ class Stats:
     swaps_refused: int = 0
     foreign: int = 0        # frames from an address other than the bound peer
     replays: int = 0        # keyed mode: a frame counter that did not advance
+    implausible: int = 0    # STATE frames whose depth jumped faster than a hand can move
     bindings: int = 0
     latency_us: Ring = field(default_factory=Ring)       # user-space receive -> FORCE sent
     server_share_us: Ring = field(default_factory=Ring)  # kernel receive time stamp -> FORCE sent
@@ -177,6 +179,8 @@ class Server:
         self._swapping = False
         self._older = 0
         self._stale_run = 0
+        self._jump_run = 0
+        self._last_depth = None
         # session binding
         self.bound = False
         self.peer = None
@@ -189,6 +193,7 @@ class Server:
         self.latest = None  # (time_s, depth_m, drag_N, shear_N, contact_N, rendered_N), for a live view
 
     def _restart(self):
+        self._last_depth = None
         self.vel.reset()
         self.safety.last = 0.0
         self.last_time_us = None
@@ -338,18 +343,28 @@ class Server:
                     return
                 s.restarts += 1
                 self._restart()
-                dt = 1e-3
+                dt, adv = 1e-3, 0.0
             else:
                 if dtu > 100_000:  # a gap of more than 0.1 s: a stale link came back
                     dtu = 1000
-                self.time_s += dtu * 1e-6
-                dt = dtu * 1e-6
+                dt = adv = dtu * 1e-6
         else:
-            dt = 1e-3
+            dt, adv = 1e-3, 0.0
         self._stale_run = 0
-        self.last_seq, self.last_time_us = st.seq, st.time_us
         p = self.profile
         depth = p.depth_m(st.translation_count)
+        # a jump no hand can make (faster than MAX_HAND_SPEED_M_S): a corrupt frame that passed the CRC-16
+        # (1 in 65536 corrupted frames does), dropped unless it persists (then the console re-zeroed: follow it)
+        if self._last_depth is not None and abs(depth - self._last_depth) > max(1e-3, MAX_HAND_SPEED_M_S * dt):
+            self._jump_run += 1
+            if self._jump_run < 3:
+                s.implausible += 1
+                return
+            self._restart()
+        self._jump_run = 0
+        self._last_depth = depth
+        self.time_s += adv
+        self.last_seq, self.last_time_us = st.seq, st.time_us
         angle = p.angle_rad(st.rotation_count)
         v = self.vel.update(depth, self.time_s)
         drag, shear, contact, phys, seg, fl = self.evaluator.evaluate(depth, v, angle)

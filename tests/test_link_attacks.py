@@ -248,3 +248,21 @@ def test_foreign_frames_are_logged_per_new_address_then_once_a_second(paper_vess
     assert sum("dropped a frame from 127.0.0.1:" in x for x in lines) <= 256 + 1
     assert "127.0.0.1:2 " in lines[1] and "session bound to 127.0.0.1:1" in lines[1]
     srv.tr.close()
+
+
+def test_state_with_an_impossible_depth_jump_is_dropped_unless_it_persists(paper_vessel):
+    class Sink:
+        sent = []
+
+        def send(self, msg, to=None):
+            self.sent.append(msg)
+    srv = Server(CalibratedModel(paper_vessel, Params(), "paper"), Sink(), ConsoleProfile())
+    for k in range(5):
+        srv.handle(State(CLUTCH, k, k * 1000, 4000, 0), None, 0.0)
+    srv.handle(State(CLUTCH, 5, 5000, 4000 + 2_000_000, 0), None, 0.0)   # 10 m in 1 ms: a CRC-16 residual
+    assert len(Sink.sent) == 5 and srv.stats.implausible == 1
+    srv.handle(State(CLUTCH, 6, 6000, 4010, 0), None, 0.0)
+    assert len(Sink.sent) == 6 and srv.time_s == pytest.approx(6e-3)     # the dropped frame cost no time
+    for k in range(7, 10):                                                # a persistent jump: followed
+        srv.handle(State(CLUTCH, k, k * 1000, 900_000, 0), None, 0.0)
+    assert len(Sink.sent) == 7 and srv.stats.implausible == 3      # the third is taken
