@@ -266,3 +266,16 @@ def test_state_with_an_impossible_depth_jump_is_dropped_unless_it_persists(paper
     for k in range(7, 10):                                                # a persistent jump: followed
         srv.handle(State(CLUTCH, k, k * 1000, 900_000, 0), None, 0.0)
     assert len(Sink.sent) == 7 and srv.stats.implausible == 3      # the third is taken
+
+
+def test_default_loop_blocks_when_idle_and_spin_mode_does_not(paper_vessel):
+    model = CalibratedModel(paper_vessel, Params(), "paper")
+    cpu = {}
+    for spin in (None, True):
+        host = UdpTransport(("127.0.0.1", 0))
+        srv = Server(model, host, ConsoleProfile(), spin=spin)
+        c0 = time.thread_time()
+        srv.serve(duration_s=0.5, status_interval_s=0)
+        cpu[spin] = time.thread_time() - c0
+        host.close()
+    assert cpu[None] < 0.1 and cpu[True] > 2 * cpu[None]
