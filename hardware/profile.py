@@ -7,7 +7,8 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 from vascsim.core.errors import InputError
-from vascsim.core.jsonio import read_json, write_json
+from vascsim.core.jsonio import write_json
+from vascsim.hardware.safejson import read_json_strict
 from vascsim.hardware.protocol import Hello
 
 
@@ -49,7 +50,7 @@ class ConsoleProfile:
     def load(cls, path: str | Path | None) -> "ConsoleProfile":
         if path is None:
             return cls()
-        doc = read_json(path)
+        doc = read_json_strict(path, "console profile")
         if not isinstance(doc, dict):
             raise InputError("a console profile is a JSON object", file=str(path))
         known = {f.name for f in fields(cls)}

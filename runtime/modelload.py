@@ -1,7 +1,7 @@
 """The serve's load boundary for model files: one clear InputError for anything wrong, never a traceback.
 
-``load_model`` reads the JSON itself (rejecting non-finite numbers such as 1e400, NaN, and nesting deeper than
-``MAX_DEPTH``), validates the ``haptic`` block (runtime/haptics.py), checks a keyed signature when a key is
+``load_model`` reads the JSON strictly (hardware/safejson.py: no 1e400, NaN or nesting deeper than 64 levels),
+validates the ``haptic`` block (runtime/haptics.py), checks a keyed signature when a key is
 given (required with ``require_signature``), then builds the CalibratedModel; an unexpected failure inside
 (a wrong type where an object belongs, ``vessel: null``) is turned into an InputError naming the file.
 
@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-import json
-import math
 from pathlib import Path
 
 from vascsim.core.errors import InputError
@@ -24,64 +22,17 @@ from vascsim.core.hashing import HASH_KEY, canonical_json
 from vascsim.core.jsonio import seal, write_json
 from vascsim.core.modelfile import CalibratedModel
 from vascsim.hardware.keys import MODEL_LABEL, subkey
+from vascsim.hardware.safejson import read_json_strict
 from vascsim.runtime.haptics import validate_haptic
 
 SIG_KEY = "signature"
 SIG_ALG = "hmac-sha256"
-MAX_DEPTH = 64
-MAX_BYTES = 256 << 20
-
-
-def _finite(text: str) -> float:
-    v = float(text)
-    if not math.isfinite(v):
-        raise ValueError(f"number {text} is out of range (not finite)")
-    return v
-
-
-def _constant(name: str):
-    raise ValueError(f"{name} is not allowed in vascsim JSON files")
-
-
-def _depth(doc, limit: int) -> int:
-    """Nesting depth, iteratively (no recursion), stopping past ``limit``."""
-    stack = [(doc, 1)]
-    deepest = 0
-    while stack:
-        x, d = stack.pop()
-        deepest = max(deepest, d)
-        if d > limit:
-            return d
-        if isinstance(x, dict):
-            stack.extend((v, d + 1) for v in x.values())
-        elif isinstance(x, list):
-            stack.extend((v, d + 1) for v in x)
-    return deepest
 
 
 def read_model_json(path: str | Path) -> dict:
-    path = Path(path)
-    f = str(path)
-    try:
-        if path.stat().st_size > MAX_BYTES:
-            raise InputError(f"larger than {MAX_BYTES >> 20} MiB: not a model file", file=f)
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError("file not found", file=f) from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read as UTF-8 text ({type(e).__name__})", file=f) from None
-    try:
-        doc = json.loads(text, parse_float=_finite, parse_constant=_constant)
-    except json.JSONDecodeError as e:
-        raise InputError(f"not valid JSON: {e.msg} (column {e.colno})", file=f, line=e.lineno) from None
-    except RecursionError:
-        raise InputError(f"JSON nested too deeply (more than {MAX_DEPTH} levels)", file=f) from None
-    except ValueError as e:
-        raise InputError(str(e), file=f) from None
-    if _depth(doc, MAX_DEPTH) > MAX_DEPTH:
-        raise InputError(f"JSON nested too deeply (more than {MAX_DEPTH} levels)", file=f)
+    doc = read_json_strict(path, "model file")
     if not isinstance(doc, dict):
-        raise InputError("a model file is a JSON object", file=f)
+        raise InputError("a model file is a JSON object", file=str(path))
     return doc
 
 

@@ -116,3 +116,11 @@ def test_served_recording_has_physical_and_rendered_force(paper_vessel, tmp_path
     assert s.force_N == pytest.approx(phys, rel=1e-6, abs=1e-12)
     rendered = s.extra["rendered_force_N"]
     assert abs(rendered).max() > 50 * abs(s.force_N).max()   # gains of 300 on the blood-flow forces
+
+
+def test_console_profile_bad_json_one_line(tmp_path, model_path):
+    p = tmp_path / "p.json"
+    for text in ("[" * 50000 + "]" * 50000, '{"max_force_N": 1e400}', '{"max_force_N": 5.0, "x": 1}'):
+        p.write_text(text)
+        _one_line_exit_2(_run("serve", "--model", model_path, "--udp", "127.0.0.1:0", "--console-profile", str(p),
+                              "--duration-s", "0.1"), str(p))
