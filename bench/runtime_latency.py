@@ -193,6 +193,7 @@ def main():
     ap.add_argument("--duration-s", type=float, default=20.0, help="seconds of each 1 kHz run")
     ap.add_argument("--sweep-s", type=float, default=2.0)
     ap.add_argument("--quick", action="store_true", help="short runs (a smoke test, not a measurement)")
+    ap.add_argument("--with-view", action="store_true", help="also 1 kHz with the live view saving a .rrd at 30 Hz")
     ap.add_argument("--out")
     a = ap.parse_args()
     if a.quick:
@@ -238,6 +239,11 @@ def main():
                   f"share p50 {r.get('server_share_p50_us', float('nan')):.1f} p99 "
                   f"{r.get('server_share_p99_us', float('nan')):.1f} us"
                   + (f"; flood {r['flood_rate_hz']:.0f}/s" if flood else ""))
+        if a.with_view:
+            runs_v = served_run(mp, 1000.0, a.duration_s, ("--view-save", str(Path(tmp) / "live.rrd")))
+            res["udp_1khz_with_live_view"] = runs_v
+            print(f"with the live view: rtt p50 {runs_v['rtt_p50_us']:.0f} p99 {runs_v['rtt_p99_us']:.0f} us, "
+                  f"lost {runs_v['lost']}")
         res["keyed_extra_rtt_p50_us"] = res["udp_1khz_keyed"]["rtt_p50_us"] - res["udp_1khz_default"]["rtt_p50_us"]
         # 3. rate sweep (default serve)
         res["sweep"] = []

@@ -269,13 +269,18 @@ def test_state_with_an_impossible_depth_jump_is_dropped_unless_it_persists(paper
 
 
 def test_default_loop_blocks_when_idle_and_spin_mode_does_not(paper_vessel):
+    import gc
+
     model = CalibratedModel(paper_vessel, Params(), "paper")
     cpu = {}
+    c0 = time.thread_time()
+    gc.collect()                      # serve() starts with one full collection: its cost, on this heap
+    gc_cost = time.thread_time() - c0
     for spin in (None, True):
         host = UdpTransport(("127.0.0.1", 0))
         srv = Server(model, host, ConsoleProfile(), spin=spin)
         c0 = time.thread_time()
-        srv.serve(duration_s=0.5, status_interval_s=0)
+        srv.serve(duration_s=1.0, status_interval_s=0)
         cpu[spin] = time.thread_time() - c0
         host.close()
-    assert cpu[None] < 0.1 and cpu[True] > 2 * cpu[None]
+    assert cpu[None] < 2 * gc_cost + 0.1 and cpu[True] - cpu[None] > 0.5
