@@ -117,11 +117,14 @@ def spin_client(port, rate_hz, seconds, key: LinkKey | None = None) -> dict:
             "rtt_p999_us": pct(ok, 99.9), "rtt_max_us": float(ok.max()) if ok.size else float("nan")}
 
 
+WARMUP_S = 1.5
+
+
 def served_run(model_path, rate_hz, seconds, extra=(), key_file=None, flood_hz=0.0) -> dict:
     port = free_port()
     extra = list(extra) + (["--key", str(key_file)] if key_file else [])
     proc = start_server(model_path, port, extra)
-    time.sleep(1.5)
+    time.sleep(WARMUP_S)
     flood = None
     if flood_hz:
         flood = subprocess.Popen([sys.executable, "-c", FLOOD, str(port), str(flood_hz), str(seconds + 0.5)],
@@ -196,8 +199,10 @@ def main():
     ap.add_argument("--with-view", action="store_true", help="also 1 kHz with the live view saving a .rrd at 30 Hz")
     ap.add_argument("--out")
     a = ap.parse_args()
+    global WARMUP_S
+    n_frames = 30_000
     if a.quick:
-        a.duration_s, a.sweep_s = 1.0, 0.5
+        a.duration_s, a.sweep_s, n_frames, WARMUP_S = 0.5, 0.3, 3000, 1.0
     sv = synth_vessel("paper")
     v = VesselModel.from_profile(sv.centreline_m, sv.segment_radius_m(30))
     model = CalibratedModel(v, Params(), "paper")
@@ -210,7 +215,8 @@ def main():
         # 1. in process
         ev = Evaluator(model)
         rng = np.random.default_rng(0)
-        d, vel, ang = rng.uniform(0, v.route_length_m, 50_000), rng.normal(0, 0.02, 50_000), rng.uniform(0, 6, 50_000)
+        ne = 5 * n_frames // 3
+        d, vel, ang = rng.uniform(0, v.route_length_m, ne), rng.normal(0, 0.02, ne), rng.uniform(0, 6, ne)
         ts = np.empty(len(d))
         pc = time.perf_counter
         for k in range(len(d)):
@@ -218,8 +224,8 @@ def main():
             ev.evaluate(d[k], vel[k], ang[k])
             ts[k] = pc() - t0
         res["evaluate_p50_us"], res["evaluate_p99_us"] = pct(ts * 1e6, 50), pct(ts * 1e6, 99)
-        plain = frame_path(model, None)
-        keyed = frame_path(model, subkey(load_key(kf), LINK_LABEL))
+        plain = frame_path(model, None, n_frames)
+        keyed = frame_path(model, subkey(load_key(kf), LINK_LABEL), n_frames)
         res["frame_path_p50_us"], res["frame_path_p99_us"] = pct(plain, 50), pct(plain, 99)
         res["keyed_frame_path_p50_us"], res["keyed_frame_path_p99_us"] = pct(keyed, 50), pct(keyed, 99)
         res["keyed_extra_per_frame_us"] = pct(keyed, 50) - pct(plain, 50)
