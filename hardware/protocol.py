@@ -41,10 +41,15 @@ def crc16_ccitt_false(data: bytes) -> int:
     return binascii.crc_hqx(data, 0xFFFF)
 
 
+_CODE = [bytes((n + 1,)) for n in range(254)]
+
+
 def cobs_encode(data: bytes) -> bytes:
     """COBS: every 0x00 replaced by the distance to the next; blocks of at most 254 data bytes."""
-    out = bytearray()
     parts = bytes(data).split(b"\x00")
+    if len(data) < 254:  # every frame: no block can reach 254 bytes, so each part just gets its length code
+        return b"".join([_CODE[len(p)] + p for p in parts])
+    out = bytearray()
     last = len(parts) - 1
     for j, block in enumerate(parts):
         while len(block) >= 254:
