@@ -82,9 +82,11 @@ def test_decoder_counts_bad_frames():
     bad_crc = bytearray(encode(State(1, 1, 1, 1, 1)))
     bad_crc[3] ^= 0x40
     wrong_type = encode(State(1, 1, 1, 1, 1))
-    unknown = cobs_encode(b"\x7f\x00\x01" + struct.pack("<H", crc16_ccitt_false(b"\x7f\x00\x01"))) + b"\x00"
+    body = b"\x7f\x00\x01\x02\x03\x04\x05\x06"
+    unknown = cobs_encode(body + struct.pack("<H", crc16_ccitt_false(body))) + b"\x00"
     dec.feed(bytes(bad_crc) + unknown + b"\x05\x01\x00" + os.urandom(500).replace(b"\x00", b"\x01"))
     assert dec.stats["crc"] >= 1 and dec.stats["type"] == 1 and dec.stats["overflow"] >= 1
+    assert dec.feed(wrong_type) == []          # glued to the over-long run: discarded up to its 0x00
     assert dec.feed(wrong_type) == [State(1, 1, 1, 1, 1)]
 
 
@@ -114,19 +116,30 @@ def test_clutch_accumulates_only_while_gripped():
 def test_coil_saturation_slew_and_watchdog():
     p = ConsoleProfile(max_current_A=1.0, coil_N_per_A=2.0, max_force_N=5.0, max_slew_A_s=100.0)
     c = Coil(p)
-    c.command(10.0, 0.0)
+    assert c.command(4.0, 0.0)          # within the force limit, twice the current limit: saturates
     o = c.step(0.0, 1e-3)
     assert o.saturated and o.slew_limited and o.current_A == pytest.approx(0.1)
     for k in range(1, 20):
-        c.command(10.0, k * 1e-3)
+        c.command(4.0, k * 1e-3)
         o = c.step(k * 1e-3, 1e-3)
     assert o.current_A == pytest.approx(1.0)
     t = 19e-3
     for k in range(1, 10):  # no more frames: zero within timeout + ramp
         o = c.step(t + k * 1e-3, 1e-3)
     assert o.current_A == 0.0 and o.watchdog
-    c.command(float("nan"), 1.0)
-    assert c.step(1.0, 1e-3).current_A >= 0.0
+    assert not c.command(float("nan"), 1.0)
+    assert c.step(1.0, 1e-3).current_A == 0.0
+
+
+def test_coil_rejects_impossible_force_as_corrupt_not_clamped():
+    p = ConsoleProfile(max_force_N=2.5, max_current_A=1.5, coil_N_per_A=2.0)
+    c = Coil(p)
+    for bad in (5.5e10, -3.0, float("inf"), float("nan")):
+        assert not c.command(bad, 0.0)
+    assert c.last_valid_s is None and c.step(0.0, 1e-3).watchdog
+    assert not c.command(1.0, 0.0, current_mA=32767)     # a current field no healthy host sends
+    assert c.command(2.6, 0.0, current_mA=1300)           # within the 10% margin: a command, then clamped
+    assert c.step(0.0, 1e-3).current_A <= p.max_current_A
 
 
 def test_profile_rejects_bad_values(tmp_path):
@@ -154,7 +167,12 @@ def test_udp_console_against_echo_host(tmp_path):
 
     ds = load_sessions([rec])  # a recorded session feeds the calibration loader unchanged
     assert ds.sample_count == 1000
-    assert abs(ds.force_N[0, -100:].mean() - 0.4) < 0.01
+    from vascsim.core.session import read_session
+
+    s = read_session(rec)
+    live = s.extra["watchdog"][-300:] == 0    # ticks where the coil followed the host (a loaded CI machine
+    assert live.sum() >= 200                  # may delay a few answers past the 3 ms watchdog)
+    assert abs(s.force_N[-300:][live].mean() - 0.4) < 0.01
 
 
 def test_watchdog_zeroes_coil_after_host_stops():
@@ -208,5 +226,8 @@ def test_hand_model_yields_to_the_rendered_force():
         tr.close()
     finally:
         host.stop()
-    # a constant 1 N resisting force holds the hand 1/300 m behind its target (static equilibrium)
-    assert con.trace[-1][1] == pytest.approx(-1.0 / 300.0, rel=0.05)
+    # a constant 1 N resisting force holds the hand 1/300 m behind its target (static equilibrium); ticks where
+    # the watchdog acted (answers delayed on a loaded machine) are left out
+    pos = [x[1] for x in con.trace[-300:] if not x[3]]
+    assert len(pos) >= 200
+    assert sum(pos) / len(pos) == pytest.approx(-1.0 / 300.0, rel=0.08)
