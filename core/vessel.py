@@ -34,6 +34,9 @@ class VesselModel:
       tangent, normal, binormal: (M, 3) unit Bishop frame at each sample.
       kappa_normal_1_m, kappa_binormal_1_m: (M,) Bishop curvatures k1 = T'.N, k2 = T'.B.
       name: a label. source: provenance of the mesh (sha256, path, units). build: build settings.
+      route: optional, where the route runs in the vessel tree: {"from_opening": int, "to_opening": int,
+        "inlet_opening": int | None, "opening_count": int, "junctions": [{"junction": int, "depth_m": float,
+        "radius_m": float, "point_m": [x, y, z]}, ...]} (junctions by increasing depth along the route).
     """
 
     segment_start_m: np.ndarray
@@ -50,6 +53,7 @@ class VesselModel:
     source: dict = field(default_factory=dict)
     build: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
+    route: dict | None = None
 
     def __post_init__(self):
         for f in ("segment_start_m", "segment_length_m", "segment_radius_m", "centreline_s_m", "centreline_m",
@@ -171,6 +175,9 @@ class VesselModel:
             bad(f"centreline length {self.centreline_s_m[-1]!r} m differs from the segments' total "
                 f"{self.route_length_m!r} m", "centreline.s_m")
 
+        if self.route is not None:
+            _validate_route(self.route, self.route_length_m, bad)
+
     # ---- file format --------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         doc = {
@@ -198,6 +205,8 @@ class VesselModel:
         }
         if self.extra:
             doc["extra"] = self.extra
+        if self.route is not None:
+            doc["route"] = self.route
         return seal(doc)
 
     @classmethod
@@ -232,7 +241,7 @@ class VesselModel:
                         arr("tangent"), arr("normal"), arr("binormal"), arr("kappa_normal_1_m"),
                         arr("kappa_binormal_1_m"), name=str(doc.get("name", "vessel")),
                         source=dict(doc.get("source", {})), build=dict(doc.get("build", {})),
-                        extra=dict(doc.get("extra", {})))
+                        extra=dict(doc.get("extra", {})), route=doc.get("route"))
         except KeyError as e:
             raise InputError(f"missing key {e.args[0]!r}", file=file, field=str(e.args[0])) from None
         except InputError as e:
@@ -275,3 +284,34 @@ def _first(mask) -> int | None:
 
 def _first_nonfinite(arr) -> int | None:
     return _first(~np.isfinite(np.asarray(arr, dtype=np.float64)))
+
+
+def _validate_route(route, length_m: float, bad) -> None:
+    """Check the optional route record (see VesselModel)."""
+    if not isinstance(route, dict):
+        bad("must be an object", "route")
+    for key in ("from_opening", "to_opening"):
+        v = route.get(key)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+            bad(f"must be a non-negative integer opening index, got {v!r}", f"route.{key}")
+    if route["from_opening"] == route["to_opening"]:
+        bad("the route must join two different openings", "route.to_opening")
+    v = route.get("inlet_opening")
+    if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 0):
+        bad(f"must be a non-negative integer or null, got {v!r}", "route.inlet_opening")
+    js = route.get("junctions", [])
+    if not isinstance(js, list):
+        bad("must be a list", "route.junctions")
+    last = -math.inf
+    for i, j in enumerate(js):
+        f = f"route.junctions[{i}]"
+        if not isinstance(j, dict):
+            bad("must be an object", f)
+        d, r = j.get("depth_m"), j.get("radius_m")
+        if not isinstance(d, (int, float)) or isinstance(d, bool) or not (0.0 <= d <= length_m * (1 + 1e-9)):
+            bad(f"depth must be a number within the route (0..{length_m:.6g} m), got {d!r}", f + ".depth_m")
+        if d < last:
+            bad("junctions must be listed by increasing depth", f + ".depth_m")
+        last = d
+        if not isinstance(r, (int, float)) or isinstance(r, bool) or not (r > 0 and math.isfinite(r)):
+            bad(f"radius must be a positive number, got {r!r}", f + ".radius_m")

@@ -328,52 +328,196 @@ def _smooth(points: np.ndarray, spacing: float, smooth_m: float) -> np.ndarray:
     return resample_uniform(dense, count)[1]
 
 
+def _other_branches(tree, route_pts: np.ndarray, lumen) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Segments (A, B) of the tree's centrelines that the route does not follow, and their lumen radii.
+
+    Medial paths through one lumen run together (within a few voxels); a tree point whose inscribed sphere
+    (radius: its distance to the wall) does not reach the route's centreline lies on another branch."""
+    from scipy.spatial import cKDTree
+
+    empty = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+    if tree is None or not tree.branches:
+        return empty
+    dense = resample_uniform(route_pts, max(50, int(arc_length(route_pts)[-1] / (0.25 * lumen.pitch))))[1]
+    kd = cKDTree(dense)
+    A, B, R = [], [], []
+    for br in tree.branches:
+        p = br["points_m"]
+        if len(p) < 2:
+            continue
+        if len(p) >= 5:
+            sm = np.stack([np.convolve(np.pad(p[:, j], 2, mode="edge"), np.ones(5) / 5, mode="valid")
+                           for j in range(3)], 1)
+            sm[0], sm[-1] = p[0], p[-1]
+            p = sm
+        d, _ = kd.query(p)
+        rq = np.maximum(lumen.radius_at(p), 0.5 * lumen.pitch)
+        other = d > np.maximum(2.5 * lumen.pitch, rq)
+        ok = other[:-1] & other[1:]
+        A.append(p[:-1][ok])
+        B.append(p[1:][ok])
+        R.append(0.5 * (rq[:-1] + rq[1:])[ok])
+    if not A:
+        return empty
+    return np.concatenate(A), np.concatenate(B), np.concatenate(R)
+
+
+class _BranchSlicer:
+    """Sections of the route's own lumen (Slicer.section with an owner rule).
+
+    A wall point belongs to the branch whose centreline is nearest in units of that branch's lumen radius,
+    d / r (the tube function by which VMTK groups a surface into branches): the route's centreline or one of
+    the other branches' (``others``: segments A, B and radii R from ``_other_branches``)."""
+
+    def __init__(self, slicer: Slicer, others, lumen, route_pts=None):
+        from scipy.spatial import cKDTree
+
+        self.slicer = slicer
+        self.active = lumen is not None and len(others[0]) > 0 and route_pts is not None
+        if self.active:
+            A, B, R = others
+            self.other_pts = np.concatenate([A, 0.5 * (A + B)])
+            self.other_r = np.concatenate([R, R])
+            self.kd_other = cKDTree(self.other_pts)
+            self.set_route(route_pts, lumen)
+
+    def set_route(self, route_pts, lumen):
+        from scipy.spatial import cKDTree
+
+        if not self.active:
+            return
+        dense = resample_uniform(route_pts, max(50, int(arc_length(route_pts)[-1] / (0.5 * lumen.pitch))))[1]
+        self.route_r = np.maximum(lumen.radius_at(dense), 0.5 * lumen.pitch)
+        self.kd_route = cKDTree(dense)
+
+    def owner(self, x):
+        d_own, i = self.kd_route.query(x)
+        d_oth, j = self.kd_other.query(x, k=4)
+        own = d_own / self.route_r[i]
+        oth = np.min(d_oth / self.other_r[j], axis=1)
+        return own <= oth
+
+    def section(self, p, t, reach):
+        return self.slicer.section(p, t, reach, self.owner if self.active else None)
+
+
+def _curvature(pts: np.ndarray) -> np.ndarray:
+    """|dT/ds| (1/m) of a polyline, by central differences (vectorised)."""
+    s = arc_length(pts)
+    d = np.gradient(pts, s, axis=0)
+    t = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+    return np.linalg.norm(np.gradient(t, s, axis=0), axis=1)
+
+
+def _limit_curvature(pts: np.ndarray, radius_m: np.ndarray, spacing: float, max_ratio: float = 1.0,
+                     iterations: int = 300) -> tuple[np.ndarray, int]:
+    """Smooth locally (Laplacian, ends fixed) where curvature * lumen radius exceeds ``max_ratio``.
+
+    Returns the points and the number of passes that changed something."""
+    passes = 0
+    w = max(2, int(round(float(np.max(radius_m)) / spacing)))
+    for _ in range(iterations):
+        bad = _curvature(pts) * radius_m > max_ratio
+        bad[[0, -1]] = False
+        if not bad.any():
+            break
+        grow = np.convolve(bad.astype(float), np.ones(2 * w + 1), mode="same") > 0
+        grow[[0, -1]] = False
+        lap = 0.5 * (pts[:-2] + pts[2:]) - pts[1:-1]
+        pts = pts.copy()
+        pts[1:-1][grow[1:-1]] += 0.5 * lap[grow[1:-1]]
+        passes += 1
+    return resample_uniform(pts, len(pts))[1], passes
+
+
+def pick_inlet(loaded: LoadedMesh) -> int | None:
+    """The inlet: the widest opening; among openings within 2% of the widest, the one farthest from the
+    centre of the other openings (the root of the tree rather than one of its leaves)."""
+    ops = loaded.openings
+    if not ops:
+        return None
+    rmax = max(o.radius_m for o in ops)
+    cand = [o.index for o in ops if o.radius_m >= 0.98 * rmax]
+    if len(cand) == 1 or len(ops) < 3:
+        return cand[0]
+    c = np.array([o.centroid_m for o in ops])
+
+    def isolation(i):
+        return float(np.linalg.norm(c[i] - np.delete(c, i, axis=0).mean(axis=0)))
+
+    return max(cand, key=isolation)
+
+
 def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_count: int | None = 30,
                  segment_length_m: float | None = None, start: int | None = None, end: int | None = None,
-                 refine_iterations: int = 3, name: str | None = None, progress=None) -> VesselModel:
-    """Build a segmented vessel model along one route of a surface mesh."""
-    loaded = load_mesh(mesh_path, units)
-    a, b, da, pred, _ = choose_route(loaded, start, end)
+                 refine_iterations: int = 3, name: str | None = None, progress=None,
+                 loaded: LoadedMesh | None = None) -> VesselModel:
+    """Build a segmented vessel model along one route of a surface mesh (or of an already loaded one)."""
+    if loaded is None:
+        loaded = load_mesh(mesh_path, units)
     mesh = loaded.mesh
-    # orient normals outward (checked against the first centreline), as the cross-sections need
+    lumen = tree = None
+    inlet = pick_inlet(loaded)
+    if len(loaded.openings) >= 2 and loaded.component_count == 1 and start is None and end is None:
+        start = inlet          # the default route starts at the inlet
+    a, b, da, pred, _ = choose_route(loaded, start, end)
     if b is None:
-        raw = np.zeros((2, 3))
         r_typ = a.radius_m
-    else:
-        raw = _band_centreline(mesh, a, b, da, pred)
-        r_typ = float(np.median([a.radius_m, b.radius_m]))
-    method = "geodesic bands + perpendicular sections"
-    if b is None or arc_length(raw)[-1] < 2.0 * (a.radius_m + b.radius_m) or len(raw) < 4:
-        # the openings are close on the surface: follow the lumen instead
         marched = _march_centreline(mesh, Slicer(mesh.vertices, mesh.faces, mesh.face_normals,
-                                                 mesh.face_adjacency), a, b)
+                                                 mesh.face_adjacency), a, None)
         if marched is None:
-            to = f"opening {b.index}" if b is not None else "its closed end"
-            raise InputError(f"could not follow the lumen from opening {a.index} to {to}: no tube-like part",
-                             file=loaded.path)
+            raise InputError(f"could not follow the lumen from opening {a.index} to its closed end: "
+                             f"no tube-like part", file=loaded.path)
         raw = marched
         method = "marching sections + perpendicular sections"
+    else:
+        from vascsim.geometry.lumen import Lumen
+
+        r_typ = float(np.median([a.radius_m, b.radius_m]))
+        lumen = Lumen(mesh.vertices, mesh.faces, loaded.openings)
+        if lumen.orient():
+            mesh.invert()
+            lumen = Lumen(mesh.vertices, mesh.faces, loaded.openings, pitch_m=lumen.pitch)
+            lumen.orient()
+            loaded.repairs.append("normals pointed inward: flipped them")
+        raw = lumen.path(a.index, b.index) if lumen.inside.any() else None
+        if raw is None or arc_length(raw)[-1] < 2.0 * max(a.radius_m, b.radius_m):
+            raise InputError(f"could not follow the lumen from opening {a.index} to opening {b.index}: "
+                             f"no tube-like part", file=loaded.path)
+        if inlet is not None and loaded.component_count == 1:
+            tree = lumen.tree(inlet)
+        method = "distance-field medial path + branch-cut perpendicular sections"
 
     spacing = max(r_typ / 2.0, arc_length(raw)[-1] / 400.0)
-    pts = _smooth(raw, spacing, 0.1 * r_typ)
-    fc = mesh.triangles_center
-    near = pts[np.argmin(((fc[:, None, :] - pts[None, ::max(1, len(pts) // 200), :]) ** 2).sum(-1), axis=1)
-               * max(1, len(pts) // 200)]
-    if np.sum(np.einsum("ij,ij->i", mesh.face_normals, fc - near)) < 0:
-        mesh.invert()
-        loaded.repairs.append("normals pointed inward: flipped them")
+    pts = _smooth(raw, spacing, (lumen.pitch if lumen is not None else 0.1 * r_typ))
+    if lumen is None:
+        fc = mesh.triangles_center
+        near = pts[np.argmin(((fc[:, None, :] - pts[None, ::max(1, len(pts) // 200), :]) ** 2).sum(-1), axis=1)
+                   * max(1, len(pts) // 200)]
+        if np.sum(np.einsum("ij,ij->i", mesh.face_normals, fc - near)) < 0:
+            mesh.invert()
+            loaded.repairs.append("normals pointed inward: flipped them")
     slicer = Slicer(mesh.vertices, mesh.faces, mesh.face_normals, mesh.face_adjacency)
+    others = _other_branches(tree, pts, lumen) if lumen is not None else (np.zeros((0, 3)),) * 2 + (np.zeros(0),)
+    bslicer = _BranchSlicer(slicer, others, lumen, pts)
     reach = 6.0 * max(o.radius_m for o in loaded.openings)
     for _ in range(refine_iterations):
         s = arc_length(pts)
         t, *_ = bishop_frames(pts, s)
         new = pts.copy()
         for k in range(1, len(pts) - 1):
-            sec = slicer.section(pts[k], t[k], reach)
+            sec = bslicer.section(pts[k], t[k], reach)
             # a centroid far off the point is a section through a branch zone: keep the point there
             if sec.valid and np.linalg.norm(sec.centroid_m - pts[k]) < 0.3 * math.sqrt(sec.area_m2 / math.pi):
                 new[k] = sec.centroid_m
         pts = _smooth(new, spacing, 0.02 * r_typ)
+        bslicer.set_route(pts, lumen)
+    curvature_passes = 0
+    if lumen is not None:
+        dense = resample_uniform(pts, max(len(pts), int(arc_length(pts)[-1] / (0.1 * r_typ))))[1]
+        pts, curvature_passes = _limit_curvature(dense, np.maximum(lumen.radius_at(dense), 0.5 * lumen.pitch),
+                                                 float(arc_length(dense)[-1]) / (len(dense) - 1))
+        bslicer.set_route(pts, lumen)
     s = arc_length(pts)
     length = float(s[-1])
     if segment_length_m is not None:
@@ -393,10 +537,12 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
     qp = np.stack([np.interp(q, s, pts[:, j]) for j in range(3)], 1)
     qt = np.stack([np.interp(q, s, t[:, j]) for j in range(3)], 1)
     area = np.full(q.shape, np.nan)
+    clipped = np.zeros(q.shape, dtype=bool)
     for k in range(len(q)):
-        sec = slicer.section(qp[k], qt[k], reach)
+        sec = bslicer.section(qp[k], qt[k], reach)
         if sec.valid:
             area[k] = sec.area_m2
+            clipped[k] = sec.clipped > 0
         if progress is not None:
             progress(k + 1, len(q))
     ok = np.isfinite(area)
@@ -404,18 +550,66 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
         raise InputError(f"only {ok.mean():.0%} of the cross-sections along the route are closed loops around "
                          f"the centreline: no tube-like part along the route from opening {a.index}",
                          file=loaded.path)
+    unclosed = {"count": int((~ok).sum()), "of": int(len(q)), "depth_ranges_m": _runs(q, ~ok)}
     if not ok.all():
         area[~ok] = np.interp(q[~ok], q[ok], area[ok])
-        loaded.repairs.append(f"{int((~ok).sum())} of {len(q)} cross-sections were not closed loops "
-                              f"(bifurcation or end zones): interpolated from neighbours")
+        loaded.repairs.append(
+            f"{int((~ok).sum())} of {len(q)} cross-sections were not closed loops around the centreline, at depths "
+            + ", ".join(f"{x * 1e3:.1f}-{y * 1e3:.1f} mm" for x, y in unclosed["depth_ranges_m"])
+            + ": their areas are interpolated between the closed (branch-cut) sections on either side")
     mean_area = area.reshape(segment_count, sub).mean(axis=1)
     radius = np.sqrt(mean_area / math.pi)
+    build = {"segment_count": segment_count, "segment_length_m": seg_len,
+             "from_opening": a.index, "to_opening": None if b is None else b.index,
+             "samples_per_segment": sub, "refine_iterations": refine_iterations,
+             "repairs": loaded.repairs, "method": method, "unclosed_sections": unclosed,
+             "branch_cut_sections": {"count": int(clipped.sum()), "depth_ranges_m": _runs(q, clipped)}}
+    route = None
+    if lumen is not None:
+        wall = lumen.wall_distance(pts)
+        rc = 1.0 / np.maximum(np.hypot(k1, k2), 1e-12)
+        rl = np.maximum(lumen.radius_at(pts), 1e-12)
+        inner = slice(1, len(pts) - 1)
+        build["lumen_check"] = {"voxel_pitch_m": lumen.pitch,
+                                "min_wall_distance_m": float(wall[inner].min()),
+                                "min_curvature_radius_m": float(rc[inner].min()),
+                                "min_curvature_radius_over_lumen_radius": float((rc / rl)[inner].min()),
+                                "curvature_limit_passes": curvature_passes}
+        route = _route_record(loaded, a, b, inlet, tree, pts, s)
     model = VesselModel(edges[:-1], np.full(segment_count, seg_len), radius, s, pts, t, n, bn, k1, k2,
                         name=name or Path(mesh_path).stem,
                         source={"mesh_sha256": loaded.sha256, "mesh_file": Path(mesh_path).name,
                                 "units": loaded.units},
-                        build={"segment_count": segment_count, "segment_length_m": seg_len,
-                               "from_opening": a.index, "to_opening": None if b is None else b.index,
-                               "samples_per_segment": sub, "refine_iterations": refine_iterations,
-                               "repairs": loaded.repairs, "method": method})
+                        build=build, route=route)
     return model
+
+
+def _runs(q: np.ndarray, mask: np.ndarray) -> list[list[float]]:
+    """[start, end] depths of the runs where mask holds."""
+    out = []
+    i = 0
+    while i < len(mask):
+        if mask[i]:
+            j = i
+            while j + 1 < len(mask) and mask[j + 1]:
+                j += 1
+            out.append([float(q[i]), float(q[j])])
+            i = j + 1
+        else:
+            i += 1
+    return out
+
+
+def _route_record(loaded, a, b, inlet, tree, pts, s) -> dict:
+    """The route's openings and the depths where it passes the tree's junctions (within their radius)."""
+    junctions = []
+    if tree is not None:
+        for k, j in enumerate(tree.junctions):
+            d = np.linalg.norm(pts - j["point_m"], axis=1)
+            i = int(np.argmin(d))
+            if d[i] <= max(j["radius_m"], 1e-9) * 1.5:
+                junctions.append({"junction": k, "depth_m": float(s[i]), "radius_m": float(j["radius_m"]),
+                                  "point_m": [float(x) for x in j["point_m"]]})
+    junctions.sort(key=lambda x: x["depth_m"])
+    return {"from_opening": a.index, "to_opening": b.index, "inlet_opening": inlet,
+            "opening_count": len(loaded.openings), "junctions": junctions}

@@ -15,6 +15,7 @@ class Section:
     area_m2: float = float("nan")
     centroid_m: np.ndarray | None = None
     max_radius_m: float = float("nan")
+    clipped: int = 0          # how many other branches' lumens were cut off this section
 
 
 class Slicer:
@@ -28,8 +29,15 @@ class Slicer:
         self.adj = np.asarray(face_adjacency, dtype=np.int64)
         self.centroids = self.v[self.f].mean(axis=1)
 
-    def section(self, origin: np.ndarray, normal: np.ndarray, max_distance_m: float | None = None) -> Section:
-        """The smallest closed loop of the plane (origin, normal) that winds once around ``origin``."""
+    def section(self, origin: np.ndarray, normal: np.ndarray, max_distance_m: float | None = None,
+                owner=None) -> Section:
+        """The smallest closed loop of the plane (origin, normal) that winds once around ``origin``.
+
+        ``owner``: optional callable, (k, 3) points -> (k,) bool, True where a point of the wall belongs
+        to the route's own branch (False: a sibling branch's lumen, at a bifurcation). The loop's pieces
+        that belong to a sibling are cut off and the gaps closed by straight chords, as a branch-clipped
+        surface is capped: the section of the route's own lumen.
+        """
         o = np.asarray(origin, dtype=np.float64)
         nrm = np.asarray(normal, dtype=np.float64)
         nrm = nrm / np.linalg.norm(nrm)
@@ -96,9 +104,46 @@ class Slicer:
         if best is None:
             return Section(False)
         sel = labels == best
-        a = area[best]
-        cx = np.sum((x1[sel, 0] + x2[sel, 0]) * cross[sel]) / (6.0 * a)
-        cy = np.sum((x1[sel, 1] + x2[sel, 1]) * cross[sel]) / (6.0 * a)
+        y1, y2 = x1[sel], x2[sel]
+        clipped = 0
+        if owner is not None:
+            mid = 0.5 * (y1 + y2)
+            own = np.asarray(owner(o + mid[:, :1] * u + mid[:, 1:] * w), dtype=bool)
+            if not own.all():
+                if own.sum() < 3:
+                    return Section(False)
+                y1, y2 = y1[own], y2[own]
+                clipped = 1
+        crs = y1[:, 0] * y2[:, 1] - y1[:, 1] * y2[:, 0]
+        if clipped:
+            # close the gaps left by the cut-off pieces with chords
+            y1, y2, crs = _close_loop(y1, y2)
+        a = 0.5 * crs.sum()
+        if abs(a) <= 0:
+            return Section(False)
+        cx = np.sum((y1[:, 0] + y2[:, 0]) * crs) / (6.0 * a)
+        cy = np.sum((y1[:, 1] + y2[:, 1]) * crs) / (6.0 * a)
         centroid = o + cx * u + cy * w
-        rmax = float(np.sqrt(((x1[sel] - [cx, cy]) ** 2).sum(1)).max())
-        return Section(True, float(abs(a)), centroid, rmax)
+        rmax = float(np.sqrt(((y1 - [cx, cy]) ** 2).sum(1)).max())
+        return Section(True, float(abs(a)), centroid, rmax, clipped)
+
+
+def _close_loop(y1: np.ndarray, y2: np.ndarray):
+    """Add the chords that join the loose ends of a loop with pieces cut out.
+
+    Loose ends are the end points not matched by a start point, and vice versa; each loose end is joined
+    to the nearest loose start."""
+    from scipy.spatial import cKDTree
+
+    tol = 1e-9 * max(1.0, float(np.abs(y1).max()))
+    te, ts = cKDTree(y2), cKDTree(y1)
+    d_start, _ = te.query(y1)          # a start matched by some end?
+    d_end, _ = ts.query(y2)
+    loose_s = y1[d_start > tol]
+    loose_e = y2[d_end > tol]
+    if len(loose_s) and len(loose_e):
+        _, j = cKDTree(loose_s).query(loose_e)
+        y1 = np.concatenate([y1, loose_e])
+        y2 = np.concatenate([y2, loose_s[j]])
+    crs = y1[:, 0] * y2[:, 1] - y1[:, 1] * y2[:, 0]
+    return y1, y2, crs

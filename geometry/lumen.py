@@ -1,0 +1,307 @@
+"""The lumen as a voxel distance field: medial paths between openings, the branch tree, wall distances.
+
+The surface (openings capped) is sampled densely, rasterised into voxels of ``pitch_m`` and filled; the
+Euclidean distance transform of the interior gives the distance to the wall D (m). Paths of least cost
+sum(step / D^p) on the 26-connected voxel graph keep as far from the wall as they can (the distance-field
+analogue of VMTK's Voronoi centrelines). Exact distances to the mesh triangles (``wall_distance``) check
+the result.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+COST_POWER = 3.0           # cost of a step ~ 1 / D^p
+MAX_VOXELS = 4.0e6         # budget for the bounding-box grid
+VOXELS_PER_RADIUS = 6.0    # preferred resolution: the smallest opening's radius / pitch
+
+
+def surface_samples(v: np.ndarray, f: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points on every triangle no farther than ``h`` apart, and the index of their triangle."""
+    tri = v[f]
+    e = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2).max(axis=1)
+    k = np.maximum(1, np.ceil(e / h).astype(np.int64))
+    pts, ids = [], []
+    for n in np.unique(k):
+        sel = np.flatnonzero(k == n)
+        i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
+        m = (i + j) <= n
+        a, b = (i[m] / n), (j[m] / n)
+        c = 1.0 - a - b
+        t = tri[sel]
+        p = (a[None, :, None] * t[:, None, 0] + b[None, :, None] * t[:, None, 1] + c[None, :, None] * t[:, None, 2])
+        pts.append(p.reshape(-1, 3))
+        ids.append(np.repeat(sel, m.sum()))
+    return np.concatenate(pts), np.concatenate(ids)
+
+
+def closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Closest point of triangle (a, b, c) to p, row by row (Ericson, Real-Time Collision Detection 5.1.5)."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = (ab * ap).sum(1), (ac * ap).sum(1)
+    bp = p - b
+    d3, d4 = (ab * bp).sum(1), (ac * bp).sum(1)
+    cp = p - c
+    d5, d6 = (ab * cp).sum(1), (ac * cp).sum(1)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        den = va + vb + vc
+        v_ = np.where(den != 0, vb / den, 0.0)
+        w_ = np.where(den != 0, vc / den, 0.0)
+        out = a + ab * v_[:, None] + ac * w_[:, None]          # inside the face
+        # edges
+        t_ab = d1 / (d1 - d3)
+        e_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+        t_ac = d2 / (d2 - d6)
+        e_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        e_bc = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+    out = np.where(e_bc[:, None], b + (c - b) * np.nan_to_num(t_bc)[:, None], out)
+    out = np.where(e_ac[:, None], a + ac * np.nan_to_num(t_ac)[:, None], out)
+    out = np.where(e_ab[:, None], a + ab * np.nan_to_num(t_ab)[:, None], out)
+    # vertices
+    out = np.where(((d6 >= 0) & (d5 <= d6))[:, None], c, out)
+    out = np.where(((d3 >= 0) & (d4 <= d3))[:, None], b, out)
+    out = np.where(((d1 <= 0) & (d2 <= 0))[:, None], a, out)
+    return out
+
+
+@dataclass
+class Tree:
+    """The branch tree from the inlet: one voxel path per other opening, and where they merge."""
+
+    inlet: int
+    paths: dict                          # opening index -> (K, 3) points from the inlet to that opening
+    junctions: list = field(default_factory=list)   # dicts: point_m, radius_m, openings (the subtrees)
+    branches: list = field(default_factory=list)    # dicts: id, from, to (node names), length_m,
+    #                                                  median_radius_m, points_m (K, 3)
+
+
+class Lumen:
+    """Voxel model of the lumen of a surface mesh with openings (metres)."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, openings, pitch_m: float | None = None):
+        self.v = np.asarray(vertices, dtype=np.float64)
+        self.f = np.asarray(faces, dtype=np.int64)
+        self.openings = list(openings)
+        lo, hi = self.v.min(axis=0), self.v.max(axis=0)
+        if pitch_m is None:
+            r_min = min(o.radius_m for o in self.openings) if self.openings else float(np.min(hi - lo)) / 4
+            pitch_m = max(r_min / VOXELS_PER_RADIUS, (float(np.prod(hi - lo)) / MAX_VOXELS) ** (1 / 3))
+        self.pitch = float(pitch_m)
+        h = self.pitch
+        self.origin = lo - 2.5 * h
+        self.shape = tuple(int(x) for x in np.ceil((hi - lo) / h).astype(int) + 6)
+        # walls and caps (a fan from each opening's centroid)
+        wall_pts, wall_tri = surface_samples(self.v, self.f, 0.5 * h)
+        self._tri_tree = cKDTree(wall_pts)
+        self._tri_of_sample = wall_tri
+        cap_v, cap_f = [self.v], []
+        nv = len(self.v)
+        for o in self.openings:
+            ring = self._ordered_ring(o.vertex_ids)
+            cap_v.append(o.centroid_m[None])
+            cap_f.append(np.stack([ring, np.roll(ring, -1), np.full(len(ring), nv)], 1))
+            nv += 1
+        grid_wall = np.zeros(self.shape, dtype=bool)
+        grid_wall[tuple(self._index(wall_pts).T)] = True
+        cap_mask = np.zeros(self.shape, dtype=bool)
+        self.opening_voxels: list[np.ndarray] = []
+        cv = np.concatenate(cap_v)
+        cap_sets = []
+        for k, o in enumerate(self.openings):
+            cp, _ = surface_samples(cv, cap_f[k], 0.5 * h)
+            ix = self._index(cp)
+            cap_mask[tuple(ix.T)] = True
+            cap_sets.append(ix)
+        filled = ndimage.binary_fill_holes(grid_wall | cap_mask)
+        self.inside = filled & ~grid_wall & ~cap_mask
+        # distance to the wall; the caps are not wall (voxels beyond them count as open)
+        self.dist = ndimage.distance_transform_edt(self.inside | cap_mask, sampling=h).astype(np.float64)
+        self.dist[~self.inside] = 0.0
+        for ix in cap_sets:
+            near = np.zeros(self.shape, dtype=bool)
+            near[tuple(ix.T)] = True
+            near = ndimage.binary_dilation(near, iterations=2) & self.inside
+            self.opening_voxels.append(np.argwhere(near))
+        self._build_graph()
+
+    # ---- grid helpers -------------------------------------------------------------------------------
+    def _ordered_ring(self, vids: np.ndarray) -> np.ndarray:
+        """The opening's vertices in angular order around its centroid (fine for planar-ish rims)."""
+        p = self.v[vids]
+        c = p.mean(axis=0)
+        _, _, vt = np.linalg.svd(p - c, full_matrices=False)
+        ang = np.arctan2((p - c) @ vt[1], (p - c) @ vt[0])
+        return np.asarray(vids)[np.argsort(ang)]
+
+    def _index(self, pts: np.ndarray) -> np.ndarray:
+        ix = np.floor((pts - self.origin) / self.pitch).astype(np.int64)
+        return np.clip(ix, 0, np.array(self.shape) - 1)
+
+    def voxel_centre(self, ix: np.ndarray) -> np.ndarray:
+        return self.origin + (np.asarray(ix) + 0.5) * self.pitch
+
+    def radius_at(self, pts: np.ndarray) -> np.ndarray:
+        """Distance to the wall from the voxel field (trilinear), m; 0 outside."""
+        q = ((np.atleast_2d(pts) - self.origin) / self.pitch - 0.5).T
+        return ndimage.map_coordinates(self.dist, q, order=1, mode="constant", cval=0.0)
+
+    def _build_graph(self) -> None:
+        ids = np.full(self.shape, -1, dtype=np.int64)
+        vox = np.argwhere(self.inside)
+        ids[tuple(vox.T)] = np.arange(len(vox))
+        self.vox, self.ids = vox, ids
+        d = self.dist[tuple(vox.T)] / self.pitch
+        cost = (np.maximum(d, 0.25)) ** -COST_POWER
+        rows, cols, w = [], [], []
+        offs = [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) > (0, 0, 0)]
+        for off in offs:
+            nb = vox + off
+            ok = np.all((nb >= 0) & (nb < np.array(self.shape)), axis=1)
+            a = np.flatnonzero(ok)
+            b = ids[tuple(nb[ok].T)]
+            good = b >= 0
+            a, b = a[good], b[good]
+            step = math.sqrt(sum(x * x for x in off)) * self.pitch
+            rows.append(a)
+            cols.append(b)
+            w.append(step * 0.5 * (cost[a] + cost[b]))
+        r, c, ww = np.concatenate(rows), np.concatenate(cols), np.concatenate(w)
+        n = len(vox)
+        self.graph = coo_matrix((np.concatenate([ww, ww]), (np.concatenate([r, c]), np.concatenate([c, r]))),
+                                shape=(n, n)).tocsr()
+
+    def opening_node(self, k: int) -> int:
+        """The graph node of opening k: its voxel farthest from the wall (-1 if none)."""
+        ix = self.opening_voxels[k]
+        if len(ix) == 0:
+            return -1
+        d = self.dist[tuple(ix.T)]
+        return int(self.ids[tuple(ix[np.argmax(d)])])
+
+    def _walk(self, pred: np.ndarray, node: int) -> list[int]:
+        path = [node]
+        while pred[path[-1]] >= 0:
+            path.append(int(pred[path[-1]]))
+        return path[::-1]
+
+    def path(self, a: int, b: int) -> np.ndarray | None:
+        """Least-cost path from opening a to opening b: (K, 3) points, opening centroids at both ends."""
+        na, nb = self.opening_node(a), self.opening_node(b)
+        if na < 0 or nb < 0:
+            return None
+        dist, pred = dijkstra(self.graph, indices=na, return_predecessors=True)
+        if not np.isfinite(dist[nb]):
+            return None
+        nodes = self._walk(pred, nb)
+        pts = self.voxel_centre(self.vox[nodes])
+        return np.concatenate([[self.openings[a].centroid_m], pts, [self.openings[b].centroid_m]])
+
+    def tree(self, inlet: int) -> Tree:
+        """Least-cost paths from the inlet to every other opening, their junctions and branches."""
+        n0 = self.opening_node(inlet)
+        dist, pred = dijkstra(self.graph, indices=n0, return_predecessors=True)
+        owner: dict[int, list[int]] = {}
+        walks = {}
+        for k in range(len(self.openings)):
+            if k == inlet:
+                continue
+            nk = self.opening_node(k)
+            if nk < 0 or not np.isfinite(dist[nk]):
+                continue
+            walks[k] = self._walk(pred, nk)
+            for node in walks[k]:
+                owner.setdefault(node, []).append(k)
+        paths = {k: np.concatenate([[self.openings[inlet].centroid_m], self.voxel_centre(self.vox[w]),
+                                    [self.openings[k].centroid_m]]) for k, w in walks.items()}
+        # junctions: nodes where the set of openings served changes along a path
+        junctions, seen = [], {}
+        for k, w in walks.items():
+            for i in range(len(w) - 1):
+                here, nxt = owner[w[i]], owner[w[i + 1]]
+                if len(here) > len(nxt) and w[i] not in seen:
+                    seen[w[i]] = len(junctions)
+                    p = self.voxel_centre(self.vox[w[i]])
+                    subs = sorted({tuple(sorted(owner[c])) for c in _children(w[i], walks, owner)})
+                    junctions.append({"point_m": p, "radius_m": float(self.dist[tuple(self.vox[w[i]])]),
+                                      "subtrees": [list(s) for s in subs]})
+        tree = Tree(inlet, paths, junctions)
+        tree.branches = _branches(tree, walks, seen, self)
+        return tree
+
+    # ---- exact distances ----------------------------------------------------------------------------
+    def wall_distance(self, pts: np.ndarray, k: int = 8) -> np.ndarray:
+        """Distance (m) from each point to the mesh triangles, positive inside the lumen."""
+        pts = np.atleast_2d(np.asarray(pts, dtype=np.float64))
+        _, nn = self._tri_tree.query(pts, k=k)
+        cand = self._tri_of_sample[nn]                           # (n, k)
+        best = np.full(len(pts), np.inf)
+        sign = np.ones(len(pts))
+        fn = _face_normals(self.v, self.f)
+        for j in range(cand.shape[1]):
+            t = self.f[cand[:, j]]
+            c = closest_on_triangles(pts, self.v[t[:, 0]], self.v[t[:, 1]], self.v[t[:, 2]])
+            d = np.linalg.norm(pts - c, axis=1)
+            s = np.where(((pts - c) * fn[cand[:, j]]).sum(1) <= 0, 1.0, -1.0)
+            better = d < best - 1e-15
+            best = np.where(better, d, best)
+            sign = np.where(better, s, sign)
+        return best * sign * self.orientation
+
+    orientation = 1.0   # -1 when the mesh normals point inward (set by ``orient``)
+
+    def orient(self) -> bool:
+        """Check the normals' direction against the deepest voxels; True if they point inward."""
+        deep = self.vox[np.argsort(self.dist[tuple(self.vox.T)])[-20:]]
+        self.orientation = 1.0
+        d = self.wall_distance(self.voxel_centre(deep))
+        inward = bool(np.mean(d < 0) > 0.5)
+        self.orientation = -1.0 if inward else 1.0
+        return inward
+
+
+def _face_normals(v, f):
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+
+
+def _children(node, walks, owner):
+    out = []
+    for w in walks.values():
+        for i in range(len(w) - 1):
+            if w[i] == node:
+                out.append(w[i + 1])
+    return out
+
+
+def _branches(tree: Tree, walks: dict, junction_of: dict, lumen: Lumen) -> list:
+    """Pieces of the paths between nodes (the inlet, junctions J0.., openings O1..)."""
+    pieces = {}
+    for k, w in walks.items():
+        start_name, start_i = f"opening {tree.inlet}", 0
+        for i, node in enumerate(w):
+            end = f"junction {junction_of[node]}" if node in junction_of else None
+            if i == len(w) - 1:
+                end = f"opening {k}"
+            if end is None:
+                continue
+            if i > start_i or end.startswith("opening"):
+                key = (start_name, end)
+                if key not in pieces:
+                    seg = lumen.voxel_centre(lumen.vox[w[start_i:i + 1]])
+                    ln = float(np.linalg.norm(np.diff(seg, axis=0), axis=1).sum()) if len(seg) > 1 else 0.0
+                    r = lumen.dist[tuple(lumen.vox[w[start_i:i + 1]].T)]
+                    pieces[key] = {"from": start_name, "to": end, "length_m": ln,
+                                   "median_radius_m": float(np.median(r)), "points_m": seg}
+            start_name, start_i = end, i
+    return [dict(id=i, **p) for i, p in enumerate(pieces.values())]
