@@ -489,7 +489,7 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
         method = "distance-field medial path + branch-cut perpendicular sections"
 
     spacing = max(r_typ / 2.0, arc_length(raw)[-1] / 400.0)
-    pts = _smooth(raw, spacing, (lumen.pitch if lumen is not None else 0.1 * r_typ))
+    pts = _smooth(raw, spacing, 0.1 * r_typ)
     if lumen is None:
         fc = mesh.triangles_center
         near = pts[np.argmin(((fc[:, None, :] - pts[None, ::max(1, len(pts) // 200), :]) ** 2).sum(-1), axis=1)

@@ -128,11 +128,12 @@ class Lumen:
         # distance to the wall; the caps are not wall (voxels beyond them count as open)
         self.dist = ndimage.distance_transform_edt(self.inside | cap_mask, sampling=h).astype(np.float64)
         self.dist[~self.inside] = 0.0
+        off = np.array([(i, j, k) for i in range(-2, 3) for j in range(-2, 3) for k in range(-2, 3)])
         for ix in cap_sets:
-            near = np.zeros(self.shape, dtype=bool)
-            near[tuple(ix.T)] = True
-            near = ndimage.binary_dilation(near, iterations=2) & self.inside
-            self.opening_voxels.append(np.argwhere(near))
+            ix = np.unique(ix, axis=0)
+            nb = np.unique((ix[:, None, :] + off[None]).reshape(-1, 3), axis=0)
+            nb = nb[np.all((nb >= 0) & (nb < np.array(self.shape)), axis=1)]
+            self.opening_voxels.append(nb[self.inside[tuple(nb.T)]])
         self._build_graph()
 
     # ---- grid helpers -------------------------------------------------------------------------------
@@ -182,12 +183,12 @@ class Lumen:
                                 shape=(n, n)).tocsr()
 
     def opening_node(self, k: int) -> int:
-        """The graph node of opening k: its voxel farthest from the wall (-1 if none)."""
+        """The graph node of opening k: its voxel nearest the opening's centroid (-1 if none)."""
         ix = self.opening_voxels[k]
         if len(ix) == 0:
             return -1
-        d = self.dist[tuple(ix.T)]
-        return int(self.ids[tuple(ix[np.argmax(d)])])
+        d = np.linalg.norm(self.voxel_centre(ix) - self.openings[k].centroid_m, axis=1)
+        return int(self.ids[tuple(ix[np.argmin(d)])])
 
     def _walk(self, pred: np.ndarray, node: int) -> list[int]:
         path = [node]
@@ -205,7 +206,13 @@ class Lumen:
             return None
         nodes = self._walk(pred, nb)
         pts = self.voxel_centre(self.vox[nodes])
-        return np.concatenate([[self.openings[a].centroid_m], pts, [self.openings[b].centroid_m]])
+        ca, cb = self.openings[a].centroid_m, self.openings[b].centroid_m
+        # the voxels next to an opening are off its centre by up to a voxel: start from the centroids
+        far = ((np.linalg.norm(pts - ca, axis=1) > 0.5 * self.openings[a].radius_m)
+               & (np.linalg.norm(pts - cb, axis=1) > 0.5 * self.openings[b].radius_m))
+        if far.sum() >= 2:
+            pts = pts[far]
+        return np.concatenate([[ca], pts, [cb]])
 
     def tree(self, inlet: int) -> Tree:
         """Least-cost paths from the inlet to every other opening, their junctions and branches."""

@@ -28,6 +28,16 @@ class Slicer:
         self.fn = np.asarray(face_normals, dtype=np.float64)
         self.adj = np.asarray(face_adjacency, dtype=np.int64)
         self.centroids = self.v[self.f].mean(axis=1)
+        self._tree = None
+        # the three neighbours of each face (-1 where an edge has none)
+        nb = [[] for _ in range(len(self.f))]
+        for a, b in self.adj:
+            nb[a].append(b)
+            nb[b].append(a)
+        k = max((len(x) for x in nb), default=0)
+        self.nbr = np.full((len(self.f), max(k, 1)), -1, dtype=np.int64)
+        for i, x in enumerate(nb):
+            self.nbr[i, :len(x)] = x
 
     def section(self, origin: np.ndarray, normal: np.ndarray, max_distance_m: float | None = None,
                 owner=None) -> Section:
@@ -41,17 +51,24 @@ class Slicer:
         o = np.asarray(origin, dtype=np.float64)
         nrm = np.asarray(normal, dtype=np.float64)
         nrm = nrm / np.linalg.norm(nrm)
-        d = (self.v - o) @ nrm
-        d = np.where(d == 0.0, 1e-15, d)
-        df = d[self.f]
-        crossing = (df.min(axis=1) < 0) & (df.max(axis=1) > 0)
         if max_distance_m is not None:
-            crossing &= np.linalg.norm(self.centroids - o, axis=1) < max_distance_m
-        fi = np.flatnonzero(crossing)
+            if self._tree is None:
+                from scipy.spatial import cKDTree
+
+                self._tree = cKDTree(self.centroids)
+            cand = np.asarray(self._tree.query_ball_point(o, max_distance_m), dtype=np.int64)
+        else:
+            cand = np.arange(len(self.f))
+        if cand.size < 3:
+            return Section(False)
+        df_all = (self.v[self.f[cand]] - o) @ nrm          # (c, 3)
+        df_all = np.where(df_all == 0.0, 1e-15, df_all)
+        crossing = (df_all.min(axis=1) < 0) & (df_all.max(axis=1) > 0)
+        fi = cand[crossing]
         if fi.size < 3:
             return Section(False)
         tri = self.v[self.f[fi]]          # (k, 3, 3)
-        dd = df[fi]                      # (k, 3)
+        dd = df_all[crossing]            # (k, 3)
         pts = []
         for a, b in ((0, 1), (1, 2), (2, 0)):
             sc = (dd[:, a] < 0) != (dd[:, b] < 0)
@@ -73,9 +90,12 @@ class Slicer:
         # connected pieces: adjacent crossing faces
         local = -np.ones(len(self.f), dtype=np.int64)
         local[fi] = np.arange(fi.size)
-        la, lb = local[self.adj[:, 0]], local[self.adj[:, 1]]
-        keep = (la >= 0) & (lb >= 0)
-        g = coo_matrix((np.ones(keep.sum()), (la[keep], lb[keep])), shape=(fi.size, fi.size))
+        nbl = np.where(self.nbr[fi] >= 0, local[np.maximum(self.nbr[fi], 0)], -1)   # (k, m)
+        ii, jj = np.nonzero(nbl >= 0)
+        la, lb = ii, nbl[ii, jj]
+        half = la < lb                     # each adjacency once
+        la, lb = la[half], lb[half]
+        g = coo_matrix((np.ones(la.size), (la, lb)), shape=(fi.size, fi.size))
         ncomp, labels = connected_components(g, directed=False)
         # in-plane coordinates
         u = np.cross(nrm, [1.0, 0.0, 0.0])
@@ -92,7 +112,7 @@ class Slicer:
         area = 0.5 * np.bincount(labels, weights=cross, minlength=ncomp)
         # a closed loop of crossing faces is a cycle: as many adjacencies as faces (an open arc has one less)
         nodes = np.bincount(labels, minlength=ncomp)
-        links = np.bincount(labels[la[keep]], minlength=ncomp)
+        links = np.bincount(labels[la], minlength=ncomp)
         best = None
         for c in range(ncomp):
             closed = links[c] == nodes[c] and abs(abs(wind[c]) - 1.0) < 0.2

@@ -1,4 +1,6 @@
-"""Synthetic vessels with exact ground truth: straight, tapered, stenosis, curved arch, paper-like.
+"""Synthetic vessels with exact ground truth: straight, tapered, stenosis, curved arch, paper-like, and
+Y-shaped bifurcations (``synth_bifurcation``: marching cubes of the exact distance function of three capped
+cylinders, sub-voxel accurate).
 
 Each is a centreline c(s), a radius profile r(s) sampled at the mesh rings (the surface is linear between
 rings), and an open triangulated tube. The truth of a segment is the radius of the cylinder of equal volume,
@@ -15,7 +17,7 @@ import numpy as np
 from vascsim.core.errors import InputError
 from vascsim.core.frames import arc_length, bishop_frames
 
-SYNTH_KINDS = ("straight", "tapered", "stenosis", "curved", "paper")
+SYNTH_KINDS = ("straight", "tapered", "stenosis", "curved", "paper", "bifurcation")
 
 
 @dataclass
@@ -28,6 +30,9 @@ class SynthVessel:
     ring_s_m: np.ndarray        # (K,) arc length of each ring along the centreline
     ring_radius_m: np.ndarray   # (K,) radius of each ring
     centreline_m: np.ndarray    # (K, 3)
+    carina_s_m: float | None = None      # bifurcations: depth of the carina along the route
+    zone_m: float = 0.0                  # half-width of the zone around the carina where truth is undefined
+    openings_m: dict | None = None       # bifurcations: name -> centre of each open end
 
     @property
     def route_length_m(self) -> float:
@@ -43,8 +48,20 @@ class SynthVessel:
                          for a, b in zip(edges[:-1], edges[1:])])
 
     def truth(self) -> dict:
-        return {"kind": self.kind, "route_length_m": self.route_length_m, "units": "m",
-                "profile": {"s_m": self.ring_s_m.tolist(), "radius_m": self.ring_radius_m.tolist()}}
+        doc = {"kind": self.kind, "route_length_m": self.route_length_m, "units": "m",
+               "profile": {"s_m": self.ring_s_m.tolist(), "radius_m": self.ring_radius_m.tolist()}}
+        if self.carina_s_m is not None:
+            doc["carina_s_m"] = self.carina_s_m
+            doc["carina_zone_half_width_m"] = self.zone_m
+            doc["openings_m"] = {k: list(map(float, v)) for k, v in self.openings_m.items()}
+        return doc
+
+    def outside_zone(self, segment_count: int) -> np.ndarray:
+        """(N,) True for the segments wholly outside the carina zone (all True for plain tubes)."""
+        e = np.linspace(0.0, self.route_length_m, segment_count + 1)
+        if self.carina_s_m is None:
+            return np.ones(segment_count, dtype=bool)
+        return (e[1:] <= self.carina_s_m - self.zone_m) | (e[:-1] >= self.carina_s_m + self.zone_m)
 
     def trimesh(self):
         import trimesh
@@ -84,6 +101,8 @@ def _profile(kind: str, s: np.ndarray, length: float) -> np.ndarray:
 
 def synth_vessel(kind: str, ring_vertices: int = 64, seed: int = 7) -> SynthVessel:
     """Build a synthetic vessel of ``kind`` (one of SYNTH_KINDS) with ``ring_vertices`` per ring."""
+    if kind == "bifurcation":
+        return synth_bifurcation()
     if kind not in SYNTH_KINDS:
         raise InputError(f"unknown synthetic vessel {kind!r}; choose one of {', '.join(SYNTH_KINDS)}",
                          field="KIND")
@@ -131,3 +150,79 @@ def synth_vessel(kind: str, ring_vertices: int = 64, seed: int = 7) -> SynthVess
     # (n, b, t) is right-handed, so (a0, a1, b1) winds outward
     faces = np.concatenate([np.stack([a0, a1, b1], -1).reshape(-1, 3), np.stack([a0, b1, b0], -1).reshape(-1, 3)])
     return SynthVessel(kind, verts.reshape(-1, 3), faces.astype(np.int64), s, radius, centre)
+
+
+def bifurcation_sdf(x: np.ndarray, parent_radius_m: float, daughter_radii_m, angles_deg, lengths_m) -> np.ndarray:
+    """Signed distance (m, negative inside) of a Y: a parent cylinder along +z ending at the origin and two
+    daughters leaving it in the x-z plane at ``angles_deg`` from the parent's axis (+x side first), each
+    capped round (a sphere) where they meet and cut flat at their open ends."""
+    l0, l1, l2 = lengths_m
+    branches = [(np.array([0.0, 0.0, -l0]), np.array([0.0, 0.0, 1.0]), l0, parent_radius_m)]
+    for sgn, r, a, ln in ((1.0, daughter_radii_m[0], angles_deg[0], l1), (-1.0, daughter_radii_m[1], angles_deg[1], l2)):
+        t = math.radians(a)
+        branches.append((np.zeros(3), np.array([sgn * math.sin(t), 0.0, math.cos(t)]), ln, r))
+    out = np.full(len(x), np.inf)
+    for k, (p0, d, ln, r) in enumerate(branches):
+        u = (x - p0) @ d
+        # the open end is cut flat; the joint end (the parent's top, the daughters' start) is rounded
+        uu = np.clip(u, -np.inf if k == 0 else 0.0, ln if k else np.inf)
+        uu = np.clip(u, 0.0 if k else -np.inf, ln if k else np.inf) if k else np.minimum(u, ln)
+        cap = np.linalg.norm(x - p0 - uu[:, None] * d, axis=1) - r
+        cut = (-u) if k == 0 else (u - ln)
+        out = np.minimum(out, np.maximum(cap, cut))
+    return out
+
+
+def synth_bifurcation(parent_radius_m: float = 3.0e-3, daughter_radii_m=(2.4e-3, 1.8e-3),
+                      angles_deg=(30.0, 40.0), lengths_m=(25e-3, 30e-3, 30e-3), voxel_m: float | None = None
+                      ) -> SynthVessel:
+    """A Y-shaped bifurcation with exact radii (see ``bifurcation_sdf``); the truth profile is along the route
+    from the parent's open end through the first daughter. The carina zone (where a section belongs to both
+    branches and no single radius is true) is one parent diameter either side of the carina."""
+    import trimesh
+    from skimage.measure import marching_cubes
+
+    r0 = parent_radius_m
+    r1, r2 = daughter_radii_m
+    for v, name in ((r0, "parent_radius_m"), (r1, "daughter_radii_m"), (r2, "daughter_radii_m")):
+        if not (v > 0):
+            raise InputError("radii must be positive", field=name)
+    if not all(5.0 <= a <= 80.0 for a in angles_deg):
+        raise InputError("branch angles must lie within 5..80 degrees of the parent axis", field="angles_deg")
+    h = voxel_m or min(r0, r1, r2) / 12.0
+    l0, l1, l2 = lengths_m
+    t1, t2 = math.radians(angles_deg[0]), math.radians(angles_deg[1])
+    ends = [np.array([0, 0, -l0]), l1 * np.array([math.sin(t1), 0, math.cos(t1)]),
+            l2 * np.array([-math.sin(t2), 0, math.cos(t2)])]
+    pad = 2 * max(r0, r1, r2) + 2 * h
+    lo = np.min(ends, axis=0) - pad
+    hi = np.max(ends, axis=0) + pad
+    n = np.ceil((hi - lo) / h).astype(int) + 1
+    g = [lo[i] + h * np.arange(n[i]) for i in range(3)]
+    X = np.stack(np.meshgrid(*g, indexing="ij"), -1).reshape(-1, 3)
+    f = bifurcation_sdf(X, r0, (r1, r2), angles_deg, lengths_m).reshape(tuple(n))
+    verts, faces, _, _ = marching_cubes(f, 0.0, spacing=(h, h, h))
+    verts = verts + lo
+    # remove the flat caps at the three open ends
+    planes = [(np.array([0, 0, -1.0]), l0), (ends[1] / l1, l1), (ends[2] / l2, l2)]
+    fv = verts[faces]
+    drop = np.zeros(len(faces), dtype=bool)
+    for nrm, off in planes:
+        on = np.abs(fv @ nrm - off) < 1e-3 * h
+        drop |= on.all(axis=1)
+    mesh = trimesh.Trimesh(verts, faces[~drop], process=True)
+    mesh.remove_unreferenced_vertices()
+    trimesh.repair.fix_normals(mesh)
+    # route: parent end -> origin -> daughter 1 end; the carina: where the daughters' walls part
+    k = 200
+    s0 = np.linspace(0.0, l0, k, endpoint=False)
+    s1 = np.linspace(0.0, l1, k)
+    centre = np.concatenate([ends[0] + s0[:, None] * np.array([0, 0, 1.0]), s1[:, None] * (ends[1] / l1)])
+    s = np.concatenate([s0, l0 + s1])
+    radius = np.where(s < l0, r0, r1)
+    ring_s = np.concatenate([s0, [l0, l0 + 1e-9], l0 + s1[1:]])
+    ring_r = np.concatenate([np.full(k, r0), [r0, r1], np.full(k - 1, r1)])
+    carina = l0 + (r1 + r2) / math.sin(t1 + t2)  # along daughter 1, where the two daughters' walls part
+    return SynthVessel("bifurcation", np.asarray(mesh.vertices), np.asarray(mesh.faces, dtype=np.int64),
+                       ring_s, ring_r, centre, carina_s_m=float(carina), zone_m=2.0 * r0,
+                       openings_m={"parent": ends[0], "daughter_1": ends[1], "daughter_2": ends[2]})
