@@ -372,7 +372,7 @@ class _BranchSlicer:
     def __init__(self, slicer: Slicer, others, lumen, route_pts=None):
         from scipy.spatial import cKDTree
 
-        self.slicer = slicer
+        self.slicer, self.lumen = slicer, lumen
         self.active = lumen is not None and len(others[0]) > 0 and route_pts is not None
         if self.active:
             A, B, R = others
@@ -398,7 +398,10 @@ class _BranchSlicer:
         return own <= oth
 
     def section(self, p, t, reach):
-        return self.slicer.section(p, t, reach, self.owner if self.active else None)
+        if not self.active:
+            return self.slicer.section(p, t, reach)
+        own = float(self.lumen.radius_at(np.asarray(p)[None])[0]) + 0.5 * self.lumen.pitch
+        return self.slicer.section(p, t, reach, self.owner, own)
 
 
 def _curvature(pts: np.ndarray) -> np.ndarray:

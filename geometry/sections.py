@@ -40,13 +40,15 @@ class Slicer:
             self.nbr[i, :len(x)] = x
 
     def section(self, origin: np.ndarray, normal: np.ndarray, max_distance_m: float | None = None,
-                owner=None) -> Section:
+                owner=None, own_radius_m: float | None = None) -> Section:
         """The smallest closed loop of the plane (origin, normal) that winds once around ``origin``.
 
         ``owner``: optional callable, (k, 3) points -> (k,) bool, True where a point of the wall belongs
         to the route's own branch (False: a sibling branch's lumen, at a bifurcation). The loop's pieces
         that belong to a sibling are cut off and the gaps closed by straight chords, as a branch-clipped
-        surface is capped: the section of the route's own lumen.
+        surface is capped: the section of the route's own lumen. With ``own_radius_m`` (the inscribed
+        radius at the origin) the rule applies only to loops wider than 1.1 times it, i.e. where the plane
+        reaches beyond the own tube (a plain tube's sections are never cut).
         """
         o = np.asarray(origin, dtype=np.float64)
         nrm = np.asarray(normal, dtype=np.float64)
@@ -126,7 +128,8 @@ class Slicer:
         sel = labels == best
         y1, y2 = x1[sel], x2[sel]
         clipped = 0
-        if owner is not None:
+        wide = own_radius_m is None or abs(area[best]) > np.pi * (1.1 * own_radius_m) ** 2
+        if owner is not None and wide:
             mid = 0.5 * (y1 + y2)
             own = np.asarray(owner(o + mid[:, :1] * u + mid[:, 1:] * w), dtype=bool)
             if not own.all():

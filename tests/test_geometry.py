@@ -96,12 +96,88 @@ def test_closed_surface_gets_a_clear_answer():
         build_vessel(MESH_DIR / "cerebral_aneurysm_beamadapter.obj")
 
 
-@pytest.mark.parametrize("name,lo,hi", [("carotids_beamadapter.stl", 1.5e-3, 9e-3),
-                                        ("vascular_phantom_beamadapter.obj", 1.0e-3, 6e-3)])
-def test_bundled_real_meshes_have_plausible_radii(name, lo, hi):
-    m = build_vessel(MESH_DIR / name, units="mm")
+@pytest.fixture(scope="module")
+def bundled():
+    return {("carotid", 0, 2): build_vessel(MESH_DIR / "carotids_beamadapter.stl", units="mm", start=0, end=2),
+            ("phantom", 3, 7): build_vessel(MESH_DIR / "vascular_phantom_beamadapter.obj", units="mm",
+                                            start=3, end=7)}
+
+
+@pytest.mark.parametrize("key,lo,hi", [(("carotid", 0, 2), 1.5e-3, 9e-3), (("phantom", 3, 7), 1.0e-3, 6e-3)])
+def test_bundled_routes_stay_in_the_lumen(bundled, key, lo, hi):
+    m = bundled[key]
     assert m.segment_count == 30
     assert np.all(m.segment_radius_m > lo) and np.all(m.segment_radius_m < hi)
+    chk = m.build["lumen_check"]
+    # every centreline sample between the openings at least 0.3 mm inside the wall (exact mesh distance)
+    assert chk["min_wall_distance_m"] >= 0.3e-3
+    # curvature no tighter than the lumen: radius of curvature at least 0.9 x the local lumen radius
+    assert chk["min_curvature_radius_over_lumen_radius"] >= 0.9
+    assert m.route["from_opening"] == key[1] and m.route["to_opening"] == key[2]
+    assert len(m.route["junctions"]) >= 1
+    assert m.build["branch_cut_sections"]["count"] > 0
+
+
+def test_carotid_daughter_radius_is_not_inflated_past_the_carina(bundled):
+    # issue 15: segments 12-18 were 35% too wide (sections through both branches, interpolated)
+    m = bundled[("carotid", 0, 2)]
+    j = m.route["junctions"][0]["depth_m"]
+    daughter = m.segment_radius_m[m.segment_start_m > j + 6e-3]
+    assert np.all(daughter < 3.2e-3)
+    assert m.build["unclosed_sections"]["count"] < 0.1 * m.build["unclosed_sections"]["of"]
+
+
+def test_default_route_starts_at_the_inlet():
+    from vascsim.geometry.build import load_mesh, pick_inlet
+
+    loaded = load_mesh(MESH_DIR / "vascular_phantom_beamadapter.obj", units="mm")
+    assert pick_inlet(loaded) == 0     # all openings equally wide: the one apart from the others
+    loaded = load_mesh(MESH_DIR / "carotids_beamadapter.stl", units="mm")
+    assert pick_inlet(loaded) == 0     # the widest
+
+
+@pytest.fixture(scope="module")
+def yshape(tmp_path_factory):
+    from vascsim.geometry.synth import synth_bifurcation
+
+    sv = synth_bifurcation(voxel_m=0.3e-3, lengths_m=(20e-3, 25e-3, 25e-3))
+    p = tmp_path_factory.mktemp("y") / "y.stl"
+    sv.trimesh().export(p)
+    loaded = load_mesh(p, units="m")
+    ids = {k: int(np.argmin([np.linalg.norm(o.centroid_m - c) for o in loaded.openings]))
+           for k, c in sv.openings_m.items()}
+    return sv, p, ids
+
+
+def test_synthetic_bifurcation_radii_within_one_percent_outside_the_carina(yshape):
+    sv, p, ids = yshape
+    assert ids["parent"] == 0 and len(set(ids.values())) == 3
+    m = build_vessel(p, units="m", start=ids["parent"], end=ids["daughter_1"], segment_count=30)
+    out = sv.outside_zone(30)
+    truth = sv.segment_radius_m(30)
+    np.testing.assert_allclose(m.segment_radius_m[out], truth[out], rtol=0.01)
+    # inside the zone: the route's own lumen, not the two branches together (within 15%)
+    np.testing.assert_allclose(m.segment_radius_m[~out], truth[~out], rtol=0.15)
+    assert m.route_length_m == pytest.approx(sv.route_length_m, rel=0.01)
+    assert m.build["lumen_check"]["min_wall_distance_m"] > 0.3e-3
+    (j,) = m.route["junctions"]
+    assert abs(j["depth_m"] - 20e-3) < 3e-3
+
+
+def test_vessel_json_keeps_the_route_and_old_files_load(yshape, tmp_path):
+    from vascsim.core.vessel import VesselModel
+
+    sv, p, ids = yshape
+    m = build_vessel(p, units="m", start=ids["parent"], end=ids["daughter_2"], segment_count=10)
+    m.save(tmp_path / "v.json")
+    back = VesselModel.load(tmp_path / "v.json")
+    assert back == m and back.route == m.route and back.route["to_opening"] == ids["daughter_2"]
+    old = VesselModel.straight([1e-3, 2e-3], 0.01)
+    assert old.route is None and "route" not in old.to_dict()
+    d = m.to_dict()
+    d["route"]["junctions"][0]["depth_m"] = 1.0
+    with pytest.raises(InputError, match="depth must be a number within the route"):
+        VesselModel.from_dict(d, verify=False)
 
 
 @pytest.mark.skipif(not (SHARED / "aortic_arch_lowtort_cathsim.stl").exists(), reason="CathSim mesh absent")
