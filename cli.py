@@ -33,11 +33,25 @@ def cmd_vessel_build(a):
 
     if a.segments is not None and a.segment_length_m is not None:
         raise InputError("give --segments or --segment-length-m, not both", field="--segments")
-    model = build_vessel(a.mesh, units=a.units, segment_count=a.segments if a.segment_length_m is None else None,
-                         segment_length_m=a.segment_length_m, start=a.from_, end=a.to)
+    from vascsim.geometry.readers import is_vmtk_centreline, vessel_from_centreline
+
+    n = a.segments if a.segment_length_m is None else None
+    if is_vmtk_centreline(a.mesh) if Path(a.mesh).is_file() else False:
+        model = vessel_from_centreline(a.mesh, units=a.units, segment_count=n, segment_length_m=a.segment_length_m)
+    else:
+        model = build_vessel(a.mesh, units=a.units, segment_count=n, segment_length_m=a.segment_length_m,
+                             start=a.from_, end=a.to)
     model.save(a.output)
     for r in model.build.get("repairs", []):
         _say(f"note: {r}")
+    chk = model.build.get("lumen_check")
+    if chk:
+        _say(f"centreline at least {chk['min_wall_distance_m'] * 1e3:.2f} mm inside the wall; radius of curvature "
+             f"at least {chk['min_curvature_radius_over_lumen_radius']:.2f} x the lumen radius")
+    if model.route:
+        js = ", ".join(f"{j['depth_m'] * 1e3:.1f} mm" for j in model.route["junctions"]) or "none"
+        _say(f"route: opening {model.route['from_opening']} -> {model.route['to_opening']} "
+             f"(inlet {model.route['inlet_opening']}); junctions passed at {js}")
     print(model.table())
     _say(f"wrote {a.output}")
 
@@ -49,15 +63,51 @@ def cmd_vessel_info(a):
 
 
 def cmd_vessel_openings(a):
-    from vascsim.geometry.build import load_mesh
+    from vascsim.geometry.build import load_mesh, pick_inlet
 
     m = load_mesh(a.mesh, a.units)
     for r in m.repairs:
         _say(f"note: {r}")
     if not m.openings:
         print("no openings: the mesh is a closed surface (a route needs two open ends)")
+    inlet = pick_inlet(m)
     for o in m.openings:
-        print(o.describe())
+        print(o.describe() + ("  inlet" if o.index == inlet else ""))
+
+
+def cmd_vessel_tree(a):
+    from vascsim.geometry.build import load_mesh, pick_inlet
+    from vascsim.geometry.lumen import Lumen
+
+    m = load_mesh(a.mesh, a.units)
+    for r in m.repairs:
+        _say(f"note: {r}")
+    if len(m.openings) < 2:
+        raise InputError("a branch tree needs at least two openings (see `vascsim vessel openings`)", file=a.mesh)
+    inlet = pick_inlet(m) if a.inlet is None else a.inlet
+    if not (0 <= inlet < len(m.openings)):
+        raise InputError(f"opening {inlet} does not exist (0..{len(m.openings) - 1})", field="--inlet")
+    lumen = Lumen(m.mesh.vertices, m.mesh.faces, m.openings)
+    tree = lumen.tree(inlet)
+    print(f"openings ({len(m.openings)}; inlet: opening {inlet}"
+          + (")" if a.inlet is not None else ", the widest; among equals, the one apart from the others)"))
+    for o in m.openings:
+        print("  " + o.describe() + ("  inlet" if o.index == inlet else ""))
+    unreached = [o.index for o in m.openings if o.index != inlet and o.index not in tree.paths]
+    print(f"junctions ({len(tree.junctions)})")
+    for k, j in enumerate(tree.junctions):
+        c = j["point_m"] * 1e3
+        subs = "; ".join(",".join(str(i) for i in s) for s in j["subtrees"])
+        print(f"  {k:3d}  centre ({c[0]:9.3f}, {c[1]:9.3f}, {c[2]:9.3f}) mm  radius {j['radius_m'] * 1e3:6.3f} mm  "
+              f"splits to openings {subs}")
+    print(f"branches ({len(tree.branches)})")
+    for b in tree.branches:
+        print(f"  {b['id']:3d}  {b['from']:>12s} -> {b['to']:<12s} length {b['length_m'] * 1e3:8.2f} mm  "
+              f"median radius {b['median_radius_m'] * 1e3:6.3f} mm")
+    if unreached:
+        print(f"not reached through the lumen from the inlet: openings {', '.join(map(str, unreached))}")
+    print(f"(voxel pitch {lumen.pitch * 1e3:.3f} mm; lengths and radii from the voxel distance field; "
+          f"build a route with `vascsim vessel build MESH --from I --to J`)")
 
 
 def cmd_vessel_synth(a):
@@ -249,7 +299,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("vessel", help="build and inspect segmented vessel models")
     vs = v.add_subparsers(dest="vcmd", required=True, parser_class=_Parser)
-    b = vs.add_parser("build", help="mesh (STL/OBJ/PLY) -> vessel.json")
+    b = vs.add_parser("build", help="mesh (STL/OBJ/PLY/VTP/VTK), label volume (NIfTI/NRRD) or VMTK centreline "
+                                    "(.vtp) -> vessel.json")
     b.add_argument("mesh")
     b.add_argument("--units", choices=["mm", "m"], help="units of the mesh coordinates (default: guessed, said)")
     b.add_argument("--segments", type=int, default=None, help="segment count (default 30, the paper's)")
@@ -266,8 +317,13 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("mesh")
     o.add_argument("--units", choices=["mm", "m"])
     o.set_defaults(func=cmd_vessel_openings)
+    tr = vs.add_parser("tree", help="branch graph of a mesh: openings (inlet named), junctions, branches")
+    tr.add_argument("mesh")
+    tr.add_argument("--units", choices=["mm", "m"])
+    tr.add_argument("--inlet", type=int, help="opening the tree starts from (default: the widest)")
+    tr.set_defaults(func=cmd_vessel_tree)
     s = vs.add_parser("synth", help="synthetic vessel mesh with exact truth")
-    s.add_argument("kind", help="straight, tapered, stenosis, curved or paper")
+    s.add_argument("kind", help="straight, tapered, stenosis, curved, paper or bifurcation (a Y)")
     s.add_argument("-o", "--output", required=True, help="mesh file to write (.stl, .ply, .obj), in metres")
     s.add_argument("--ring-vertices", type=int, default=64)
     s.add_argument("--truth", help="truth JSON (default: beside the mesh)")

@@ -50,30 +50,46 @@ class LoadedMesh:
 
 
 def load_mesh(path: str | Path, units: str | None = None) -> LoadedMesh:
-    """Load STL/OBJ/PLY, check it, repair what is safe (merge duplicates, winding, small holes), in metres."""
+    """Load STL/OBJ/PLY/VTP/VTK (or a label volume's surface), check it, repair what is safe (merge duplicates, winding, small holes), in metres."""
     import trimesh
+
+    from vascsim.geometry.readers import VOLUME_SUFFIXES, VTK_SUFFIXES, label_volume_surface, suffix_of, vtk_surface
 
     path = Path(path)
     fname = str(path)
     if not path.is_file():
         raise InputError("mesh file not found", file=fname)
-    if path.suffix.lower() not in MESH_SUFFIXES:
-        raise InputError(f"unsupported mesh type {path.suffix!r}; use STL, OBJ or PLY", file=fname)
+    suf = suffix_of(path)
+    if suf not in MESH_SUFFIXES + VTK_SUFFIXES + VOLUME_SUFFIXES:
+        raise InputError(f"unsupported mesh type {path.suffix!r}; use STL, OBJ, PLY, VTP, VTK, or a label volume "
+                         f"(NIfTI .nii/.nii.gz, NRRD)", file=fname)
     if units not in (None, "m", "mm"):
         raise InputError(f"units must be 'm' or 'mm', got {units!r}", field="--units")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            mesh = trimesh.load(fname, force="mesh", process=False)
-    except Exception as e:  # trimesh raises many types on malformed files
-        raise InputError(f"not a readable mesh ({type(e).__name__}: {str(e)[:120]})", file=fname) from None
+    pre: list[str] = []
+    if suf in VOLUME_SUFFIXES:
+        v, f, vol_units = label_volume_surface(path)
+        if units is not None and units != vol_units:
+            pre.append(f"--units {units} ignored: the volume's spacing is in {vol_units}")
+        units = vol_units
+        pre.append("surface of the label volume by marching cubes (Gaussian smoothing of 1 voxel)")
+        mesh = trimesh.Trimesh(v, f, process=False)
+    elif suf in VTK_SUFFIXES:
+        v, f = vtk_surface(path)
+        mesh = trimesh.Trimesh(v, f, process=False)
+    else:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                mesh = trimesh.load(fname, force="mesh", process=False)
+        except Exception as e:  # trimesh raises many types on malformed files
+            raise InputError(f"not a readable mesh ({type(e).__name__}: {str(e)[:120]})", file=fname) from None
     if not isinstance(mesh, trimesh.Trimesh) or len(getattr(mesh, "faces", [])) == 0:
         raise InputError("the file holds no triangles (empty or not a mesh)", file=fname)
     v = np.asarray(mesh.vertices, dtype=np.float64)
     if not np.all(np.isfinite(v)):
         bad = int(np.flatnonzero(~np.isfinite(v).all(axis=1))[0])
         raise InputError(f"vertex {bad} has NaN or infinite coordinates", file=fname)
-    repairs: list[str] = []
+    repairs: list[str] = pre
     ext = float(np.max(mesh.extents))
     if units is None:
         units = "mm" if ext > 2.0 else "m"

@@ -220,3 +220,71 @@ def test_no_tube_like_part_is_rejected(tmp_path):
     trimesh.Trimesh(v, f, process=False).export(tmp_path / "plate.stl")
     with pytest.raises(InputError, match="no tube-like part"):
         build_vessel(tmp_path / "plate.stl", units="m")
+
+
+def _tube_volume(h_mm, r_mm=3.0, length_mm=30.0):
+    n = [int(np.ceil(length_mm / h_mm)), int(np.ceil(4 * r_mm / h_mm)), int(np.ceil(4 * r_mm / h_mm))]
+    x, y, z = [(np.arange(k) + 0.5) * h_mm - off for k, off in zip(n, (0.0, 2 * r_mm, 2 * r_mm))]
+    X, Y, Z = np.meshgrid(x, y, z, indexing="ij")
+    return (Y ** 2 + Z ** 2 <= r_mm ** 2).astype(np.uint8)
+
+
+@pytest.mark.parametrize("h_mm,tol", [(0.3, 0.02), (0.6, 0.03)])
+def test_label_volumes_nifti_and_nrrd(tmp_path, h_mm, tol):
+    nib = pytest.importorskip("nibabel")
+    nrrd = pytest.importorskip("nrrd")
+    pytest.importorskip("skimage")
+    vol = _tube_volume(h_mm)
+    nib.save(nib.Nifti1Image(vol, np.diag([h_mm, h_mm, h_mm, 1.0])), tmp_path / "tube.nii.gz")
+    m = build_vessel(tmp_path / "tube.nii.gz", segment_count=6)
+    assert m.source["units"] == "mm"
+    np.testing.assert_allclose(m.segment_radius_m[1:-1], 3e-3, rtol=tol)
+    assert m.route_length_m == pytest.approx(30e-3, rel=0.02)
+    nrrd.write(str(tmp_path / "tube.nrrd"), vol, {"space directions": np.diag([h_mm] * 3),
+                                                   "space units": ["mm", "mm", "mm"]})
+    n = build_vessel(tmp_path / "tube.nrrd", segment_count=6)
+    np.testing.assert_allclose(n.segment_radius_m, m.segment_radius_m, rtol=1e-6)
+    nib.save(nib.Nifti1Image(np.zeros((4, 4, 4), np.uint8), np.eye(4)), tmp_path / "empty.nii")
+    with pytest.raises(InputError, match="no vessel"):
+        build_vessel(tmp_path / "empty.nii")
+
+
+def test_vtk_surface_and_vmtk_centreline_inputs(tmp_path):
+    vtk = pytest.importorskip("vtk")
+    from vtk.util.numpy_support import numpy_to_vtk
+
+    from vascsim.geometry.readers import is_vmtk_centreline, vessel_from_centreline
+
+    sv = synth_vessel("tapered", ring_vertices=48)
+    pd = vtk.vtkPolyData()
+    pts = vtk.vtkPoints()
+    pts.SetData(numpy_to_vtk(sv.vertices_m * 1e3, deep=True))
+    pd.SetPoints(pts)
+    cells = vtk.vtkCellArray()
+    for f in sv.faces:
+        cells.InsertNextCell(3, [int(i) for i in f])
+    pd.SetPolys(cells)
+    w = vtk.vtkXMLPolyDataWriter()
+    w.SetFileName(str(tmp_path / "tube.vtp"))
+    w.SetInputData(pd)
+    w.Write()
+    m = build_vessel(tmp_path / "tube.vtp", units="mm", segment_count=10)
+    np.testing.assert_allclose(m.segment_radius_m, sv.segment_radius_m(10), rtol=0.01)
+    # a VMTK-style centreline: a polyline with MaximumInscribedSphereRadius (mm)
+    c = vtk.vtkPolyData()
+    cp = vtk.vtkPoints()
+    cp.SetData(numpy_to_vtk(sv.centreline_m * 1e3, deep=True))
+    c.SetPoints(cp)
+    line = vtk.vtkCellArray()
+    line.InsertNextCell(len(sv.centreline_m), list(range(len(sv.centreline_m))))
+    c.SetLines(line)
+    r = numpy_to_vtk(sv.ring_radius_m * 1e3, deep=True)
+    r.SetName("MaximumInscribedSphereRadius")
+    c.GetPointData().AddArray(r)
+    w.SetFileName(str(tmp_path / "cl.vtp"))
+    w.SetInputData(c)
+    w.Write()
+    assert is_vmtk_centreline(tmp_path / "cl.vtp") and not is_vmtk_centreline(tmp_path / "tube.vtp")
+    v = vessel_from_centreline(tmp_path / "cl.vtp", units="mm", segment_count=10)
+    np.testing.assert_allclose(v.segment_radius_m, sv.segment_radius_m(10), rtol=1e-3)
+    assert v.route_length_m == pytest.approx(sv.route_length_m, rel=1e-6)
