@@ -1,0 +1,185 @@
+"""vascsim's centrelines and section radii against VMTK 1.5.2 on the bundled meshes (issue 15 acceptance).
+
+VMTK installs from PyPI only on Python 3.12, so it runs in a side environment (not a vascsim dependency):
+    PYENV_VERSION=3.12.1 python3.12 -m venv /tmp/vmtkenv && /tmp/vmtkenv/bin/pip install vmtk
+    python bench/vmtk_compare.py [--vmtk-python /tmp/vmtkenv/bin/python]
+The side script bench/_vmtk_side.py computes, on the same repaired surface (mm, outward normals): VMTK
+centrelines between the capped openings (vmtkcenterlines, profile id seeds), their sections
+(vmtkcenterlinesections: CenterlineSectionArea, closed flags) and the bifurcation groups of the tree from the
+inlet (vmtkbranchextractor, blanked groups). Both routes are cut into the same 30 equal fractions of their
+own length; a segment's radius is sqrt(mean closed section area / pi) (equal volume). A segment is in a
+bifurcation zone when it overlaps the stretch of the route within 1 mm of a VMTK bifurcation group.
+Writes bench/results/vmtk_compare.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import write  # noqa: E402
+
+from vascsim.core.frames import arc_length  # noqa: E402
+from vascsim.data import MESH_DIR  # noqa: E402
+from vascsim.geometry.build import build_vessel, load_mesh, pick_inlet  # noqa: E402
+from vascsim.geometry.lumen import Lumen  # noqa: E402
+
+CASES = [("carotids_beamadapter.stl", 0, 2), ("vascular_phantom_beamadapter.obj", 3, 7)]
+if __import__("os").environ.get("VMTK_CASE"):
+    CASES = [CASES[int(__import__("os").environ["VMTK_CASE"])]]
+SEGMENTS = 30
+SIDE = Path(__file__).resolve().parent / "_vmtk_side.py"
+
+
+def _segment_radius(s, area, n):
+    """Equal-volume radius of n equal fractions of [0, s[-1]] from sampled areas (NaN: excluded)."""
+    edges = np.linspace(0, s[-1], n + 1)
+    out = np.full(n, np.nan)
+    for i in range(n):
+        m = (s >= edges[i]) & (s <= edges[i + 1]) & np.isfinite(area)
+        if m.any():
+            out[i] = math.sqrt(float(np.mean(area[m])) / math.pi)
+    return out
+
+
+def _polyline_distance(p, line):
+    """Distance from each point of p to the polyline (segments)."""
+    a, b = line[:-1], line[1:]
+    ab = b - a
+    t = np.clip(np.einsum("pkj,kj->pk", p[:, None, :] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-30), 0, 1)
+    q = a[None] + t[..., None] * ab[None]
+    return np.linalg.norm(p[:, None, :] - q, axis=2).min(axis=1)
+
+
+def run_case(name, start, end, vmtk_python, work: Path):
+    path = MESH_DIR / name
+    t0 = time.perf_counter()
+    model = build_vessel(path, units="mm", start=start, end=end, segment_count=SEGMENTS)
+    build_s = time.perf_counter() - t0
+    loaded = load_mesh(path, units="mm")
+    lumen = Lumen(loaded.mesh.vertices, loaded.mesh.faces, loaded.openings)
+    mesh = loaded.mesh.copy()
+    if lumen.orient():
+        mesh.invert()
+        lumen = Lumen(mesh.vertices, mesh.faces, loaded.openings, pitch_m=lumen.pitch)
+        lumen.orient()
+    stl = work / (Path(name).stem + "_mm.stl")
+    mm = mesh.copy()
+    mm.vertices = mm.vertices * 1e3
+    mm.export(stl)
+    ops = loaded.openings
+    inlet = pick_inlet(loaded)
+    job = {"surface_stl_mm": str(stl), "source_mm": (ops[start].centroid_m * 1e3).tolist(),
+           "target_mm": (ops[end].centroid_m * 1e3).tolist(), "inlet_mm": (ops[inlet].centroid_m * 1e3).tolist(),
+           "outlets_mm": [(o.centroid_m * 1e3).tolist() for o in ops if o.index != inlet], "step_mm": 0.2}
+    jp, op = work / (Path(name).stem + "_job.json"), work / (Path(name).stem + "_vmtk.json")
+    jp.write_text(json.dumps(job))
+    t0 = time.perf_counter()
+    subprocess.run([vmtk_python, str(SIDE), str(jp), str(op)], check=True, capture_output=True, text=True)
+    vmtk_s = time.perf_counter() - t0
+    v = json.loads(op.read_text())
+    vp = np.array(v["points_mm"]) * 1e-3
+    clipped = "clipped_section_area_mm2" in v
+    key = "clipped_section_" if clipped else "section_"
+    va = np.array(v[key + "area_mm2"]) * 1e-6
+    closed = np.array(v[key + "closed"]) > 0
+    wa = np.array(v["section_area_mm2"]) * 1e-6
+    wclosed = np.array(v["section_closed"]) > 0
+    if np.linalg.norm(vp[0] - ops[start].centroid_m) > np.linalg.norm(vp[-1] - ops[start].centroid_m):
+        # VMTK runs from target to source
+        vp, va, closed, wa, wclosed = vp[::-1], va[::-1], closed[::-1], wa[::-1], wclosed[::-1]
+    vs = arc_length(vp)
+    r_vmtk = _segment_radius(vs, np.where(closed & (va > 0), va, np.nan), SEGMENTS)
+    r_whole = _segment_radius(vs, np.where(wclosed & (wa > 0), wa, np.nan), SEGMENTS)
+    r_vsim = model.segment_radius_m
+    # bifurcation zones along the route (as fractions of the route)
+    zones = []
+    for grp in v["bifurcation_points_mm"]:
+        g = np.array(grp) * 1e-3
+        d = np.linalg.norm(vp[:, None, :] - g[None], axis=2).min(axis=1)
+        near = d < 1e-3
+        if near.any():
+            zones.append([float(vs[near].min() / vs[-1]), float(vs[near].max() / vs[-1])])
+    e = np.linspace(0, 1, SEGMENTS + 1)
+    in_zone = np.array([any(a < z[1] and b > z[0] for z in zones) for a, b in zip(e[:-1], e[1:])])
+    rel = r_vsim / r_vmtk - 1.0
+    ok = np.isfinite(rel)
+    wall_vsim = lumen.wall_distance(model.centreline_m)[1:-1]
+    wall_vmtk = lumen.wall_distance(vp)[1:-1]
+    dev = _polyline_distance(model.centreline_m[::2], vp)
+    res = {
+        "route": [start, end], "build_s": build_s, "vmtk_s": vmtk_s,
+        "route_length_m": {"vascsim": model.route_length_m, "vmtk": float(vs[-1]),
+                           "rel_diff": model.route_length_m / float(vs[-1]) - 1.0},
+        "segments": [{"index": i, "vascsim_radius_m": float(r_vsim[i]),
+                      "vmtk_radius_m": None if not np.isfinite(r_vmtk[i]) else float(r_vmtk[i]),
+                      "vmtk_whole_surface_radius_m": None if not np.isfinite(r_whole[i]) else float(r_whole[i]),
+                      "rel_diff": None if not ok[i] else float(rel[i]), "bifurcation_zone": bool(in_zone[i])}
+                     for i in range(SEGMENTS)],
+        "bifurcation_zones_fraction": zones,
+        "vmtk_reference": ("sections of the branch-clipped surface (vmtkbranchclipper: the route's groups, "
+                           "bifurcations included)") if clipped else "sections of the whole surface",
+        "vmtk_route_groups": v.get("route_groups"), "vmtk_tree_outlets_reached": v.get("tree_outlets_reached"),
+        "max_abs_rel_diff_outside_zones": float(np.nanmax(np.abs(rel[~in_zone & ok]))) if (~in_zone & ok).any() else None,
+        "max_abs_rel_diff_inside_zones": float(np.nanmax(np.abs(rel[in_zone & ok]))) if (in_zone & ok).any() else None,
+        "mean_radius_rel_diff": float(np.mean(r_vsim[ok]) / np.mean(r_vmtk[ok]) - 1.0),
+        "segments_without_vmtk_section": int((~ok).sum()),
+        "vascsim_min_wall_distance_m": float(wall_vsim.min()),
+        "vmtk_min_wall_distance_m": float(wall_vmtk.min()),
+        "max_centreline_deviation_m": float(dev.max()),
+        "vascsim_unclosed_sections": model.build["unclosed_sections"]["count"],
+        "vascsim_branch_cut_sections": model.build["branch_cut_sections"]["count"],
+    }
+    res["pass"] = {
+        "outside_zones_within_5pct": res["max_abs_rel_diff_outside_zones"] is not None
+        and res["max_abs_rel_diff_outside_zones"] <= 0.05,
+        "inside_zones_within_15pct": res["max_abs_rel_diff_inside_zones"] is None
+        or res["max_abs_rel_diff_inside_zones"] <= 0.15,
+        "mean_within_2pct": abs(res["mean_radius_rel_diff"]) <= 0.02,
+        "route_length_within_1pct": abs(res["route_length_m"]["rel_diff"]) <= 0.01,
+        "centreline_0p3mm_inside": res["vascsim_min_wall_distance_m"] >= 0.3e-3,
+        "build_under_5s": build_s < 5.0,
+    }
+    return res
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--vmtk-python", default="/tmp/vmtkenv/bin/python")
+    ap.add_argument("--out")
+    a = ap.parse_args()
+    if not Path(a.vmtk_python).exists():
+        sys.exit(f"VMTK's Python not found at {a.vmtk_python}: make the side environment (see this script's docstring)")
+    ver = subprocess.run([a.vmtk_python, "-c", "import importlib.metadata as m; print(m.version('vmtk'))"],
+                         capture_output=True, text=True).stdout.strip()
+    res = {}
+    with tempfile.TemporaryDirectory() as d:
+        for name, s, e in CASES:
+            r = run_case(name, s, e, a.vmtk_python, Path(d))
+            res[f"{name} {s}->{e}"] = r
+            print(f"{name} {s}->{e}: length {r['route_length_m']['rel_diff']:+.2%}, radii outside zones "
+                  f"max {r['max_abs_rel_diff_outside_zones']:.1%}, inside "
+                  f"{(r['max_abs_rel_diff_inside_zones'] or 0):.1%}, mean {r['mean_radius_rel_diff']:+.2%}, "
+                  f"wall >= {r['vascsim_min_wall_distance_m'] * 1e3:.2f} mm (VMTK's "
+                  f"{r['vmtk_min_wall_distance_m'] * 1e3:.2f} mm), build {r['build_s']:.2f} s; "
+                  f"pass {all(r['pass'].values())} {r['pass']}")
+            for sg in r["segments"]:
+                print(f"   {sg['index']:3d} vascsim {sg['vascsim_radius_m'] * 1e3:6.3f} mm  vmtk "
+                      f"{(sg['vmtk_radius_m'] or float('nan')) * 1e3:6.3f} mm (whole surface "
+                      f"{(sg['vmtk_whole_surface_radius_m'] or float('nan')) * 1e3:6.3f})  "
+                      f"{(sg['rel_diff'] if sg['rel_diff'] is not None else float('nan')):+7.2%}"
+                      f"{'  zone' if sg['bifurcation_zone'] else ''}")
+    write("vmtk_compare", {"vmtk_version": ver, "segments": SEGMENTS, "cases": res}, a.out)
+
+
+if __name__ == "__main__":
+    main()
