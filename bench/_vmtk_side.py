@@ -1,9 +1,10 @@
 """Run inside a VMTK 1.5.2 environment (Python 3.12; see bench/vmtk_compare.py). Not imported by vascsim.
 
 Usage: python _vmtk_side.py job.json out.json. The job gives an STL surface (mm), the route's source and
-target points and the tree's inlet and outlet points (opening centroids, mm). Writes, for the route: the VMTK
-centreline points, MaximumInscribedSphereRadius, CenterlineSectionArea and CenterlineSectionClosed; for the
-tree: the points of the bifurcation (blanked) groups of vmtkbranchextractor.
+target points and the other openings' points (opening centroids, mm). Writes, for the route: the VMTK
+centreline points, MaximumInscribedSphereRadius, CenterlineSectionArea and CenterlineSectionClosed, on the
+whole surface and on the surface clipped to the route's branch groups (vmtkbranchclipper); for the tree from
+the route's start: the points of the bifurcation (blanked) groups of vmtkbranchextractor.
 """
 
 import json
@@ -93,11 +94,20 @@ def main():
            "mis_radius_mm": vtk_to_numpy(cl.GetPointData().GetArray("MaximumInscribedSphereRadius")).tolist(),
            "section_area_mm2": area, "section_closed": closed,
            "cells": [c.tolist() for c in cells_of(cl)]}
-    # the tree from the inlet, one outlet at a time (reusing the Voronoi diagram), split into groups
+    # VMTK's centreline smoothing at its defaults (100 iterations, factor 0.1): the Voronoi path zigzags
+    copy = vtk.vtkPolyData()
+    copy.DeepCopy(cl)
+    sm = vmtkscripts.vmtkCenterlineSmoothing()
+    sm.Centerlines = copy
+    sm.Execute()
+    out["smoothed_points_mm"] = vtk_to_numpy(sm.Centerlines.GetPoints().GetData()).tolist()
+    # the tree from the route's start to every other opening, one at a time,
+    # split into groups: the route is one of its paths, its bifurcations are where the others leave it
     app = vtk.vtkAppendPolyData()
-    reached = 0
-    for t in job["outlets_mm"]:
-        one = centerlines(surface, job["inlet_mm"], [t], step, reuse=run).Centerlines
+    app.AddInputData(cl)
+    reached = 1
+    for t in job["others_mm"]:
+        one = centerlines(surface, job["source_mm"], [t], step).Centerlines
         if one is not None and one.GetNumberOfPoints() > 1:
             app.AddInputData(one)
             reached += 1
@@ -134,10 +144,49 @@ def main():
         bc.Execute()
         out["clipped_cells"] = int(bc.Surface.GetNumberOfCells())
         out["surface_cells"] = int(surface.GetNumberOfCells())
-        ca, cc = sections(bc.Surface, cl)
-        out["clipped_section_area_mm2"], out["clipped_section_closed"] = ca, cc
+        if out["clipped_cells"] > 0 and job.get("clipped_vtp"):
+            w = vtk.vtkXMLPolyDataWriter()
+            w.SetFileName(job["clipped_vtp"])
+            w.SetInputData(bc.Surface)
+            w.Write()
+        if out["clipped_cells"] > 0:
+            # vtkvmtkPolyDataCenterlineSections can crash on a clipped surface: run it in a child process
+            import subprocess
+            import tempfile
+            from pathlib import Path
+
+            with tempfile.TemporaryDirectory() as d:
+                sp, cp, op = Path(d) / "s.vtp", Path(d) / "c.vtp", Path(d) / "o.json"
+                for data, path in ((bc.Surface, sp), (cl, cp)):
+                    w = vtk.vtkXMLPolyDataWriter()
+                    w.SetFileName(str(path))
+                    w.SetInputData(data)
+                    w.Write()
+                r = subprocess.run([sys.executable, __file__, "--sections", str(sp), str(cp), str(op)],
+                                   capture_output=True)
+                if r.returncode == 0:
+                    ca, cc = json.loads(op.read_text())
+                    out["clipped_section_area_mm2"], out["clipped_section_closed"] = ca, cc
+                else:
+                    out["clipped_sections_failed"] = f"vmtkcenterlinesections exit code {r.returncode}"
     json.dump(out, open(sys.argv[2], "w"))
 
 
+def read_vtp(path):
+    r = vtk.vtkXMLPolyDataReader()
+    r.SetFileName(path)
+    r.Update()
+    return r.GetOutput()
+
+
 if __name__ == "__main__":
-    main()
+    if sys.argv[1] == "--sections":
+        surf = read_vtp(sys.argv[2])
+        tri = vtk.vtkTriangleFilter()
+        tri.SetInputData(surf)
+        clean = vtk.vtkCleanPolyData()
+        clean.SetInputConnection(tri.GetOutputPort())
+        clean.Update()
+        json.dump(sections(clean.GetOutput(), read_vtp(sys.argv[3])), open(sys.argv[4], "w"))
+    else:
+        main()

@@ -5,11 +5,14 @@ VMTK installs from PyPI only on Python 3.12, so it runs in a side environment (n
     python bench/vmtk_compare.py [--vmtk-python /tmp/vmtkenv/bin/python]
 The side script bench/_vmtk_side.py computes, on the same repaired surface (mm, outward normals): VMTK
 centrelines between the capped openings (vmtkcenterlines, profile id seeds), their sections
-(vmtkcenterlinesections: CenterlineSectionArea, closed flags) and the bifurcation groups of the tree from the
-inlet (vmtkbranchextractor, blanked groups). Both routes are cut into the same 30 equal fractions of their
+(vmtkcenterlinesections: CenterlineSectionArea, closed flags) on the whole surface and on the surface
+clipped to the route's branch groups (vmtkbranchextractor + vmtkbranchclipper on the tree of centrelines
+from the route's start to every other opening; a clipped section is taken no wider than the whole one). Both routes are cut into the same 30 equal fractions of their
 own length; a segment's radius is sqrt(mean closed section area / pi) (equal volume). A segment is in a
-bifurcation zone when it overlaps the stretch of the route within 1 mm of a VMTK bifurcation group.
-Writes bench/results/vmtk_compare.json.
+bifurcation zone when it overlaps the stretch of the route within 1 mm of a VMTK bifurcation group (blanked).
+Route lengths are compared with VMTK's raw centreline and with it after vmtkcenterlinesmoothing at its
+defaults (the raw Voronoi path zigzags at the resampling step, which adds length). Writes
+bench/results/vmtk_compare.json.
 """
 
 from __future__ import annotations
@@ -80,7 +83,8 @@ def run_case(name, start, end, vmtk_python, work: Path):
     inlet = pick_inlet(loaded)
     job = {"surface_stl_mm": str(stl), "source_mm": (ops[start].centroid_m * 1e3).tolist(),
            "target_mm": (ops[end].centroid_m * 1e3).tolist(), "inlet_mm": (ops[inlet].centroid_m * 1e3).tolist(),
-           "outlets_mm": [(o.centroid_m * 1e3).tolist() for o in ops if o.index != inlet], "step_mm": 0.2}
+           "others_mm": [(o.centroid_m * 1e3).tolist() for o in ops if o.index not in (start, end)],
+           "step_mm": 0.2, "clipped_vtp": str(work / (Path(name).stem + "_clipped.vtp"))}
     jp, op = work / (Path(name).stem + "_job.json"), work / (Path(name).stem + "_vmtk.json")
     jp.write_text(json.dumps(job))
     t0 = time.perf_counter()
@@ -89,15 +93,46 @@ def run_case(name, start, end, vmtk_python, work: Path):
     v = json.loads(op.read_text())
     vp = np.array(v["points_mm"]) * 1e-3
     clipped = "clipped_section_area_mm2" in v
-    key = "clipped_section_" if clipped else "section_"
-    va = np.array(v[key + "area_mm2"]) * 1e-6
-    closed = np.array(v[key + "closed"]) > 0
+    reference = ("VMTK sections (vmtkcenterlinesections) of the branch-clipped surface" if clipped
+                 else "VMTK sections of the whole surface")
+    if clipped:
+        va = np.array(v["clipped_section_area_mm2"]) * 1e-6
+        closed = np.array(v["clipped_section_closed"]) > 0
+    elif Path(job["clipped_vtp"]).exists():
+        # vmtkcenterlinesections crashed on the clipped surface: cut VMTK's clipped surface with vascsim's
+        # slicer, perpendicular to VMTK's centreline at its points (closed loops only)
+        from vascsim.geometry.readers import vtk_surface
+        from vascsim.geometry.sections import Slicer
+        import trimesh
+
+        cv, cf = vtk_surface(job["clipped_vtp"])
+        cm = trimesh.Trimesh(cv * 1e-3, cf, process=True)
+        sl = Slicer(cm.vertices, cm.faces, cm.face_normals, cm.face_adjacency)
+        tg = np.gradient(vp, axis=0)
+        mis = np.array(v["mis_radius_mm"]) * 1e-3
+        va = np.full(len(vp), np.nan)
+        for i in range(len(vp)):
+            sec = sl.section(vp[i], tg[i], 4.0 * mis[i])
+            if sec.valid:
+                va[i] = sec.area_m2
+        closed = np.isfinite(va)
+        va = np.nan_to_num(va)
+        clipped = True
+        reference = ("VMTK's branch-clipped surface (vmtkbranchclipper) cut by vascsim's slicer perpendicular to "
+                     "VMTK's centreline (vmtkcenterlinesections crashed on it)")
+    else:
+        va = np.array(v["section_area_mm2"]) * 1e-6
+        closed = np.array(v["section_closed"]) > 0
     wa = np.array(v["section_area_mm2"]) * 1e-6
     wclosed = np.array(v["section_closed"]) > 0
     if np.linalg.norm(vp[0] - ops[start].centroid_m) > np.linalg.norm(vp[-1] - ops[start].centroid_m):
         # VMTK runs from target to source
         vp, va, closed, wa, wclosed = vp[::-1], va[::-1], closed[::-1], wa[::-1], wclosed[::-1]
     vs = arc_length(vp)
+    smoothed_len = float(arc_length(np.array(v["smoothed_points_mm"]) * 1e-3)[-1])
+    # a branch-clipped section is never wider than the whole surface's one (where it is, the clipped
+    # surface's open cut gave a spurious contour): take the smaller
+    va = np.where(wclosed & (wa > 0), np.minimum(va, wa), va)
     r_vmtk = _segment_radius(vs, np.where(closed & (va > 0), va, np.nan), SEGMENTS)
     r_whole = _segment_radius(vs, np.where(wclosed & (wa > 0), wa, np.nan), SEGMENTS)
     r_vsim = model.segment_radius_m
@@ -119,16 +154,19 @@ def run_case(name, start, end, vmtk_python, work: Path):
     res = {
         "route": [start, end], "build_s": build_s, "vmtk_s": vmtk_s,
         "route_length_m": {"vascsim": model.route_length_m, "vmtk": float(vs[-1]),
-                           "rel_diff": model.route_length_m / float(vs[-1]) - 1.0},
+                           "rel_diff": model.route_length_m / float(vs[-1]) - 1.0,
+                           "vmtk_smoothed": smoothed_len,
+                           "rel_diff_smoothed": model.route_length_m / smoothed_len - 1.0},
         "segments": [{"index": i, "vascsim_radius_m": float(r_vsim[i]),
                       "vmtk_radius_m": None if not np.isfinite(r_vmtk[i]) else float(r_vmtk[i]),
                       "vmtk_whole_surface_radius_m": None if not np.isfinite(r_whole[i]) else float(r_whole[i]),
                       "rel_diff": None if not ok[i] else float(rel[i]), "bifurcation_zone": bool(in_zone[i])}
                      for i in range(SEGMENTS)],
         "bifurcation_zones_fraction": zones,
-        "vmtk_reference": ("sections of the branch-clipped surface (vmtkbranchclipper: the route's groups, "
-                           "bifurcations included)") if clipped else "sections of the whole surface",
-        "vmtk_route_groups": v.get("route_groups"), "vmtk_tree_outlets_reached": v.get("tree_outlets_reached"),
+        "vmtk_reference": reference + " (clipped: the route's branch groups, bifurcations included; a clipped "
+                                      "section is taken no wider than the whole surface's)",
+        "vmtk_clipped_sections_failed": v.get("clipped_sections_failed"),
+        "vmtk_route_groups": v.get("route_groups"), "vmtk_tree_openings_reached": v.get("tree_outlets_reached"),
         "max_abs_rel_diff_outside_zones": float(np.nanmax(np.abs(rel[~in_zone & ok]))) if (~in_zone & ok).any() else None,
         "max_abs_rel_diff_inside_zones": float(np.nanmax(np.abs(rel[in_zone & ok]))) if (in_zone & ok).any() else None,
         "mean_radius_rel_diff": float(np.mean(r_vsim[ok]) / np.mean(r_vmtk[ok]) - 1.0),
@@ -146,6 +184,7 @@ def run_case(name, start, end, vmtk_python, work: Path):
         or res["max_abs_rel_diff_inside_zones"] <= 0.15,
         "mean_within_2pct": abs(res["mean_radius_rel_diff"]) <= 0.02,
         "route_length_within_1pct": abs(res["route_length_m"]["rel_diff"]) <= 0.01,
+        "route_length_within_1pct_of_smoothed_vmtk": abs(res["route_length_m"]["rel_diff_smoothed"]) <= 0.01,
         "centreline_0p3mm_inside": res["vascsim_min_wall_distance_m"] >= 0.3e-3,
         "build_under_5s": build_s < 5.0,
     }
@@ -166,7 +205,8 @@ def main():
         for name, s, e in CASES:
             r = run_case(name, s, e, a.vmtk_python, Path(d))
             res[f"{name} {s}->{e}"] = r
-            print(f"{name} {s}->{e}: length {r['route_length_m']['rel_diff']:+.2%}, radii outside zones "
+            print(f"{name} {s}->{e}: length {r['route_length_m']['rel_diff']:+.2%} (smoothed VMTK "
+                  f"{r['route_length_m']['rel_diff_smoothed']:+.2%}), radii outside zones "
                   f"max {r['max_abs_rel_diff_outside_zones']:.1%}, inside "
                   f"{(r['max_abs_rel_diff_inside_zones'] or 0):.1%}, mean {r['mean_radius_rel_diff']:+.2%}, "
                   f"wall >= {r['vascsim_min_wall_distance_m'] * 1e3:.2f} mm (VMTK's "

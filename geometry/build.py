@@ -19,6 +19,9 @@ from vascsim.core.vessel import VesselModel
 from vascsim.geometry.sections import Slicer
 
 MESH_SUFFIXES = (".stl", ".obj", ".ply")
+# a tree point is on a sibling branch once the route's centreline is this many of its lumen radii away (the
+# bifurcation region, where VMTK's branch extractor blanks the centrelines, stays with the route)
+SIBLING_FACTOR = 1.5
 MIN_EXTENT_M, MAX_EXTENT_M = 1.0e-3, 1.0   # plausible vessel mesh sizes
 
 
@@ -347,8 +350,8 @@ def _smooth(points: np.ndarray, spacing: float, smooth_m: float) -> np.ndarray:
 def _other_branches(tree, route_pts: np.ndarray, lumen) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Segments (A, B) of the tree's centrelines that the route does not follow, and their lumen radii.
 
-    Medial paths through one lumen run together (within a few voxels); a tree point whose inscribed sphere
-    (radius: its distance to the wall) does not reach the route's centreline lies on another branch."""
+    Medial paths through one lumen run together (within a few voxels); a tree point farther from the route's
+    centreline than SIBLING_FACTOR times its own lumen radius lies on another branch."""
     from scipy.spatial import cKDTree
 
     empty = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
@@ -368,7 +371,7 @@ def _other_branches(tree, route_pts: np.ndarray, lumen) -> tuple[np.ndarray, np.
             p = sm
         d, _ = kd.query(p)
         rq = np.maximum(lumen.radius_at(p), 0.5 * lumen.pitch)
-        other = d > np.maximum(2.5 * lumen.pitch, rq)
+        other = d > np.maximum(2.5 * lumen.pitch, SIBLING_FACTOR * rq)
         ok = other[:-1] & other[1:]
         A.append(p[:-1][ok])
         B.append(p[1:][ok])
