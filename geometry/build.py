@@ -423,6 +423,12 @@ class _BranchSlicer:
         return self.slicer.section(p, t, reach, self.owner, own)
 
 
+def _tangents(pts: np.ndarray) -> np.ndarray:
+    """Unit tangents (M, 3) of a polyline by central differences in arc length."""
+    d = np.gradient(pts, arc_length(pts), axis=0)
+    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+
+
 def _curvature(pts: np.ndarray) -> np.ndarray:
     """|dT/ds| (1/m) of a polyline, by central differences (vectorised)."""
     s = arc_length(pts)
@@ -497,10 +503,8 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
 
         r_typ = float(np.median([a.radius_m, b.radius_m]))
         lumen = Lumen(mesh.vertices, mesh.faces, loaded.openings)
-        if lumen.orient():
+        if lumen.orient():   # (the lumen keeps its own copy of the faces and knows their orientation)
             mesh.invert()
-            lumen = Lumen(mesh.vertices, mesh.faces, loaded.openings, pitch_m=lumen.pitch)
-            lumen.orient()
             loaded.repairs.append("normals pointed inward: flipped them")
         raw = lumen.path(a.index, b.index) if lumen.inside.any() else None
         if raw is None or arc_length(raw)[-1] < 2.0 * max(a.radius_m, b.radius_m):
@@ -524,8 +528,7 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
     bslicer = _BranchSlicer(slicer, others, lumen, pts)
     reach = 6.0 * max(o.radius_m for o in loaded.openings)
     for _ in range(refine_iterations):
-        s = arc_length(pts)
-        t, *_ = bishop_frames(pts, s)
+        t = _tangents(pts)
         new = pts.copy()
         for k in range(1, len(pts) - 1):
             sec = bslicer.section(pts[k], t[k], reach)
@@ -553,7 +556,7 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
     edges = np.linspace(0.0, length, segment_count + 1)
     seg_len = length / segment_count
     # fine sub-samples: the midpoint rule must resolve sudden steps of the radius inside a segment
-    step = max(0.05 * r_typ, length / 1500.0)
+    step = max(0.05 * r_typ, length / 1000.0)
     sub = max(4, int(math.ceil(seg_len / step)))
     q = ((np.arange(segment_count)[:, None] + (np.arange(sub)[None, :] + 0.5) / sub) * seg_len).ravel()
     qp = np.stack([np.interp(q, s, pts[:, j]) for j in range(3)], 1)

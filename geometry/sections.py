@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 
 @dataclass
@@ -16,6 +15,32 @@ class Section:
     centroid_m: np.ndarray | None = None
     max_radius_m: float = float("nan")
     clipped: int = 0          # how many other branches' lumens were cut off this section
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (k, 3) with (k, 3) or (3,) (np.cross has a large fixed overhead)."""
+    b = np.broadcast_to(b, a.shape)
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
+def _components(n: int, a: np.ndarray, b: np.ndarray) -> tuple[int, np.ndarray]:
+    """Connected components of n nodes joined by edges (a, b): (count, labels 0..count-1).
+
+    Label propagation with pointer jumping: O(log n) passes of vectorised minimum."""
+    lab = np.arange(n)
+    if a.size:
+        while True:
+            new = lab.copy()
+            np.minimum.at(new, a, lab[b])
+            np.minimum.at(new, b, lab[a])
+            new = new[new]
+            new = new[new]
+            if np.array_equal(new, lab):
+                break
+            lab = new
+    uniq, labels = np.unique(lab, return_inverse=True)
+    return len(uniq), labels
 
 
 class Slicer:
@@ -52,7 +77,10 @@ class Slicer:
         """
         o = np.asarray(origin, dtype=np.float64)
         nrm = np.asarray(normal, dtype=np.float64)
-        nrm = nrm / np.linalg.norm(nrm)
+        ln = float(np.linalg.norm(nrm))
+        if not (ln > 0 and np.isfinite(ln)):
+            return Section(False)
+        nrm = nrm / ln
         if max_distance_m is not None:
             if self._tree is None:
                 from scipy.spatial import cKDTree
@@ -87,7 +115,7 @@ class Slicer:
         # orient every piece so that the face's outward normal lies to the right of travel
         e = p2 - p1
         m = self.fn[fi] - (self.fn[fi] @ nrm)[:, None] * nrm
-        flip = np.einsum("ij,ij->i", np.cross(e, nrm), m) < 0
+        flip = np.einsum("ij,ij->i", _cross(e, nrm), m) < 0
         p1, p2 = np.where(flip[:, None], p2, p1), np.where(flip[:, None], p1, p2)
         # connected pieces: adjacent crossing faces
         local = -np.ones(len(self.f), dtype=np.int64)
@@ -97,14 +125,14 @@ class Slicer:
         la, lb = ii, nbl[ii, jj]
         half = la < lb                     # each adjacency once
         la, lb = la[half], lb[half]
-        g = coo_matrix((np.ones(la.size), (la, lb)), shape=(fi.size, fi.size))
-        ncomp, labels = connected_components(g, directed=False)
+        ncomp, labels = _components(fi.size, la, lb)
         # in-plane coordinates
-        u = np.cross(nrm, [1.0, 0.0, 0.0])
-        if np.linalg.norm(u) < 0.1:
-            u = np.cross(nrm, [0.0, 1.0, 0.0])
-        u /= np.linalg.norm(u)
-        w = np.cross(nrm, u)
+        nx, ny, nz = nrm
+        u = np.array([0.0, nz, -ny])            # nrm x (1, 0, 0)
+        if u @ u < 0.01:
+            u = np.array([-nz, 0.0, nx])        # nrm x (0, 1, 0)
+        u /= math.sqrt(u @ u)
+        w = np.array([ny * u[2] - nz * u[1], nz * u[0] - nx * u[2], nx * u[1] - ny * u[0]])
         x1 = np.stack([(p1 - o) @ u, (p1 - o) @ w], 1)
         x2 = np.stack([(p2 - o) @ u, (p2 - o) @ w], 1)
         cross = x1[:, 0] * x2[:, 1] - x1[:, 1] * x2[:, 0]

@@ -119,11 +119,12 @@ def test_bundled_routes_stay_in_the_lumen(bundled, key, lo, hi):
 
 
 def test_carotid_daughter_radius_is_not_inflated_past_the_carina(bundled):
-    # issue 15: segments 12-18 were 35% too wide (sections through both branches, interpolated)
+    # issue 15: segments 12-18 were 35% too wide (+87% at segment 16: 5.2 mm where the daughter is 2.8 mm),
+    # sections through both branches interpolated; VMTK's sections are back to the daughter's size by 46 mm
     m = bundled[("carotid", 0, 2)]
     j = m.route["junctions"][0]["depth_m"]
-    daughter = m.segment_radius_m[m.segment_start_m > j + 6e-3]
-    assert np.all(daughter < 3.2e-3)
+    daughter = m.segment_radius_m[m.segment_start_m > j + 9e-3]
+    assert daughter.size >= 12 and np.all(daughter < 3.0e-3)
     assert m.build["unclosed_sections"]["count"] < 0.1 * m.build["unclosed_sections"]["of"]
 
 
