@@ -125,9 +125,16 @@ class Lumen:
             cap_sets.append(ix)
         filled = ndimage.binary_fill_holes(grid_wall | cap_mask)
         self.inside = filled & ~grid_wall & ~cap_mask
-        # distance to the wall; the caps are not wall (voxels beyond them count as open)
-        self.dist = ndimage.distance_transform_edt(self.inside | cap_mask, sampling=h).astype(np.float64)
-        self.dist[~self.inside] = 0.0
+        # distance to the wall; the caps are not wall (voxels beyond them count as open). This is the Euclidean
+        # distance transform of (inside | caps), computed only where needed: the nearest background voxel of
+        # an inside voxel is one next to the foreground (a k-d tree over those is faster on sparse grids)
+        fg = self.inside | cap_mask
+        edge = ndimage.binary_dilation(fg, structure=np.ones((3, 3, 3), dtype=bool)) & ~fg
+        self.dist = np.zeros(self.shape, dtype=np.float64)
+        iv = np.argwhere(self.inside)
+        if len(iv):
+            d, _ = cKDTree(np.argwhere(edge).astype(np.float64)).query(iv.astype(np.float64))
+            self.dist[tuple(iv.T)] = d * h
         off = np.array([(i, j, k) for i in range(-2, 3) for j in range(-2, 3) for k in range(-2, 3)])
         for ix in cap_sets:
             ix = np.unique(ix, axis=0)

@@ -53,7 +53,8 @@ class Slicer:
         self.fn = np.asarray(face_normals, dtype=np.float64)
         self.adj = np.asarray(face_adjacency, dtype=np.int64)
         self.centroids = self.v[self.f].mean(axis=1)
-        self._tree = None
+        # each face's largest distance from its centroid to a vertex
+        self.extent = np.linalg.norm(self.v[self.f] - self.centroids[:, None, :], axis=2).max(axis=1) * (1 + 1e-9)
         # the three neighbours of each face (-1 where an edge has none)
         nb = [[] for _ in range(len(self.f))]
         for a, b in self.adj:
@@ -81,14 +82,12 @@ class Slicer:
         if not (ln > 0 and np.isfinite(ln)):
             return Section(False)
         nrm = nrm / ln
-        if max_distance_m is not None:
-            if self._tree is None:
-                from scipy.spatial import cKDTree
-
-                self._tree = cKDTree(self.centroids)
-            cand = np.asarray(self._tree.query_ball_point(o, max_distance_m), dtype=np.int64)
-        else:
-            cand = np.arange(len(self.f))
+        # faces the plane can cross: centroid within the face's own extent of the plane, and within reach
+        dc = (self.centroids - o) @ nrm
+        cand = np.flatnonzero(np.abs(dc) <= self.extent)
+        if max_distance_m is not None and cand.size:
+            r2 = ((self.centroids[cand] - o) ** 2).sum(1)
+            cand = cand[r2 < max_distance_m ** 2]
         if cand.size < 3:
             return Section(False)
         df_all = (self.v[self.f[cand]] - o) @ nrm          # (c, 3)
