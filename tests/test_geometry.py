@@ -289,3 +289,34 @@ def test_vtk_surface_and_vmtk_centreline_inputs(tmp_path):
     v = vessel_from_centreline(tmp_path / "cl.vtp", units="mm", segment_count=10)
     np.testing.assert_allclose(v.segment_radius_m, sv.segment_radius_m(10), rtol=1e-3)
     assert v.route_length_m == pytest.approx(sv.route_length_m, rel=1e-6)
+
+
+def test_voxelised_bifurcation_label_volume(tmp_path):
+    """A Y segmentation running out through the volume's z faces: radii within 2% of the exact truth outside
+    one parent diameter of the carina at 0.3 mm voxels (bench/cta_voxel_size.py: 0.8% measured)."""
+    nib = pytest.importorskip("nibabel")
+    pytest.importorskip("skimage")
+    from vascsim.geometry.synth import bifurcation_sdf, synth_bifurcation
+
+    h, l0, zt = 0.3e-3, 20e-3, 20e-3
+    t1, t2 = np.radians(30.0), np.radians(40.0)
+    sv = synth_bifurcation(lengths_m=(l0, zt / np.cos(t1), zt / np.cos(t2)), voxel_m=0.5e-3)
+    k = int(round((l0 + zt) / h))
+    z = -l0 + np.arange(k + 1) * (l0 + zt) / k
+    xs = np.arange(-zt * np.tan(t2) - 4e-3, zt * np.tan(t1) + 4e-3, h)
+    ys = np.arange(-4e-3, 4e-3 + h / 2, h)
+    X = np.stack(np.meshgrid(xs, ys, z, indexing="ij"), -1).reshape(-1, 3)
+    f = bifurcation_sdf(X, 3e-3, (2.4e-3, 1.8e-3), (30.0, 40.0), (2 * l0, 2 * zt / np.cos(t1), 2 * zt / np.cos(t2)))
+    aff = np.diag([h * 1e3, h * 1e3, (l0 + zt) / k * 1e3, 1.0])
+    aff[:3, 3] = np.array([xs[0], ys[0], z[0]]) * 1e3
+    nib.save(nib.Nifti1Image((f <= 0).reshape(len(xs), len(ys), len(z)).astype(np.uint8), aff), tmp_path / "y.nii")
+    loaded = load_mesh(tmp_path / "y.nii")
+    assert len(loaded.openings) == 3
+    ids = {n: int(np.argmin([np.linalg.norm(o.centroid_m - c) for o in loaded.openings]))
+           for n, c in sv.openings_m.items()}
+    m = build_vessel(tmp_path / "y.nii", segment_count=30, start=ids["parent"], end=ids["daughter_1"])
+    out = sv.outside_zone(30)
+    out[[0, -1]] = False
+    np.testing.assert_allclose(m.segment_radius_m[out], sv.segment_radius_m(30)[out], rtol=0.02)
+    assert m.route_length_m == pytest.approx(sv.route_length_m, rel=0.01)
+    assert m.build["lumen_check"]["min_wall_distance_m"] > 0.3e-3
