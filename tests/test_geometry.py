@@ -320,3 +320,23 @@ def test_voxelised_bifurcation_label_volume(tmp_path):
     np.testing.assert_allclose(m.segment_radius_m[out], sv.segment_radius_m(30)[out], rtol=0.02)
     assert m.route_length_m == pytest.approx(sv.route_length_m, rel=0.01)
     assert m.build["lumen_check"]["min_wall_distance_m"] > 0.3e-3
+
+
+def test_cli_tree_openings_and_route_record(tmp_path, capsys):
+    from vascsim.cli import main
+    from vascsim.core.vessel import VesselModel
+
+    car = str(MESH_DIR / "carotids_beamadapter.stl")
+    assert main(["vessel", "tree", car, "--units", "mm"]) == 0
+    out = capsys.readouterr().out
+    assert "inlet: opening 0" in out and "junctions (1)" in out and "splits to openings 1; 2" in out
+    assert "junction 0 -> opening 2" in out
+    assert main(["vessel", "openings", car, "--units", "mm"]) == 0
+    assert capsys.readouterr().out.splitlines()[0].rstrip().endswith("inlet")
+    assert main(["vessel", "tree", car, "--units", "mm", "--inlet", "9"]) == 2
+    assert "opening 9 does not exist" in capsys.readouterr().err
+    assert main(["vessel", "build", car, "--units", "mm", "--segments", "10", "-o", str(tmp_path / "v.json")]) == 0
+    err = capsys.readouterr().err
+    assert "route: opening 0 -> 2 (inlet 0); junctions passed at" in err and "inside the wall" in err
+    v = VesselModel.load(tmp_path / "v.json")
+    assert v.route["from_opening"] == 0 and len(v.route["junctions"]) == 1
