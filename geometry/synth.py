@@ -189,7 +189,7 @@ def synth_bifurcation(parent_radius_m: float = 3.0e-3, daughter_radii_m=(2.4e-3,
             raise InputError("radii must be positive", field=name)
     if not all(5.0 <= a <= 80.0 for a in angles_deg):
         raise InputError("branch angles must lie within 5..80 degrees of the parent axis", field="angles_deg")
-    h = voxel_m or min(r0, r1, r2) / 12.0
+    h = voxel_m or min(r0, r1, r2) / 8.0
     l0, l1, l2 = lengths_m
     t1, t2 = math.radians(angles_deg[0]), math.radians(angles_deg[1])
     ends = [np.array([0, 0, -l0]), l1 * np.array([math.sin(t1), 0, math.cos(t1)]),
