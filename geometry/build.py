@@ -510,8 +510,10 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
         if raw is None or arc_length(raw)[-1] < 2.0 * max(a.radius_m, b.radius_m):
             raise InputError(f"could not follow the lumen from opening {a.index} to opening {b.index}: "
                              f"no tube-like part", file=loaded.path)
-        if inlet is not None and loaded.component_count == 1:
-            tree = lumen.tree(inlet)
+        if loaded.component_count == 1:
+            # the tree from the route's own start: every other opening's path leaves the route at a junction
+            # on it (also where loops close, which the inlet's shortest-path tree may not pass)
+            tree = lumen.tree(a.index)
         method = "distance-field medial path + branch-cut perpendicular sections"
 
     spacing = max(r_typ / 2.0, arc_length(raw)[-1] / 400.0)
@@ -626,7 +628,8 @@ def _runs(q: np.ndarray, mask: np.ndarray) -> list[list[float]]:
 
 
 def _route_record(loaded, a, b, inlet, tree, pts, s) -> dict:
-    """The route's openings and the depths where it passes the tree's junctions (within their radius)."""
+    """The route's openings and the depths of the junctions on it (where the paths from the route's start to
+    the other openings leave the route; within 1.5 junction radii of the centreline)."""
     junctions = []
     if tree is not None:
         for k, j in enumerate(tree.junctions):
