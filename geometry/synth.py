@@ -165,8 +165,7 @@ def bifurcation_sdf(x: np.ndarray, parent_radius_m: float, daughter_radii_m, ang
     for k, (p0, d, ln, r) in enumerate(branches):
         u = (x - p0) @ d
         # the open end is cut flat; the joint end (the parent's top, the daughters' start) is rounded
-        uu = np.clip(u, -np.inf if k == 0 else 0.0, ln if k else np.inf)
-        uu = np.clip(u, 0.0 if k else -np.inf, ln if k else np.inf) if k else np.minimum(u, ln)
+        uu = np.clip(u, 0.0, ln) if k else np.minimum(u, ln)
         cap = np.linalg.norm(x - p0 - uu[:, None] * d, axis=1) - r
         cut = (-u) if k == 0 else (u - ln)
         out = np.minimum(out, np.maximum(cap, cut))
