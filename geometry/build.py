@@ -121,6 +121,10 @@ def load_mesh(path: str | Path, units: str | None = None) -> LoadedMesh:
     loaded = LoadedMesh(mesh, fname, file_sha256(path), units, repairs)
     _fill_small_holes(loaded)
     loaded.openings, loaded.component_count = find_openings(loaded.mesh)
+    if suf in VOLUME_SUFFIXES and not loaded.openings:
+        raise InputError("the labelled vessel does not reach the volume's faces, so its surface is closed (no "
+                         "openings): crop the volume so that the vessel runs out through its faces at the "
+                         "route's ends", file=fname)
     return loaded
 
 

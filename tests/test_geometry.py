@@ -248,6 +248,11 @@ def test_label_volumes_nifti_and_nrrd(tmp_path, h_mm, tol):
     nib.save(nib.Nifti1Image(np.zeros((4, 4, 4), np.uint8), np.eye(4)), tmp_path / "empty.nii")
     with pytest.raises(InputError, match="no vessel"):
         build_vessel(tmp_path / "empty.nii")
+    closed = np.zeros((20, 20, 20), np.uint8)
+    closed[5:15, 5:15, 5:15] = 1
+    nib.save(nib.Nifti1Image(closed, np.eye(4)), tmp_path / "closed.nii")
+    with pytest.raises(InputError, match="crop the volume"):
+        build_vessel(tmp_path / "closed.nii")
 
 
 def test_vtk_surface_and_vmtk_centreline_inputs(tmp_path):
