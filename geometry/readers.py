@@ -36,6 +36,7 @@ def read_vtk_polydata(path):
     """The vtkPolyData of a .vtp (XML) or legacy .vtk file."""
     fname = str(path)
     vtk = _need("vtk", "vtk", fname)
+    vtk.vtkObject.GlobalWarningDisplayOff()   # a bad file is reported below, in one line
     if suffix_of(path) == ".vtp":
         r = vtk.vtkXMLPolyDataReader()
     else:
