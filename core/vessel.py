@@ -274,10 +274,6 @@ class VesselModel:
             lines.append(f"{i:5d} {self.segment_start_m[i] * 1e3:9.3f} {self.segment_length_m[i] * 1e3:9.3f} "
                          f"{self.segment_radius_m[i] * 1e3:9.4f} {rh[i]:19.4e}")
         lines.append(f"total resistance {rh.sum():.4e} Pa s/m^3")
-        if self.route:
-            js = ", ".join(f"{j['depth_m'] * 1e3:.1f} mm" for j in self.route.get("junctions", [])) or "none"
-            lines.append(f"route: opening {self.route['from_opening']} -> {self.route['to_opening']} "
-                         f"(inlet {self.route.get('inlet_opening')}); junctions at {js}")
         return "\n".join(lines)
 
 

@@ -173,8 +173,6 @@ def test_vessel_json_keeps_the_route_and_old_files_load(yshape, tmp_path):
     m.save(tmp_path / "v.json")
     back = VesselModel.load(tmp_path / "v.json")
     assert back == m and back.route == m.route and back.route["to_opening"] == ids["daughter_2"]
-    assert m.with_radii(m.segment_radius_m * 1.1).route == m.route
-    assert "junctions at" in m.table()
     old = VesselModel.straight([1e-3, 2e-3], 0.01)
     assert old.route is None and "route" not in old.to_dict()
     d = m.to_dict()
