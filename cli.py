@@ -59,7 +59,12 @@ def cmd_vessel_build(a):
 def cmd_vessel_info(a):
     from vascsim.core.vessel import VesselModel
 
-    print(VesselModel.load(a.vessel).table(a.viscosity_Pa_s))
+    v = VesselModel.load(a.vessel)
+    print(v.table(a.viscosity_Pa_s))
+    if v.route:
+        js = ", ".join(f"{j['depth_m'] * 1e3:.1f} mm" for j in v.route.get("junctions", [])) or "none"
+        _say(f"route: opening {v.route['from_opening']} -> {v.route['to_opening']} "
+             f"(inlet {v.route.get('inlet_opening')}); junctions at {js}")
 
 
 def cmd_vessel_openings(a):

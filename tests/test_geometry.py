@@ -173,6 +173,7 @@ def test_vessel_json_keeps_the_route_and_old_files_load(yshape, tmp_path):
     m.save(tmp_path / "v.json")
     back = VesselModel.load(tmp_path / "v.json")
     assert back == m and back.route == m.route and back.route["to_opening"] == ids["daughter_2"]
+    assert m.with_radii(m.segment_radius_m * 1.1).route == m.route
     old = VesselModel.straight([1e-3, 2e-3], 0.01)
     assert old.route is None and "route" not in old.to_dict()
     d = m.to_dict()
@@ -345,3 +346,5 @@ def test_cli_tree_openings_and_route_record(tmp_path, capsys):
     assert "route: opening 0 -> 2 (inlet 0); junctions passed at" in err and "inside the wall" in err
     v = VesselModel.load(tmp_path / "v.json")
     assert v.route["from_opening"] == 0 and len(v.route["junctions"]) == 1
+    assert main(["vessel", "info", str(tmp_path / "v.json")]) == 0
+    assert "junctions at" in capsys.readouterr().err
