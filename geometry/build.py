@@ -22,6 +22,7 @@ MESH_SUFFIXES = (".stl", ".obj", ".ply")
 # a tree point is on a sibling branch once the route's centreline is this many of its lumen radii away (the
 # bifurcation region, where VMTK's branch extractor blanks the centrelines, stays with the route)
 SIBLING_FACTOR = 1.5
+MAX_VOXELS_RETRY = 3.2e7   # the finer grid's budget when the first finds no path
 MIN_EXTENT_M, MAX_EXTENT_M = 1.0e-3, 1.0   # plausible vessel mesh sizes
 
 
@@ -511,9 +512,20 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
             mesh.invert()
             loaded.repairs.append("normals pointed inward: flipped them")
         raw = lumen.path(a.index, b.index) if lumen.inside.any() else None
+        first = lumen.pitch
+        while raw is None and lumen.inside.any() and float(np.prod(lumen.shape)) * 8 <= MAX_VOXELS_RETRY:
+            # a lumen narrower than about two voxels breaks the voxel graph: halve the pitch (within budget)
+            finer = Lumen(mesh.vertices, mesh.faces, loaded.openings, pitch_m=lumen.pitch / 2)
+            finer.orientation = lumen.orientation
+            lumen = finer
+            raw = lumen.path(a.index, b.index) if lumen.inside.any() else None
+            if raw is not None:
+                loaded.repairs.append(f"no voxel path at a {1e3 * first:.3f} mm pitch (a narrow lumen): "
+                                      f"used {1e3 * lumen.pitch:.3f} mm")
         if raw is None or arc_length(raw)[-1] < 2.0 * max(a.radius_m, b.radius_m):
-            raise InputError(f"could not follow the lumen from opening {a.index} to opening {b.index}: "
-                             f"no tube-like part", file=loaded.path)
+            raise InputError(f"could not follow the lumen from opening {a.index} to opening {b.index}: no "
+                             f"tube-like part (or a lumen narrower than {1e3 * lumen.pitch:.3f} mm, the finest "
+                             f"voxels tried)", file=loaded.path)
         if loaded.component_count == 1:
             # the tree from the route's own start: every other opening's path leaves the route at a junction
             # on it (also where loops close, which the inlet's shortest-path tree may not pass)

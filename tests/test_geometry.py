@@ -348,3 +348,32 @@ def test_cli_tree_openings_and_route_record(tmp_path, capsys):
     assert v.route["from_opening"] == 0 and len(v.route["junctions"]) == 1
     assert main(["vessel", "info", str(tmp_path / "v.json")]) == 0
     assert "junctions at" in capsys.readouterr().err
+
+
+def test_severe_stenosis_narrower_than_the_voxels(tmp_path):
+    """A 93% stenosis (0.2 mm throat, 3 mm tube): the voxel graph breaks at the default pitch (0.5 mm); the
+    build halves the pitch until the path goes through, says so, and the radii stay exact."""
+    import math
+
+    import trimesh
+
+    from vascsim.core.frames import bishop_frames
+    from vascsim.geometry.synth import _mean_sq
+
+    s = np.linspace(0, 0.02, 161)
+    r = 3e-3 * (1 - 0.933 * np.exp(-0.5 * ((s - 0.01) / 1.5e-3) ** 2))
+    c = np.stack([s, 0 * s, 0 * s], 1)
+    _, n, b, _, _ = bishop_frames(c, s)
+    phi = np.linspace(0, 2 * math.pi, 64, endpoint=False)
+    ring = np.cos(phi)[None, :, None] * n[:, None, :] + np.sin(phi)[None, :, None] * b[:, None, :]
+    v = (c[:, None, :] + r[:, None, None] * ring).reshape(-1, 3)
+    idx = np.arange(len(s) * 64).reshape(len(s), 64)
+    a0, a1, b0, b1 = idx[:-1], np.roll(idx[:-1], -1, axis=1), idx[1:], np.roll(idx[1:], -1, axis=1)
+    f = np.concatenate([np.stack([a0, a1, b1], -1).reshape(-1, 3), np.stack([a0, b1, b0], -1).reshape(-1, 3)])
+    trimesh.Trimesh(v, f, process=False).export(tmp_path / "narrow.stl")
+    m = build_vessel(tmp_path / "narrow.stl", units="m", segment_count=20)
+    assert any("narrow lumen" in x for x in m.build["repairs"])
+    e = np.linspace(0, 0.02, 21)
+    truth = np.array([math.sqrt(_mean_sq(s, r, lo, hi)) for lo, hi in zip(e[:-1], e[1:])])
+    np.testing.assert_allclose(m.segment_radius_m, truth, rtol=0.01)
+    assert m.build["lumen_check"]["min_wall_distance_m"] > 0.1e-3
