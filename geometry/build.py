@@ -256,34 +256,6 @@ def choose_route(loaded: LoadedMesh, start: int | None, end: int | None):
     return ops[start], ops[end], da, pred, graph
 
 
-def _band_centreline(mesh, a: Opening, b: Opening, da, pred) -> np.ndarray:
-    """First centreline estimate: centroids of geodesic-distance bands (level sets from opening A)."""
-    v = mesh.vertices
-    target = b.vertex_ids[np.argmin(da[b.vertex_ids])]
-    path = [target]
-    while pred[path[-1]] >= 0:
-        path.append(pred[path[-1]])
-    path = np.array(path[::-1])
-    el = mesh.edges_unique_length
-    h = max(2.0 * np.percentile(el, 90), da[target] / 2000.0)
-    band = np.floor(np.where(np.isfinite(da), da, -h) / h).astype(np.int64)  # other pieces: band -1
-    e = mesh.edges_unique
-    same = band[e[:, 0]] == band[e[:, 1]]
-    n = len(v)
-    g = coo_matrix((np.ones(same.sum()), (e[same, 0], e[same, 1])), shape=(n, n))
-    _, lab = connected_components(g, directed=False)
-    pts = [a.centroid_m]
-    for k in range(1, int(band[target])):
-        on = path[band[path] == k]
-        if on.size == 0:
-            continue
-        comp = np.bincount(lab[on]).argmax()
-        members = np.flatnonzero(lab == comp)
-        pts.append(v[members].mean(axis=0))
-    pts.append(b.centroid_m)
-    return np.array(pts)
-
-
 def _loop_normal(mesh, op: Opening) -> np.ndarray:
     p = mesh.vertices[op.vertex_ids] - op.centroid_m
     n = np.linalg.svd(p, full_matrices=False)[2][-1]
@@ -493,7 +465,7 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
     inlet = pick_inlet(loaded)
     if len(loaded.openings) >= 2 and loaded.component_count == 1 and start is None and end is None:
         start = inlet          # the default route starts at the inlet
-    a, b, da, pred, _ = choose_route(loaded, start, end)
+    a, b, _, _, _ = choose_route(loaded, start, end)
     if b is None:
         r_typ = a.radius_m
         marched = _march_centreline(mesh, Slicer(mesh.vertices, mesh.faces, mesh.face_normals,
