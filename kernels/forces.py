@@ -468,3 +468,41 @@ def chunk_sum_kernel(x_in: wp.array(dtype=Any), chunk: int, sums_out: wp.array(d
     for i in range(start, stop):
         s = s + x_in[i]
     sums_out[c] = s
+
+
+@wp.kernel
+def pack_records_kernel(
+    seg_edges: wp.array(dtype=Any),
+    seg_mid: wp.array(dtype=Any),
+    radius_in: wp.array2d(dtype=Any),
+    eta_in: wp.array2d(dtype=Any),
+    u_in: wp.array2d(dtype=Any),
+    alpha_in: wp.array2d(dtype=Any),
+    beta_in: wp.array2d(dtype=Any),
+    cum_alpha_in: wp.array2d(dtype=Any),
+    cum_beta_in: wp.array2d(dtype=Any),
+    rec_out: wp.array3d(dtype=Any),
+):
+    """rec_out[p, i, :] (16 fields, kernels.walk.REC_*) from the tables of segment_tables_kernel: the record a
+    walking step in segment i reads. One thread per (p, i); differentiable (the tables' reverse pass)."""
+    p, i = wp.tid()
+    n = seg_mid.shape[0]
+    im = wp.max(i - 1, 0)
+    ip = wp.min(i + 1, n - 1)
+    rec_out[p, i, 0] = seg_edges[i]
+    rec_out[p, i, 1] = eta_in[p, i]
+    rec_out[p, i, 2] = u_in[p, i]
+    rec_out[p, i, 3] = alpha_in[p, i]
+    rec_out[p, i, 4] = beta_in[p, i]
+    rec_out[p, i, 5] = cum_alpha_in[p, i]
+    rec_out[p, i, 6] = cum_beta_in[p, i]
+    rec_out[p, i, 7] = radius_in[p, im]
+    rec_out[p, i, 8] = radius_in[p, i]
+    rec_out[p, i, 9] = radius_in[p, ip]
+    rec_out[p, i, 10] = seg_mid[im]
+    rec_out[p, i, 11] = seg_mid[i]
+    rec_out[p, i, 12] = seg_mid[ip]
+    z = seg_edges[i] * type(seg_edges[i])(0.0)
+    rec_out[p, i, 13] = z
+    rec_out[p, i, 14] = z
+    rec_out[p, i, 15] = z

@@ -13,6 +13,8 @@ from vascsim.core.motion import motion_profile, velocity_from_depth
 from vascsim.core.params import Params
 from vascsim.core.vessel import VesselModel
 from vascsim.kernels import forces as K
+from vascsim.kernels import walk as W
+from vascsim.kernels.walk import REC_WIDTH
 
 wp.config.quiet = True
 
@@ -76,6 +78,8 @@ class Simulator:
         self.cl_inv_ds = self.wp_dtype(inv_ds)
         self.cl_k1 = arr(k1)
         self.cl_k2 = arr(k2)
+        # curvature cells packed for the walking kernels: (k1[g], k1[g+1], k2[g], k2[g+1])
+        self.cl_rec = arr(np.stack([k1[:-1], k1[1:], k2[:-1], k2[1:]], axis=1))
 
     # ---- parameters ---------------------------------------------------------------------------------
     def pack(self, params=None) -> np.ndarray:
@@ -321,6 +325,116 @@ class Simulator:
             loss = self.reduce_sum(partial)
         tape.backward(loss=loss)
         return float(loss.numpy()[0]), pw.grad.numpy().copy(), cw.grad.numpy().copy()
+
+    # ---- walking kernels (kernels/walk.py): time-major [T, B] arrays, one thread per chunk of an insertion
+    def launch_records(self, params_wp, correction_wp, requires_grad=False):
+        """(tables, rec): the per-segment tables and their packed records (P, N, REC_WIDTH)."""
+        tabs = self.launch_tables(params_wp, correction_wp, requires_grad=requires_grad)
+        P, n = tabs["radius"].shape
+        rec = wp.empty((P, n, REC_WIDTH), dtype=self.wp_dtype, device=self.device, requires_grad=requires_grad)
+        wp.launch(K.pack_records_kernel, dim=(P, n),
+                  inputs=[self.seg_edges, self.seg_mid] + [tabs[k] for k in REC_TABLES], outputs=[rec],
+                  device=self.device)
+        return tabs, rec
+
+    @staticmethod
+    def _per_set(B: int, P: int) -> int:
+        if B % P:
+            raise InputError(f"{B} insertions do not split into {P} parameter sets of equal size", field="params")
+        return B // P
+
+    def launch_walk_force(self, rec, params_wp, depth_tb, velocity_tb, angle_tb, chunk=None, out=None):
+        """force [T, B] of B insertions (arrays [T, B]); insertion b uses parameter set b // (B / P)."""
+        T, B = depth_tb.shape
+        P = params_wp.shape[0]
+        chunk = chunk or default_chunk(T, self.device)
+        C = -(-T // chunk)
+        f = out if out is not None else wp.empty((T, B), dtype=self.wp_dtype, device=self.device)
+        wp.launch(W.walk_force_kernel, dim=(C, B),
+                  inputs=[self.seg_edges, self.cl_rec, self.cl_inv_ds, self.mode_id, chunk, self._per_set(B, P),
+                          params_wp, rec, depth_tb, velocity_tb, angle_tb], outputs=[f], device=self.device)
+        return f
+
+    def segmented_sum(self, x, sets: int):
+        """[sets * m, W] -> [sets, W]: sums of each set's m rows, in launches of at most 256 rows a thread."""
+        R, width = x.shape
+        m = R // sets
+        while m > 1:
+            f = next((k for k in range(min(m, 256), 1, -1) if m % k == 0), m)
+            y = wp.empty((x.shape[0] // f, width), dtype=x.dtype, device=self.device)
+            wp.launch(W.sum_rows_kernel, dim=y.shape, inputs=[x, f], outputs=[y], device=self.device)
+            x, m = y, m // f
+        return x
+
+    def walk_loss_grad(self, params_wp, correction_wp, depth_tb, velocity_tb, angle_tb, measured_tb, weight_tb=None,
+                       chunk=None, groups=None):
+        """Fused loss and exact gradient on the device: (loss (P,), d loss / d params (P, K), d loss / d
+        corrections (Pc, N)) as Warp arrays. One walking pass over the steps plus O(P N) small launches."""
+        T, B = depth_tb.shape
+        P, n = params_wp.shape[0], self.vessel.segment_count
+        per_set = self._per_set(B, P)
+        chunk = chunk or default_chunk(T, self.device)
+        C = -(-T // chunk)
+        groups = min(per_set, groups or (1024 if self.device.is_cuda else 1))
+        tape = wp.Tape()
+        with tape:
+            tabs, rec = self.launch_records(params_wp, correction_wp, requires_grad=True)
+        direct = wp.empty((B * C, W.DIRECT_WIDTH), dtype=self.wp_dtype, device=self.device)
+        seg = wp.zeros((P * groups, n, W.SEG_ADJ), dtype=self.wp_dtype, device=self.device)
+        if weight_tb is None:
+            weight_tb = wp.empty((0, B), dtype=self.wp_dtype, device=self.device)
+        wp.launch(W.walk_loss_grad_kernel, dim=(C, B),
+                  inputs=[self.seg_edges, self.cl_rec, self.cl_inv_ds, self.mode_id, chunk, per_set, groups,
+                          params_wp, rec, depth_tb, velocity_tb, angle_tb, measured_tb, weight_tb],
+                  outputs=[direct, seg], device=self.device)
+        dsum = self.segmented_sum(direct, P)
+        ssum = self.segmented_sum(seg.reshape((P * groups, n * W.SEG_ADJ)), P)
+        rec_grad = wp.zeros(rec.shape, dtype=self.wp_dtype, device=self.device)
+        wp.launch(W.seed_records_kernel, dim=(P, n), inputs=[ssum], outputs=[rec_grad], device=self.device)
+        tape.backward(grads={rec: rec_grad})
+        loss = wp.empty(P, dtype=self.wp_dtype, device=self.device)
+        wp.launch(W.add_direct_kernel, dim=P, inputs=[dsum, params_wp], outputs=[params_wp.grad, loss],
+                  device=self.device)
+        return loss, params_wp.grad, correction_wp.grad
+
+    def time_major(self, x):
+        return self.array(np.asarray(x, dtype=np.float64).T)
+
+    def fused_forces(self, depth_m, velocity_m_s=None, angle_rad=None, *, dt_s=None, params=None,
+                     radius_correction=None) -> np.ndarray:
+        """Total force (B, T) by the walking kernel (same values as rollout(...).force_N); P parameter sets
+        apply to consecutive blocks of B / P insertions."""
+        d, v, a = self.check_inputs(depth_m, velocity_m_s, angle_rad, dt_s)
+        pk = self.pack(params)
+        pw, cw = self.array(pk), self.array(self.correction(radius_correction, pk.shape[0]))
+        _, rec = self.launch_records(pw, cw)
+        return self.launch_walk_force(rec, pw, self.time_major(d), self.time_major(v), self.time_major(a)).numpy().T
+
+    def fused_loss_and_grad(self, depth_m, measured_force_N, velocity_m_s=None, angle_rad=None, *, dt_s=None,
+                            weight=None, params=None, radius_correction=None, per_set_loss=False):
+        """As loss_and_grad (same values), by the fused walking kernel; P parameter sets apply to consecutive
+        blocks of B / P insertions. per_set_loss: return the (P,) losses instead of their sum."""
+        d, v, a = self.check_inputs(depth_m, velocity_m_s, angle_rad, dt_s)
+        B, T = d.shape
+        pk = self.pack(params)
+        pw = self.array(pk, requires_grad=True)
+        cw = self.array(self.correction(radius_correction, pk.shape[0]), requires_grad=True)
+        meas = np.broadcast_to(np.asarray(measured_force_N, dtype=np.float64), (B, T))
+        wt = None if weight is None else self.time_major(np.broadcast_to(np.asarray(weight, dtype=np.float64), (B, T)))
+        loss, gp, gc = self.walk_loss_grad(pw, cw, self.time_major(d), self.time_major(v), self.time_major(a),
+                                           self.time_major(meas), wt)
+        ls = loss.numpy()
+        return (ls if per_set_loss else float(ls.sum())), gp.numpy().copy(), gc.numpy().copy()
+
+
+# the tables the packed records are built from, in pack_records_kernel's order
+REC_TABLES = ("radius", "eta", "u", "alpha", "beta", "cum_alpha", "cum_beta")
+
+
+def default_chunk(T: int, device) -> int:
+    """Steps per thread of the walking kernels: whole insertions on CPU (one thread anyway), chunks of 64 on
+    a GPU (more threads in flight; each starts with one binary search)."""
+    return T if not device.is_cuda else min(T, 64)
 
 
 # the table values one step reads, in the order gathered_force_kernel takes them: (table, index of)
