@@ -18,6 +18,10 @@ from vascsim.kernels.walk import REC_WIDTH
 
 wp.config.quiet = True
 
+# the walking path's kernels in float32 and float64: their modules compile once
+W.declare_overloads([K.segment_tables_kernel, K.pack_records_kernel, W.walk_force_kernel, W.walk_loss_grad_kernel,
+                     W.sum_rows_kernel, W.seed_records_kernel, W.add_direct_kernel])
+
 TABLE_NAMES = ("radius", "eta", "rh", "u", "alpha", "beta", "cum_rh", "cum_rh0", "cum_alpha", "cum_beta")
 OUTPUT_NAMES = ("segment", "flags", "resistance_Pa_s_m3", "total_resistance_Pa_s_m3", "blood_velocity_m_s",
                 "relative_velocity_m_s", "drag_N", "shear_N", "contact_N", "contact_normal_N", "force_N")

@@ -584,3 +584,21 @@ def add_direct_kernel(direct_in: wp.array2d(dtype=Any), params_in: wp.array2d(dt
     grad_out[p, 13] = grad_out[p, 13] + direct_in[p, 9]
     grad_out[p, 14] = grad_out[p, 14] + direct_in[p, 10]
     grad_out[p, 15] = grad_out[p, 15] + direct_in[p, 11]
+
+
+def declare_overloads(kernels, dtypes=(wp.float32, wp.float64)):
+    """Instantiate generic kernels for the given scalar types before their module first loads, so that the
+    module compiles once (each new overload otherwise recompiles it: seconds on a GPU)."""
+    _array = wp.array
+
+    for k in kernels:
+        for T in dtypes:
+            types = []
+            for arg in k.adj.args:
+                t = arg.type
+                if isinstance(t, _array) and t.dtype is Any:
+                    t = _array(dtype=T, ndim=t.ndim)
+                elif t is Any:
+                    t = T
+                types.append(t)
+            wp.overload(k, types)
