@@ -220,7 +220,7 @@ def bfgs_batched(obj, theta, max_iterations=500, rtol=1e-14):
             rho = 1.0 / sy[upd]
             I = np.eye(n)
             V = I - rho[:, None, None] * np.einsum("ki,kj->kij", s[upd], y[upd])
-            H[upd] = np.einsum("kij,kjl,kml->kim", V, H[upd], V) + rho[:, None, None] * np.einsum(
+            H[upd] = V @ H[upd] @ np.swapaxes(V, 1, 2) + rho[:, None, None] * np.einsum(
                 "ki,kj->kij", s[upd], s[upd])
         first &= ~upd
         theta, f, g = th_new, f_new, g_new
