@@ -168,7 +168,7 @@ def cmd_calibrate(a):
     for w in data.warnings:
         _say(f"note: {w}")
     pb = Problem(vessel, params, data, mode=a.mode, fit=tuple(x.strip() for x in a.fit.split(",") if x.strip()),
-                 smoothness=a.smoothness)
+                 smoothness=a.smoothness, device=a.device)
     _say(f"calibrating {', '.join(pb.fit)} on {data.sample_count} samples from {len(files)} files "
          f"({len(pb.names)} parameters, backend {a.backend})")
     res = calibrate(pb, backend=a.backend, method=a.method, starts=a.starts, progress=True)
@@ -309,6 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
     ca.add_argument("--method", choices=["lm", "adam"], default="lm")
     ca.add_argument("--starts", type=int, default=1, help="multi-start: starting points evaluated in one launch")
     ca.add_argument("--smoothness", type=float, default=0.0, help="weight of the radius smoothness penalty")
+    ca.add_argument("--device", default="cpu", help="Warp device of the force kernels: cpu or cuda (same estimates)")
     ca.add_argument("--out", required=True, help="model.json to write")
     ca.add_argument("--report", help="folder for report.md, report.json and plots")
     ca.set_defaults(func=cmd_calibrate)

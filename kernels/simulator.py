@@ -62,6 +62,8 @@ class Simulator:
     def __init__(self, vessel: VesselModel, params: Params | None = None, mode: str = "paper",
                  device: str | None = None, dtype=np.float32):
         wp.init()
+        if device is not None and str(device).startswith("cuda") and not wp.is_cuda_available():
+            raise InputError(f"device {device!r}: Warp finds no CUDA device on this machine (use cpu)", field="device")
         self.vessel = vessel
         self.params = params or Params()
         self.mode = mode

@@ -124,3 +124,25 @@ def test_parameter_sets_must_split_the_insertions(paper_vessel):
     sim = Simulator(paper_vessel, Params())
     with pytest.raises(InputError, match="do not split"):
         sim.fused_forces(np.zeros((3, 4)), np.zeros((3, 4)), params=[Params(), Params()])
+
+
+def test_calibrate_on_a_missing_cuda_device_is_a_one_line_error(tmp_path):
+    import subprocess
+    import sys
+
+    import warp as wp
+
+    from vascsim.calib.synth import synth_sessions
+
+    wp.init()
+    if wp.is_cuda_available():
+        pytest.skip("this machine has a CUDA device")
+    v = VesselModel.straight(np.linspace(3e-3, 2.2e-3, 8), 12e-3)
+    v.save(tmp_path / "vessel.json")
+    synth_sessions(v, Params(), tmp_path, insertions=1, sample_rate_hz=50.0)
+    r = subprocess.run([sys.executable, "-m", "vascsim", "calibrate", "--vessel", str(tmp_path / "vessel.json"),
+                        "--data", str(tmp_path / "session_000.csv"), "--out", str(tmp_path / "m.json"),
+                        "--device", "cuda"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr[-2000:]
+    lines = [x for x in r.stderr.strip().splitlines() if x.strip()]
+    assert "CUDA" in lines[-1] and "device" in lines[-1] and "Traceback" not in r.stderr
