@@ -1,5 +1,6 @@
-"""Insertion-steps per second of the Warp rollout, forward and forward+backward, against a vectorised
-NumPy implementation of the same paper-mode model, in one run (B=1024, T=2048, 30 segments by default)."""
+"""Insertion-steps per second of the Warp rollout (all outputs) and its taped gradient, of the walking kernels
+(force only, fused loss+gradient), and of a vectorised NumPy implementation of the same paper-mode model, in
+one run (B=1024, T=2048, 30 segments by default)."""
 
 from __future__ import annotations
 
@@ -66,6 +67,33 @@ def main():
         res["warp_forward_steps_per_s"] = B * T / t_f
         res["warp_forward_backward_steps_per_s"] = B * T / t_fb
         res["warp_forward_s"], res["warp_forward_backward_s"] = t_f, t_fb
+        # the walking kernels (kernels/walk.py), same inputs, time-major arrays uploaded once
+        dt_, vt_, at_, mt_ = (sim.time_major(x) for x in (d, vel, ang, meas))
+        fw = wp.empty((T, B), dtype=sim.wp_dtype, device=sim.device)
+
+        def walk_fwd():
+            _, rec = sim.launch_records(pw, cw)
+            sim.launch_walk_force(rec, pw, dt_, vt_, at_, out=fw)
+
+        pg = sim.array(sim.pack(), requires_grad=True)
+        cg = sim.array(np.zeros((1, 30)), requires_grad=True)
+
+        def walk_fwd_bwd():
+            pg.grad.zero_()
+            cg.grad.zero_()
+            sim.walk_loss_grad(pg, cg, dt_, vt_, at_, mt_)
+
+        t_wf = timeit(walk_fwd, a.repeats)
+        t_wfb = timeit(walk_fwd_bwd, a.repeats)
+        res["walk_forward_steps_per_s"] = B * T / t_wf
+        res["walk_forward_backward_steps_per_s"] = B * T / t_wfb
+        res["walk_forward_s"], res["walk_forward_backward_s"] = t_wf, t_wfb
+        res["walk_forward_speedup"] = t_f / t_wf
+        res["walk_forward_backward_speedup"] = t_fb / t_wfb
+        lo, gpo, gco = sim.loss_and_grad(d, meas, vel, ang)
+        lw, gpw, gcw = sim.fused_loss_and_grad(d, meas, vel, ang)
+        res["walk_gradient_rel_diff_vs_tape"] = float(max(np.abs(gpw - gpo).max() / np.abs(gpo).max(),
+                                                          np.abs(gcw - gco).max() / np.abs(gco).max()))
     # the NumPy peer: the same paper-mode model, vectorised (searchsorted + gathers), forward only
     t_np = timeit(lambda: FM.forces(v, p, d, vel, ang, mode="paper"), a.repeats)
     res["numpy_forward_steps_per_s"] = B * T / t_np
