@@ -20,7 +20,7 @@ wp.config.quiet = True
 
 # the walking path's kernels in float32 and float64: their modules compile once
 W.declare_overloads([K.segment_tables_kernel, K.pack_records_kernel, W.walk_force_kernel, W.walk_loss_grad_kernel,
-                     W.sum_rows_kernel, W.seed_records_kernel, W.add_direct_kernel])
+                     W.sum_rows_kernel, W.sum_chunks_kernel, W.seed_records_kernel, W.add_direct_kernel])
 
 TABLE_NAMES = ("radius", "eta", "rh", "u", "alpha", "beta", "cum_rh", "cum_rh0", "cum_alpha", "cum_beta")
 OUTPUT_NAMES = ("segment", "flags", "resistance_Pa_s_m3", "total_resistance_Pa_s_m3", "blood_velocity_m_s",
@@ -393,6 +393,10 @@ class Simulator:
                   inputs=[self.seg_edges, self.cl_rec, self.cl_inv_ds, self.mode_id, chunk, per_set, groups,
                           params_wp, rec, depth_tb, velocity_tb, angle_tb, measured_tb, weight_tb],
                   outputs=[direct, seg], device=self.device)
+        if C > 1:
+            per_ins = wp.empty((B, W.DIRECT_WIDTH), dtype=self.wp_dtype, device=self.device)
+            wp.launch(W.sum_chunks_kernel, dim=per_ins.shape, inputs=[direct, C], outputs=[per_ins], device=self.device)
+            direct = per_ins
         dsum = self.segmented_sum(direct, P)
         ssum = self.segmented_sum(seg.reshape((P * groups, n * W.SEG_ADJ)), P)
         rec_grad = wp.zeros(rec.shape, dtype=self.wp_dtype, device=self.device)

@@ -261,13 +261,12 @@ def walk_loss_grad_kernel(
 ):
     """Loss sum w (F - F_meas)^2 over chunk c of insertion b and its adjoint, in one pass.
 
-    direct_out[b * C + c, :]: (loss, d loss / d DIRECT columns) of the chunk (tip bend: d/d sin(phi));
+    direct_out[c * B + b, :]: (loss, d loss / d DIRECT columns) of the chunk (tip bend: d/d sin(phi));
     seg_adj_out[p * groups + (b % per_set) % groups, i, :]: d loss / d record fields 1..9 of segment i, added
     when the thread leaves a segment (rows spread over ``groups`` so that neighbouring threads never share
     an address). weight_in with 0 rows means unit weights."""
     c, b = wp.tid()
     T = depth_in.shape[0]
-    C = (T + steps_per_thread - 1) // steps_per_thread
     n = rec_in.shape[1]
     p = b // per_set
     grow = p * groups + (b % per_set) % groups
@@ -531,7 +530,7 @@ def walk_loss_grad_kernel(
         wp.atomic_add(seg_adj_out, grow, cur, 6, a_Rm)
         wp.atomic_add(seg_adj_out, grow, cur, 7, a_Ri)
         wp.atomic_add(seg_adj_out, grow, cur, 8, a_Rp)
-    row = b * C + c
+    row = c * depth_in.shape[1] + b   # consecutive threads write consecutive rows
     direct_out[row, 0] = loss
     direct_out[row, 1] = ga
     direct_out[row, 2] = grho
@@ -544,6 +543,17 @@ def walk_loss_grad_kernel(
     direct_out[row, 9] = gmu
     direct_out[row, 10] = gveps
     direct_out[row, 11] = goff
+
+
+@wp.kernel
+def sum_chunks_kernel(x_in: wp.array2d(dtype=Any), chunks: int, sums_out: wp.array2d(dtype=Any)):
+    """sums_out[b, k] = sum over c of x_in[c * B + b, k] (B = sums_out rows; coalesced: k, then b fastest)."""
+    b, k = wp.tid()
+    B = sums_out.shape[0]
+    s = x_in[b, k]
+    for c in range(1, chunks):
+        s = s + x_in[c * B + b, k]
+    sums_out[b, k] = s
 
 
 @wp.kernel
