@@ -198,10 +198,17 @@ def walk_force_kernel(
     kd = zero
     t0 = c * steps_per_thread
     t1 = wp.min(t0 + steps_per_thread, T)
+    nd = depth_in[t0, b]
+    nv = velocity_in[t0, b]
+    na = angle_in[t0, b]
     for t in range(t0, t1):
-        d = depth_in[t, b]
-        v = velocity_in[t, b]
-        ang = angle_in[t, b]
+        d = nd
+        v = nv
+        ang = na
+        if t + 1 < t1:  # the next step's loads go out before this step's arithmetic (more bytes in flight)
+            nd = depth_in[t + 1, b]
+            nv = velocity_in[t + 1, b]
+            na = angle_in[t + 1, b]
         f = zero
         if in_route(d, v, ang, length):
             i = walk_segment(d, seg_edges, n, i)
@@ -336,14 +343,26 @@ def walk_loss_grad_kernel(
     kd = zero
     t0 = c * steps_per_thread
     t1 = wp.min(t0 + steps_per_thread, T)
+    nd = depth_in[t0, b]
+    nv = velocity_in[t0, b]
+    na = angle_in[t0, b]
+    nm = measured_in[t0, b]
+    nw = one
+    if has_w:
+        nw = weight_in[t0, b]
     for t in range(t0, t1):
-        d = depth_in[t, b]
-        v = velocity_in[t, b]
-        ang = angle_in[t, b]
-        fm = measured_in[t, b]
-        wt = one
-        if has_w:
-            wt = weight_in[t, b]
+        d = nd
+        v = nv
+        ang = na
+        fm = nm
+        wt = nw
+        if t + 1 < t1:  # prefetch the next step
+            nd = depth_in[t + 1, b]
+            nv = velocity_in[t + 1, b]
+            na = angle_in[t + 1, b]
+            nm = measured_in[t + 1, b]
+            if has_w:
+                nw = weight_in[t + 1, b]
         if not in_route(d, v, ang, length):
             loss = loss + wt * fm * fm  # the force there is 0
         else:
