@@ -493,6 +493,31 @@ def main():
                 print(f"N={n_seg:3d} {mode:8s} B={B:8d}: forward {row['forward_steps_s']:.3e} steps/s "
                       f"({row['share_of_floor']:.0%} of floor), fwd+bwd {row['fb_over_f']:.2f}x forward, "
                       f"checks {'ok' if row['checks_pass'] else 'FAILED'}", flush=True)
+    # 1b) steps per thread (chunk), 30 segments, paper mode, at the first size: informs default_chunk
+    def chunk_sweep():
+        B = sizes[0]
+        vessel = vessel_with(30)
+        sim = Simulator(vessel, Params(), "paper", device=device, dtype=np.float32)
+        d, v, a_ = motion(device, vessel, B, T)
+        pw, cw = sim.array(sim.pack()), sim.array(corr_row[None, :30])
+        _, rec = sim.launch_records(pw, cw)
+        f = wp.empty((T, B), dtype=float, device=device)
+        pg, cg = sim.array(sim.pack(), requires_grad=True), sim.array(corr_row[None, :30], requires_grad=True)
+        out = []
+        for ch in sorted({16, 32, 64, 128, 256, T}):
+            if ch > T:
+                continue
+            tf = timed(lambda: sim.launch_walk_force(rec, pw, d, v, a_, chunk=ch, out=f), sim.device, 5, 5)
+            tb = timed(lambda: (pg.grad.zero_(), cg.grad.zero_(), sim.walk_loss_grad(pg, cg, d, v, a_, f, chunk=ch)),
+                       sim.device, 5, 5)
+            out.append({"chunk": ch, "forward_kernel_s": tf, "loss_grad_s": tb, "forward_steps_s": B * T / tf})
+        return {"B": B, "T": T, "rows": out}
+
+    cs = part("chunk sweep", 10 if cuda else 1, chunk_sweep)
+    if cs:
+        res["chunk_sweep"] = cs
+        print("steps per thread:", ", ".join(f"{r['chunk']}: {r['forward_kernel_s'] * 1e3:.3f} / {r['loss_grad_s'] * 1e3:.3f} ms"
+                                            for r in cs["rows"]), flush=True)
     # 2) K parameter sets at once against one set over the same steps
     Kp, ins = (1024, 10) if cuda and not a.quick else (16, 10)
     ms = part("K parameter sets", 20 if cuda else 1, lambda: multi_sets(device, Kp, ins, T, corr_row))
