@@ -464,6 +464,8 @@ def main():
     res["copy_bandwidth_B_s"] = bw
     print(f"device {res['device']}: copy bandwidth {bw / 1e12:.3f} TB/s (read + write)", flush=True)
 
+    name_out = "gpu_rollout" if cuda else "gpu_rollout_cpu_smoke"
+
     def part(name, cost_s, fn):
         if left() < cost_s:
             res["skipped"].append(f"{name}: {left():.0f} s of budget left, needs about {cost_s:.0f} s")
@@ -476,6 +478,9 @@ def main():
             print(f"{name}: {type(e).__name__}: {str(e)[:200]}", flush=True)
             traceback.print_exc(file=sys.stderr)
             return None
+        finally:  # what is measured so far survives a kill
+            res["wall_s"] = time.perf_counter() - T0
+            write(name_out, {**res, "partial": True}, a.out)
 
     # 1) forward and fused gradient, both modes, 30 and 300 segments
     for B in sizes:
@@ -554,7 +559,7 @@ def main():
                                   and all(p.get("check_torch_vs_warp_forward", 1) < 1e-3
                                           for p in res.get("torch_peer", [])))
     res["wall_s"] = time.perf_counter() - T0
-    write("gpu_rollout" if cuda else "gpu_rollout_cpu_smoke", res, a.out)
+    write(name_out, res, a.out)
     print(f"\ncard {res.get('card', res['device'])}, warp {res['warp']}, torch {res.get('torch')}, T = {T}, "
           f"copy {bw / 1e12:.3f} TB/s, {res['wall_s']:.0f} s, checks {'pass' if res['all_checks_pass'] else 'FAIL'}")
     print("segments mode          B  fwd steps/s  floor share  fwd+bwd/fwd  f32 err")
