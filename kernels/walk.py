@@ -20,7 +20,7 @@ from typing import Any
 
 import warp as wp
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING  # no banner or module-load lines on stdout
 
 from vascsim.core.forcemodel import ORIENT_EPS_M  # noqa: E402
 
