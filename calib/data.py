@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import math
+
 import numpy as np
 
 from vascsim.core.errors import InputError
@@ -22,10 +24,35 @@ class Dataset:
     files: list[str] = field(default_factory=list)
     sha256: dict[str, str] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    contact_flag: np.ndarray | None = None   # (B, T) bool from a flags (bit 1) or contact column, if any
+    noise_N: np.ndarray | None = None        # (B,) declared sensor noise sd per insertion (NaN: not declared)
 
     @property
     def sample_count(self) -> int:
         return int(self.mask.sum())
+
+
+NOISE_KEYS = ("sensor_noise_N", "noise_N", "noise_std_N", "noise")
+
+
+def declared_noise(meta: dict) -> float:
+    """Sensor noise sd (N) declared in a session's metadata, NaN if none (``noise`` may be a number in N or a
+    JSON object with ``std_N``)."""
+    for k in NOISE_KEYS:
+        if k in meta:
+            v = meta[k]
+            if isinstance(v, dict):
+                v = v.get("std_N", v.get("noise_std_N"))
+            try:
+                x = float(v)
+            except (TypeError, ValueError):
+                continue
+            if math.isfinite(x) and x > 0:
+                return x
+    sensor = meta.get("sensor")
+    if isinstance(sensor, dict):
+        return declared_noise(sensor)
+    return math.nan
 
 
 def load_sessions(paths) -> Dataset:
@@ -41,16 +68,28 @@ def load_sessions(paths) -> Dataset:
         warns += s.warnings
         vel = s.velocity()
         ang = s.angle_rad if s.angle_rad is not None else np.zeros(len(s))
+        flag = None
+        if "flags" in s.extra:
+            fl = np.nan_to_num(s.extra["flags"]).astype(np.int64)
+            flag = (fl & 2) > 0
+        elif "contact" in s.extra:
+            flag = np.nan_to_num(s.extra["contact"]) > 0
+        noise = declared_noise(s.metadata)
         for idx in s.insertions():
-            rows.append((s.depth_m[idx], vel[idx], ang[idx], s.force_N[idx], s.time_s[idx]))
+            rows.append((s.depth_m[idx], vel[idx], ang[idx], s.force_N[idx], s.time_s[idx],
+                         None if flag is None else flag[idx], noise))
     T = max(len(r[0]) for r in rows)
     B = len(rows)
     out = [np.zeros((B, T)) for _ in range(5)]
     mask = np.zeros((B, T), dtype=bool)
+    flags = np.zeros((B, T), dtype=bool) if any(r[5] is not None for r in rows) else None
     for b, r in enumerate(rows):
         n = len(r[0])
         for k in range(5):
             out[k][b, :n] = r[k]
         mask[b, :n] = True
         out[0][b, n:] = -1.0  # outside the route: zero force, weight 0
-    return Dataset(out[0], out[1], out[2], out[3], out[4], mask, paths, sha, warns)
+        if flags is not None and r[5] is not None:
+            flags[b, :n] = r[5]
+    noise = np.array([r[6] for r in rows])
+    return Dataset(out[0], out[1], out[2], out[3], out[4], mask, paths, sha, warns, flags, noise)

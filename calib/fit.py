@@ -1,5 +1,11 @@
-"""Fitting: Levenberg-Marquardt on the kernels' exact Jacobian (default) or Adam, multi-start in one
-launch, and Gauss-Newton (Laplace) uncertainties with identifiability checks."""
+"""Fitting: multi-start (the starts in one batched launch), Levenberg-Marquardt polish on the kernels' exact
+Jacobian (or Adam), then honest uncertainty: Laplace (Gauss-Newton) intervals checked against the true loss
+along each parameter's profile path, parameters the data cannot constrain held at their prior with the
+reason, and misfit diagnostics (calib/diagnostics.py).
+
+Every failure inside a fit raises ``FitError`` (the CLI prints one line and exits 3); bad starting
+parameters raise ``InputError`` (exit 2).
+"""
 
 from __future__ import annotations
 
@@ -13,8 +19,21 @@ from scipy.optimize import least_squares
 
 from vascsim.calib.backends import make_backend
 from vascsim.calib.problem import Problem
+from vascsim.core.errors import InputError
 
 Z95 = 1.959963984540054
+# a parameter is called identifiable only if the relative standard error of its physical value is at most
+# this (its 95% interval then spans at most a factor exp(2 * 1.96 * 0.25) = 2.7; never a factor 10)
+REL_SE_MAX = 0.25
+# a direction of the column-scaled Jacobian with a singular value below this fraction of the largest is null
+NULL_SV = 1e-6
+# |correlation| above this with another weak parameter: "confounded with" it
+CONFOUND_CORR = 0.9
+MAX_ROUNDS = 4
+
+
+class FitError(RuntimeError):
+    """The fit itself failed (not the input): the CLI prints the message on one line and exits 3."""
 
 
 @dataclass
@@ -24,7 +43,7 @@ class FitResult:
     std_error: np.ndarray            # in theta units; NaN where not identifiable
     covariance: np.ndarray
     correlation: np.ndarray
-    estimates: dict                  # name (SI) -> {estimate, std_error, ci95}
+    estimates: dict                  # name (SI) -> {estimate, std_error, ci95, identifiable, ...}
     not_identifiable: dict
     loss: float
     residual_std_N: float
@@ -42,6 +61,13 @@ class FitResult:
     weakest_direction: dict = field(default_factory=dict)
     residuals: np.ndarray | None = None
     starts: int = 1
+    trace: list = field(default_factory=list)          # one {"evaluation", "cost"} per residual evaluation
+    start_spread: dict = field(default_factory=dict)   # the best starts before and after the polish
+    interval_method: dict = field(default_factory=dict)  # parameter -> "laplace" / "profile path"
+    diagnostics: dict = field(default_factory=dict)    # goodness of fit, runs, depth structure, causes
+    prior: dict = field(default_factory=dict)          # name (SI) -> the prior (starting) value
+    held: list = field(default_factory=list)           # theta names held at the prior
+    hint: str = ""                                     # what to change when the fit did not converge
 
 
 def _progress(enabled):
@@ -55,137 +81,458 @@ def _progress(enabled):
     return show
 
 
-def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", starts: int = 1, seed: int = 0,
-              max_iterations: int = 100, progress: bool = False) -> FitResult:
+def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", starts: int = 8, seed: int = 0,
+              max_iterations: int = 200, progress: bool = False) -> FitResult:
+    """Fit ``problem``; see the module docstring. ``starts``: starting points evaluated in one launch
+    (1: the prior only); ``max_iterations``: residual evaluations of each local polish."""
+    try:
+        return _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
+    except (InputError, FitError):
+        raise
+    except (np.linalg.LinAlgError, OverflowError, FloatingPointError, ZeroDivisionError) as e:
+        raise FitError(f"the fit failed numerically ({type(e).__name__}: {e}); the recorded forces may not "
+                       "match the model's scale (is force_N the physical force, in N?), or the start is far "
+                       "off: try --starts 32, or fewer parameters (--fit, --fix)") from None
+    except ValueError as e:  # scipy: residuals not finite, x0 infeasible ...
+        raise FitError(f"the fit failed ({e}); try other starting parameters (--params) or fewer parameters "
+                       "(--fit, --fix)") from None
+
+
+def _calibrate(problem, backend, method, starts, seed, max_iterations, progress):
     t0 = time.perf_counter()
+    if method not in ("lm", "adam"):
+        raise InputError(f"unknown method {method!r}; choose lm or adam", field="--method")
     be = make_backend(backend, problem)
-    theta0 = problem.theta0()
-    n = len(theta0)
+    prior = problem.theta0()
+    n = len(prior)
     if n == 0:
-        raise ValueError("nothing to fit")
-    if starts > 1:
-        theta0 = _best_start(problem, theta0, starts, seed)
+        raise InputError("nothing to fit", field="--fit")
     show = _progress(progress)
+    trace: list[dict] = []
     cache, jcache = {}, {}
 
-    def fun(th):
+    def full_res(th):
         key = th.tobytes()
         if key not in cache:
             cache.clear()
-            cache[key] = be.residuals(th)
-            show(be.evaluations, float(cache[key] @ cache[key]))
+            r = be.residuals(th)
+            if not np.all(np.isfinite(r)):
+                raise FitError("the model gave non-finite forces during the fit (a radius or parameter ran "
+                               "out of range); try --fix for the contact parameters or fewer parameters")
+            cache[key] = r
+            cost = float(r @ r)
+            trace.append({"evaluation": len(trace) + 1, "cost": cost})
+            show(be.evaluations, cost)
         return cache[key]
 
-    def jac(th):
-        # one entry: the scaling, the solver and the final uncertainty often ask at the same point
+    def full_jac(th):
         key = th.tobytes()
         if key not in jcache:
             jcache.clear()
-            jcache[key] = be.jacobian(th)
+            J = be.jacobian(th)
+            if not np.all(np.isfinite(J)):
+                bad = np.flatnonzero(~np.isfinite(J).all(axis=0))
+                raise FitError("the Jacobian is not finite at the current parameters (" +
+                               ", ".join(f"{problem.names[j]}={th[j]:.4g}" for j in bad[:4]) + "); try --fix for "
+                               "the contact parameters or fewer parameters")
+            jcache[key] = J
         return jcache[key]
 
-    if method == "lm":
-        # scale each parameter by its Jacobian column (as x_scale="jac" does), with a floor so that a
-        # parameter the data cannot see (a zero column) does not get an infinite scale
-        cn = np.linalg.norm(jac(theta0), axis=0)
-        cn = np.maximum(cn, 1e-9 * max(cn.max(), 1e-300))
-        res = least_squares(fun, theta0, jac=jac, method="lm", x_scale=1.0 / cn,
-                            max_nfev=max_iterations, xtol=1e-10, ftol=1e-10, gtol=1e-10)
-        theta, converged, msg, nit = res.x, res.status > 0, res.message, int(res.njev or res.nfev)
-    elif method == "adam":
-        theta, converged, msg, nit = _adam(be, theta0, max_iterations * 20, show)
+    # ---- starting point: the prior, with the offset started at the median misfit of the prior --------
+    r0 = be.residuals(prior)
+    if not np.all(np.isfinite(r0)):
+        raise InputError("the model gives non-finite forces at the starting parameters; check params.json",
+                         field="params")
+    m = problem.data.sample_count
+    if "force_offset_N" in problem.names:
+        k = problem.names.index("force_offset_N")
+        prior_off = prior.copy()
+        # median misfit where the nominal model has no wall contact (contact misfits are not an offset)
+        free_of_contact = ~problem.nominal_contact[problem.data.mask]
+        rr = r0[:m][free_of_contact] if free_of_contact.sum() >= 10 else r0[:m]
+        prior_off[k] = prior[k] - float(np.median(rr))
+        x0 = prior_off
     else:
-        from vascsim.core.errors import InputError
+        x0 = prior.copy()
+    # ---- screen: parameters the data cannot see even alone are held at the prior before any step ------
+    # (a step along a direction the data hardly see is huge and lands anywhere, e.g. a radius shrunk until
+    # the model's own wall contact switches on)
+    not_id = dict(problem.not_identifiable)
+    held: list[str] = []
+    free = np.ones(n, dtype=bool)
+    from vascsim.calib.diagnostics import noise_estimate
 
-        raise InputError(f"unknown method {method!r}; choose lm or adam", field="--method")
+    sig = _noise_level(problem, noise_estimate(problem))
+    J0 = full_jac(x0)
+    cn0 = np.linalg.norm(J0[:m], axis=0)
+    for j, name in enumerate(problem.names):
+        rel_c = _rel_se(problem, name, x0[j], sig / cn0[j] if cn0[j] > 0 else math.inf)
+        if not rel_c <= REL_SE_MAX:
+            free[j] = False
+            not_id[name] = _below_noise_reason(problem, name, rel_c)
+            held.append(name)
+    if not free.any():
+        raise FitError("the data constrain none of the fitted parameters (each one's force is below the noise "
+                       f"of {sig:.3g} N); record with less noise or fit other parameters (--fit)")
+    # ---- global: multi-start in one launch -------------------------------------------------------------
+    spread = {}
+    candidates = [x0]
+    if starts > 1:
+        cands, losses = _starts(problem, x0, starts, seed, free)
+        order = np.argsort(losses)
+        candidates = [cands[i] for i in order[:1]]
+        spread["start_losses_N2"] = [float(losses[i]) for i in order[:min(5, len(order))]]
+        spread["starts"] = starts
+        best = [cands[i] for i in order[:min(3, len(order))]]
+        spread["best_starts_theta_range"] = {problem.names[j]: [float(min(b[j] for b in best)),
+                                                                 float(max(b[j] for b in best))]
+                                             for j in np.flatnonzero(free)[:8]}
+    polish = []
+    for c in candidates:
+        polish.append(_local(full_res, full_jac, c, free, method, max_iterations, be, show))
+    polish.sort(key=lambda p: p[4])
+    theta, converged, msg, nit, best_loss = polish[0]
+    # ---- identifiability: hold what the data cannot constrain at the prior, refit the rest ------------
+    for _ in range(MAX_ROUNDS):
+        r = full_res(theta)
+        J = full_jac(theta)
+        weak = _weak_parameters(problem, theta, r, J, free, m)
+        if not weak:
+            weak = _open_intervals(problem, theta, r, J, free, m)
+        if not weak:
+            break
+        for j, reason in weak.items():
+            free[j] = False
+            theta = theta.copy()
+            theta[j] = prior[j]
+            not_id[problem.names[j]] = reason
+            held.append(problem.names[j])
+        if not free.any():
+            break
+        theta, c2, msg2, nit2, _ = _local(full_res, full_jac, theta, free, method, max_iterations, be, show)
+        converged, msg, nit = converged and c2, msg2, nit + nit2
     if progress:
         sys.stderr.write("\n")
-    r = fun(np.asarray(theta, dtype=np.float64))
-    J = jac(np.asarray(theta, dtype=np.float64))
-    m = problem.data.sample_count
-    dof = max(1, m - n)
+    # ---- uncertainty of what is kept -----------------------------------------------------------------
+    r = full_res(theta)
+    J = full_jac(theta)
+    kept = np.flatnonzero(free)
+    dof = max(1, m - len(kept))
     loss = float(r @ r)
     s2 = float(r[:m] @ r[:m]) / dof
-    # identifiability: column-scaled singular values of J
-    scale = np.linalg.norm(J, axis=0)
-    scale[scale == 0] = 1.0
-    Js = J / scale
-    U, sv, Vt = np.linalg.svd(Js, full_matrices=False)
-    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
-    not_id = dict(problem.not_identifiable)
-    weak = sv < 1e-7 * sv[0]
-    bad = set()
-    for k in np.flatnonzero(weak):
-        for j in np.flatnonzero(np.abs(Vt[k]) > 0.3):
-            bad.add(int(j))
-    for j in sorted(bad):
-        not_id[problem.names[j]] = "the data cannot determine it (a near-zero singular value of the Jacobian)"
-    good = np.array([j not in bad for j in range(n)])
     cov = np.full((n, n), np.nan)
-    JtJ = J[:, good].T @ J[:, good]
-    cov_g = s2 * np.linalg.pinv(JtJ)
-    cov[np.ix_(good, good)] = cov_g
-    se = np.sqrt(np.diag(cov))
+    se = np.full(n, np.nan)
+    cond, eig, wk = math.inf, [], {}
+    if kept.size:
+        Jk = J[:, kept]
+        scale = np.linalg.norm(Jk, axis=0)
+        scale[scale == 0] = 1.0
+        Js = Jk / scale
+        sv = np.linalg.svd(Js, compute_uv=False)
+        cond = float((sv[0] / sv[-1]) ** 2) if sv[-1] > 0 else math.inf   # of the scaled J^T J
+        eig = [float(e) for e in np.sort(sv ** 2)]
+        JtJs = Js.T @ Js
+        cov_s = s2 * np.linalg.pinv(JtJs)
+        cov_k = cov_s / np.outer(scale, scale)
+        cov[np.ix_(kept, kept)] = cov_k
+        se[kept] = np.sqrt(np.maximum(np.diag(cov_k), 0.0))
+        w, V = np.linalg.eigh(JtJs)
+        vk = V[:, 0]
+        wk = {problem.names[kept[j]]: float(vk[j]) for j in np.argsort(-np.abs(vk))[:5]}
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(se, se)
-    eig = np.linalg.eigvalsh(Js.T @ Js)
-    wk = Vt[-1]
+    # ---- Laplace checked along each parameter's profile path (one batched launch) --------------------
+    intervals, how = _intervals(problem, theta, cov, se, kept, s2)
     phys = problem.physical(theta)
+    phys_prior = problem.physical(prior)
+    keys = list(phys)
     estimates = {}
     for j, name in enumerate(problem.names):
-        key = list(phys)[j]
+        key = keys[j]
         val = phys[key]
-        if not good[j]:
-            estimates[key] = {"estimate": val, "std_error": None, "ci95": None, "identifiable": False}
+        if not free[j]:
+            estimates[key] = {"estimate": val, "std_error": None, "ci95": None, "identifiable": False,
+                              "held_at_prior": name in held, "reason": not_id.get(name, "")}
             continue
-        lo, hi = theta[j] - Z95 * se[j], theta[j] + Z95 * se[j]
-        if name.startswith("log_"):
-            ci = [math.exp(lo), math.exp(hi)]
-            sd = val * se[j]
-        elif name.startswith("radius["):
-            i = int(name[7:-1])
-            R0, a = problem.R0[i], problem.a
-            ci = [a + (R0 - a) * math.exp(lo), a + (R0 - a) * math.exp(hi)]
-            sd = (val - a) * se[j]
-        else:
-            ci, sd = [lo, hi], se[j]
+        lo, hi = intervals[j]
+        ci = [_to_phys(problem, name, lo), _to_phys(problem, name, hi)]
+        sd = _phys_se(problem, name, val, theta[j], se[j])
         estimates[key] = {"estimate": val, "std_error": float(sd), "ci95": [float(ci[0]), float(ci[1])],
-                          "identifiable": True}
-    return FitResult(
+                          "identifiable": True, "interval": how[j]}
+    if not converged:
+        hint = (f"the local fit stopped after {nit} evaluations ({msg}): raise the limit "
+                f"(max_iterations, now {max_iterations}), use more starts (--starts), or fit fewer parameters "
+                "(--fix contact / --fit viscosity,radius,offset)")
+    else:
+        hint = ""
+    res = FitResult(
         names=problem.names, theta=theta, std_error=se, covariance=cov, correlation=corr, estimates=estimates,
         not_identifiable=not_id, loss=loss, residual_std_N=math.sqrt(s2), dof=dof,
         iterations=nit, evaluations=be.evaluations, jacobians=be.jacobians, converged=bool(converged),
-        message=str(msg), seconds=time.perf_counter() - t0, backend=be.name, method=method,
-        condition_number=cond, eigenvalues=[float(e) for e in eig],
-        weakest_direction={problem.names[j]: float(wk[j]) for j in np.argsort(-np.abs(wk))[:5]},
-        residuals=r[:m], starts=starts)
+        message=str(msg), seconds=0.0, backend=be.name, method=method,
+        condition_number=cond, eigenvalues=eig, weakest_direction=wk, residuals=r[:m], starts=starts,
+        trace=trace, start_spread=spread, interval_method={keys[j]: how[j] for j in kept},
+        prior={keys[j]: phys_prior[keys[j]] for j in range(n)}, held=held, hint=hint)
+    from vascsim.calib.diagnostics import diagnose
+
+    res.diagnostics = diagnose(problem, res, J)
+    res.seconds = time.perf_counter() - t0
+    return res
 
 
-def _best_start(problem: Problem, theta0, starts, seed):
-    """Evaluate ``starts`` perturbed starting points in one kernel launch; return the best."""
-    rng = np.random.default_rng(seed)
-    th = theta0[None, :] + rng.normal(0.0, 0.1, (starts, len(theta0)))
-    th[0] = theta0
-    rows, corrs = zip(*(problem.rows_np(t) for t in th))
-    rows, corrs = np.stack(rows), np.stack(corrs)
-    # insertion j of start k sits at batch index j * starts + k, so that it uses parameter row k
-    B = problem.B
-    order = np.arange(B * starts).reshape(B, starts)
+def _local(full_res, full_jac, x0, free, method, max_iterations, be, show):
+    """Polish the free parameters from x0; returns (theta, converged, message, evaluations, loss)."""
+    x0 = np.asarray(x0, dtype=np.float64)
+    idx = np.flatnonzero(free)
+
+    def expand(x):
+        th = x0.copy()
+        th[idx] = x
+        return th
+
+    fun = lambda x: full_res(expand(x))  # noqa: E731
+    jac = lambda x: full_jac(expand(x))[:, idx]  # noqa: E731
+    if method == "lm":
+        # scale each parameter by its Jacobian column (as x_scale="jac" does), with a floor so that a
+        # parameter the data cannot see (a zero column) does not get an infinite scale
+        cn = np.linalg.norm(jac(x0[idx]), axis=0)
+        cn = np.maximum(cn, 1e-9 * max(cn.max(), 1e-300))
+        res = least_squares(fun, x0[idx], jac=jac, method="lm", x_scale=1.0 / cn,
+                            max_nfev=max_iterations, xtol=1e-10, ftol=1e-10, gtol=1e-10)
+        x, conv, msg, nit = res.x, res.status > 0, res.message, int(res.nfev)
+    else:
+        x, conv, msg, nit = _adam(lambda x: (fun(x), jac(x)), x0[idx], max_iterations * 20, show)
+    th = expand(x)
+    r = full_res(th)
+    return th, bool(conv), str(msg), nit, float(r @ r)
+
+
+def _noise_level(problem, estimated) -> float:
     d = problem.data
-    f = problem.sim.rollout(np.repeat(d.depth_m, starts, 0), np.repeat(d.velocity_m_s, starts, 0),
-                            np.repeat(d.angle_rad, starts, 0), params=rows, radius_correction=corrs).force_N
-    err = ((f - np.repeat(d.force_N, starts, 0)) ** 2 * np.repeat(d.mask, starts, 0)).sum(axis=1)
-    loss = np.array([err[order[:, k]].sum() for k in range(starts)])
-    return th[int(np.argmin(loss))]
+    decl = d.noise_N[np.isfinite(d.noise_N)] if getattr(d, "noise_N", None) is not None else np.zeros(0)
+    return float(np.median(decl)) if decl.size else float(estimated)
 
 
-def _adam(be, theta, iters, show, lr=0.01):
+def _starts(problem: Problem, x0, starts, seed, free):
+    """``starts`` starting points around x0 (x0 itself first), scattered by parameter kind, and their losses
+    from ONE kernel launch."""
+    rng = np.random.default_rng(seed)
+    n = len(x0)
+    sd = np.zeros(n)
+    meas = problem.measured
+    for k, name in enumerate(problem.names):
+        if name.startswith("radius["):
+            sd[k] = 0.1
+        elif name == "force_offset_N":
+            sd[k] = 0.1 * float(np.std(meas)) if meas.size else 0.0
+        else:
+            sd[k] = 0.5     # log parameters: a factor ~1.6
+    th = x0[None, :] + rng.normal(0.0, 1.0, (starts, n)) * sd * free
+    th[0] = x0
+    return list(th), problem.batch_losses(th)
+
+
+def _weak_parameters(problem, theta, r, J, free, m) -> dict[int, str]:
+    """Free parameters the data cannot constrain at theta, with the reason: a (near-)null direction of the
+    column-scaled Jacobian, or a relative standard error above REL_SE_MAX. Of a confounded group only the
+    weakest goes per round (the others may become identifiable once it is held)."""
+    kept = np.flatnonzero(free)
+    n_k = kept.size
+    s2 = float(r[:m] @ r[:m]) / max(1, m - n_k)
+    Jk = J[:, kept]
+    scale = np.linalg.norm(Jk, axis=0)
+    zero = scale == 0
+    scale[zero] = 1.0
+    Js = Jk / scale
+    U, sv, Vt = np.linalg.svd(Js, full_matrices=False)
+    cov = s2 * np.linalg.pinv(Js.T @ Js) / np.outer(scale, scale)
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    cond_se = np.sqrt(s2) / scale           # the standard error if every other parameter were known
+    cond_se[zero] = np.inf
+    rel = np.array([_rel_se(problem, problem.names[kept[j]], theta[kept[j]], se[j]) for j in range(n_k)])
+    rel_c = np.array([_rel_se(problem, problem.names[kept[j]], theta[kept[j]], cond_se[j]) for j in range(n_k)])
+    null = set()
+    for k in np.flatnonzero(sv < NULL_SV * sv[0]):
+        for j in np.flatnonzero(np.abs(Vt[k]) > 0.3):
+            null.add(int(j))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(se, se)
+    out: dict[int, str] = {}
+    bad = [j for j in range(n_k) if j in null or not rel[j] <= REL_SE_MAX]
+    # 1. weak on its own: even with everything else known the data hardly see it
+    for j in bad:
+        if not rel_c[j] <= REL_SE_MAX:
+            out[kept[j]] = _below_noise_reason(problem, problem.names[kept[j]], rel_c[j])
+    if out:
+        return out
+    # 2. confounded: hold the weakest of the group, name its partner
+    j = max(bad, key=lambda j: rel[j] if np.isfinite(rel[j]) else np.inf, default=None)
+    if j is None:
+        return out
+    c = np.nan_to_num(np.abs(corr[j]), nan=0.0)
+    c[j] = 0.0
+    partner = int(np.argmax(c))
+    pname = problem.names[kept[partner]]
+    if j in null:
+        why = f"a null direction of the data: confounded with {_label(pname)} (they change the force the same way)"
+    else:
+        why = (f"relative standard error {rel[j]:.3g} > {REL_SE_MAX:g}: confounded with {_label(pname)} "
+               f"(correlation {corr[j, partner]:+.3f})")
+    if problem.names[kept[j]] == "log_viscosity" and problem.mode == "paper":
+        why += "; in paper mode viscosity and the shear coefficient act as one product k*eta where shear dominates"
+    out[kept[j]] = why
+    return out
+
+
+def _laplace(problem, theta, r, J, free, m):
+    kept = np.flatnonzero(free)
+    s2 = float(r[:m] @ r[:m]) / max(1, m - kept.size)
+    Jk = J[:, kept]
+    scale = np.linalg.norm(Jk, axis=0)
+    scale[scale == 0] = 1.0
+    cov_k = s2 * np.linalg.pinv((Jk / scale).T @ (Jk / scale)) / np.outer(scale, scale)
+    cov = np.full((len(theta), len(theta)), np.nan)
+    cov[np.ix_(kept, kept)] = cov_k
+    se = np.full(len(theta), np.nan)
+    se[kept] = np.sqrt(np.maximum(np.diag(cov_k), 0.0))
+    return cov, se, kept, s2
+
+
+def _open_intervals(problem, theta, r, J, free, m) -> dict[int, str]:
+    """Parameters whose loss along the profile path does not reach the 95% level within 3 standard errors
+    on a side (the data do not bound them there: typically a radius pinned at the edge of wall contact), or
+    whose profile-path interval spans more than a factor 10."""
+    cov, se, kept, s2 = _laplace(problem, theta, r, J, free, m)
+    iv, how = _intervals(problem, theta, cov, se, kept, s2)
+    out = {}
+    for j in kept:
+        name = problem.names[j]
+        if how[j].startswith("profile path (open"):
+            out[j] = ("the data do not bound it: the loss along its profile path stays below the 95% level "
+                      "beyond 3 standard errors on one side (contact switching on or off: the Laplace interval "
+                      "would be false); held at the prior")
+        elif how[j] == "profile path":
+            lo, hi = _to_phys(problem, name, iv[j][0]), _to_phys(problem, name, iv[j][1])
+            out[j] = (f"the Laplace approximation fails here (the loss is far from quadratic: wall contact switches "
+                      f"along it); the interval along its profile path, {lo:.4g} .. {hi:.4g}, is only a lower bound "
+                      "on the true one; held at the prior")
+    return out
+
+
+def _below_noise_reason(problem, name, rel_c):
+    if name == "log_viscosity":
+        return (f"blood-flow force below the noise: even with every other parameter known its relative standard "
+                f"error would be {rel_c:.3g} (> {REL_SE_MAX:g}); held at the prior")
+    if name.startswith("radius["):
+        return (f"its force (blood flow only, no wall contact in this segment) is below the noise: relative "
+                f"standard error {rel_c:.3g} even with every other parameter known; held at the nominal radius")
+    if name in ("log_contact_stiffness", "log_friction_coefficient"):
+        return (f"too little wall contact in the data: relative standard error {rel_c:.3g} even with every other "
+                "parameter known; held at the prior")
+    return f"the data hardly see it: relative standard error {rel_c:.3g} even with every other parameter known"
+
+
+def _label(name):
+    return {"log_viscosity": "viscosity", "force_offset_N": "the sensor offset",
+            "log_contact_stiffness": "the contact stiffness", "log_friction_coefficient": "the friction coefficient",
+            "log_shear_coefficient": "the shear coefficient"}.get(name, name.replace("radius[", "the radius of segment ").rstrip("]"))
+
+
+def _rel_se(problem, name, th, se_th) -> float:
+    """Relative standard error of the physical value (offset: relative to the residual noise scale)."""
+    if not np.isfinite(se_th):
+        return math.inf
+    if name.startswith("radius["):
+        i = int(name[7:-1])
+        a, R0 = problem.a, problem.R0[i]
+        R = a + (R0 - a) * math.exp(min(th, 50.0))
+        return (R - a) * se_th / R
+    if name == "force_offset_N":
+        ref = max(float(np.std(problem.measured)), 1e-300)
+        return se_th / ref
+    return float(se_th)   # log parameters: the relative error
+
+
+def _phys_se(problem, name, val, th, se_th):
+    if name.startswith("log_"):
+        return val * se_th
+    if name.startswith("radius["):
+        return (val - problem.a) * se_th
+    return se_th
+
+
+def _to_phys(problem, name, t):
+    if name.startswith("log_"):
+        return math.exp(min(t, 700.0))
+    if name.startswith("radius["):
+        i = int(name[7:-1])
+        return problem.a + (problem.R0[i] - problem.a) * math.exp(min(t, 700.0))
+    return t
+
+
+# Laplace is called poor for a parameter when the true loss at its +-1.96 SE points along the profile path
+# differs from the quadratic model's 3.84 by more than this fraction
+LAPLACE_TOL = 0.25
+PATH_T = (-3.0, -2.5, -1.96, -1.5, -1.0, 1.0, 1.5, 1.96, 2.5, 3.0)
+
+
+def _intervals(problem, theta, cov, se, kept, s2):
+    """95% intervals in theta units. Laplace, checked along each parameter's profile path (the others moved
+    by their regression on it, theta + t Sigma[:, j] / sigma_j): all paths' points in ONE batched launch.
+    Where the true chi^2 increase at t = +-1.96 is off 3.84 by more than LAPLACE_TOL, the interval is where
+    the path's chi^2 increase crosses 3.84 (labelled "profile path")."""
+    n = len(theta)
+    out = [(math.nan, math.nan)] * n
+    how = ["laplace"] * n
+    for j in kept:
+        out[j] = (theta[j] - Z95 * se[j], theta[j] + Z95 * se[j])
+    if not len(kept) or not s2 > 0:
+        return out, how
+    base = problem.batch_losses(theta[None, :])[0]
+    pts = []
+    for j in kept:
+        step = np.nan_to_num(cov[:, j]) / max(se[j], 1e-300)
+        for t in PATH_T:
+            pts.append(theta + t * step)
+    P = np.array(pts)
+    if problem.B * len(pts) > 20000:   # keep the launch bounded: check the scalar parameters only
+        return out, how
+    losses = problem.batch_losses(P).reshape(len(kept), len(PATH_T))
+    dchi = (losses - base) / s2
+    t = np.array(PATH_T)
+    for a, j in enumerate(kept):
+        d = dchi[a]
+        at = d[[2, 7]]
+        if np.all(np.abs(at - Z95 ** 2) <= LAPLACE_TOL * Z95 ** 2):
+            continue
+        lo_t = _cross(t[:5][::-1], d[:5][::-1])     # from -1 outwards
+        hi_t = _cross(t[5:], d[5:])
+        lo = theta[j] + lo_t * se[j] if lo_t is not None else -math.inf
+        hi = theta[j] + hi_t * se[j] if hi_t is not None else math.inf
+        out[j] = (lo, hi)
+        how[j] = "profile path" + ("" if lo_t is not None and hi_t is not None else " (open: beyond 3 SE)")
+    return out, how
+
+
+def _cross(t, d):
+    """First t (moving outwards) where d crosses 3.84, linearly interpolated; None if it never does."""
+    prev_t, prev_d = 0.0, 0.0
+    for ti, di in zip(t, d):
+        if di >= Z95 ** 2:
+            if not np.isfinite(di):
+                return ti
+            f = (Z95 ** 2 - prev_d) / max(di - prev_d, 1e-300)
+            return prev_t + f * (ti - prev_t)
+        prev_t, prev_d = ti, di
+    return None
+
+
+def _adam(fun_jac, theta, iters, show, lr=0.01):
     m = np.zeros_like(theta)
     v = np.zeros_like(theta)
     prev = math.inf
     for k in range(1, iters + 1):
-        r = be.residuals(theta)
-        J = be.jacobian(theta)
+        r, J = fun_jac(theta)
         g = 2 * J.T @ r
         m = 0.9 * m + 0.1 * g
         v = 0.999 * v + 0.001 * g * g

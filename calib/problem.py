@@ -3,7 +3,11 @@
 Fitted vector theta (names in ``Problem.names``):
   log_viscosity          viscosity_Pa_s = exp(theta)                  (always positive)
   radius[i]              R_i = a + (R0_i - a) exp(theta_i)            (always wider than the catheter a)
-  log_pressure_drop / log_flow, log_contact_stiffness, force_offset_N (optional)
+  log_pressure_drop / log_flow, log_contact_stiffness, log_friction_coefficient, log_shear_coefficient,
+  force_offset_N (optional)
+
+``fit=("auto",)`` (the default) fits viscosity, radii and the sensor offset, plus the contact stiffness and
+friction when the data hold contact (see ``Problem.contact``); ``fix`` removes groups from that list.
 """
 
 from __future__ import annotations
@@ -21,10 +25,19 @@ from vascsim.core.params import Params
 from vascsim.core.vessel import VesselModel
 from vascsim.kernels.simulator import Simulator
 
-FITTABLE = ("viscosity", "radius", "flow", "contact", "offset")
+FITTABLE = ("viscosity", "radius", "flow", "contact", "offset", "shear", "friction", "stiffness")
+# groups of --fit -> parameter names (radius expands per segment)
+GROUPS = {"viscosity": ("log_viscosity",), "flow": None, "contact": ("log_contact_stiffness", "log_friction_coefficient"),
+          "stiffness": ("log_contact_stiffness",), "friction": ("log_friction_coefficient",),
+          "shear": ("log_shear_coefficient",), "offset": ("force_offset_N",)}
+# the recorded force is "far above the blood-flow scale" when its spread exceeds this many times the largest
+# blood-flow force the nominal model predicts
+CONTACT_SCALE_FACTOR = 20.0
 # scalar parameters of theta: (column in the packed row, fitted as a logarithm)
 SCALARS = {"log_viscosity": ("viscosity_Pa_s", True), "log_pressure_drop": ("segment_pressure_drop_Pa", True),
            "log_flow": ("flow_m3_s", True), "log_contact_stiffness": ("contact_stiffness_N_m", True),
+           "log_friction_coefficient": ("friction_coefficient", True),
+           "log_shear_coefficient": ("shear_coefficient", True),
            "force_offset_N": ("force_offset_N", False)}
 MIN_SAMPLES_PER_SEGMENT = 5
 
@@ -35,17 +48,33 @@ class Problem:
     params: Params
     data: Dataset
     mode: str = "paper"
-    fit: tuple[str, ...] = ("viscosity", "radius")
+    fit: tuple[str, ...] = ("auto",)
     smoothness: float = 0.0
     device: str = "cpu"
+    fix: tuple[str, ...] = ()
     names: list[str] = field(init=False)
     not_identifiable: dict[str, str] = field(init=False)
 
     def __post_init__(self):
-        for f in self.fit:
-            if f not in FITTABLE:
-                raise InputError(f"cannot fit {f!r}; choose from {', '.join(FITTABLE)}", field="--fit")
+        if isinstance(self.fit, str):
+            self.fit = tuple(x.strip() for x in self.fit.split(",") if x.strip())
+        for f in tuple(self.fit) + tuple(self.fix):
+            if f not in FITTABLE + ("auto",):
+                raise InputError(f"cannot fit {f!r}; choose from auto, {', '.join(FITTABLE)}",
+                                 field="--fix" if f in self.fix else "--fit")
         self.sim = Simulator(self.vessel, self.params, self.mode, device=self.device, dtype=np.float64)
+        self.notes: list[str] = []
+        self.contact = self._detect_contact()
+        fit = []
+        for f in self.fit:
+            if f == "auto":
+                fit += ["viscosity", "radius", "offset"] + (["contact"] if self.contact["in_data"] else [])
+            else:
+                fit.append(f)
+        self.fit = tuple(f for f in dict.fromkeys(fit) if f not in self.fix
+                         and not (f == "contact" and "stiffness" in self.fix and "friction" in self.fix))
+        if "contact" in self.fix:
+            self.fit = tuple(f for f in self.fit if f not in ("stiffness", "friction"))
         self.base_row = pack_params(self.params)
         self.R0 = self.vessel.segment_radius_m.copy()
         self.a = self.params.catheter_radius_m
@@ -69,16 +98,65 @@ class Problem:
                 else:
                     self.not_identifiable[f"radius[{i}]"] = (f"the tip spent {c} samples in segment {i} "
                                                             f"(needs {MIN_SAMPLES_PER_SEGMENT}): kept at nominal")
-        if "flow" in self.fit:
-            self.names.append("log_pressure_drop" if self.mode == "paper" else "log_flow")
-        if "contact" in self.fit:
-            self.names.append("log_contact_stiffness")
-        if "offset" in self.fit:
-            self.names.append("force_offset_N")
+        for g in ("flow", "contact", "stiffness", "friction", "shear", "offset"):
+            if g not in self.fit:
+                continue
+            names = (("log_pressure_drop" if self.mode == "paper" else "log_flow"),) if g == "flow" else GROUPS[g]
+            for nm in names:
+                if g == "contact" and nm.endswith("stiffness") and "stiffness" in self.fix:
+                    continue
+                if g == "contact" and nm.endswith("friction_coefficient") and "friction" in self.fix:
+                    continue
+                if nm not in self.names:
+                    self.names.append(nm)
+        if not self.names:
+            raise InputError("nothing left to fit (check --fit and --fix)", field="--fit")
         self.B, self.T = d.depth_m.shape
         self._geometry = None
         self.measured = d.force_N[d.mask]
         self.weight = d.mask.astype(np.float64)
+
+    def _detect_contact(self) -> dict:
+        """Does the recording hold tip-wall contact? From a flags/contact column (bit 1 = touching), from the
+        nominal model (its tip touches the wall where the data go), or from a recorded force far above the
+        blood-flow forces the nominal model predicts."""
+        d = self.data
+        m = d.mask
+        f = self.sim.rollout(d.depth_m, d.velocity_m_s, d.angle_rad)
+        model_contact = float(np.mean(((f.flags[m] & 2) > 0))) if m.any() else 0.0
+        blood = np.abs(f.drag_N + f.shear_N)[m]
+        blood_max = float(blood.max()) if blood.size else 0.0
+        meas = d.force_N[m]
+        spread = float(np.percentile(meas, 99.5) - np.percentile(meas, 0.5)) if meas.size else 0.0
+        flagged = float(np.mean(d.contact_flag[m])) if getattr(d, "contact_flag", None) is not None else None
+        far = spread > CONTACT_SCALE_FACTOR * max(blood_max, 1e-300)
+        in_data = bool(model_contact > 0.001 or (flagged or 0) > 0.001 or far)
+        info = {"in_data": in_data, "model_contact_fraction": model_contact, "flagged_fraction": flagged,
+                "recorded_spread_N": spread, "blood_flow_max_N": blood_max, "far_above_blood_flow": bool(far)}
+        if far and model_contact <= 0.001:
+            self.notes.append(f"the recorded force spans {spread:.3g} N, {spread / max(blood_max, 1e-300):.3g} times "
+                              f"the largest blood-flow force of the nominal model ({blood_max:.3g} N), but the "
+                              "model's tip does not touch the wall at the nominal radii: contact the tip geometry "
+                              "(tip_radius_m, tip_bend_rad, tip_bend_length_m) does not produce, or force_N is "
+                              "not the physical force (a rendered force with a haptic gain?)")
+        self.nominal_force = f.force_N
+        self.nominal_contact = (f.flags & 2) > 0
+        return info
+
+    def batch_losses(self, thetas: np.ndarray) -> np.ndarray:
+        """Sum of squared residuals (N^2) of P parameter vectors (P, n), all in ONE kernel launch: insertion j
+        of set k sits at batch index j P + k, which uses parameter row k."""
+        th = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
+        P = th.shape[0]
+        rows, corrs = zip(*(self.rows_np(t) for t in th))
+        rows, corrs = np.stack(rows), np.stack(corrs)
+        d = self.data
+        f = self.sim.rollout(np.repeat(d.depth_m, P, 0), np.repeat(d.velocity_m_s, P, 0),
+                             np.repeat(d.angle_rad, P, 0), params=rows, radius_correction=corrs).force_N
+        err = ((f - np.repeat(d.force_N, P, 0)) ** 2 * np.repeat(d.mask, P, 0)).sum(axis=1)
+        loss = err.reshape(self.B, P).sum(axis=0)
+        sm = np.array([float(np.sum(self.smooth_rows(t) ** 2)) for t in th])
+        return np.where(np.isfinite(loss), loss + sm, np.inf)
 
     # ---- parameterisation (numpy version; the backends have their own differentiable copies) --------
     def theta0(self) -> np.ndarray:
@@ -94,6 +172,10 @@ class Problem:
                 th.append(math.log(self.params.flow_m3_s))
             elif n == "log_contact_stiffness":
                 th.append(math.log(max(self.params.contact_stiffness_N_m, 1e-9)))
+            elif n == "log_friction_coefficient":
+                th.append(math.log(max(self.params.friction_coefficient, 1e-6)))
+            elif n == "log_shear_coefficient":
+                th.append(math.log(max(self.params.shear_coefficient, 1e-9)))
             elif n == "force_offset_N":
                 th.append(self.params.force_offset_N)
         return np.array(th)

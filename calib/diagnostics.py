@@ -1,0 +1,188 @@
+"""Misfit detection after a fit: goodness of fit against the sensor noise, residual runs per insertion,
+structure against depth, unmodelled contact, coherent radius shifts, and the viscosity / shear-coefficient
+confounding. ``diagnose`` returns a JSON-ready dict whose ``likely_causes`` name what to change."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import stats
+
+from vascsim.core.forcemodel import COL
+
+# the mesh's radii are trusted to this relative accuracy as a group: a common shift of the fitted radii
+# beyond it (and significant) says the model's force scale is off, not the mesh
+MESH_SHIFT_TOL = 0.05
+# whole blood's high-shear viscosity (haematocrit 20-60%), Pa s
+BLOOD_VISCOSITY_RANGE = (2.0e-3, 6.0e-3)
+Z_FLAG = 5.0          # a statistic this many standard deviations from its null expectation is flagged
+P_FLAG = 1e-6
+
+
+def noise_estimate(problem) -> float:
+    """Sensor noise sd (N) from the data alone: MAD of second differences within each insertion / sqrt(6)
+    (a smooth force cancels; white noise gives sd * sqrt(6))."""
+    d = problem.data
+    parts = []
+    for b in range(d.mask.shape[0]):
+        f = d.force_N[b, d.mask[b]]
+        if f.size > 3:
+            parts.append(np.diff(f, 2))
+    if not parts:
+        return math.nan
+    x = np.concatenate(parts)
+    return float(1.4826 * np.median(np.abs(x - np.median(x))) / math.sqrt(6.0))
+
+
+def runs_test(r: np.ndarray, mask: np.ndarray) -> dict:
+    """Wald-Wolfowitz runs of the residual signs, summed over insertions: z < 0 means too few runs
+    (residuals that stay on one side: structure the model does not explain)."""
+    R, E, V = 0.0, 0.0, 0.0
+    k = 0
+    for b in range(mask.shape[0]):
+        nb = int(mask[b].sum())
+        x = r[k:k + nb]
+        k += nb
+        s = x > 0
+        n1, n2 = int(s.sum()), int((~s).sum())
+        n = n1 + n2
+        if n < 3 or n1 == 0 or n2 == 0:
+            continue
+        R += 1 + int(np.count_nonzero(s[1:] != s[:-1]))
+        E += 1 + 2 * n1 * n2 / n
+        V += 2 * n1 * n2 * (2 * n1 * n2 - n) / (n * n * (n - 1))
+    z = (R - E) / math.sqrt(V) if V > 0 else math.nan
+    return {"runs": R, "expected": E, "z": z}
+
+
+def diagnose(problem, res, J) -> dict:
+    d = problem.data
+    m = d.mask
+    r = np.asarray(res.residuals)
+    n = r.size
+    declared = d.noise_N[np.isfinite(d.noise_N)] if getattr(d, "noise_N", None) is not None else np.zeros(0)
+    sigma_decl = float(np.median(declared)) if declared.size else math.nan
+    sigma_est = noise_estimate(problem)
+    sigma = sigma_decl if math.isfinite(sigma_decl) else sigma_est
+    out = {"noise_declared_N": sigma_decl if math.isfinite(sigma_decl) else None,
+           "noise_estimated_N": sigma_est, "noise_source": "declared in the session metadata"
+           if math.isfinite(sigma_decl) else "estimated from the data (second differences)",
+           "residual_sd_N": float(res.residual_std_N)}
+    causes: list[str] = []
+    flags: list[str] = []
+    # 1. goodness of fit against the noise
+    if sigma > 0 and n > 0:
+        chi2 = float(r @ r) / sigma ** 2
+        dof = res.dof
+        z = (chi2 - dof) / math.sqrt(2 * dof)
+        out["chi2_per_dof"] = chi2 / dof
+        out["chi2_z"] = z
+        out["residual_sd_over_noise"] = float(res.residual_std_N / sigma)
+        if z > Z_FLAG and res.residual_std_N > 1.05 * sigma:
+            flags.append(f"residual sd {res.residual_std_N:.3g} N is {res.residual_std_N / sigma:.3g} times the "
+                         f"noise ({out['noise_source']}, {sigma:.3g} N): the model does not explain the data")
+    # 2. runs of residual signs per insertion, lag-1 autocorrelation
+    rt = runs_test(r, m)
+    out["runs"] = rt
+    out["lag1_autocorrelation"] = float(np.corrcoef(r[:-1], r[1:])[0, 1]) if n > 3 else math.nan
+    if math.isfinite(rt["z"]) and rt["z"] < -Z_FLAG:
+        flags.append(f"residuals keep their sign in long runs (runs test z = {rt['z']:.1f}): structure the model "
+                     "does not explain; the intervals are too narrow")
+    # 3. structure against depth: residual means in bins of depth (quarter segments) and motion direction
+    seg = problem.vessel.segment_index(np.where(m, d.depth_m, -1.0))[m]
+    start = problem.vessel.segment_start_m[np.maximum(seg, 0)]
+    q = np.clip(((d.depth_m[m] - start) / problem.vessel.segment_length_m[np.maximum(seg, 0)] * 4).astype(int), 0, 3)
+    sgn = (d.velocity_m_s[m] >= 0).astype(int)
+    key = (np.maximum(seg, 0) * 4 + q) * 2 + sgn
+    cnt = np.bincount(key)
+    sm = np.bincount(key, weights=r)
+    use = cnt >= 10
+    s_ref = res.residual_std_N if res.residual_std_N > 0 else 1.0
+    zb = sm[use] / (s_ref * np.sqrt(cnt[use]))
+    nb = int(use.sum())
+    chi_b = float(zb @ zb)
+    p_b = float(stats.chi2.sf(chi_b, max(1, nb - len(res.names) // 2))) if nb else math.nan
+    out["depth_structure"] = {"bins": nb, "chi2": chi_b, "p_value": p_b, "worst_bin_z": float(np.max(np.abs(zb))) if nb else None}
+    if nb and p_b < P_FLAG:
+        flags.append(f"residuals vary with depth and direction (chi2 {chi_b:.0f} over {nb} bins, p = {p_b:.1e})")
+    # 4. unmodelled contact: force spikes above the model beyond the noise's tail
+    if n > 0 and s_ref > 0:
+        hi = int(np.count_nonzero(r < -3 * s_ref))   # r = model - measured: measured above the model
+        lo = int(np.count_nonzero(r > 3 * s_ref))
+        p3 = stats.norm.sf(3.0)
+        ez, sz = n * p3, math.sqrt(n * p3 * (1 - p3))
+        out["measured_above_model_3sd"] = hi
+        out["measured_below_model_3sd"] = lo
+        out["expected_beyond_3sd_each_side"] = ez
+        if (hi - ez) / sz > Z_FLAG and hi > 2 * lo:
+            flags.append(f"{hi} samples lie more than 3 sd above the model (noise alone: {ez:.0f}): force spikes "
+                         "the model does not produce")
+            causes.append("contact: the recording holds wall contact the model's tip geometry does not produce "
+                          "(force spikes above the fit); set tip_radius_m / tip_bend_rad / tip_bend_length_m to the "
+                          "catheter's, or remove the contact samples")
+    # 5. offset: if it was not fitted, a mean residual beyond the noise says so
+    if "force_offset_N" not in problem.names or "force_offset_N" in res.held:
+        zm = float(np.mean(r) / (s_ref / math.sqrt(max(n, 1)))) if n else 0.0
+        out["mean_residual_z"] = zm
+        if abs(zm) > Z_FLAG:
+            causes.append(f"offset: the residuals average {-np.mean(r):+.3g} N (z = {zm:.1f}); fit the sensor offset "
+                          "(drop --fix offset)")
+    # 6. coherent shift of the identifiable radii from the mesh
+    rad = [(j, nm) for j, nm in enumerate(problem.names) if nm.startswith("radius[") and nm not in res.held
+           and np.isfinite(res.std_error[j])]
+    if len(rad) >= 3:
+        idx = [j for j, _ in rad]
+        segs = [int(nm[7:-1]) for _, nm in rad]
+        R0 = problem.R0[segs]
+        a = problem.a
+        R = a + (R0 - a) * np.exp(res.theta[idx])
+        g = (R - a) / R / len(idx)                         # d mean(log R/R0) / d theta_i
+        shift = float(np.mean(np.log(R / R0)))
+        C = res.covariance[np.ix_(idx, idx)]
+        se_shift = float(math.sqrt(max(g @ C @ g, 0.0)))
+        out["radius_shift"] = {"mean_log_ratio": shift, "std_error": se_shift, "segments": len(idx),
+                               "tolerance": MESH_SHIFT_TOL}
+        if abs(shift) > MESH_SHIFT_TOL and abs(shift) > 3 * se_shift:
+            flags.append(f"the {len(idx)} identifiable radii moved together by {math.expm1(shift):+.1%} from the mesh "
+                         f"(standard error {se_shift:.2%}); a mesh is not that far off as a whole")
+            causes.append("shear coefficient / flow scale: the blood-flow force scale of the model is off, and the radii "
+                          "absorb it (in paper mode the force sees k*eta and k*dp*(R^2-a^2)): check shear_coefficient, "
+                          "segment_pressure_drop_Pa / flow_m3_s (--fit flow), or the --mode (paper vs physical)")
+    # 7. viscosity against blood's range, and the k*eta confounding
+    if "log_viscosity" in problem.names and "log_viscosity" not in res.held:
+        eta = float(res.estimates["viscosity_Pa_s"]["estimate"])
+        lo, hi = BLOOD_VISCOSITY_RANGE
+        if not lo <= eta <= hi:
+            flags.append(f"viscosity {eta:.3g} Pa s is outside whole blood's range {lo:g}-{hi:g} Pa s")
+            if not any(c.startswith("shear") for c in causes):
+                causes.append("shear coefficient: the fitted viscosity stands in for k*eta; fix shear_coefficient "
+                              "to the catheter's (params.json) or fit --fit shear with the viscosity fixed")
+    out["viscosity_shear_confounding"] = _k_eta(problem, res)
+    if flags and not causes:
+        causes.append("unknown: the residuals show structure none of the checks attributes; try --mode "
+                      + ("physical" if problem.mode == "paper" else "paper") + ", or fit flow/contact parameters")
+    out["flags"] = flags
+    out["likely_causes"] = causes
+    out["misfit"] = bool(flags)
+    return out
+
+
+def _k_eta(problem, res) -> dict:
+    """How far the data tell viscosity from the shear coefficient: 1 - |cos| of the angle between the force's
+    derivatives in log eta and log k at the fit (0: they act as one product k*eta)."""
+    row, corr = problem.rows_np(res.theta)
+    eps = 1e-4
+    rows = np.stack([row, row, row])
+    rows[1, COL["viscosity_Pa_s"]] *= math.exp(eps)
+    rows[2, COL["shear_coefficient"]] *= math.exp(eps)
+    m = problem.data.mask
+    f = [problem.forces_np(rows[k:k + 1], corr[None, :])[m] for k in range(3)]
+    dv, dk = (f[1] - f[0]) / eps, (f[2] - f[0]) / eps
+    nv, nk = float(np.linalg.norm(dv)), float(np.linalg.norm(dk))
+    if nv == 0 or nk == 0:
+        return {"one_minus_cos": None, "note": "the force does not depend on one of them here"}
+    omc = 1.0 - abs(float(dv @ dk)) / (nv * nk)
+    note = ("viscosity and the shear coefficient act as one product k*eta in these data: fit one, fix the other"
+            if omc < 1e-3 else "the data separate viscosity from the shear coefficient (drag and flow terms differ)")
+    return {"one_minus_cos": omc, "note": note}
