@@ -153,11 +153,12 @@ def cmd_model_build(a):
 
 def cmd_calibrate(a):
     import glob
+    import math
 
     from vascsim.calib.data import load_sessions
-    from vascsim.calib.fit import calibrate
+    from vascsim.calib.fit import FitError, calibrate
     from vascsim.calib.problem import Problem
-    from vascsim.calib.report import calibrated_model, write_report
+    from vascsim.calib.report import baseline_errors, calibrated_model, write_report
 
     vessel, params = _load_vp(a)
     files = []
@@ -167,11 +168,19 @@ def cmd_calibrate(a):
     data = load_sessions(files)
     for w in data.warnings:
         _say(f"note: {w}")
-    pb = Problem(vessel, params, data, mode=a.mode, fit=tuple(x.strip() for x in a.fit.split(",") if x.strip()),
-                 smoothness=a.smoothness)
+    split = lambda x: tuple(y.strip() for y in (x or "").split(",") if y.strip())  # noqa: E731
+    pb = Problem(vessel, params, data, mode=a.mode, fit=split(a.fit), fix=split(a.fix), smoothness=a.smoothness)
+    for note in pb.notes:
+        _say(f"note: {note}")
     _say(f"calibrating {', '.join(pb.fit)} on {data.sample_count} samples from {len(files)} files "
-         f"({len(pb.names)} parameters, backend {a.backend})")
-    res = calibrate(pb, backend=a.backend, method=a.method, starts=a.starts, progress=True)
+         f"({len(pb.names)} parameters, backend {a.backend}, {a.starts} starts"
+         + (", wall contact in the data" if pb.contact["in_data"] else "") + ")")
+    try:
+        res = calibrate(pb, backend=a.backend, method=a.method, starts=a.starts, max_iterations=a.max_evaluations,
+                        progress=True)
+    except FitError as e:
+        _say(f"vascsim: fit failed: {e}")
+        return 3
     model = calibrated_model(pb, res)
     model.save(a.out)
     truth = None
@@ -182,14 +191,38 @@ def cmd_calibrate(a):
         truth = read_json(tp)
     if a.report:
         write_report(pb, res, model, a.report, truth)
-    vis = res.estimates.get("viscosity_Pa_s")
-    if vis and vis["ci95"]:
-        _say(f"viscosity {vis['estimate']:.5g} Pa s, 95% interval {vis['ci95'][0]:.5g} .. {vis['ci95'][1]:.5g}")
-    for k, v in res.not_identifiable.items():
+    for key, st in res.estimates.items():
+        if "[" in key:
+            continue
+        if st["ci95"]:
+            _say(f"{key} {st['estimate']:.5g}, 95% interval {st['ci95'][0]:.5g} .. {st['ci95'][1]:.5g} "
+                 f"({st.get('interval', 'laplace')})")
+        else:
+            _say(f"{key} {st['estimate']:.5g}: not identifiable, held at the prior: {st.get('reason', '')}")
+    nrad = sum(1 for k in res.estimates if k.startswith("radius_m["))
+    held_r = [k for k, st in res.estimates.items() if k.startswith("radius_m[") and not st["identifiable"]]
+    if nrad:
+        _say(f"radii: {nrad - len(held_r)} of {nrad} segments identifiable" +
+             (f"; held at the nominal radius: {', '.join(k[9:-1] for k in held_r)} (reasons in the report and "
+              "model.json)" if held_r else ""))
+    for k, v in pb.not_identifiable.items():
         _say(f"not identifiable: {k}: {v}")
+    cn = res.condition_number
+    _say(f"condition number of the scaled J^T J of the {sum(1 for s in res.estimates.values() if s['identifiable'])} "
+         f"kept parameters: {cn:.3g}" if math.isfinite(cn) else "condition number: infinite")
+    if truth is not None:
+        be_ = baseline_errors(pb, res, truth)
+        if be_:
+            _say(f"radius RMS error against the truth: calibrated {be_['calibrated_rms']:.2%}, uncalibrated "
+                 f"(nominal) {be_['nominal_rms']:.2%}; 95% intervals cover {be_['covered']} of {be_['intervals']}")
+    dg = res.diagnostics
+    for f in dg.get("flags", []):
+        _say(f"misfit: {f}")
+    for c in dg.get("likely_causes", []):
+        _say(f"likely cause: {c}")
     _say(f"wrote {a.out}" + (f" and the report in {a.report}" if a.report else ""))
     if not res.converged:
-        _say(f"warning: the fit did not converge: {res.message}")
+        _say(f"warning: the fit did not converge: {res.hint}")
         return 3
     return 0
 
@@ -305,9 +338,17 @@ def build_parser() -> argparse.ArgumentParser:
     vp(ca)
     ca.add_argument("--data", nargs="+", required=True, help="session CSV files (globs allowed)")
     ca.add_argument("--backend", choices=["torch", "jax"], default="torch")
-    ca.add_argument("--fit", default="viscosity,radius", help="comma list of viscosity,radius,flow,contact,offset")
+    ca.add_argument("--fit", default="auto",
+                    help="comma list of auto,viscosity,radius,offset,contact,stiffness,friction,shear,flow (default "
+                         "auto: viscosity, radius and the sensor offset, plus contact stiffness and friction when the "
+                         "data hold wall contact)")
+    ca.add_argument("--fix", default="", help="comma list of groups to hold at params.json's values, e.g. offset or "
+                                              "contact (default: none)")
     ca.add_argument("--method", choices=["lm", "adam"], default="lm")
-    ca.add_argument("--starts", type=int, default=1, help="multi-start: starting points evaluated in one launch")
+    ca.add_argument("--starts", type=int, default=8,
+                    help="multi-start: starting points evaluated in one launch before the LM polish (default 8)")
+    ca.add_argument("--max-evaluations", type=int, default=200,
+                    help="residual evaluations of each local polish (default 200)")
     ca.add_argument("--smoothness", type=float, default=0.0, help="weight of the radius smoothness penalty")
     ca.add_argument("--out", required=True, help="model.json to write")
     ca.add_argument("--report", help="folder for report.md, report.json and plots")

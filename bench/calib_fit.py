@@ -1,7 +1,14 @@
-"""Calibration on synthetic paper-mode data (30 segments, 10 insertions, force noise 5% of the signal's RMS):
-recovery, wall time of both backends, and the peer scipy.optimize.least_squares on a NumPy implementation of
-the same model with a finite-difference Jacobian, all in one run. ``--trials N`` adds a coverage study of the
-95% intervals over N seeded data sets."""
+"""Acceptance of the default calibration (issue 12) over seeded `vascsim synth` data sets: paper vessel, 30
+segments, 10 insertions at 200 Hz, tip contact on (the default Params), force noise 5% of the RMS force.
+
+Scenarios (each over --seeds seeds, default `calibrate` settings: --fit auto, 8 starts, torch):
+  offset      defaults plus a sensor offset of 3 mN (about 0.2 x the RMS force)
+  shear       as offset, with a shear coefficient 1.5x the model's in the data
+  shear_clear tip clear of the wall (blood-flow forces only), shear coefficient 1.5x: must be flagged
+  physical    physical mode, defaults plus the offset
+Per scenario: converged fits, coverage of the 95% intervals of the parameters called identifiable, any such
+interval wider than a factor 10, calibrated vs nominal radius RMS error, misfit flags, seconds per fit.
+"""
 
 from __future__ import annotations
 
@@ -14,7 +21,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import least_squares
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write  # noqa: E402
@@ -22,96 +28,94 @@ from _common import write  # noqa: E402
 from vascsim.calib.data import load_sessions  # noqa: E402
 from vascsim.calib.fit import calibrate  # noqa: E402
 from vascsim.calib.problem import Problem  # noqa: E402
+from vascsim.calib.report import baseline_errors  # noqa: E402
 from vascsim.calib.synth import synth_sessions  # noqa: E402
-from vascsim.core.forcemodel import forces  # noqa: E402
 from vascsim.core.params import Params  # noqa: E402
 from vascsim.core.vessel import VesselModel  # noqa: E402
 from vascsim.geometry.synth import synth_vessel  # noqa: E402
 
-TRUTH = Params(tip_bend_rad=0.0, tip_radius_m=0.5e-3)   # the tip stays clear of the wall: blood-flow forces only
+OFFSET_N = 3.0e-3
+CLEAR = dict(tip_bend_rad=0.0, tip_radius_m=0.5e-3)
+SCENARIOS = {
+    "offset": dict(mode="paper", data={}, model={}, offset=OFFSET_N),
+    "shear": dict(mode="paper", data={"shear_coefficient": 1.5 * 2 * math.pi}, model={}, offset=OFFSET_N),
+    "shear_clear": dict(mode="paper", data={"shear_coefficient": 1.5 * 2 * math.pi, **CLEAR}, model=CLEAR,
+                        offset=0.0),
+    "physical": dict(mode="physical", data={}, model={}, offset=OFFSET_N),
+}
 
 
-def case(seed, insertions, rate, tmp, speed=0.01):
-    sv = synth_vessel("paper")
-    v = VesselModel.from_profile(sv.centreline_m, sv.segment_radius_m(30))
-    d = Path(tmp) / f"s{seed}_{rate:g}_{speed:g}"
-    truth = synth_sessions(v, TRUTH, d, insertions=insertions, sample_rate_hz=rate, noise_fraction=0.05, seed=seed,
-                           speed_m_s=speed)
-    return v, truth, load_sessions(sorted(glob.glob(str(d / "session_*.csv"))))
+def true_value(key, truth):
+    if key == "force_offset_N":
+        return truth["sensor"]["offset_N"]
+    if key.startswith("radius_m["):
+        return truth["radius_m"][int(key[9:-1])]
+    return truth["parameters"].get(key)
 
 
-def errors(res, truth):
-    vis = res.estimates["viscosity_Pa_s"]["estimate"] / TRUTH.viscosity_Pa_s - 1
-    rad = [res.estimates[f"radius_m[{i}]"]["estimate"] / truth["radius_m"][i] - 1
-           for i in range(30) if f"radius_m[{i}]" in res.estimates]
-    return vis, float(np.max(np.abs(rad)))
-
-
-def scipy_peer(v, data, start: Params):
-    """The peer a researcher would write: the NumPy model and least_squares with a 2-point Jacobian."""
-    a = start.catheter_radius_m
-    R0 = v.segment_radius_m
-    m = data.mask
-
-    def resid(th):
-        p = start.replace(viscosity_Pa_s=math.exp(th[0]))
-        R = a + (R0 - a) * np.exp(th[1:])
-        f = forces(v, p, data.depth_m, data.velocity_m_s, data.angle_rad, radius_correction=R / R0 - 1)["force_N"]
-        return f[m] - data.force_N[m]
-
-    th0 = np.concatenate([[math.log(start.viscosity_Pa_s)], np.zeros(30)])
+def run_case(vessel, name, sc, seed, tmp):
+    d = Path(tmp) / f"{name}_{seed}"
+    truth = synth_sessions(vessel, Params(**sc["data"]), d, mode=sc["mode"], seed=seed, offset_N=sc["offset"])
+    data = load_sessions(sorted(glob.glob(str(d / "session_*.csv"))))
     t0 = time.perf_counter()
-    r = least_squares(resid, th0, method="lm", x_scale="jac")
-    return time.perf_counter() - t0, math.exp(r.x[0]), a + (R0 - a) * np.exp(r.x[1:]), r.nfev
+    pb = Problem(vessel, Params(**sc["model"]), data, mode=sc["mode"])
+    res = calibrate(pb)
+    sec = time.perf_counter() - t0
+    pairs, wide = [], []
+    for k, st in res.estimates.items():
+        if st["ci95"] is None:
+            continue
+        tv = true_value(k, truth)
+        lo, hi = st["ci95"]
+        pairs.append((k, bool(lo <= tv <= hi)))
+        if k != "force_offset_N" and (lo <= 0 or hi / lo > 10):
+            wide.append(k)
+    be = baseline_errors(pb, res, truth)
+    return {"seed": seed, "converged": res.converged, "seconds": sec, "identifiable": len(pairs),
+            "covered": sum(c for _, c in pairs), "missed": [k for k, c in pairs if not c], "wide_identifiable": wide,
+            "held": len(res.held), "radius_rms_calibrated": be["calibrated_rms"], "radius_rms_nominal": be["nominal_rms"],
+            "misfit": res.diagnostics["misfit"], "flags": res.diagnostics["flags"],
+            "causes": res.diagnostics["likely_causes"],
+            "viscosity": res.estimates["viscosity_Pa_s"]["estimate"],
+            "viscosity_identifiable": res.estimates["viscosity_Pa_s"]["identifiable"]}
 
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--insertions", type=int, default=10)
-    ap.add_argument("--rate-hz", type=float, nargs="+", default=[200.0, 1000.0])
-    ap.add_argument("--trials", type=int, default=0)
-    ap.add_argument("--trial-rate-hz", type=float, default=100.0)
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
+    ap.add_argument("--physical-seeds", type=int, default=None, help="seeds for the physical scenario (default --seeds)")
     ap.add_argument("--out")
     a = ap.parse_args()
-    out = {"insertions": a.insertions, "noise_fraction_of_rms": 0.05, "cases": []}
+    sv = synth_vessel("paper")
+    vessel = VesselModel.from_profile(sv.centreline_m, sv.segment_radius_m(30))
+    out = {"seeds": a.seeds, "offset_N": OFFSET_N, "noise_fraction_of_rms": 0.05, "insertions": 10,
+           "sample_rate_hz": 200.0, "scenarios": {}}
     with tempfile.TemporaryDirectory() as tmp:
-        for rate, speed in [(r, 0.01) for r in a.rate_hz]:
-            v, truth, data = case(1, a.insertions, rate, tmp, speed)
-            start = TRUTH.replace(viscosity_Pa_s=TRUTH.viscosity_Pa_s * 1.3)
-            row = {"sample_rate_hz": rate, "insertion_speed_m_s": speed, "samples": data.sample_count}
-            for be in ("torch", "jax"):
-                cold = calibrate(Problem(v, start, data), backend=be)   # first fit: imports, jit, kernel loads
-                res = calibrate(Problem(v, start, data), backend=be)    # a warm process (a sweep's later jobs)
-                ve, re_ = errors(res, truth)
-                row[be] = {"seconds": res.seconds, "cold_seconds": cold.seconds, "viscosity_rel_error": ve, "radius_max_rel_error": re_,
-                           "converged": res.converged, "jacobians": res.jacobians,
-                           "viscosity_rel_std_error": res.estimates["viscosity_Pa_s"]["std_error"] / res.estimates["viscosity_Pa_s"]["estimate"],
-                           "theta": res.theta.tolist()}
-            row["torch_vs_jax_max_rel_difference"] = float(np.max(np.abs(np.array(row["torch"]["theta"]) - np.array(row["jax"]["theta"]))))
-            t, vis, rad, nfev = scipy_peer(v, data, start)
-            row["scipy_peer"] = {"seconds": t, "viscosity_rel_error": vis / TRUTH.viscosity_Pa_s - 1,
-                                 "radius_max_rel_error": float(np.max(np.abs(rad / np.array(truth["radius_m"]) - 1))),
-                                 "evaluations": nfev}
-            row["torch_over_scipy_time"] = row["torch"]["seconds"] / t
-            out["cases"].append(row)
-            print(f"{rate:6.0f} Hz {speed * 1e3:4.0f} mm/s {data.sample_count:7d} samples | torch {row['torch']['seconds']:5.2f} s (cold {row['torch']['cold_seconds']:.2f})  jax "
-                  f"{row['jax']['seconds']:5.2f} s  scipy peer {t:5.2f} s | viscosity err {row['torch']['viscosity_rel_error']:+.3%} "
-                  f"radius max err {row['torch']['radius_max_rel_error']:.3%}")
-        if a.trials:
-            hits, total = 0, 0
-            t0 = time.perf_counter()
-            for seed in range(100, 100 + a.trials):
-                v, truth, data = case(seed, a.insertions, a.trial_rate_hz, tmp)
-                res = calibrate(Problem(v, TRUTH.replace(viscosity_Pa_s=4.0e-3), data), backend="torch")
-                true = {"viscosity_Pa_s": TRUTH.viscosity_Pa_s}
-                true.update({f"radius_m[{i}]": truth["radius_m"][i] for i in range(30)})
-                for k, st in res.estimates.items():
-                    if st["ci95"] is not None:
-                        total += 1
-                        hits += st["ci95"][0] <= true[k] <= st["ci95"][1]
-            out["coverage"] = {"trials": a.trials, "sample_rate_hz": a.trial_rate_hz, "intervals": total,
-                               "inside": hits, "fraction": hits / total, "seconds": time.perf_counter() - t0}
-            print(f"coverage of the 95% intervals over {a.trials} trials: {hits}/{total} = {hits / total:.3f}")
+        for name in a.scenarios:
+            sc = SCENARIOS[name]
+            n = a.physical_seeds if (name == "physical" and a.physical_seeds) else a.seeds
+            rows = []
+            for seed in range(1, n + 1):
+                rows.append(run_case(vessel, name, sc, seed, tmp))
+                r = rows[-1]
+                print(f"{name:12s} seed {seed:3d}: conv {r['converged']!s:5s} {r['covered']:2d}/{r['identifiable']:2d} "
+                      f"held {r['held']:2d} rms {r['radius_rms_calibrated']:.3%} vs {r['radius_rms_nominal']:.3%} "
+                      f"misfit {r['misfit']!s:5s} {r['seconds']:5.1f} s  missed {r['missed']}", flush=True)
+            cov = sum(r["covered"] for r in rows)
+            tot = sum(r["identifiable"] for r in rows)
+            summ = {"fits": len(rows), "converged": sum(r["converged"] for r in rows), "intervals": tot,
+                    "covered": cov, "coverage": cov / tot if tot else None,
+                    "wide_called_identifiable": sum(len(r["wide_identifiable"]) for r in rows),
+                    "radius_rms_calibrated_mean": float(np.mean([r["radius_rms_calibrated"] for r in rows])),
+                    "radius_rms_nominal_mean": float(np.mean([r["radius_rms_nominal"] for r in rows])),
+                    "calibrated_below_nominal": sum(r["radius_rms_calibrated"] < r["radius_rms_nominal"] for r in rows),
+                    "misfit_flagged": sum(r["misfit"] for r in rows),
+                    "viscosity_identifiable": sum(r["viscosity_identifiable"] for r in rows),
+                    "seconds_per_fit_median": float(np.median([r["seconds"] for r in rows])),
+                    "seconds_per_fit_max": float(np.max([r["seconds"] for r in rows]))}
+            print(name, summ, flush=True)
+            out["scenarios"][name] = {"summary": summ, "fits": rows}
     write("calib_fit", out, a.out)
 
 

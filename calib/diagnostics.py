@@ -159,6 +159,18 @@ def diagnose(problem, res, J) -> dict:
                 causes.append("shear coefficient: the fitted viscosity stands in for k*eta; fix shear_coefficient "
                               "to the catheter's (params.json) or fit --fit shear with the viscosity fixed")
     out["viscosity_shear_confounding"] = _k_eta(problem, res)
+    # 8. force scale: recorded against the nominal model's (a rendered force with a haptic gain?)
+    nom = problem.nominal_force[m]
+    meas = d.force_N[m]
+    if nom.size > 10:
+        sp = lambda x: float(np.percentile(x, 99) - np.percentile(x, 1))  # noqa: E731
+        ratio = sp(meas) / max(sp(nom), 1e-300)
+        out["recorded_over_nominal_spread"] = ratio
+        if ratio > 10 or ratio < 0.1:
+            causes.insert(0, f"force scale: the recorded force spans {ratio:.3g} times the nominal model's; is force_N "
+                             "the physical force in N? (a recording of the rendered force, with a haptic gain, is not)")
+            if not flags:
+                flags.append(f"the recorded force spans {ratio:.3g} times the nominal model's")
     if flags and not causes:
         causes.append("unknown: the residuals show structure none of the checks attributes; try --mode "
                       + ("physical" if problem.mode == "paper" else "paper") + ", or fit flow/contact parameters")

@@ -9,49 +9,187 @@ from pathlib import Path
 import numpy as np
 
 from vascsim import __version__
-from vascsim.calib.fit import FitResult
+from vascsim.calib.fit import REL_SE_MAX, FitResult
 from vascsim.calib.problem import Problem
 from vascsim.core.forcemodel import forces
 from vascsim.core.jsonio import write_json
 from vascsim.core.modelfile import CalibratedModel
 
 
+STAT_KEYS = ("estimate", "std_error", "ci95", "identifiable", "held_at_prior", "reason", "interval")
+
+
+def _stat(st: dict) -> dict:
+    return {k: st[k] for k in STAT_KEYS if k in st}
+
+
 def calibrated_model(pb: Problem, res: FitResult) -> CalibratedModel:
+    """The model file: parameters the data could not constrain carry their prior value, labelled
+    ``identifiable: false, held_at_prior: true`` with the reason."""
     row, corr = pb.rows_np(res.theta)
     params = pb.params.replace(**{k: float(v["estimate"]) for k, v in res.estimates.items() if "[" not in k})
     vessel = pb.vessel.with_radii(pb.R0 * (1 + corr))
     stats = [None] * pb.vessel.segment_count
     for k, st in res.estimates.items():
         if k.startswith("radius_m["):
-            stats[int(k[9:-1])] = {kk: st[kk] for kk in ("estimate", "std_error", "ci95")}
+            stats[int(k[9:-1])] = _stat(st)
     vis = res.estimates.get("viscosity_Pa_s")
     fit = {
         "backend": res.backend, "method": res.method, "loss_N2": res.loss, "residual_std_N": res.residual_std_N,
         "dof": res.dof, "iterations": res.iterations, "evaluations": res.evaluations, "jacobians": res.jacobians,
-        "converged": res.converged, "message": res.message, "seconds": res.seconds, "starts": res.starts,
+        "converged": res.converged, "message": res.message, "hint": res.hint, "seconds": res.seconds,
+        "starts": res.starts, "start_spread": res.start_spread,
         "parameters": res.names,
         "estimates": res.estimates,
+        "held_at_prior": res.held,
+        "interval_method": res.interval_method,
+        "identifiability_rule": f"identifiable: relative standard error <= {REL_SE_MAX:g}, no (near-)null direction "
+                                "of the scaled Jacobian, a bounded profile path that agrees with Laplace",
         "correlation": [[None if not math.isfinite(x) else float(x) for x in row_] for row_ in res.correlation],
         "condition_number": res.condition_number if math.isfinite(res.condition_number) else None,
+        "condition_number_of": "column-scaled J^T J of the parameters kept (not held)",
         "jtj_eigenvalues_scaled": res.eigenvalues,
         "weakest_direction": res.weakest_direction,
         "not_identifiable": res.not_identifiable,
+        "diagnostics": res.diagnostics,
+        "contact": pb.contact,
+        "notes": pb.notes,
         "provenance": {"data_sha256": pb.data.sha256, "code_version": __version__,
                        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                        "mode": pb.mode, "samples": pb.data.sample_count},
     }
     return CalibratedModel(vessel, params, pb.mode, fit=fit, radius_stats=stats,
-                           viscosity_stats={kk: vis[kk] for kk in ("estimate", "std_error", "ci95")} if vis else None)
+                           viscosity_stats=_stat(vis) if vis else None)
+
+
+def baseline_errors(pb: Problem, res: FitResult, truth: dict) -> dict | None:
+    """Radius errors against a synthetic truth: calibrated vs the uncalibrated nominal radii, and coverage."""
+    if not truth or "radius_m" not in truth:
+        return None
+    tr = np.asarray(truth["radius_m"], dtype=np.float64)
+    if tr.shape != pb.R0.shape:
+        return None
+    est = pb.R0.copy()
+    covered, total = 0, 0
+    for k, st in res.estimates.items():
+        if k.startswith("radius_m["):
+            i = int(k[9:-1])
+            est[i] = st["estimate"]
+            if st["ci95"]:
+                total += 1
+                covered += st["ci95"][0] <= tr[i] <= st["ci95"][1]
+    true_p = truth.get("parameters", {})
+    for k, st in res.estimates.items():
+        if "[" in k or not st["ci95"]:
+            continue
+        tv = truth.get("sensor", {}).get("offset_N", 0.0) if k == "force_offset_N" else true_p.get(k)
+        if tv is not None:
+            total += 1
+            covered += st["ci95"][0] <= tv <= st["ci95"][1]
+    return {"calibrated_rms": float(np.sqrt(np.mean((est / tr - 1) ** 2))),
+            "nominal_rms": float(np.sqrt(np.mean((pb.R0 / tr - 1) ** 2))),
+            "calibrated_max": float(np.max(np.abs(est / tr - 1))), "nominal_max": float(np.max(np.abs(pb.R0 / tr - 1))),
+            "covered": int(covered), "intervals": int(total)}
+
+
+def _what_each_mode_identifies(pb: Problem, res: FitResult) -> list[str]:
+    kc = res.diagnostics.get("viscosity_shear_confounding", {})
+    lines = ["## What these data can identify", ""]
+    if pb.mode == "paper":
+        lines.append("- Paper mode: the shear force is k*eta*v*l along the catheter and the flow-driven part "
+                     "k*dp*(R^2-a^2)/4 per segment; viscosity cancels in the flow-driven drag. Where shear dominates "
+                     "the data see the product k*eta, not eta: fix the shear coefficient (params.json "
+                     "`shear_coefficient`) to fit eta, or fix eta and fit k (`--fit shear` with `--fix viscosity`).")
+    else:
+        lines.append("- Physical mode: annular Poiseuille-Couette flow; the drag and the wall shear carry eta with "
+                     "different radius dependences, so eta and k separate where both terms are above the noise.")
+    if kc.get("one_minus_cos") is not None:
+        lines.append(f"- Here: 1 - |cos| between the force's derivatives in log eta and log k = "
+                     f"{kc['one_minus_cos']:.3g} ({kc['note']}).")
+    if pb.contact["in_data"]:
+        lines.append(f"- Wall contact in {pb.contact['model_contact_fraction']:.0%} of the samples (nominal model): "
+                     "contact radii are fixed to micrometres by the contact force, the contact stiffness and friction "
+                     "by its size and its change with the motion direction; the radii of segments without contact "
+                     "and the viscosity only through the blood-flow force, which is compared with the noise.")
+    return lines
+
+
+def _protocol_lines(res: FitResult) -> list[str]:
+    prop = res.diagnostics.get("proposals")
+    if not prop:
+        return []
+    lines = ["", "## What more data would buy", "",
+             "Expected standard error (relative) of each weak parameter under a proposed protocol, from the Fisher "
+             "information of that protocol simulated at the fitted parameters (added to the data in hand):", "",
+             "| parameter | now | " + " | ".join(p["name"] for p in prop["protocols"]) + " |",
+             "|---|---|" + "---|" * len(prop["protocols"])]
+    for name, now in prop["now"].items():
+        cells = [f"{p['rel_se'][name]:.3g}" if p["rel_se"].get(name) is not None else "-" for p in prop["protocols"]]
+        lines.append(f"| {name} | {now:.3g} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def write_report(pb: Problem, res: FitResult, model: CalibratedModel, out_dir, truth: dict | None = None) -> Path:
+    """report.md, report.json and the plots (calib/plots.py's write_plots where present)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        from vascsim.calib.plots import write_plots
+    except ImportError:
+        plots = [p.name for p in _plots(pb, res, model, out, truth)]
+    else:
+        plots = [Path(p).name for p in write_plots(pb, res, out, truth=truth)]
+    r = res.residuals if res.residuals is not None else np.zeros(1)
+    lag1 = float(np.corrcoef(r[:-1], r[1:])[0, 1]) if len(r) > 3 else float("nan")
+    base = baseline_errors(pb, res, truth) if truth is not None else None
+    summary = {"fit": model.fit, "residual_lag1_autocorrelation": lag1, "plots": plots, "trace": res.trace}
+    if truth is not None:
+        summary["truth"] = truth
+        summary["baseline"] = base
+    write_json(out / "report.json", summary)
+    dg = res.diagnostics
+    lines = ["# vascsim calibration report", "",
+             f"- backend {res.backend}, method {res.method}, {res.starts} starts, converged: {res.converged} "
+             f"({res.message})" + (f"; {res.hint}" if res.hint else ""),
+             f"- samples {pb.data.sample_count}, parameters {len(res.names)} ({len(res.names) - len(res.held)} kept, "
+             f"{len(res.held)} held at the prior), loss {res.loss:.4e} N^2, residual sd {res.residual_std_N:.3e} N, "
+             f"{res.seconds:.2f} s, {res.jacobians} Jacobians",
+             f"- condition number of the scaled J^T J of the kept parameters: {res.condition_number:.3g}",
+             f"- noise: {dg.get('noise_source', '?')}, {dg.get('noise_declared_N') or dg.get('noise_estimated_N'):.3g} N; "
+             f"residual sd / noise {dg.get('residual_sd_over_noise', float('nan')):.3f}; runs test z "
+             f"{dg.get('runs', {}).get('z', float('nan')):.2f}; lag-1 autocorrelation {lag1:.3f}; depth structure "
+             f"p = {dg.get('depth_structure', {}).get('p_value', float('nan')):.3g}"]
+    if res.start_spread.get("start_losses_N2"):
+        lines.append(f"- multi-start: best start losses {', '.join(f'{x:.4g}' for x in res.start_spread['start_losses_N2'])} N^2")
+    if base:
+        lines.append(f"- against the truth: radius RMS error calibrated {base['calibrated_rms']:.2%} vs uncalibrated "
+                     f"(nominal) {base['nominal_rms']:.2%}; largest {base['calibrated_max']:.2%} vs "
+                     f"{base['nominal_max']:.2%}; intervals cover the truth in {base['covered']} of {base['intervals']}")
+    if dg.get("misfit"):
+        lines += ["", "## Misfit", ""] + [f"- {f}" for f in dg["flags"]] + [f"- likely cause: {c}" for c in dg["likely_causes"]]
+    else:
+        lines += ["", "No misfit flagged: the residuals match the noise (level, runs, depth structure, outliers)."]
+    lines += ["", "| parameter | estimate | std error | 95% interval | method |", "|---|---|---|---|---|"]
+    for k, st in res.estimates.items():
+        ci = st["ci95"]
+        se = "" if st["std_error"] is None else format(st["std_error"], ".3g")
+        iv = "not identifiable: held at the prior" if ci is None else f"{ci[0]:.6g} .. {ci[1]:.6g}"
+        lines.append(f"| {k} | {st['estimate']:.6g} | {se} | {iv} | {st.get('interval', '')} |")
+    if res.not_identifiable:
+        lines += ["", "## Not identifiable (held at the prior)", ""] + [f"- {k}: {v}" for k, v in res.not_identifiable.items()]
+    lines += [""] + _what_each_mode_identifies(pb, res) + _protocol_lines(res)
+    lines += [""] + [f"![{Path(p).stem}]({p})" for p in plots] + [""]
+    (out / "report.md").write_text("\n".join(lines))
+    return out
+
+
+def _plots(pb: Problem, res: FitResult, model: CalibratedModel, out: Path, truth) -> list[Path]:
+    """Fallback plots while calib/plots.py is absent."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     v0, v1 = pb.vessel, model.vessel
     idx = np.arange(1, v0.segment_count + 1)
     # 1. radius per segment with 95% intervals
@@ -73,8 +211,8 @@ def write_report(pb: Problem, res: FitResult, model: CalibratedModel, out_dir, t
     plt.close(fig)
     # 2. resistance per segment (paper Fig. 7)
     fig, ax = plt.subplots(figsize=(8, 4))
-    ax.bar(idx - 0.2, v0.poiseuille_resistance(pb.params.viscosity_Pa_s), width=0.4, color="0.6",
-           label="nominal")
+    ax.bar(idx - 0.2, v0.poiseuille_resistance(model.params.viscosity_Pa_s), width=0.4, color="0.6",
+           label="nominal radii (same viscosity)")
     ax.bar(idx + 0.2, v1.poiseuille_resistance(model.params.viscosity_Pa_s), width=0.4, color="C0",
            label="calibrated")
     ax.set(xlabel="segment", ylabel="resistance 8 eta L / (pi R^4) (Pa s / m^3)",
@@ -111,27 +249,4 @@ def write_report(pb: Problem, res: FitResult, model: CalibratedModel, out_dir, t
     fig.tight_layout()
     fig.savefig(out / "residuals.png", dpi=120)
     plt.close(fig)
-    lag1 = float(np.corrcoef(r[:-1], r[1:])[0, 1]) if len(r) > 3 else float("nan")
-    summary = {"fit": model.fit, "residual_lag1_autocorrelation": lag1,
-               "plots": ["radius.png", "resistance.png", "force.png", "residuals.png"]}
-    if truth is not None:
-        summary["truth"] = truth
-    write_json(out / "report.json", summary)
-    lines = ["# vascsim calibration report", "",
-             f"- backend {res.backend}, method {res.method}, converged: {res.converged} ({res.message})",
-             f"- samples {pb.data.sample_count}, parameters {len(res.names)}, loss {res.loss:.4e} N^2, "
-             f"residual sd {res.residual_std_N:.3e} N, {res.seconds:.2f} s, {res.jacobians} Jacobians",
-             f"- condition number of the scaled J^T J: {res.condition_number:.3g}",
-             f"- lag-1 autocorrelation of the residuals: {lag1:.3f}" + (
-                 " (autocorrelated residuals make the intervals too narrow)" if abs(lag1) > 0.3 else ""),
-             "", "| parameter | estimate | std error | 95% interval |", "|---|---|---|---|"]
-    for k, st in res.estimates.items():
-        ci = st["ci95"]
-        lines.append(f"| {k} | {st['estimate']:.6g} | {st['std_error'] if st['std_error'] is None else format(st['std_error'], '.3g')} | "
-                     f"{'not identifiable' if ci is None else f'{ci[0]:.6g} .. {ci[1]:.6g}'} |")
-    if res.not_identifiable:
-        lines += ["", "## Not identifiable", ""] + [f"- {k}: {v}" for k, v in res.not_identifiable.items()]
-    lines += ["", "![radius](radius.png)", "![resistance](resistance.png)", "![force](force.png)",
-              "![residuals](residuals.png)", ""]
-    (out / "report.md").write_text("\n".join(lines))
-    return out
+    return [out / n for n in ("radius.png", "resistance.png", "force.png", "residuals.png")]
