@@ -78,8 +78,15 @@ class TorchBackend(Backend):
         return np.concatenate([r, self.pb.smooth_rows(theta)])
 
     def jacobian(self, theta) -> np.ndarray:
-        torch = self.torch
+        """The per-step rows of the Warp function's backward (what ``WarpForces.backward`` returns for every
+        output seeded with 1) chained with d rows / d theta, without torch's per-output autograd overhead;
+        ``jacobian_autograd`` is the same through torch (a test checks they agree)."""
         self.jacobians += 1
+        J = self.pb.step_jacobian_np(np.asarray(theta, dtype=np.float64))[self.pb.data.mask.ravel()]
+        return np.concatenate([J, self.pb.smooth_jac()])
+
+    def jacobian_autograd(self, theta) -> np.ndarray:
+        torch = self.torch
         th = torch.as_tensor(theta, dtype=torch.float64)
         x = self.rows_of(th).detach()
         S = self.pb.B * self.pb.T
@@ -87,8 +94,8 @@ class TorchBackend(Backend):
         rows, corr = self._split(X)
         f = self.WarpForces.apply(rows, corr)
         f.sum().backward()
-        M = torch.autograd.functional.jacobian(self.rows_of, th)  # (K + N, n_theta)
-        J = (X.grad @ M).numpy()
+        M = self.pb.rows_jacobian(theta)  # (K + N, n_theta), closed form (equals torch's autograd of rows_of)
+        J = X.grad.numpy() @ M
         J = J[self.pb.data.mask.ravel()]
         return np.concatenate([J, self.pb.smooth_jac()])
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.stats import chi2 as chi2_dist
 
 from vascsim.calib.backends import make_backend
 from vascsim.calib.problem import Problem
@@ -29,7 +30,9 @@ REL_SE_MAX = 0.25
 NULL_SV = 1e-6
 # |correlation| above this with another weak parameter: "confounded with" it
 CONFOUND_CORR = 0.9
-MAX_ROUNDS = 4
+MAX_ROUNDS = 6
+CHECK_PROFILE = True
+MAX_PROFILES = 2      # parameters given a true profile-likelihood interval (refits) per fit
 
 
 class FitError(RuntimeError):
@@ -193,24 +196,40 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
     polish.sort(key=lambda p: p[4])
     theta, converged, msg, nit, best_loss = polish[0]
     # ---- identifiability: hold what the data cannot constrain at the prior, refit the rest ------------
+    exempt: set[int] = set()     # held once, but the data reject the prior: profiled instead
     for _ in range(MAX_ROUNDS):
         r = full_res(theta)
         J = full_jac(theta)
-        weak = _weak_parameters(problem, theta, r, J, free, m)
+        nonlinear = True
+        weak = _edge_pinned(problem, theta, prior, free & ~_mask(n, exempt))
         if not weak:
-            weak = _open_intervals(problem, theta, r, J, free, m)
+            weak = _weak_parameters(problem, theta, r, J, free, m)
+            nonlinear = False
+        if not weak and CHECK_PROFILE:
+            weak = _open_intervals(problem, theta, r, J, free, m, exempt)
+            nonlinear = True
         if not weak:
             break
+        loss_before, s2_before = float(r @ r), float(r[:m] @ r[:m]) / max(1, m - int(free.sum()))
+        trial_free = free.copy()
+        trial = theta.copy()
+        for j in weak:
+            trial_free[j] = False
+            trial[j] = prior[j]
+        if not trial_free.any():
+            break
+        t2, c2, msg2, nit2, loss2 = _local(full_res, full_jac, trial, trial_free, method, max_iterations, be, show,
+                                           tol=1e-8)
+        nit += nit2
+        # a hold for non-linearity stands only if the data do not reject the prior value
+        if nonlinear and (loss2 - loss_before) / s2_before > chi2_dist.ppf(0.99, len(weak)):
+            exempt |= set(weak)
+            continue
+        free, theta = trial_free, t2
+        converged, msg = converged and c2, msg2
         for j, reason in weak.items():
-            free[j] = False
-            theta = theta.copy()
-            theta[j] = prior[j]
             not_id[problem.names[j]] = reason
             held.append(problem.names[j])
-        if not free.any():
-            break
-        theta, c2, msg2, nit2, _ = _local(full_res, full_jac, theta, free, method, max_iterations, be, show)
-        converged, msg, nit = converged and c2, msg2, nit + nit2
     if progress:
         sys.stderr.write("\n")
     # ---- uncertainty of what is kept -----------------------------------------------------------------
@@ -234,6 +253,13 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
         JtJs = Js.T @ Js
         cov_s = s2 * np.linalg.pinv(JtJs)
         cov_k = cov_s / np.outer(scale, scale)
+        # the parameters held at their prior are not known exactly: propagate their prior uncertainty into
+        # the kept ones (A = d theta_kept / d theta_held at the optimum)
+        hi_ = np.flatnonzero(~free)
+        if hi_.size:
+            A = -(cov_k / s2) @ (Jk.T @ J[:, hi_])
+            sp = np.array([_prior_sd(problem, problem.names[h], prior[h]) for h in hi_])
+            cov_k = cov_k + (A * sp ** 2) @ A.T
         cov[np.ix_(kept, kept)] = cov_k
         se[kept] = np.sqrt(np.maximum(np.diag(cov_k), 0.0))
         w, V = np.linalg.eigh(JtJs)
@@ -243,6 +269,13 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
         corr = cov / np.outer(se, se)
     # ---- Laplace checked along each parameter's profile path (one batched launch) --------------------
     intervals, how = _intervals(problem, theta, cov, se, kept, s2)
+    profiled = [j for j in kept if j in exempt or how[j] != "laplace"]
+    for j in profiled[:MAX_PROFILES]:
+        (plo, phi), _ = _profile(full_res, full_jac, theta, free, j, cov, se[j], s2, method, be, show)
+        # the chord-step profile can miss a re-optimisation the contact pattern needs: keep the wider of the
+        # profile and the Laplace bounds on each side
+        intervals[j] = (min(plo, theta[j] - Z95 * se[j]), max(phi, theta[j] + Z95 * se[j]))
+        how[j] = "profile likelihood (widened to Laplace where narrower)"
     phys = problem.physical(theta)
     phys_prior = problem.physical(prior)
     keys = list(phys)
@@ -280,7 +313,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
     return res
 
 
-def _local(full_res, full_jac, x0, free, method, max_iterations, be, show):
+def _local(full_res, full_jac, x0, free, method, max_iterations, be, show, tol=1e-10):
     """Polish the free parameters from x0; returns (theta, converged, message, evaluations, loss)."""
     x0 = np.asarray(x0, dtype=np.float64)
     idx = np.flatnonzero(free)
@@ -298,7 +331,7 @@ def _local(full_res, full_jac, x0, free, method, max_iterations, be, show):
         cn = np.linalg.norm(jac(x0[idx]), axis=0)
         cn = np.maximum(cn, 1e-9 * max(cn.max(), 1e-300))
         res = least_squares(fun, x0[idx], jac=jac, method="lm", x_scale=1.0 / cn,
-                            max_nfev=max_iterations, xtol=1e-10, ftol=1e-10, gtol=1e-10)
+                            max_nfev=max_iterations, xtol=tol, ftol=tol, gtol=tol)
         x, conv, msg, nit = res.x, res.status > 0, res.message, int(res.nfev)
     else:
         x, conv, msg, nit = _adam(lambda x: (fun(x), jac(x)), x0[idx], max_iterations * 20, show)
@@ -398,12 +431,122 @@ def _laplace(problem, theta, r, J, free, m):
     return cov, se, kept, s2
 
 
-def _open_intervals(problem, theta, r, J, free, m) -> dict[int, str]:
+def _segment_contact(problem, theta) -> np.ndarray:
+    """(N,) fraction of each segment's samples with the tip touching the wall at theta."""
+    row, corr = problem.rows_np(theta)
+    d = problem.data
+    f = problem.sim.rollout(d.depth_m, d.velocity_m_s, d.angle_rad, params=row[None, :], radius_correction=corr[None, :])
+    m = d.mask & (f.segment >= 0)
+    seg = f.segment[m]
+    touch = ((f.flags & 2) > 0)[m]
+    n = problem.vessel.segment_count
+    cnt = np.bincount(seg, minlength=n)
+    return np.bincount(seg, weights=touch.astype(float), minlength=n) / np.maximum(cnt, 1)
+
+
+def _edge_pinned(problem, theta, prior, free) -> dict[int, str]:
+    """Radii the fit moved onto the edge of wall contact: no contact in their segment at the prior, some at
+    the fit (the data would push them further, the wall stops them: the Laplace interval would be one-sided
+    and false), or the reverse (contact at the prior, the radius grown until it is gone)."""
+    idx = [j for j, nm in enumerate(problem.names) if nm.startswith("radius[") and free[j]]
+    if not idx:
+        return {}
+    c_fit = _segment_contact(problem, theta)
+    c_pri = _segment_contact(problem, prior)
+    out = {}
+    for j in idx:
+        i = int(problem.names[j][7:-1])
+        if c_pri[i] == 0 and c_fit[i] > 0:
+            out[j] = ("the fit shrank it onto the edge of wall contact (no contact at the nominal radius, "
+                      f"{c_fit[i]:.1%} of the segment's samples touching at the fit): the blood-flow data push it "
+                      "further and the wall stops it, so no interval holds; held at the nominal radius")
+        elif c_pri[i] > 0 and c_fit[i] == 0:
+            out[j] = ("the fit widened it until the wall contact in its segment vanished: no interval holds; "
+                      "held at the nominal radius")
+    return out
+
+
+# prior uncertainty of a parameter held at its prior value (1 sd, relative), propagated into the others
+PRIOR_REL_SD = {"radius": 0.05, "log_viscosity": 0.2, "log_contact_stiffness": 0.5, "log_friction_coefficient": 0.5,
+                "log_shear_coefficient": 0.2, "log_pressure_drop": 0.3, "log_flow": 0.3}
+
+
+def _prior_sd(problem, name, th) -> float:
+    """1-sd prior uncertainty in theta units (radius: 5% of the radius; offset: 10% of the force spread)."""
+    if name.startswith("radius["):
+        i = int(name[7:-1])
+        R = problem.a + (problem.R0[i] - problem.a) * math.exp(th)
+        return PRIOR_REL_SD["radius"] * R / (R - problem.a)
+    if name == "force_offset_N":
+        return 0.1 * float(np.std(problem.measured))
+    return PRIOR_REL_SD.get(name, 0.3)
+
+
+def _mask(n, idx) -> np.ndarray:
+    out = np.zeros(n, dtype=bool)
+    out[list(idx)] = True
+    return out
+
+
+def _profile(full_res, full_jac, theta, free, j, cov, se_j, s2, method, be, show):
+    """Profile-likelihood 95% interval of parameter j (theta units): theta_j fixed at trial values, every
+    other free parameter refitted (warm-started on the regression path), until the loss rises by 3.84 s^2."""
+    base = float(full_res(theta) @ full_res(theta))
+    others = free.copy()
+    others[j] = False
+    step = np.nan_to_num(cov[:, j]) / max(se_j, 1e-300)
+    oi = np.flatnonzero(others)
+    Jo = full_jac(theta)[:, oi]
+    Q, Rm = np.linalg.qr(Jo) if oi.size else (None, None)
+
+    def dchi(sign, t):
+        """chi^2 rise at theta_j = theta_j + sign t se_j, the others re-optimised by three Gauss-Newton chord
+        steps (the Jacobian of the optimum, factored once) from the regression path."""
+        x = theta + sign * t * step
+        x[j] = theta[j] + sign * t * se_j
+        r = full_res(x)
+        loss = float(r @ r)
+        for _ in range(3 if oi.size else 0):
+            y = x.copy()
+            y[oi] -= np.linalg.solve(Rm, Q.T @ r)
+            ry = full_res(y)
+            ly = float(ry @ ry)
+            if not ly < loss:
+                break
+            x, r, loss = y, ry, ly
+        return (loss - base) / s2
+
+    q = Z95 ** 2
+    ends = []
+    for sign in (-1.0, 1.0):
+        t_in, d_in, t_out, d_out, t = 0.0, 0.0, None, None, 1.96
+        for _ in range(4):
+            d = dchi(sign, t)
+            if d >= q:
+                t_out, d_out = t, d
+            else:
+                t_in, d_in = t, d
+            if t_out is None:
+                if t >= 60.0:
+                    break
+                t = min(t * max(1.5, math.sqrt(q / max(d, 0.05))), 60.0)
+            else:
+                if t_out - t_in < 0.1 * t_out:
+                    break
+                t = t_in + (q - d_in) / max(d_out - d_in, 1e-12) * (t_out - t_in)
+        end = math.inf if t_out is None else t_in + (q - d_in) / max(d_out - d_in, 1e-12) * (t_out - t_in)
+        ends.append(theta[j] + sign * end * se_j)
+    return (min(ends), max(ends)), "profile likelihood"
+
+
+
+def _open_intervals(problem, theta, r, J, free, m, exempt=()) -> dict[int, str]:
     """Parameters whose loss along the profile path does not reach the 95% level within 3 standard errors
     on a side (the data do not bound them there: typically a radius pinned at the edge of wall contact), or
     whose profile-path interval spans more than a factor 10."""
     cov, se, kept, s2 = _laplace(problem, theta, r, J, free, m)
-    iv, how = _intervals(problem, theta, cov, se, kept, s2)
+    se_x = se.copy()
+    iv, how = _intervals(problem, theta, cov, se_x, kept, s2, worst_only=True, skip=exempt)
     out = {}
     for j in kept:
         name = problem.names[j]
@@ -476,7 +619,7 @@ LAPLACE_TOL = 0.25
 PATH_T = (-3.0, -2.5, -1.96, -1.5, -1.0, 1.0, 1.5, 1.96, 2.5, 3.0)
 
 
-def _intervals(problem, theta, cov, se, kept, s2):
+def _intervals(problem, theta, cov, se, kept, s2, worst_only=False, skip=()):
     """95% intervals in theta units. Laplace, checked along each parameter's profile path (the others moved
     by their regression on it, theta + t Sigma[:, j] / sigma_j): all paths' points in ONE batched launch.
     Where the true chi^2 increase at t = +-1.96 is off 3.84 by more than LAPLACE_TOL, the interval is where
@@ -500,10 +643,12 @@ def _intervals(problem, theta, cov, se, kept, s2):
     losses = problem.batch_losses(P).reshape(len(kept), len(PATH_T))
     dchi = (losses - base) / s2
     t = np.array(PATH_T)
+    off = np.max(np.abs(dchi[:, [2, 7]] - Z95 ** 2), axis=1)
+    off[[a for a, j in enumerate(kept) if j in skip]] = -1.0
+    worst = int(np.argmax(off))
     for a, j in enumerate(kept):
         d = dchi[a]
-        at = d[[2, 7]]
-        if np.all(np.abs(at - Z95 ** 2) <= LAPLACE_TOL * Z95 ** 2):
+        if off[a] <= LAPLACE_TOL * Z95 ** 2 or (worst_only and a != worst):
             continue
         lo_t = _cross(t[:5][::-1], d[:5][::-1])     # from -1 outwards
         hi_t = _cross(t[5:], d[5:])

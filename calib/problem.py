@@ -215,6 +215,15 @@ class Problem:
         corr = seg @ xp.where(is_radius, rel, 0.0 * theta)
         return xp.concatenate([row, corr])
 
+    def rows_jacobian(self, theta) -> np.ndarray:
+        """d rows(theta) / d theta, (K + N, n), in closed form (the map is elementwise exp and placement)."""
+        place, is_log, keep, seg, is_radius, r0 = self._layout()
+        th = np.asarray(theta, dtype=np.float64)
+        e = np.exp(th)
+        ds = np.where(is_log, e, 1.0) * ~is_radius
+        dr = np.where(is_radius, (r0 - self.a) * e / r0, 0.0)
+        return np.concatenate([place * ds[None, :], seg * dr[None, :]], axis=0)
+
     def rows_np(self, theta) -> tuple[np.ndarray, np.ndarray]:
         """theta -> (packed parameter row (K,), radius correction row (N,))."""
         x = self.rows(np.asarray(theta, dtype=np.float64))
@@ -246,6 +255,16 @@ class Problem:
             return out["force_N"].numpy()
         f = self.sim.rollout(d, v, a, params=rows, radius_correction=corr)
         return f.force_N
+
+    def step_jacobian_np(self, theta) -> np.ndarray:
+        """Exact Jacobian d F_s / d theta (B*T, n) of every step at one parameter vector: the kernels' two small
+        reverse passes (Simulator.step_jacobian) chained with the closed-form d rows / d theta."""
+        row, corr = self.rows_np(theta)
+        if self._geometry is None:
+            self._geometry = self.sim.step_geometry(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad)
+        jp, jc = self.sim.step_jacobian(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad, row, corr,
+                                        geometry=self._geometry)
+        return np.concatenate([jp, jc], axis=1) @ self.rows_jacobian(theta)
 
     def vjp_np(self, rows: np.ndarray, corr: np.ndarray, g: np.ndarray):
         """(d<g, F>/d rows, d<g, F>/d corr) through the Warp tape; rows may be one per step."""
