@@ -270,12 +270,19 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
     # ---- Laplace checked along each parameter's profile path (one batched launch) --------------------
     intervals, how = _intervals(problem, theta, cov, se, kept, s2)
     profiled = [j for j in kept if j in exempt or how[j] != "laplace"]
-    for j in profiled[:MAX_PROFILES]:
-        (plo, phi), _ = _profile(full_res, full_jac, theta, free, j, cov, se[j], s2, method, be, show)
+    # the worst first: the largest path/Laplace disagreement gets the refit profile
+    for k, j in enumerate(profiled):
+        if k < MAX_PROFILES:
+            (plo, phi), _ = _profile(full_res, full_jac, theta, free, j, cov, se[j], s2, method, be, show)
+            label = "profile likelihood (widened to Laplace where narrower)"
+        else:
+            (plo, phi) = intervals[j]
+            label = "profile path (widened to Laplace where narrower)"
         # the chord-step profile can miss a re-optimisation the contact pattern needs: keep the wider of the
         # profile and the Laplace bounds on each side
-        intervals[j] = (min(plo, theta[j] - Z95 * se[j]), max(phi, theta[j] + Z95 * se[j]))
-        how[j] = "profile likelihood (widened to Laplace where narrower)"
+        lo_l, hi_l = theta[j] - Z95 * se[j], theta[j] + Z95 * se[j]
+        intervals[j] = (lo_l if not plo < lo_l else plo, hi_l if not phi > hi_l else phi)
+        how[j] = label
     phys = problem.physical(theta)
     phys_prior = problem.physical(prior)
     keys = list(phys)
