@@ -158,7 +158,18 @@ def diagnose(problem, res, J) -> dict:
             if not any(c.startswith("shear") for c in causes):
                 causes.append("shear coefficient: the fitted viscosity stands in for k*eta; fix shear_coefficient "
                               "to the catheter's (params.json) or fit --fit shear with the viscosity fixed")
-    out["viscosity_shear_confounding"] = _k_eta(problem, res)
+    kc = _k_eta(problem, res)
+    dk = kc.pop("_dk", None)
+    out["viscosity_shear_confounding"] = kc
+    # 7b. score (Lagrange multiplier) tests of what the fit left out: z^2 ~ the chi^2 a free extra parameter
+    # would gain, after the kept parameters re-adjust (projection off their Jacobian columns)
+    score = _score_tests(problem, res, J, dk)
+    out["score_tests_z"] = score
+    for name, z in sorted(score.items(), key=lambda kv: -abs(kv[1])):
+        if abs(z) > Z_FLAG:
+            flags.append(f"adding the {name} would explain the residuals (score test z = {z:.1f})")
+            causes.insert(0, SCORE_CAUSES[name])
+            break
     # 8. force scale: recorded against the nominal model's (a rendered force with a haptic gain?)
     nom = problem.nominal_force[m]
     meas = d.force_N[m]
@@ -180,6 +191,46 @@ def diagnose(problem, res, J) -> dict:
     return out
 
 
+SCORE_CAUSES = {
+    "sensor offset": "offset: the recording has a sensor offset the fit did not free (drop --fix offset)",
+    "shear coefficient": "shear coefficient: the shear force scale is off (fix shear_coefficient in params.json to the "
+                         "catheter's, or --fit shear with the viscosity fixed)",
+    "flow scale": "flow scale: the pressure drop / flow rate is off (--fit flow), or the wrong --mode",
+    "contact stiffness": "contact: the wall contact is stiffer or softer than params.json says (--fit contact)",
+}
+
+
+def _score_tests(problem, res, J, dk) -> dict:
+    m = problem.data.mask
+    r = np.asarray(res.residuals)
+    kept = [j for j in range(len(res.names)) if res.names[j] not in res.held]
+    if not kept or r.size == 0:
+        return {}
+    Jk = J[:r.size][:, kept]
+    Q, _ = np.linalg.qr(Jk)
+    s = res.residual_std_N
+    cols = {}
+    if "force_offset_N" not in problem.names or "force_offset_N" in res.held:
+        cols["sensor offset"] = np.ones(r.size)
+    if dk is not None and "log_shear_coefficient" not in problem.names:
+        cols["shear coefficient"] = dk
+    key = "segment_pressure_drop_Pa" if problem.mode == "paper" else "flow_m3_s"
+    if not any(n in problem.names for n in ("log_pressure_drop", "log_flow")):
+        row, corr = problem.rows_np(res.theta)
+        rows = np.stack([row, row])
+        rows[1, COL[key]] *= math.exp(1e-4)
+        f0 = problem.forces_np(rows[:1], corr[None, :])[m]
+        f1 = problem.forces_np(rows[1:], corr[None, :])[m]
+        cols["flow scale"] = (f1 - f0) / 1e-4
+    out = {}
+    for name, c in cols.items():
+        cp = c - Q @ (Q.T @ c)
+        nc = float(np.linalg.norm(cp))
+        if nc > 1e-12 * max(float(np.linalg.norm(c)), 1e-300) and s > 0:
+            out[name] = float(cp @ r) / (s * nc)
+    return out
+
+
 def _k_eta(problem, res) -> dict:
     """How far the data tell viscosity from the shear coefficient: 1 - |cos| of the angle between the force's
     derivatives in log eta and log k at the fit (0: they act as one product k*eta)."""
@@ -193,8 +244,8 @@ def _k_eta(problem, res) -> dict:
     dv, dk = (f[1] - f[0]) / eps, (f[2] - f[0]) / eps
     nv, nk = float(np.linalg.norm(dv)), float(np.linalg.norm(dk))
     if nv == 0 or nk == 0:
-        return {"one_minus_cos": None, "note": "the force does not depend on one of them here"}
+        return {"one_minus_cos": None, "note": "the force does not depend on one of them here", "_dk": dk if nk else None}
     omc = 1.0 - abs(float(dv @ dk)) / (nv * nk)
     note = ("viscosity and the shear coefficient act as one product k*eta in these data: fit one, fix the other"
             if omc < 1e-3 else "the data separate viscosity from the shear coefficient (drag and flow terms differ)")
-    return {"one_minus_cos": omc, "note": note}
+    return {"one_minus_cos": omc, "note": note, "_dk": dk}

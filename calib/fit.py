@@ -559,13 +559,13 @@ def _open_intervals(problem, theta, r, J, free, m, exempt=()) -> dict[int, str]:
         name = problem.names[j]
         if how[j].startswith("profile path (open"):
             out[j] = ("the data do not bound it: the loss along its profile path stays below the 95% level "
-                      "beyond 3 standard errors on one side (contact switching on or off: the Laplace interval "
-                      "would be false); held at the prior")
+                      "beyond 3 standard errors on one side (the Laplace interval would be false); held at the prior")
         elif how[j] == "profile path":
             lo, hi = _to_phys(problem, name, iv[j][0]), _to_phys(problem, name, iv[j][1])
-            out[j] = (f"the Laplace approximation fails here (the loss is far from quadratic: wall contact switches "
-                      f"along it); the interval along its profile path, {lo:.4g} .. {hi:.4g}, is only a lower bound "
-                      "on the true one; held at the prior")
+            why = ": wall contact switches along it" if problem.contact["in_data"] else ""
+            out[j] = (f"the Laplace approximation fails here (the loss is far from quadratic{why}); the interval "
+                      f"along its profile path, {lo:.4g} .. {hi:.4g}, is only a lower bound on the true one; held at "
+                      "the prior")
     return out
 
 
@@ -622,7 +622,7 @@ def _to_phys(problem, name, t):
 
 # Laplace is called poor for a parameter when the true loss at its +-1.96 SE points along the profile path
 # differs from the quadratic model's 3.84 by more than this fraction
-LAPLACE_TOL = 0.25
+LAPLACE_TOL = 0.4
 PATH_T = (-3.0, -2.5, -1.96, -1.5, -1.0, 1.0, 1.5, 1.96, 2.5, 3.0)
 
 

@@ -104,3 +104,77 @@ def test_loader_errors_reach_the_cli_without_traceback(tmp_path, small_case):
     assert f"{bad}:3" in r.stderr and "force_N" in r.stderr and "Traceback" not in r.stderr
     with pytest.raises(InputError, match="no session files"):
         load_sessions([])
+
+
+# ---- issue 12: calibration that tells the truth -------------------------------------------------------
+SHEAR_15 = CLEAR.replace(shear_coefficient=1.5 * 2 * np.pi)
+
+
+def _case(tmp, params, offset=0.0, v=None, seed=5):
+    v = v if v is not None else VesselModel.straight(np.linspace(3e-3, 2.2e-3, 8), 12e-3)
+    truth = synth_sessions(v, params, tmp, insertions=3, sample_rate_hz=100.0, noise_fraction=0.02, seed=seed,
+                           offset_N=offset)
+    return v, truth, load_sessions(sorted(glob.glob(str(tmp / "session_*.csv"))))
+
+
+def test_offset_is_fitted_by_default_and_named_when_fixed(tmp_path):
+    v, truth, data = _case(tmp_path, CLEAR, offset=2e-5)
+    res = calibrate(Problem(v, CLEAR, data))
+    assert "force_offset_N" in res.names and res.converged
+    off = res.estimates["force_offset_N"]
+    assert off["ci95"][0] <= 2e-5 <= off["ci95"][1]
+    assert not res.diagnostics["misfit"]
+    fixed = calibrate(Problem(v, CLEAR, data, fix=("offset",)))
+    assert "force_offset_N" not in fixed.names
+    assert fixed.diagnostics["misfit"] and fixed.diagnostics["likely_causes"][0].startswith("offset")
+
+
+def test_shear_coefficient_off_is_flagged(tmp_path):
+    v, truth, data = _case(tmp_path, SHEAR_15)
+    res = calibrate(Problem(v, CLEAR, data))
+    dg = res.diagnostics
+    assert dg["misfit"]
+    assert any("shear coefficient" in c for c in dg["likely_causes"])
+    assert dg["radius_shift"]["mean_log_ratio"] > 0.05
+
+
+def test_contact_data_hold_what_they_cannot_see_with_a_reason(tmp_path):
+    v, truth, data = _case(tmp_path, Params())           # default tip: wall contact in the deep segments
+    pb = Problem(v, Params(), data)
+    assert pb.contact["in_data"] and "log_contact_stiffness" in pb.names and "force_offset_N" in pb.names
+    res = calibrate(pb)
+    vis = res.estimates["viscosity_Pa_s"]
+    assert vis["identifiable"] is False and vis["held_at_prior"] and vis["ci95"] is None
+    assert vis["estimate"] == pytest.approx(Params().viscosity_Pa_s)
+    assert "below the noise" in res.not_identifiable["log_viscosity"]
+    for k, st in res.estimates.items():       # nothing wider than a factor 10 is called identifiable
+        if st["identifiable"] and k != "force_offset_N":
+            assert st["ci95"][1] / st["ci95"][0] < 10
+    model = calibrated_model(pb, res)
+    doc = model.to_dict()
+    assert doc["viscosity_Pa_s"]["held_at_prior"] is True and "below the noise" in doc["viscosity_Pa_s"]["reason"]
+    assert res.trace and {"evaluation", "cost"} <= set(res.trace[0])
+
+
+def test_cli_fit_failure_is_one_line_exit_3(tmp_path):
+    v, truth, data = _case(tmp_path, Params())
+    v.save(tmp_path / "v.json")
+    r = subprocess.run([sys.executable, "-m", "vascsim", "calibrate", "--vessel", str(tmp_path / "v.json"), "--data",
+                        str(tmp_path / "session_*.csv"), "--fit", "viscosity", "--out", str(tmp_path / "m.json")],
+                       capture_output=True, text=True)
+    assert r.returncode == 3, r.stderr
+    assert "Traceback" not in r.stderr and "fit failed" in r.stderr and "below the noise" in r.stderr
+
+
+def test_closed_form_parameter_map_and_fast_jacobian_match_autograd(small_case):
+    import torch
+
+    from vascsim.calib.backends import make_backend
+
+    v, truth, files = small_case
+    pb = Problem(v, CLEAR, load_sessions(files), fit=("viscosity", "radius", "offset", "contact", "shear"))
+    th = pb.theta0() + 0.02
+    M = torch.autograd.functional.jacobian(lambda t: pb.rows(t, torch), torch.as_tensor(th)).numpy()
+    np.testing.assert_allclose(pb.rows_jacobian(th), M, rtol=1e-14, atol=1e-300)
+    be = make_backend("torch", pb)
+    np.testing.assert_allclose(be.jacobian(th), be.jacobian_autograd(th), rtol=1e-12, atol=1e-18)
