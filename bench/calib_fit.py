@@ -57,10 +57,10 @@ def run_case(vessel, name, sc, seed, tmp):
     d = Path(tmp) / f"{name}_{seed}"
     truth = synth_sessions(vessel, Params(**sc["data"]), d, mode=sc["mode"], seed=seed, offset_N=sc["offset"])
     data = load_sessions(sorted(glob.glob(str(d / "session_*.csv"))))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     pb = Problem(vessel, Params(**sc["model"]), data, mode=sc["mode"])
     res = calibrate(pb)
-    sec = time.perf_counter() - t0
+    sec, cpu = time.perf_counter() - t0, time.process_time() - c0
     pairs, wide = [], []
     for k, st in res.estimates.items():
         if st["ci95"] is None:
@@ -71,7 +71,7 @@ def run_case(vessel, name, sc, seed, tmp):
         if k != "force_offset_N" and (lo <= 0 or hi / lo > 10):
             wide.append(k)
     be = baseline_errors(pb, res, truth)
-    return {"seed": seed, "converged": res.converged, "seconds": sec, "identifiable": len(pairs),
+    return {"seed": seed, "converged": res.converged, "seconds": sec, "cpu_seconds": cpu, "identifiable": len(pairs),
             "covered": sum(c for _, c in pairs), "missed": [k for k, c in pairs if not c], "wide_identifiable": wide,
             "held": len(res.held), "radius_rms_calibrated": be["calibrated_rms"], "radius_rms_nominal": be["nominal_rms"],
             "misfit": res.diagnostics["misfit"], "flags": res.diagnostics["flags"],
@@ -101,7 +101,8 @@ def main():
                 r = rows[-1]
                 print(f"{name:12s} seed {seed:3d}: conv {r['converged']!s:5s} {r['covered']:2d}/{r['identifiable']:2d} "
                       f"held {r['held']:2d} rms {r['radius_rms_calibrated']:.3%} vs {r['radius_rms_nominal']:.3%} "
-                      f"misfit {r['misfit']!s:5s} {r['seconds']:5.1f} s  missed {r['missed']}", flush=True)
+                      f"misfit {r['misfit']!s:5s} {r['seconds']:5.1f} s ({r['cpu_seconds']:.1f} s cpu)  missed {r['missed']}",
+                      flush=True)
             cov = sum(r["covered"] for r in rows)
             tot = sum(r["identifiable"] for r in rows)
             summ = {"fits": len(rows), "converged": sum(r["converged"] for r in rows), "intervals": tot,
@@ -113,7 +114,8 @@ def main():
                     "misfit_flagged": sum(r["misfit"] for r in rows),
                     "viscosity_identifiable": sum(r["viscosity_identifiable"] for r in rows),
                     "seconds_per_fit_median": float(np.median([r["seconds"] for r in rows])),
-                    "seconds_per_fit_max": float(np.max([r["seconds"] for r in rows]))}
+                    "seconds_per_fit_max": float(np.max([r["seconds"] for r in rows])),
+                    "cpu_seconds_per_fit_median": float(np.median([r["cpu_seconds"] for r in rows]))}
             print(name, summ, flush=True)
             out["scenarios"][name] = {"summary": summ, "fits": rows}
     write("calib_fit", out, a.out)

@@ -31,6 +31,7 @@ NULL_SV = 1e-6
 # |correlation| above this with another weak parameter: "confounded with" it
 CONFOUND_CORR = 0.9
 MAX_ROUNDS = 6
+_DEBUG = bool(__import__("os").environ.get("VASCSIM_FIT_DEBUG"))
 CHECK_PROFILE = True
 MAX_PROFILES = 2      # parameters given a true profile-likelihood interval (refits) per fit
 
@@ -174,6 +175,18 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
             free[j] = False
             not_id[name] = _below_noise_reason(problem, name, rel_c)
             held.append(name)
+    # ... and those confounded at the start (joint standard errors from the Jacobian at the start and the
+    # noise level), the weakest of a group first: the local fit then has no near-flat direction to crawl along
+    for _ in range(n):
+        if not free.any():
+            break
+        weak = _weak_parameters(problem, x0, r0, J0, free, m, s2=sig ** 2)
+        if not weak:
+            break
+        for j, reason in weak.items():
+            free[j] = False
+            not_id[problem.names[j]] = reason
+            held.append(problem.names[j])
     if not free.any():
         raise FitError("the data constrain none of the fitted parameters (each one's force is below the noise "
                        f"of {sig:.3g} N); record with less noise or fit other parameters (--fit)")
@@ -218,13 +231,18 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
             trial[j] = prior[j]
         if not trial_free.any():
             break
-        t2, c2, msg2, nit2, loss2 = _local(full_res, full_jac, trial, trial_free, method, max_iterations, be, show,
-                                           tol=1e-8)
+        # a short trial refit decides a hold for non-linearity; an accepted hold is then polished in full
+        t2, c2, msg2, nit2, loss2 = _local(full_res, full_jac, trial, trial_free, method,
+                                           min(25, max_iterations) if nonlinear else max_iterations, be, show, tol=1e-8)
         nit += nit2
         # a hold for non-linearity stands only if the data do not reject the prior value
         if nonlinear and (loss2 - loss_before) / s2_before > chi2_dist.ppf(0.99, len(weak)):
             exempt |= set(weak)
             continue
+        if nonlinear and not c2:
+            t2, c2, msg2, nit3, loss2 = _local(full_res, full_jac, t2, trial_free, method, max_iterations, be, show,
+                                               tol=1e-8)
+            nit += nit3
         free, theta = trial_free, t2
         converged, msg = converged and c2, msg2
         for j, reason in weak.items():
@@ -232,57 +250,82 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
             held.append(problem.names[j])
     if progress:
         sys.stderr.write("\n")
-    # ---- uncertainty of what is kept -----------------------------------------------------------------
-    r = full_res(theta)
-    J = full_jac(theta)
-    kept = np.flatnonzero(free)
-    dof = max(1, m - len(kept))
-    loss = float(r @ r)
-    s2 = float(r[:m] @ r[:m]) / dof
-    cov = np.full((n, n), np.nan)
-    se = np.full(n, np.nan)
-    cond, eig, wk = math.inf, [], {}
-    if kept.size:
-        Jk = J[:, kept]
-        scale = np.linalg.norm(Jk, axis=0)
-        scale[scale == 0] = 1.0
-        Js = Jk / scale
-        sv = np.linalg.svd(Js, compute_uv=False)
-        cond = float((sv[0] / sv[-1]) ** 2) if sv[-1] > 0 else math.inf   # of the scaled J^T J
-        eig = [float(e) for e in np.sort(sv ** 2)]
-        JtJs = Js.T @ Js
-        cov_s = s2 * np.linalg.pinv(JtJs)
-        cov_k = cov_s / np.outer(scale, scale)
-        # the parameters held at their prior are not known exactly: propagate their prior uncertainty into
-        # the kept ones (A = d theta_kept / d theta_held at the optimum)
-        hi_ = np.flatnonzero(~free)
-        if hi_.size:
-            A = -(cov_k / s2) @ (Jk.T @ J[:, hi_])
-            sp = np.array([_prior_sd(problem, problem.names[h], prior[h]) for h in hi_])
-            cov_k = cov_k + (A * sp ** 2) @ A.T
-        cov[np.ix_(kept, kept)] = cov_k
-        se[kept] = np.sqrt(np.maximum(np.diag(cov_k), 0.0))
-        w, V = np.linalg.eigh(JtJs)
-        vk = V[:, 0]
-        wk = {problem.names[kept[j]]: float(vk[j]) for j in np.argsort(-np.abs(vk))[:5]}
-    with np.errstate(invalid="ignore", divide="ignore"):
-        corr = cov / np.outer(se, se)
-    # ---- Laplace checked along each parameter's profile path (one batched launch) --------------------
-    intervals, how = _intervals(problem, theta, cov, se, kept, s2)
-    profiled = [j for j in kept if j in exempt or how[j] != "laplace"]
-    # the worst first: the largest path/Laplace disagreement gets the refit profile
-    for k, j in enumerate(profiled):
-        if k < MAX_PROFILES:
-            (plo, phi), _ = _profile(full_res, full_jac, theta, free, j, cov, se[j], s2, method, be, show)
-            label = "profile likelihood (widened to Laplace where narrower)"
-        else:
-            (plo, phi) = intervals[j]
-            label = "profile path (widened to Laplace where narrower)"
-        # the chord-step profile can miss a re-optimisation the contact pattern needs: keep the wider of the
-        # profile and the Laplace bounds on each side
-        lo_l, hi_l = theta[j] - Z95 * se[j], theta[j] + Z95 * se[j]
-        intervals[j] = (lo_l if not plo < lo_l else plo, hi_l if not phi > hi_l else phi)
-        how[j] = label
+    for _pass in range(3):
+        # ---- uncertainty of what is kept -----------------------------------------------------------------
+        r = full_res(theta)
+        J = full_jac(theta)
+        kept = np.flatnonzero(free)
+        dof = max(1, m - len(kept))
+        loss = float(r @ r)
+        s2 = float(r[:m] @ r[:m]) / dof
+        cov = np.full((n, n), np.nan)
+        se = np.full(n, np.nan)
+        cond, eig, wk = math.inf, [], {}
+        if kept.size:
+            Jk = J[:, kept]
+            scale = np.linalg.norm(Jk, axis=0)
+            scale[scale == 0] = 1.0
+            Js = Jk / scale
+            sv = np.linalg.svd(Js, compute_uv=False)
+            cond = float((sv[0] / sv[-1]) ** 2) if sv[-1] > 0 else math.inf   # of the scaled J^T J
+            eig = [float(e) for e in np.sort(sv ** 2)]
+            JtJs = Js.T @ Js
+            cov_s = s2 * np.linalg.pinv(JtJs)
+            cov_k = cov_s / np.outer(scale, scale)
+            # the parameters held at their prior are not known exactly: propagate their prior uncertainty into
+            # the kept ones (A = d theta_kept / d theta_held at the optimum)
+            hi_ = np.flatnonzero(~free)
+            if hi_.size:
+                A = -(cov_k / s2) @ (Jk.T @ J[:, hi_])
+                sp = np.array([_prior_sd(problem, problem.names[h], prior[h]) for h in hi_])
+                cov_k = cov_k + (A * sp ** 2) @ A.T
+            cov[np.ix_(kept, kept)] = cov_k
+            se[kept] = np.sqrt(np.maximum(np.diag(cov_k), 0.0))
+            w, V = np.linalg.eigh(JtJs)
+            vk = V[:, 0]
+            wk = {problem.names[kept[j]]: float(vk[j]) for j in np.argsort(-np.abs(vk))[:5]}
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corr = cov / np.outer(se, se)
+        # ---- Laplace checked along each parameter's profile path (one batched launch) --------------------
+        intervals, how = _intervals(problem, theta, cov, se, kept, s2)
+        profiled = [j for j in kept if j in exempt or how[j] != "laplace"]
+        # the worst first: the largest path/Laplace disagreement gets the refit profile
+        for k, j in enumerate(profiled):
+            if k < MAX_PROFILES:
+                (plo, phi), _ = _profile(full_res, full_jac, theta, free, j, cov, se[j], s2, method, be, show)
+                label = "profile likelihood (widened to Laplace where narrower)"
+            else:
+                (plo, phi) = intervals[j]
+                label = "profile path (widened to Laplace where narrower)"
+            # the chord-step profile can miss a re-optimisation the contact pattern needs: keep the wider of the
+            # profile and the Laplace bounds on each side
+            lo_l, hi_l = theta[j] - Z95 * se[j], theta[j] + Z95 * se[j]
+            intervals[j] = (lo_l if not plo < lo_l else plo, hi_l if not phi > hi_l else phi)
+            how[j] = label
+        # the final intervals obey the same rule as the Laplace ones: wider than REL_SE_MAX -> held, refit once
+        wide = {}
+        for j in kept:
+            name = problem.names[j]
+            lo, hi = intervals[j]
+            if name == "force_offset_N" or _pass == 2:
+                continue
+            plo, phi = _to_phys(problem, name, lo), _to_phys(problem, name, hi)
+            rel = math.log(phi / plo) / (2 * Z95) if plo > 0 and math.isfinite(phi) else math.inf
+            if rel > REL_SE_MAX:
+                wide[j] = (f"its 95% interval ({how[j]}) {plo:.4g} .. {phi:.4g} spans a factor {phi / plo:.3g} "
+                           f"(relative standard error {rel:.3g} > {REL_SE_MAX:g}); held at the prior")
+        if not wide:
+            break
+        for j, reason in wide.items():
+            free[j] = False
+            theta = theta.copy()
+            theta[j] = prior[j]
+            not_id[problem.names[j]] = reason
+            held.append(problem.names[j])
+        if not free.any():
+            break
+        theta, c2, msg2, nit2, _ = _local(full_res, full_jac, theta, free, method, max_iterations, be, show, tol=1e-8)
+        converged, msg, nit = converged and c2, msg2, nit + nit2
     phys = problem.physical(theta)
     phys_prior = problem.physical(prior)
     keys = list(phys)
@@ -322,6 +365,18 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
 
 def _local(full_res, full_jac, x0, free, method, max_iterations, be, show, tol=1e-10):
     """Polish the free parameters from x0; returns (theta, converged, message, evaluations, loss)."""
+    if _DEBUG:
+        import traceback
+        _t = time.perf_counter()
+        _e, _j = be.evaluations, be.jacobians
+        out = _local_(full_res, full_jac, x0, free, method, max_iterations, be, show, tol)
+        sys.stderr.write(f"[local from line {traceback.extract_stack()[-2].lineno}: {be.evaluations - _e} evals "
+                         f"{be.jacobians - _j} jacs {time.perf_counter() - _t:.2f} s free {int(free.sum())}]\n")
+        return out
+    return _local_(full_res, full_jac, x0, free, method, max_iterations, be, show, tol)
+
+
+def _local_(full_res, full_jac, x0, free, method, max_iterations, be, show, tol):
     x0 = np.asarray(x0, dtype=np.float64)
     idx = np.flatnonzero(free)
 
@@ -372,20 +427,24 @@ def _starts(problem: Problem, x0, starts, seed, free):
     return list(th), problem.batch_losses(th)
 
 
-def _weak_parameters(problem, theta, r, J, free, m) -> dict[int, str]:
+def _weak_parameters(problem, theta, r, J, free, m, s2=None) -> dict[int, str]:
     """Free parameters the data cannot constrain at theta, with the reason: a (near-)null direction of the
     column-scaled Jacobian, or a relative standard error above REL_SE_MAX. Of a confounded group only the
     weakest goes per round (the others may become identifiable once it is held)."""
     kept = np.flatnonzero(free)
     n_k = kept.size
-    s2 = float(r[:m] @ r[:m]) / max(1, m - n_k)
+    if s2 is None:
+        s2 = float(r[:m] @ r[:m]) / max(1, m - n_k)
     Jk = J[:, kept]
     scale = np.linalg.norm(Jk, axis=0)
     zero = scale == 0
     scale[zero] = 1.0
     Js = Jk / scale
-    U, sv, Vt = np.linalg.svd(Js, full_matrices=False)
-    cov = s2 * np.linalg.pinv(Js.T @ Js) / np.outer(scale, scale)
+    G = Js.T @ Js
+    w, V = np.linalg.eigh(G)                       # G = V diag(w) V^T; singular values of Js = sqrt(w)
+    w = np.maximum(w, 0.0)
+    sv, Vt = np.sqrt(w[::-1]), V[:, ::-1].T
+    cov = s2 * np.linalg.pinv(G) / np.outer(scale, scale)
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
     cond_se = np.sqrt(s2) / scale           # the standard error if every other parameter were known
     cond_se[zero] = np.inf
@@ -639,24 +698,26 @@ def _intervals(problem, theta, cov, se, kept, s2, worst_only=False, skip=()):
     if not len(kept) or not s2 > 0:
         return out, how
     base = problem.batch_losses(theta[None, :])[0]
-    pts = []
-    for j in kept:
-        step = np.nan_to_num(cov[:, j]) / max(se[j], 1e-300)
-        for t in PATH_T:
-            pts.append(theta + t * step)
-    P = np.array(pts)
-    if problem.B * len(pts) > 20000:   # keep the launch bounded: check the scalar parameters only
+    steps = {j: np.nan_to_num(cov[:, j]) / max(se[j], 1e-300) for j in kept}
+    if problem.B * 2 * len(kept) > 40000:   # keep the launch bounded
         return out, how
-    losses = problem.batch_losses(P).reshape(len(kept), len(PATH_T))
-    dchi = (losses - base) / s2
-    t = np.array(PATH_T)
-    off = np.max(np.abs(dchi[:, [2, 7]] - Z95 ** 2), axis=1)
+    # stage 1: the +-1.96 points of every path in one launch
+    P = np.array([theta + t * steps[j] for j in kept for t in (-Z95, Z95)])
+    d1 = (problem.batch_losses(P).reshape(len(kept), 2) - base) / s2
+    off = np.max(np.abs(d1 - Z95 ** 2), axis=1)
     off[[a for a, j in enumerate(kept) if j in skip]] = -1.0
-    worst = int(np.argmax(off))
-    for a, j in enumerate(kept):
-        d = dchi[a]
-        if off[a] <= LAPLACE_TOL * Z95 ** 2 or (worst_only and a != worst):
-            continue
+    bad = [a for a in range(len(kept)) if off[a] > LAPLACE_TOL * Z95 ** 2]
+    if worst_only and bad:
+        bad = [int(np.argmax(off))]
+    if not bad:
+        return out, how
+    # stage 2: the whole path of the failing ones, to find where it crosses 3.84
+    P = np.array([theta + t * steps[kept[a]] for a in bad for t in PATH_T])
+    d2 = (problem.batch_losses(P).reshape(len(bad), len(PATH_T)) - base) / s2
+    t = np.array(PATH_T)
+    for row, a in enumerate(bad):
+        j = kept[a]
+        d = d2[row]
         lo_t = _cross(t[:5][::-1], d[:5][::-1])     # from -1 outwards
         hi_t = _cross(t[5:], d[5:])
         lo = theta[j] + lo_t * se[j] if lo_t is not None else -math.inf
