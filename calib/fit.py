@@ -475,8 +475,13 @@ def _weak_parameters(problem, theta, r, J, free, m, s2=None) -> dict[int, str]:
     if j in null:
         why = f"a null direction of the data: confounded with {_label(pname)} (they change the force the same way)"
     else:
-        why = (f"relative standard error {rel[j]:.3g} > {REL_SE_MAX:g}: confounded with {_label(pname)} "
-               f"(correlation {corr[j, partner]:+.3f})")
+        if abs(corr[j, partner]) >= CONFOUND_CORR:
+            why = (f"relative standard error {rel[j]:.3g} > {REL_SE_MAX:g}: confounded with {_label(pname)} "
+                   f"(correlation {corr[j, partner]:+.3f})")
+        else:
+            why = (f"relative standard error {rel[j]:.3g} > {REL_SE_MAX:g} once the other parameters are fitted too "
+                   f"(its force overlaps several of theirs; most with {_label(pname)}, correlation "
+                   f"{corr[j, partner]:+.3f})")
     if problem.names[kept[j]] == "log_viscosity" and problem.mode == "paper":
         why += "; in paper mode viscosity and the shear coefficient act as one product k*eta where shear dominates"
     out[kept[j]] = why

@@ -133,6 +133,10 @@ def write_report(pb: Problem, res: FitResult, model: CalibratedModel, out_dir, t
     """report.md, report.json and the plots (calib/plots.py's write_plots where present)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    if "proposals" not in res.diagnostics:
+        from vascsim.calib.protocol import protocol_gain
+
+        res.diagnostics["proposals"] = protocol_gain(pb, res)
     try:
         from vascsim.calib.plots import write_plots
     except ImportError:
