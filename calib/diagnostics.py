@@ -139,7 +139,8 @@ def diagnose(problem, res, J) -> dict:
         R = a + (R0 - a) * np.exp(res.theta[idx])
         g = (R - a) / R / len(idx)                         # d mean(log R/R0) / d theta_i
         shift = float(np.mean(np.log(R / R0)))
-        C = res.covariance[np.ix_(idx, idx)]
+        Cd = res.covariance_data if getattr(res, "covariance_data", None) is not None else res.covariance
+        C = Cd[np.ix_(idx, idx)]     # the data's own uncertainty: did the data move the radii together?
         se_shift = float(math.sqrt(max(g @ C @ g, 0.0)))
         out["radius_shift"] = {"mean_log_ratio": shift, "std_error": se_shift, "segments": len(idx),
                                "tolerance": MESH_SHIFT_TOL}

@@ -72,6 +72,7 @@ class FitResult:
     prior: dict = field(default_factory=dict)          # name (SI) -> the prior (starting) value
     held: list = field(default_factory=list)           # theta names held at the prior
     hint: str = ""                                     # what to change when the fit did not converge
+    covariance_data: np.ndarray | None = None          # from the data alone (no prior propagation)
 
 
 def _progress(enabled):
@@ -259,6 +260,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
         loss = float(r @ r)
         s2 = float(r[:m] @ r[:m]) / dof
         cov = np.full((n, n), np.nan)
+        cov_data = np.full((n, n), np.nan)
         se = np.full(n, np.nan)
         cond, eig, wk = math.inf, [], {}
         if kept.size:
@@ -272,13 +274,20 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
             JtJs = Js.T @ Js
             cov_s = s2 * np.linalg.pinv(JtJs)
             cov_k = cov_s / np.outer(scale, scale)
+            cov_k_lap = cov_k.copy()
+            cov_data[np.ix_(kept, kept)] = cov_k_lap
             # the parameters held at their prior are not known exactly: propagate their prior uncertainty into
             # the kept ones (A = d theta_kept / d theta_held at the optimum)
             hi_ = np.flatnonzero(~free)
             if hi_.size:
-                A = -(cov_k / s2) @ (Jk.T @ J[:, hi_])
+                A = -(cov_k_lap / s2) @ (Jk.T @ J[:, hi_])
                 sp = np.array([_prior_sd(problem, problem.names[h], prior[h]) for h in hi_])
                 cov_k = cov_k + (A * sp ** 2) @ A.T
+            # model constants the fit does not free but the data cannot check either: the shear coefficient
+            # (its prior uncertainty, 1 sd relative, propagated the same way)
+            for col, rel_sd in _nuisance_columns(problem, theta, m):
+                a_ = -(cov_k_lap / s2) @ (Jk[:m].T @ col)
+                cov_k = cov_k + rel_sd ** 2 * np.outer(a_, a_)
             cov[np.ix_(kept, kept)] = cov_k
             se[kept] = np.sqrt(np.maximum(np.diag(cov_k), 0.0))
             w, V = np.linalg.eigh(JtJs)
@@ -355,7 +364,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
         message=str(msg), seconds=0.0, backend=be.name, method=method,
         condition_number=cond, eigenvalues=eig, weakest_direction=wk, residuals=r[:m], starts=starts,
         trace=trace, start_spread=spread, interval_method={keys[j]: how[j] for j in kept},
-        prior={keys[j]: phys_prior[keys[j]] for j in range(n)}, held=held, hint=hint)
+        prior={keys[j]: phys_prior[keys[j]] for j in range(n)}, held=held, hint=hint, covariance_data=cov_data)
     from vascsim.calib.diagnostics import diagnose
 
     res.diagnostics = diagnose(problem, res, J)
@@ -540,6 +549,30 @@ def _edge_pinned(problem, theta, prior, free) -> dict[int, str]:
 # prior uncertainty of a parameter held at its prior value (1 sd, relative), propagated into the others
 PRIOR_REL_SD = {"radius": 0.05, "log_viscosity": 0.2, "log_contact_stiffness": 0.5, "log_friction_coefficient": 0.5,
                 "log_shear_coefficient": 0.2, "log_pressure_drop": 0.3, "log_flow": 0.3}
+
+
+NUISANCE_REL_SD = {"shear_coefficient": 0.4}
+
+
+def _nuisance_columns(problem, theta, m):
+    """(d F / d log c, relative sd) of the model constants in NUISANCE_REL_SD that are not fitted."""
+    from vascsim.core.forcemodel import COL
+
+    out = []
+    row, corr = problem.rows_np(theta)
+    f0 = None
+    for key, sd in NUISANCE_REL_SD.items():
+        if key == "shear_coefficient" and "log_shear_coefficient" in problem.names:
+            continue
+        if row[COL[key]] == 0:
+            continue
+        if f0 is None:
+            f0 = problem.forces_np(row[None, :], corr[None, :])[problem.data.mask]
+        r1 = row.copy()
+        r1[COL[key]] *= math.exp(1e-4)
+        f1 = problem.forces_np(r1[None, :], corr[None, :])[problem.data.mask]
+        out.append(((f1 - f0) / 1e-4, sd))
+    return out
 
 
 def _prior_sd(problem, name, th) -> float:
