@@ -92,7 +92,13 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
     (1: the prior only); ``max_iterations``: residual evaluations of each local polish."""
     try:
         return _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
-    except (InputError, FitError):
+    except FitError as e:
+        r = getattr(problem, "force_scale_ratio", 1.0)
+        if r > 10 or r < 0.1:
+            raise FitError(f"{e} (note: the recorded force spans {r:.3g} times the nominal model's: is force_N "
+                           "the physical force?)") from None
+        raise
+    except InputError:
         raise
     except (np.linalg.LinAlgError, OverflowError, FloatingPointError, ZeroDivisionError) as e:
         raise FitError(f"the fit failed numerically ({type(e).__name__}: {e}); the recorded forces may not "
@@ -116,11 +122,22 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
     trace: list[dict] = []
     cache, jcache = {}, {}
 
+    def guarded(fn, th):
+        if not np.all(np.isfinite(th)):
+            raise FitError("the solver produced non-finite parameters (the loss is too flat or too steep to "
+                           "follow); check that force_N is the physical force in N, or fit fewer parameters "
+                           "(--fit, --fix)")
+        try:
+            return fn(th)
+        except InputError as e:
+            raise FitError(f"the fit ran into invalid parameters ({e.message}); fit fewer parameters "
+                           "(--fit, --fix) or start nearer (--params)") from None
+
     def full_res(th):
         key = th.tobytes()
         if key not in cache:
             cache.clear()
-            r = be.residuals(th)
+            r = guarded(be.residuals, th)
             if not np.all(np.isfinite(r)):
                 raise FitError("the model gave non-finite forces during the fit (a radius or parameter ran "
                                "out of range); try --fix for the contact parameters or fewer parameters")
@@ -134,7 +151,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
         key = th.tobytes()
         if key not in jcache:
             jcache.clear()
-            J = be.jacobian(th)
+            J = guarded(be.jacobian, th)
             if not np.all(np.isfinite(J)):
                 bad = np.flatnonzero(~np.isfinite(J).all(axis=0))
                 raise FitError("the Jacobian is not finite at the current parameters (" +

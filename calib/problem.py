@@ -139,6 +139,14 @@ class Problem:
                               "model's tip does not touch the wall at the nominal radii: contact the tip geometry "
                               "(tip_radius_m, tip_bend_rad, tip_bend_length_m) does not produce, or force_N is "
                               "not the physical force (a rendered force with a haptic gain?)")
+        nom = f.force_N[m]
+        sp = lambda x: float(np.percentile(x, 99) - np.percentile(x, 1)) if x.size else 0.0  # noqa: E731
+        self.force_scale_ratio = sp(meas) / max(sp(nom), 1e-300)
+        if self.force_scale_ratio > 10 or self.force_scale_ratio < 0.1:
+            self.notes.append(f"the recorded force spans {self.force_scale_ratio:.3g} times what the nominal model "
+                              "predicts: is force_N the physical force in N? (a recording of the rendered force, "
+                              "with a haptic gain, is not; re-record with a current `serve --record`, which keeps "
+                              "the physical force in force_N)")
         self.nominal_force = f.force_N
         self.nominal_contact = (f.flags & 2) > 0
         return info

@@ -178,3 +178,21 @@ def test_closed_form_parameter_map_and_fast_jacobian_match_autograd(small_case):
     np.testing.assert_allclose(pb.rows_jacobian(th), M, rtol=1e-14, atol=1e-300)
     be = make_backend("torch", pb)
     np.testing.assert_allclose(be.jacobian(th), be.jacobian_autograd(th), rtol=1e-12, atol=1e-18)
+
+
+def test_rendered_force_scale_is_named_not_a_traceback(tmp_path):
+    from vascsim.calib.fit import FitError
+    from vascsim.core.session import read_session, write_session
+
+    v, truth, data = _case(tmp_path, Params())
+    for k, f in enumerate(sorted(glob.glob(str(tmp_path / "session_*.csv")))):
+        s = read_session(f)   # what an old `serve --record` wrote: the rendered force, 300x the physical one
+        write_session(tmp_path / f"served_{k}.csv", {"time_s": s.time_s, "depth_m": s.depth_m, "force_N": 300 * s.force_N})
+    pb = Problem(v, Params(), load_sessions(sorted(glob.glob(str(tmp_path / "served_*.csv")))))
+    assert any("physical force" in n for n in pb.notes)
+    try:
+        res = calibrate(pb)
+    except FitError as e:
+        assert "physical force" in str(e)
+    else:
+        assert res.diagnostics["misfit"] and any(c.startswith("force scale") for c in res.diagnostics["likely_causes"])
