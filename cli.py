@@ -177,7 +177,7 @@ def cmd_calibrate(a):
          + (", wall contact in the data" if pb.contact["in_data"] else "") + ")")
     try:
         res = calibrate(pb, backend=a.backend, method=a.method, starts=a.starts, max_iterations=a.max_evaluations,
-                        progress=True)
+                        progress=True, shear_uncertainty=a.shear_uncertainty)
     except FitError as e:
         _say(f"vascsim: fit failed: {e}")
         return 3
@@ -347,6 +347,9 @@ def build_parser() -> argparse.ArgumentParser:
     ca.add_argument("--method", choices=["lm", "adam"], default="lm")
     ca.add_argument("--starts", type=int, default=8,
                     help="multi-start: starting points evaluated in one launch before the LM polish (default 8)")
+    ca.add_argument("--shear-uncertainty", type=float, default=0.0,
+                    help="relative 1-sd uncertainty of the shear coefficient (not fitted) to include in the intervals "
+                         "(default 0: intervals conditional on params.json's shear_coefficient)")
     ca.add_argument("--max-evaluations", type=int, default=200,
                     help="residual evaluations of each local polish (default 200)")
     ca.add_argument("--smoothness", type=float, default=0.0, help="weight of the radius smoothness penalty")

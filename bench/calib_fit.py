@@ -3,8 +3,10 @@ segments, 10 insertions at 200 Hz, tip contact on (the default Params), force no
 
 Scenarios (each over --seeds seeds, default `calibrate` settings: --fit auto, 8 starts, torch):
   offset      defaults plus a sensor offset of 3 mN (about 0.2 x the RMS force)
+  clear       well specified, tip clear of the wall (blood-flow forces only), no offset: intervals must cover 95%
   shear       as offset, with a shear coefficient 1.5x the model's in the data
   shear_clear tip clear of the wall (blood-flow forces only), shear coefficient 1.5x: must be flagged
+  shear_u40   as shear, fitted with --shear-uncertainty 0.4 (the shear coefficient's uncertainty propagated)
   physical    physical mode, defaults plus the offset
 Per scenario: converged fits, coverage of the 95% intervals of the parameters called identifiable, any such
 interval wider than a factor 10, calibrated vs nominal radius RMS error, misfit flags, seconds per fit.
@@ -38,9 +40,12 @@ OFFSET_N = 3.0e-3
 CLEAR = dict(tip_bend_rad=0.0, tip_radius_m=0.5e-3)
 SCENARIOS = {
     "offset": dict(mode="paper", data={}, model={}, offset=OFFSET_N),
+    "clear": dict(mode="paper", data=CLEAR, model=CLEAR, offset=0.0),
     "shear": dict(mode="paper", data={"shear_coefficient": 1.5 * 2 * math.pi}, model={}, offset=OFFSET_N),
     "shear_clear": dict(mode="paper", data={"shear_coefficient": 1.5 * 2 * math.pi, **CLEAR}, model=CLEAR,
                         offset=0.0),
+    "shear_u40": dict(mode="paper", data={"shear_coefficient": 1.5 * 2 * math.pi}, model={}, offset=OFFSET_N,
+                      shear_uncertainty=0.4),
     "physical": dict(mode="physical", data={}, model={}, offset=OFFSET_N),
 }
 
@@ -59,7 +64,7 @@ def run_case(vessel, name, sc, seed, tmp):
     data = load_sessions(sorted(glob.glob(str(d / "session_*.csv"))))
     t0, c0 = time.perf_counter(), time.process_time()
     pb = Problem(vessel, Params(**sc["model"]), data, mode=sc["mode"])
-    res = calibrate(pb)
+    res = calibrate(pb, shear_uncertainty=sc.get("shear_uncertainty", 0.0))
     sec, cpu = time.perf_counter() - t0, time.process_time() - c0
     pairs, wide = [], []
     for k, st in res.estimates.items():

@@ -87,9 +87,12 @@ def _progress(enabled):
 
 
 def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", starts: int = 8, seed: int = 0,
-              max_iterations: int = 200, progress: bool = False) -> FitResult:
+              max_iterations: int = 200, progress: bool = False, shear_uncertainty: float = 0.0) -> FitResult:
     """Fit ``problem``; see the module docstring. ``starts``: starting points evaluated in one launch
-    (1: the prior only); ``max_iterations``: residual evaluations of each local polish."""
+    (1: the prior only); ``max_iterations``: residual evaluations of each local polish;
+    ``shear_uncertainty``: relative 1-sd uncertainty of the (not fitted) shear coefficient to propagate into
+    the intervals (0: the intervals are conditional on params.json's value, as a well-specified model's)."""
+    problem._nuisance = {"shear_coefficient": float(shear_uncertainty)} if shear_uncertainty > 0 else {}
     try:
         return _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
     except FitError as e:
@@ -300,8 +303,8 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
                 A = -(cov_k_lap / s2) @ (Jk.T @ J[:, hi_])
                 sp = np.array([_prior_sd(problem, problem.names[h], prior[h]) for h in hi_])
                 cov_k = cov_k + (A * sp ** 2) @ A.T
-            # model constants the fit does not free but the data cannot check either: the shear coefficient
-            # (its prior uncertainty, 1 sd relative, propagated the same way)
+            # model constants the fit does not free, with a stated uncertainty (--shear-uncertainty): propagated
+            # the same way
             for col, rel_sd in _nuisance_columns(problem, theta, m):
                 a_ = -(cov_k_lap / s2) @ (Jk[:m].T @ col)
                 cov_k = cov_k + rel_sd ** 2 * np.outer(a_, a_)
@@ -568,17 +571,17 @@ PRIOR_REL_SD = {"radius": 0.05, "log_viscosity": 0.2, "log_contact_stiffness": 0
                 "log_shear_coefficient": 0.2, "log_pressure_drop": 0.3, "log_flow": 0.3}
 
 
-NUISANCE_REL_SD = {"shear_coefficient": 0.4}
 
 
 def _nuisance_columns(problem, theta, m):
-    """(d F / d log c, relative sd) of the model constants in NUISANCE_REL_SD that are not fitted."""
+    """(d F / d log c, relative sd) of the model constants given an uncertainty (``calibrate(...,
+    shear_uncertainty=)``) that are not fitted."""
     from vascsim.core.forcemodel import COL
 
     out = []
     row, corr = problem.rows_np(theta)
     f0 = None
-    for key, sd in NUISANCE_REL_SD.items():
+    for key, sd in getattr(problem, "_nuisance", {}).items():
         if key == "shear_coefficient" and "log_shear_coefficient" in problem.names:
             continue
         if row[COL[key]] == 0:
