@@ -9,7 +9,6 @@ autodiff then chains it through the parameterisation theta -> row.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
