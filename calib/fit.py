@@ -26,6 +26,13 @@ Z95 = 1.959963984540054
 # a parameter is called identifiable only if the relative standard error of its physical value is at most
 # this (its 95% interval then spans at most a factor exp(2 * 1.96 * 0.25) = 2.7; never a factor 10)
 REL_SE_MAX = 0.25
+# a radius is fitted only where the data know it better than the mesh does (5%, 1 sd): otherwise the nominal
+# radius is the better estimate and is kept
+RADIUS_REL_SE_MAX = 0.05
+
+
+def _limit(name: str) -> float:
+    return RADIUS_REL_SE_MAX if name.startswith("radius[") else REL_SE_MAX
 # a direction of the column-scaled Jacobian with a singular value below this fraction of the largest is null
 NULL_SV = 1e-6
 # |correlation| above this with another weak parameter: "confounded with" it
@@ -192,7 +199,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
     cn0 = np.linalg.norm(J0[:m], axis=0)
     for j, name in enumerate(problem.names):
         rel_c = _rel_se(problem, name, x0[j], sig / cn0[j] if cn0[j] > 0 else math.inf)
-        if not rel_c <= REL_SE_MAX:
+        if not rel_c <= _limit(name):
             free[j] = False
             not_id[name] = _below_noise_reason(problem, name, rel_c)
             held.append(name)
@@ -340,9 +347,9 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
                 continue
             plo, phi = _to_phys(problem, name, lo), _to_phys(problem, name, hi)
             rel = math.log(phi / plo) / (2 * Z95) if plo > 0 and math.isfinite(phi) else math.inf
-            if rel > REL_SE_MAX:
+            if rel > _limit(name):
                 wide[j] = (f"its 95% interval ({how[j]}) {plo:.4g} .. {phi:.4g} spans a factor {phi / plo:.3g} "
-                           f"(relative standard error {rel:.3g} > {REL_SE_MAX:g}); held at the prior")
+                           f"(relative standard error {rel:.3g} > {_limit(name):g}); held at the prior")
         if not wide:
             break
         for j, reason in wide.items():
@@ -486,10 +493,11 @@ def _weak_parameters(problem, theta, r, J, free, m, s2=None) -> dict[int, str]:
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(se, se)
     out: dict[int, str] = {}
-    bad = [j for j in range(n_k) if j in null or not rel[j] <= REL_SE_MAX]
+    lim = np.array([_limit(problem.names[kept[j]]) for j in range(n_k)])
+    bad = [j for j in range(n_k) if j in null or not rel[j] <= lim[j]]
     # 1. weak on its own: even with everything else known the data hardly see it
     for j in bad:
-        if not rel_c[j] <= REL_SE_MAX:
+        if not rel_c[j] <= lim[j]:
             out[kept[j]] = _below_noise_reason(problem, problem.names[kept[j]], rel_c[j])
     if out:
         return out
@@ -505,10 +513,10 @@ def _weak_parameters(problem, theta, r, J, free, m, s2=None) -> dict[int, str]:
         why = f"a null direction of the data: confounded with {_label(pname)} (they change the force the same way)"
     else:
         if abs(corr[j, partner]) >= CONFOUND_CORR:
-            why = (f"relative standard error {rel[j]:.3g} > {REL_SE_MAX:g}: confounded with {_label(pname)} "
+            why = (f"relative standard error {rel[j]:.3g} > {lim[j]:g}: confounded with {_label(pname)} "
                    f"(correlation {corr[j, partner]:+.3f})")
         else:
-            why = (f"relative standard error {rel[j]:.3g} > {REL_SE_MAX:g} once the other parameters are fitted too "
+            why = (f"relative standard error {rel[j]:.3g} > {lim[j]:g} once the other parameters are fitted too "
                    f"(its force overlaps several of theirs; most with {_label(pname)}, correlation "
                    f"{corr[j, partner]:+.3f})")
     if problem.names[kept[j]] == "log_viscosity" and problem.mode == "paper":
@@ -691,8 +699,9 @@ def _below_noise_reason(problem, name, rel_c):
         return (f"blood-flow force below the noise: even with every other parameter known its relative standard "
                 f"error would be {rel_c:.3g} (> {REL_SE_MAX:g}); held at the prior")
     if name.startswith("radius["):
-        return (f"its force (blood flow only, no wall contact in this segment) is below the noise: relative "
-                f"standard error {rel_c:.3g} even with every other parameter known; held at the nominal radius")
+        return (f"its force (blood flow only, no wall contact in this segment) is too small against the noise: "
+                f"relative standard error {rel_c:.3g} even with every other parameter known, more than the mesh's "
+                f"own {RADIUS_REL_SE_MAX:.0%}; held at the nominal radius")
     if name in ("log_contact_stiffness", "log_friction_coefficient"):
         return (f"too little wall contact in the data: relative standard error {rel_c:.3g} even with every other "
                 "parameter known; held at the prior")
