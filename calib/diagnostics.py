@@ -122,7 +122,7 @@ def diagnose(problem, res, J) -> dict:
                           "(force spikes above the fit); set tip_radius_m / tip_bend_rad / tip_bend_length_m to the "
                           "catheter's, or remove the contact samples")
     # 5. offset: if it was not fitted, a mean residual beyond the noise says so
-    if "force_offset_N" not in problem.names or "force_offset_N" in res.held:
+    if "force_offset_N" not in problem.names:
         zm = float(np.mean(r) / (s_ref / math.sqrt(max(n, 1)))) if n else 0.0
         out["mean_residual_z"] = zm
         if abs(zm) > Z_FLAG:
@@ -211,7 +211,8 @@ def _score_tests(problem, res, J, dk) -> dict:
     Q, _ = np.linalg.qr(Jk)
     s = res.residual_std_N
     cols = {}
-    if "force_offset_N" not in problem.names or "force_offset_N" in res.held:
+    # only for what the user fixed: a held parameter was held because the data cannot determine it
+    if "force_offset_N" not in problem.names:
         cols["sensor offset"] = np.ones(r.size)
     if dk is not None and "log_shear_coefficient" not in problem.names:
         cols["shear coefficient"] = dk
