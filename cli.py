@@ -198,7 +198,7 @@ def cmd_calibrate(a):
             _say(f"{key} {st['estimate']:.5g}, 95% interval {st['ci95'][0]:.5g} .. {st['ci95'][1]:.5g} "
                  f"({st.get('interval', 'laplace')})")
         else:
-            _say(f"{key} {st['estimate']:.5g}: not identifiable, held at the prior: {st.get('reason', '')}")
+            _say(f"{key} {st['estimate']:.5g}: not identifiable: {st.get('reason', '')}")
     nrad = sum(1 for k in res.estimates if k.startswith("radius_m["))
     held_r = [k for k, st in res.estimates.items() if k.startswith("radius_m[") and not st["identifiable"]]
     if nrad:
