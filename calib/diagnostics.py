@@ -186,6 +186,8 @@ def diagnose(problem, res, J) -> dict:
     if flags and not causes:
         causes.append("unknown: the residuals show structure none of the checks attributes; try --mode "
                       + ("physical" if problem.mode == "paper" else "paper") + ", or fit flow/contact parameters")
+    # force spikes above the model are the most specific sign: unmodelled contact first
+    causes.sort(key=lambda c: 0 if c.startswith(("force scale", "contact:")) else 1)
     out["flags"] = flags
     out["likely_causes"] = causes
     out["misfit"] = bool(flags)

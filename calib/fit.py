@@ -108,8 +108,11 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
             raise FitError(f"{e} (note: the recorded force spans {r:.3g} times the nominal model's: is force_N "
                            "the physical force?)") from None
         raise
-    except InputError:
-        raise
+    except InputError as e:
+        if e.field in ("--method", "--fit", "--backend", "params"):
+            raise                      # the user's input
+        raise FitError(f"the fit ran into invalid parameters ({e.message}); fit fewer parameters (--fit, --fix) "
+                       "or start nearer (--params)") from None
     except (np.linalg.LinAlgError, OverflowError, FloatingPointError, ZeroDivisionError) as e:
         raise FitError(f"the fit failed numerically ({type(e).__name__}: {e}); the recorded forces may not "
                        "match the model's scale (is force_N the physical force, in N?), or the start is far "

@@ -156,15 +156,23 @@ class Problem:
         of set k sits at batch index j P + k, which uses parameter row k."""
         th = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
         P = th.shape[0]
-        rows, corrs = zip(*(self.rows_np(t) for t in th))
+        with np.errstate(over="ignore", invalid="ignore"):
+            rows, corrs = zip(*(self.rows_np(t) for t in th))
         rows, corrs = np.stack(rows), np.stack(corrs)
+        # a point out of range (exp overflow: a radius or a scale at infinity) is not launched: its loss is inf
+        bad = ~(np.isfinite(rows).all(axis=1) & np.isfinite(corrs).all(axis=1) & (corrs > -1).all(axis=1))
+        if bad.any():
+            ok = np.flatnonzero(~bad)
+            if ok.size == 0:
+                return np.full(P, np.inf)
+            rows[bad], corrs[bad] = rows[ok[0]], corrs[ok[0]]
         d = self.data
         f = self.sim.rollout(np.repeat(d.depth_m, P, 0), np.repeat(d.velocity_m_s, P, 0),
                              np.repeat(d.angle_rad, P, 0), params=rows, radius_correction=corrs).force_N
         err = ((f - np.repeat(d.force_N, P, 0)) ** 2 * np.repeat(d.mask, P, 0)).sum(axis=1)
         loss = err.reshape(self.B, P).sum(axis=0)
         sm = np.array([float(np.sum(self.smooth_rows(t) ** 2)) for t in th])
-        return np.where(np.isfinite(loss), loss + sm, np.inf)
+        return np.where(np.isfinite(loss) & ~bad, loss + sm, np.inf)
 
     # ---- parameterisation (numpy version; the backends have their own differentiable copies) --------
     def theta0(self) -> np.ndarray:

@@ -196,3 +196,12 @@ def test_rendered_force_scale_is_named_not_a_traceback(tmp_path):
         assert "physical force" in str(e)
     else:
         assert res.diagnostics["misfit"] and any(c.startswith("force scale") for c in res.diagnostics["likely_causes"])
+
+
+def test_unmodelled_contact_is_named(tmp_path):
+    v = VesselModel.straight(np.linspace(3e-3, 1.6e-3, 8), 12e-3)
+    touching = Params(tip_bend_rad=0.15, tip_radius_m=1.0e-3, contact_stiffness_N_m=0.1, friction_coefficient=0.0)
+    _, truth, data = _case(tmp_path, touching, v=v)
+    res = calibrate(Problem(v, CLEAR, data))     # the model's tip never touches the wall
+    dg = res.diagnostics
+    assert dg["misfit"] and any(c.startswith("contact") for c in dg["likely_causes"])
