@@ -117,24 +117,25 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
     from vascsim.cli import forces_npz
 
     np.savez_compressed(out / "forces.npz", **forces_npz(np.arange(T) * 2e-3, d, f))
-    _step("4/5 recording synthetic sessions with a force-sensor model (5% noise) and calibrating")
-    truth_params = Params(tip_bend_rad=0.0, tip_radius_m=0.5e-3)  # tip clear of the wall: drag and shear only
+    _step("4/5 recording synthetic sessions (vascsim synth defaults: tip contact on, 5% noise, a 3 mN sensor "
+          "offset) and calibrating with the default settings")
+    truth_params = Params()  # the defaults a new user gets: the tip meets the wall
     import shutil
 
     shutil.rmtree(out / "sessions", ignore_errors=True)  # the demo owns its output folder
     truth = synth_sessions(vessel, truth_params, out / "sessions", insertions=4 if quick else 10,
-                           sample_rate_hz=200.0, noise_fraction=0.05, seed=3)
+                           sample_rate_hz=200.0, noise_fraction=0.05, offset_N=3e-3, seed=3)
     data = load_sessions(sorted(glob.glob(str(out / "sessions" / "session_*.csv"))))
-    start = truth_params.replace(viscosity_Pa_s=4.5e-3)
-    pb = Problem(vessel, start, data, mode="paper")
+    pb = Problem(vessel, Params(), data, mode="paper")  # default fit: auto (offset, and contact when present)
     res = calibrate(pb, backend="torch", progress=True)
     model = calibrated_model(pb, res)
     model.save(out / "model.json")
     write_report(pb, res, model, out / "report", truth)
+    from vascsim.calib.report import baseline_errors
+
+    base = baseline_errors(pb, res, truth)
     vis = res.estimates["viscosity_Pa_s"]
-    rad = np.array([res.estimates[f"radius_m[{i}]"]["estimate"] if f"radius_m[{i}]" in res.estimates else np.nan
-                    for i in range(30)])
-    rad_err = np.nanmax(np.abs(rad / np.array(truth["radius_m"]) - 1))
+    held = {k: v for k, v in res.not_identifiable.items()}
     _step("5/5 serving the calibrated model to the virtual console over UDP loopback")
     served = serve_to_console(out / "model.json", out / "served_session.csv", 2.0 if quick else 5.0)
     _step("writing the rerun recording (vessel, the simulated insertion, the served session, the calibration)")
@@ -147,8 +148,11 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
         "simulation_steps_per_s": B * T / sim_s,
         "peak_force_N": float(np.abs(f.force_N).max()),
         "fit": {"viscosity_true_Pa_s": truth_params.viscosity_Pa_s, "viscosity_fit_Pa_s": vis["estimate"],
-                "viscosity_ci95_Pa_s": vis["ci95"], "viscosity_rel_error": vis["estimate"] / truth_params.viscosity_Pa_s - 1,
-                "radius_max_rel_error": float(rad_err), "converged": res.converged, "seconds": res.seconds},
+                "viscosity_ci95_Pa_s": vis["ci95"], "viscosity_identifiable": bool(vis.get("identifiable")),
+                "radius_rms_rel_error_calibrated": base["calibrated_rms"],
+                "radius_rms_rel_error_uncalibrated": base["nominal_rms"],
+                "intervals_covering_truth": base["covered"], "intervals": base["intervals"],
+                "held_at_prior": len(held), "converged": res.converged, "seconds": res.seconds},
         "served": served,
         "recording": str(rrd),
         "total_seconds": time.perf_counter() - t0,
@@ -161,9 +165,16 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
           f"{car.route_length_m * 1e3:.1f} mm")
     print(f"  kernels: {B} x {T} insertion steps at {B * T / sim_s:.3g} steps/s on {sim.device} (with transfers); "
           f"peak force {summary['peak_force_N']:.3g} N")
-    print(f"  calibration: viscosity {vis['estimate'] * 1e3:.4f} mPa s (truth {truth_params.viscosity_Pa_s * 1e3:.2f}, "
-          f"95% CI {vis['ci95'][0] * 1e3:.4f}..{vis['ci95'][1] * 1e3:.4f}), radii within {rad_err:.2%} of the truth, "
-          f"{res.seconds:.1f} s")
+    if vis.get("ci95"):
+        vtxt = (f"viscosity {vis['estimate'] * 1e3:.4f} mPa s (truth {truth_params.viscosity_Pa_s * 1e3:.2f}, "
+                f"95% CI {vis['ci95'][0] * 1e3:.4f}..{vis['ci95'][1] * 1e3:.4f})")
+    else:
+        vtxt = (f"viscosity held at the prior {vis['estimate'] * 1e3:.2f} mPa s "
+                f"({held.get('viscosity_Pa_s', res.not_identifiable.get('log_viscosity', 'not identifiable'))})")
+    print(f"  calibration: {vtxt}; radii RMS error {base['calibrated_rms']:.2%} calibrated vs "
+          f"{base['nominal_rms']:.2%} uncalibrated; 95% intervals cover the truth in {base['covered']} of "
+          f"{base['intervals']}; {len(held)} parameters held at the prior (report/report.md says why); "
+          f"{'converged' if res.converged else 'NOT converged'}, {res.seconds:.1f} s")
     print(f"  runtime: served {served['received']} of {served['sent']} frames at 1 kHz, round trip p50 "
           f"{served['rtt_p50_us']:.0f} us, p99 {served['rtt_p99_us']:.0f} us, max {served['rtt_max_us']:.0f} us; "
           f"peak rendered force {served['peak_rendered_N']:.3f} N")
