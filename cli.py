@@ -247,7 +247,8 @@ def cmd_synth(a):
 
     vessel, params = _load_vp(a)
     truth = synth_sessions(vessel, params, a.out, mode=a.mode, insertions=a.insertions, sample_rate_hz=a.sample_rate_hz,
-                           noise_fraction=a.noise_fraction, offset_N=a.offset_N, quantum_N=a.quantum_N, seed=a.seed)
+                           noise_fraction=a.noise_fraction, offset_N=a.offset_N, quantum_N=a.quantum_N, seed=a.seed,
+                           overwrite=a.overwrite)
     _say(f"wrote {len(truth['files'])} sessions and truth.json to {a.out}")
 
 
@@ -501,6 +502,7 @@ def build_parser() -> argparse.ArgumentParser:
     sy.add_argument("--offset-N", type=float, default=0.0, help="sensor offset in N")
     sy.add_argument("--quantum-N", type=float, default=0.0, help="sensor quantisation step in N")
     sy.add_argument("--seed", type=int, default=0)
+    sy.add_argument("--overwrite", action="store_true", help="replace existing session files in --out")
     sy.set_defaults(func=cmd_synth)
 
     ca = sub.add_parser("calibrate", help="fit viscosity and radius corrections to recorded forces")

@@ -16,7 +16,7 @@ from vascsim.core.vessel import VesselModel
 
 def synth_sessions(vessel: VesselModel, params: Params, out_dir, *, mode="paper", insertions=10,
                    sample_rate_hz=200.0, noise_fraction=0.05, offset_N=0.0, quantum_N=0.0, seed=0,
-                   radius_scale=None, profile="strokes", speed_m_s=0.01) -> dict:
+                   radius_scale=None, profile="strokes", speed_m_s=0.01, overwrite=False) -> dict:
     """Write ``insertions`` session CSVs (one insertion each) and ``truth.json`` into out_dir.
 
     The true vessel is ``vessel`` with radii times ``radius_scale`` (N,) (default: random +-3%); the sensor
@@ -42,6 +42,13 @@ def synth_sessions(vessel: VesselModel, params: Params, out_dir, *, mode="paper"
         traces.append((t, depth, angle, vel, f))
     rms = float(np.sqrt(np.mean(np.concatenate([tr[4] for tr in traces]) ** 2)))
     sigma = noise_fraction * rms
+    if not overwrite:  # refuse before writing anything: a half-replaced set of sessions is worse than none
+        for k in range(len(traces)):
+            p = out / f"session_{k:03d}.csv"
+            if p.exists():
+                from vascsim.core.errors import InputError
+
+                raise InputError(f"{p} exists; pass --overwrite (overwrite=True) to replace it", file=str(p))
     for k, (t, depth, angle, vel, f) in enumerate(traces):
         meas = f + offset_N + rng.normal(0.0, sigma, f.shape)
         if quantum_N > 0:
@@ -50,7 +57,7 @@ def synth_sessions(vessel: VesselModel, params: Params, out_dir, *, mode="paper"
         write_session(p, {"time_s": t, "depth_m": depth, "force_N": meas, "angle_rad": angle,
                           "velocity_m_s": vel},
                       metadata={"source": "vascsim synth", "sample_rate_hz": f"{sample_rate_hz:g}",
-                                "sensor_noise_N": f"{sigma:.6g}", "mode": mode})
+                                "sensor_noise_N": f"{sigma:.6g}", "mode": mode}, overwrite=overwrite)
         files.append(str(p))
     truth = {"mode": mode, "parameters": params.to_dict(), "radius_m": true_vessel.segment_radius_m.tolist(),
              "nominal_radius_m": vessel.segment_radius_m.tolist(), "sensor": {
