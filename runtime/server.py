@@ -2,7 +2,8 @@
 
 One bound peer per session (the first HELLO, or the first valid STATE); frames from anyone else are dropped,
 counted and logged with their address. Limits come from the console profile; the model can only lower them.
-Default loop: spin while frames flow, block when idle; gc frozen and disabled inside the loop.
+Default loop: poll where two or more cores are usable, else spin around each expected frame and block between;
+gc frozen and disabled inside the loop.
 """
 
 from __future__ import annotations
@@ -143,7 +144,8 @@ class Recorder:
 
 
 class Server:
-    """``spin``: None (default) spins while frames flow and blocks when idle; True always spins; False blocks."""
+    """``spin``: None (default) always polls where the process may use two or more cores, else blocks until
+    just before each expected frame and spins around it; True always spins; False always blocks."""
 
     def __init__(self, model: CalibratedModel, transport, profile: ConsoleProfile | None = None,
                  gain: float | None = None, record: str | None = None, model_path: str | None = None,
@@ -405,7 +407,9 @@ class Server:
         next_status = t0 + status_interval_s
         last_status, last_bad = t0, 0
         next_check = t0 + 1.0
-        always = self.spin is True
+        # default: spin where a core can be spared (a blocked thread's wake-up costs 50-150 us on a loaded
+        # machine, more than the whole frame budget); on one core, block until just before each expected frame
+        always = self.spin is True or (self.spin is None and _usable_cores() >= 2)
         never = self.spin is False
         period = 1e-3          # estimated frame period (s), an average of the last intervals
         last_frame = -1e9
@@ -463,6 +467,13 @@ class Server:
             if self.recorder is not None:
                 self.recorder.close()
         return self.stats
+
+
+def _usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 def _mtime(path):
