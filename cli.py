@@ -326,6 +326,8 @@ def cmd_calibrate(a):
             _say(f"radius RMS error against the truth: calibrated {be_['calibrated_rms']:.2%}, uncalibrated "
                  f"(nominal) {be_['nominal_rms']:.2%}; 95% intervals cover {be_['covered']} of {be_['intervals']}")
     dg = res.diagnostics
+    if dg.get("round_off_fit"):
+        _say(f"note: {dg['note']}")
     for f in dg.get("flags", []):
         _say(f"misfit: {f}")
     for c in dg.get("likely_causes", []):

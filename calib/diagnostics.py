@@ -183,6 +183,15 @@ def diagnose(problem, res, J) -> dict:
                              "the physical force in N? (a recording of the rendered force, with a haptic gain, is not)")
             if not flags:
                 flags.append(f"the recorded force spans {ratio:.3g} times the nominal model's")
+    # a recording of the model's own output (e.g. `serve --record`: force_N is the model force) fits to
+    # round-off: structure at that level is arithmetic, not misfit
+    rms = float(np.sqrt(np.mean(problem.measured ** 2))) if problem.measured.size else 0.0
+    if rms > 0 and res.residual_std_N < 1e-9 * rms:
+        out["round_off_fit"] = True
+        out["note"] = (f"the residuals are at round-off ({res.residual_std_N / rms:.1e} of the RMS force): the data "
+                       "are a model's own output (e.g. `serve --record`), not a measurement; the estimates "
+                       "reproduce that model, and the intervals say only what this protocol could resolve")
+        flags, causes = [], []
     if flags and not causes:
         causes.append("unknown: the residuals show structure none of the checks attributes; try --mode "
                       + ("physical" if problem.mode == "paper" else "paper") + ", or fit flow/contact parameters")

@@ -444,7 +444,12 @@ def _local_(full_res, full_jac, x0, free, method, max_iterations, be, show, tol)
 def _noise_level(problem, estimated) -> float:
     d = problem.data
     decl = d.noise_N[np.isfinite(d.noise_N)] if getattr(d, "noise_N", None) is not None else np.zeros(0)
-    return float(np.median(decl)) if decl.size else float(estimated)
+    sig = float(np.median(decl)) if decl.size else float(estimated)
+    # a floor: a noise-free recording (e.g. `serve --record`, whose force_N is the model's own output) would
+    # otherwise scale every test and step by zero; 1e-7 of the RMS force is below any sensor and above round-off
+    meas = problem.measured
+    floor = max(1e-7 * float(np.sqrt(np.mean(meas ** 2))) if meas.size else 0.0, 1e-15)
+    return sig if np.isfinite(sig) and sig > floor else floor
 
 
 def _starts(problem: Problem, x0, starts, seed, free):
@@ -639,12 +644,18 @@ def _profile(full_res, full_jac, theta, free, j, cov, se_j, s2, method, be, show
         steps (the Jacobian of the optimum, factored once) from the regression path."""
         x = theta + sign * t * step
         x[j] = theta[j] + sign * t * se_j
-        r = full_res(x)
+        try:
+            r = full_res(x)
+        except FitError:      # the trial point left the valid region (e.g. a radius below the catheter's):
+            return math.inf   # beyond any 95% level
         loss = float(r @ r)
         for _ in range(3 if oi.size else 0):
             y = x.copy()
             y[oi] -= np.linalg.solve(Rm, Q.T @ r)
-            ry = full_res(y)
+            try:
+                ry = full_res(y)
+            except FitError:  # a chord step out of the valid region: keep the last valid point
+                break
             ly = float(ry @ ry)
             if not ly < loss:
                 break
@@ -666,10 +677,15 @@ def _profile(full_res, full_jac, theta, free, j, cov, se_j, s2, method, be, show
                     break
                 t = min(t * max(1.5, math.sqrt(q / max(d, 0.05))), 60.0)
             else:
-                if t_out - t_in < 0.1 * t_out:
+                if t_out - t_in < 0.1 * t_out or not math.isfinite(d_out):
                     break
                 t = t_in + (q - d_in) / max(d_out - d_in, 1e-12) * (t_out - t_in)
-        end = math.inf if t_out is None else t_in + (q - d_in) / max(d_out - d_in, 1e-12) * (t_out - t_in)
+        if t_out is None:
+            end = math.inf
+        elif not math.isfinite(d_out):
+            end = t_out   # the valid region ends between t_in and t_out: the conservative bound
+        else:
+            end = t_in + (q - d_in) / max(d_out - d_in, 1e-12) * (t_out - t_in)
         ends.append(theta[j] + sign * end * se_j)
     return (min(ends), max(ends)), "profile likelihood"
 

@@ -165,7 +165,9 @@ def write_report(pb: Problem, res: FitResult, model: CalibratedModel, out_dir, t
         lines.append(f"- against the truth: radius RMS error calibrated {base['calibrated_rms']:.2%} vs uncalibrated "
                      f"(nominal) {base['nominal_rms']:.2%}; largest {base['calibrated_max']:.2%} vs "
                      f"{base['nominal_max']:.2%}; intervals cover the truth in {base['covered']} of {base['intervals']}")
-    if dg.get("misfit"):
+    if dg.get("round_off_fit"):
+        lines += ["", f"Note: {dg['note']}."]
+    elif dg.get("misfit"):
         lines += ["", "## Misfit", ""] + [f"- {f}" for f in dg["flags"]] + [f"- likely cause: {c}" for c in dg["likely_causes"]]
     else:
         lines += ["", "No misfit flagged: the residuals match the noise (level, runs, depth structure, outliers)."]
