@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import copy
 import datetime as _dt
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from vascsim.core.errors import InputError
 from vascsim.core.jsonio import check_header, read_json, seal, verify_hash, write_json
@@ -73,47 +72,80 @@ class CalibratedModel:
 
     @classmethod
     def from_dict(cls, doc: Any, file: str | None = None) -> "CalibratedModel":
-        """Validate a parsed model document; every problem is an InputError naming the file and field."""
+        """Validate a parsed model document; every problem is an InputError naming the file (and the field)."""
         try:
             return cls._from_dict(doc, file)
-        except InputError:
+        except InputError as e:
+            if e.file is None:
+                raise InputError(e.message, file=file, line=e.line, field=e.field) from None
             raise
+        except KeyError as e:
+            raise InputError("missing key", file=file, field=str(e.args[0])) from None
+        except RecursionError:
+            raise InputError("JSON nested too deeply", file=file) from None
         except (TypeError, AttributeError, ValueError, IndexError, OverflowError) as e:
-            raise InputError(f"malformed model document ({type(e).__name__}: {e})", file=file) from None
+            raise InputError(f"malformed model document ({type(e).__name__}: {str(e)[:120]})", file=file) from None
 
     @classmethod
     def _from_dict(cls, doc: Any, file: str | None = None) -> "CalibratedModel":
+        def bad(msg, fld):
+            raise InputError(msg, file=file, field=fld)
+
         check_header(doc, FORMAT, (VERSION,), file)
         verify_hash(doc, file)
-        mode = doc.get("mode")
+        for key in ("mode", "viscosity_Pa_s", "parameters", "vessel"):
+            if key not in doc:
+                bad("missing key", key)
+        mode = doc["mode"]
         if mode not in MODES:
-            raise InputError(f"mode must be one of {list(MODES)}, got {mode!r}", file=file, field="mode")
+            bad(f"mode must be one of {list(MODES)}, got {mode!r}", "mode")
+        for key, kind, what in (("parameters", dict, "a JSON object"), ("vessel", dict, "a JSON object"),
+                                ("haptic", (dict, type(None)), "a JSON object or null"),
+                                ("fit", (dict, type(None)), "a JSON object or null"),
+                                ("created", str, "a string (ISO 8601 date)"),
+                                ("signature", dict, "a JSON object {alg, key_id, value}")):
+            if key in doc and not isinstance(doc[key], kind):
+                bad(f"must be {what}, got {_jtype(doc[key])}", key)
+        sig = doc.get("signature")
+        if sig is not None:
+            for k in ("alg", "key_id", "value"):
+                if not isinstance(sig.get(k), str):
+                    bad(f"must be a string, got {_jtype(sig.get(k))}", f"signature.{k}")
+        pdoc = dict(doc["parameters"])
+        v = pdoc.get("viscosity_Pa_s")
+        if v is not None and not _is_number(v):
+            bad(f"must be a number, got {v!r}", "parameters.viscosity_Pa_s")
+        vis = doc["viscosity_Pa_s"]
+        pdoc["viscosity_Pa_s"] = _estimate(vis, file, "viscosity_Pa_s")
         try:
-            for key, kind in (("parameters", dict), ("vessel", dict), ("haptic", (dict, type(None)))):
-                if key in doc and not isinstance(doc[key], kind):
-                    raise InputError(f"must be a JSON object, got {type(doc[key]).__name__}", file=file, field=key)
-            pdoc = dict(doc["parameters"])
-            vis = doc["viscosity_Pa_s"]
-            pdoc["viscosity_Pa_s"] = _estimate(vis, file, "viscosity_Pa_s")
             params = Params.from_dict(pdoc, file=file)
-            vdoc = copy.deepcopy(doc["vessel"])
-            stats = []
-            if not isinstance(vdoc.get("segments", []), list):
-                raise InputError("must be a list", file=file, field="vessel.segments")
-            for i, seg in enumerate(vdoc.get("segments", [])):
-                if not isinstance(seg, dict):
-                    raise InputError("must be a JSON object", file=file, field=f"vessel.segments[{i}]")
-                r = seg.get("radius_m")
-                stats.append(r if isinstance(r, dict) else None)
-                seg["radius_m"] = _estimate(r, file, f"vessel.segments[{i}].radius_m")
+        except InputError as e:
+            raise InputError(e.message, file=file, field=_prefix("parameters", e.field)) from None
+        vdoc = copy.deepcopy(doc["vessel"])
+        if "segments" not in vdoc:
+            bad("missing key", "vessel.segments")
+        if not isinstance(vdoc["segments"], list):
+            bad(f"must be a list, got {_jtype(vdoc['segments'])}", "vessel.segments")
+        stats = []
+        for i, seg in enumerate(vdoc["segments"]):
+            if not isinstance(seg, dict):
+                bad(f"must be a JSON object, got {_jtype(seg)}", f"vessel.segments[{i}]")
+            if "radius_m" not in seg:
+                bad("missing key", f"vessel.segments[{i}].radius_m")
+            r = seg["radius_m"]
+            stats.append(r if isinstance(r, dict) else None)
+            seg["radius_m"] = _estimate(r, file, f"vessel.segments[{i}].radius_m")
+        try:
             vessel = VesselModel.from_dict(vdoc, file=file, verify=False)
-            haptic = dict(DEFAULT_HAPTIC)
-            haptic.update(doc.get("haptic") or {})
-            for k, v in haptic.items():
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
-                    raise InputError("must be a finite number", file=file, field=f"haptic.{k}")
-        except KeyError as e:
-            raise InputError(f"missing key {e.args[0]!r}", file=file) from None
+        except InputError as e:
+            raise InputError(e.message, file=file, field=_prefix("vessel", e.field)) from None
+        haptic = dict(DEFAULT_HAPTIC)
+        for k, v in (doc.get("haptic") or {}).items():
+            if k not in DEFAULT_HAPTIC:
+                bad(f"unknown key; known: {', '.join(DEFAULT_HAPTIC)}", f"haptic.{k}")
+            if not _is_number(v) or not math.isfinite(v):
+                bad(f"must be a finite number, got {v!r}", f"haptic.{k}")
+            haptic[k] = float(v)
         return cls(vessel, params, mode, haptic, doc.get("fit"), stats if any(stats) else None,
                    vis if isinstance(vis, dict) else None)
 
@@ -123,9 +155,42 @@ class CalibratedModel:
         return cls.from_dict(read_json(path), file=str(path))
 
 
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _jtype(v) -> str:
+    return {dict: "an object", list: "a list", str: "a string", bool: "true/false", type(None): "null"}.get(
+        type(v), "a number")
+
+
+def _prefix(outer: str, fld: str | None) -> str:
+    return outer if not fld else f"{outer}.{fld}"
+
+
 def _estimate(v, file, fld) -> float:
+    """A number, or a fitted value {estimate, std_error, ci95, ...}: checks the types, returns the estimate."""
     if isinstance(v, dict):
-        v = v.get("estimate")
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise InputError(f"must be a number or an object with 'estimate', got {v!r}", file=file, field=fld)
+        if "estimate" not in v:
+            raise InputError("missing key", file=file, field=f"{fld}.estimate")
+        se, ci = v.get("std_error"), v.get("ci95")
+        if se is not None and not (_is_number(se) and se >= 0):
+            raise InputError(f"must be a non-negative number or null, got {se!r}", file=file,
+                             field=f"{fld}.std_error")
+        if ci is not None and not (isinstance(ci, list) and len(ci) == 2 and all(_is_number(x) for x in ci)
+                                   and ci[0] <= ci[1]):
+            raise InputError(f"must be [lo, hi] (two numbers, lo <= hi) or null, got {ci!r}", file=file,
+                             field=f"{fld}.ci95")
+        for key in ("identifiable", "held_at_prior"):
+            if key in v and not isinstance(v[key], bool):
+                raise InputError(f"must be true or false, got {v[key]!r}", file=file, field=f"{fld}.{key}")
+        for key in ("reason", "interval"):
+            if key in v and not isinstance(v[key], str):
+                raise InputError(f"must be a string, got {v[key]!r}", file=file, field=f"{fld}.{key}")
+        fld, v = f"{fld}.estimate", v["estimate"]
+    if not _is_number(v):
+        what = "a number" if fld.endswith(".estimate") else "a number or an object with 'estimate'"
+        raise InputError(f"must be {what}, got {v!r}", file=file, field=fld)
+    if not math.isfinite(v):
+        raise InputError(f"must be finite, got {v!r}", file=file, field=fld)
     return float(v)

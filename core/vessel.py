@@ -211,43 +211,86 @@ class VesselModel:
 
     @classmethod
     def from_dict(cls, doc: Any, file: str | None = None, verify: bool = True) -> "VesselModel":
+        """Validate a parsed vessel document; every problem is an InputError naming the file and field."""
         check_header(doc, FORMAT, (VERSION,), file)
         if verify:
             verify_hash(doc, file)
         try:
-            segs = doc["segments"]
-            c = doc["centreline"]
-            if not isinstance(segs, list):
-                raise InputError("must be a list of segment objects", file=file, field="segments")
-
-            def col(key):
-                out = []
-                for i, s in enumerate(segs):
-                    v = s.get(key) if isinstance(s, dict) else None
-                    if not isinstance(v, (int, float)) or isinstance(v, bool):
-                        raise InputError(f"segment {i}: '{key}' must be a number, got {v!r}", file=file,
-                                         field=f"segments[{i}].{key}")
-                    out.append(float(v))
-                return np.array(out)
-
-            def arr(key, shape_tail=()):
-                try:
-                    a = np.asarray(c[key], dtype=np.float64)
-                except (TypeError, ValueError):
-                    raise InputError("must be an array of numbers", file=file, field=f"centreline.{key}") from None
-                return a
-
-            model = cls(col("start_m"), col("length_m"), col("radius_m"), arr("s_m"), arr("point_m"),
-                        arr("tangent"), arr("normal"), arr("binormal"), arr("kappa_normal_1_m"),
-                        arr("kappa_binormal_1_m"), name=str(doc.get("name", "vessel")),
-                        source=dict(doc.get("source", {})), build=dict(doc.get("build", {})),
-                        extra=dict(doc.get("extra", {})), route=doc.get("route"))
+            return cls._from_dict(doc, file)
         except KeyError as e:
             raise InputError(f"missing key {e.args[0]!r}", file=file, field=str(e.args[0])) from None
         except InputError as e:
             if e.file is None:
-                raise InputError(e.message, file=file, field=e.field) from None
+                raise InputError(e.message, file=file, line=e.line, field=e.field) from None
             raise
+        except RecursionError:
+            raise InputError("JSON nested too deeply", file=file) from None
+        except (TypeError, AttributeError, ValueError, IndexError, OverflowError) as e:
+            raise InputError(f"malformed vessel document ({type(e).__name__}: {str(e)[:120]})", file=file) from None
+
+    @classmethod
+    def _from_dict(cls, doc: dict, file: str | None) -> "VesselModel":
+        def bad(msg, fld):
+            raise InputError(msg, file=file, field=fld)
+
+        segs = doc["segments"]
+        c = doc["centreline"]
+        if not isinstance(segs, list):
+            bad(f"must be a list of segment objects, got {_jtype(segs)}", "segments")
+        if not isinstance(c, dict):
+            bad(f"must be a JSON object, got {_jtype(c)}", "centreline")
+        name = doc.get("name", "vessel")
+        if not isinstance(name, str):
+            bad(f"must be a string, got {_jtype(name)}", "name")
+        objs = {}
+        for key in ("source", "build", "extra"):
+            v = doc.get(key, {})
+            if not isinstance(v, dict):
+                bad(f"must be a JSON object, got {_jtype(v)}", key)
+            objs[key] = dict(v)
+        for i, s in enumerate(segs):
+            if not isinstance(s, dict):
+                bad(f"must be a JSON object, got {_jtype(s)}", f"segments[{i}]")
+            if "index" in s and (not _is_int(s["index"]) or s["index"] != i):
+                bad(f"must be the integer {i}, got {s['index']!r}", f"segments[{i}].index")
+
+        def col(key):
+            out = []
+            for i, s in enumerate(segs):
+                if key not in s:
+                    bad(f"segment {i}: missing key '{key}'", f"segments[{i}].{key}")
+                v = s[key]
+                if not _is_number(v):
+                    bad(f"segment {i}: '{key}' must be a number, got {v!r}", f"segments[{i}].{key}")
+                out.append(float(v))
+            return np.array(out)
+
+        def arr(key):
+            if key not in c:
+                bad("missing key", f"centreline.{key}")
+            try:
+                a = np.asarray(c[key])
+            except (TypeError, ValueError):
+                a = None
+            if a is None or a.dtype.kind not in "iuf":
+                bad("must be an array of numbers", f"centreline.{key}")
+            return a.astype(np.float64)
+
+        start, length, radius = col("start_m"), col("length_m"), col("radius_m")
+        model = cls(start, length, radius, arr("s_m"), arr("point_m"), arr("tangent"), arr("normal"),
+                    arr("binormal"), arr("kappa_normal_1_m"), arr("kappa_binormal_1_m"), name=name,
+                    source=objs["source"], build=objs["build"], extra=objs["extra"], route=doc.get("route"))
+        # the derived summary fields, where present, must agree with the segments
+        if "segment_count" in doc:
+            v = doc["segment_count"]
+            if not _is_int(v) or v != model.segment_count:
+                bad(f"must be the number of segments ({model.segment_count}), got {v!r}", "segment_count")
+        if "route_length_m" in doc:
+            v = doc["route_length_m"]
+            if not _is_number(v):
+                bad(f"must be a number, got {v!r}", "route_length_m")
+            if not math.isfinite(v) or abs(v - model.route_length_m) > 1e-9 * model.route_length_m:
+                bad(f"{v!r} m differs from the segments' total {model.route_length_m!r} m", "route_length_m")
         return model
 
     def save(self, path: str | Path) -> dict:
@@ -277,6 +320,19 @@ class VesselModel:
         return "\n".join(lines)
 
 
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _jtype(v) -> str:
+    return {dict: "an object", list: "a list", str: "a string", bool: "true/false", type(None): "null"}.get(
+        type(v), "a number")
+
+
 def _first(mask) -> int | None:
     idx = np.flatnonzero(mask)
     return int(idx[0]) if idx.size else None
@@ -299,6 +355,13 @@ def _validate_route(route, length_m: float, bad) -> None:
     v = route.get("inlet_opening")
     if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 0):
         bad(f"must be a non-negative integer or null, got {v!r}", "route.inlet_opening")
+    n = route.get("opening_count")
+    if n is not None:
+        if not _is_int(n) or n < 2:
+            bad(f"must be an integer of at least 2, got {n!r}", "route.opening_count")
+        for key in ("from_opening", "to_opening", "inlet_opening"):
+            if route.get(key) is not None and route[key] >= n:
+                bad(f"opening {route[key]} does not exist ({n} openings)", f"route.{key}")
     js = route.get("junctions", [])
     if not isinstance(js, list):
         bad("must be a list", "route.junctions")
@@ -315,3 +378,10 @@ def _validate_route(route, length_m: float, bad) -> None:
         last = d
         if not isinstance(r, (int, float)) or isinstance(r, bool) or not (r > 0 and math.isfinite(r)):
             bad(f"radius must be a positive number, got {r!r}", f + ".radius_m")
+        k = j.get("junction")
+        if k is not None and (not _is_int(k) or k < 0):
+            bad(f"must be a non-negative integer junction index, got {k!r}", f + ".junction")
+        p = j.get("point_m")
+        if p is not None and not (isinstance(p, list) and len(p) == 3
+                                  and all(_is_number(x) and math.isfinite(x) for x in p)):
+            bad(f"must be a list of 3 finite numbers (x, y, z in metres), got {p!r}", f + ".point_m")
