@@ -270,3 +270,146 @@ def test_session_writer_blocks_are_readable_before_close(tmp_path):
     assert len(s) == 20
     w.close()
     assert len(read_session(p)) == 25
+
+
+# ---- malformed model and vessel documents: always one InputError naming the file and the field ----------------
+
+def _small_model_doc():
+    from vascsim.core.modelfile import CalibratedModel
+
+    v = VesselModel.straight([1.0e-3, 1.1e-3, 1.2e-3], 0.03, samples=8)
+    stats = [None, {"estimate": 1.1e-3, "std_error": 1e-5, "ci95": [1.08e-3, 1.12e-3], "identifiable": True,
+                    "interval": "laplace"}, None]
+    vis = {"estimate": 3.5e-3, "std_error": None, "ci95": None, "identifiable": False, "held_at_prior": True,
+           "reason": "blood-flow force below the noise"}
+    return CalibratedModel(v, Params(), "paper", radius_stats=stats, viscosity_stats=vis).to_dict()
+
+
+def _edited(doc, path, value):
+    """A copy of doc with doc[path...] set to value (deleted for _DEL), resealed so only the edit is wrong."""
+    import copy
+
+    from vascsim.core.jsonio import seal
+
+    d = copy.deepcopy(doc)
+    node = d
+    for k in path[:-1]:
+        node = node[k]
+    if value is _DEL:
+        del node[path[-1]]
+    else:
+        node[path[-1]] = value
+    d.pop("content_sha256", None)
+    return seal(d)
+
+
+_DEL = object()
+
+
+def test_fitted_model_roundtrips_through_a_file(tmp_path):
+    from vascsim.core.modelfile import CalibratedModel
+
+    doc = _small_model_doc()
+    p = tmp_path / "model.json"
+    p.write_text(json.dumps(doc))
+    m = CalibratedModel.load(p)
+    assert m.radius_stats[1]["ci95"] == [1.08e-3, 1.12e-3] and m.radius_stats[0] is None
+    assert m.vessel.segment_radius_m[1] == 1.1e-3
+    assert m.viscosity_stats["held_at_prior"] is True and m.params.viscosity_Pa_s == 3.5e-3
+
+
+@pytest.mark.parametrize("path,value,field", [
+    (("haptic",), [1, 2], "haptic"),
+    (("haptic",), "x", "haptic"),
+    (("haptic", "drag_gain"), "300", "haptic.drag_gain"),
+    (("haptic", "max_froce_N"), 1.0, "haptic.max_froce_N"),
+    (("vessel",), None, "vessel"),
+    (("vessel",), [], "vessel"),
+    (("parameters",), "x", "parameters"),
+    (("parameters", "shear_coefficient"), "x", "parameters.shear_coefficient"),
+    (("parameters", "viscosity_Pa_s"), "x", "parameters.viscosity_Pa_s"),
+    (("viscosity_Pa_s",), "0.0035", "viscosity_Pa_s"),
+    (("viscosity_Pa_s", "estimate"), "0.0035", "viscosity_Pa_s.estimate"),
+    (("viscosity_Pa_s",), {"std_error": 1e-4}, "viscosity_Pa_s.estimate"),
+    (("viscosity_Pa_s", "ci95"), "wide", "viscosity_Pa_s.ci95"),
+    (("viscosity_Pa_s", "held_at_prior"), "yes", "viscosity_Pa_s.held_at_prior"),
+    (("fit",), 5, "fit"),
+    (("created",), 5, "created"),
+    (("signature",), "abc", "signature"),
+    (("signature",), {"alg": "hmac-sha256", "key_id": "k", "value": 5}, "signature.value"),
+    (("mode",), _DEL, "mode"),
+    (("parameters",), _DEL, "parameters"),
+    (("viscosity_Pa_s",), _DEL, "viscosity_Pa_s"),
+    (("vessel",), _DEL, "vessel"),
+    (("vessel", "segments"), None, "vessel.segments"),
+    (("vessel", "segments", 0), 7, "vessel.segments[0]"),
+    (("vessel", "segments", 0, "radius_m"), _DEL, "vessel.segments[0].radius_m"),
+    (("vessel", "segments", 1, "radius_m", "std_error"), "x", "vessel.segments[1].radius_m.std_error"),
+    (("vessel", "segments", 2, "length_m"), "0.01", "vessel.segments[2].length_m"),
+    (("vessel", "centreline"), None, "vessel.centreline"),
+    (("vessel", "centreline", "s_m"), ["0"] * 8, "vessel.centreline.s_m"),
+    (("vessel", "route_length_m"), "x", "vessel.route_length_m"),
+    (("vessel", "name"), ["a"], "vessel.name"),
+    (("vessel", "build"), "x", "vessel.build"),
+    (("vessel", "source"), [["a", 1]], "vessel.source"),
+])
+def test_malformed_model_is_one_input_error_naming_file_and_field(tmp_path, path, value, field):
+    from vascsim.core.modelfile import CalibratedModel
+
+    bad = _edited(_small_model_doc(), path, value)
+    with pytest.raises(InputError) as e:
+        CalibratedModel.from_dict(bad, file="model.json")
+    assert (e.value.file, e.value.field) == ("model.json", field), str(e.value)
+    assert "\n" not in str(e.value) and "Error:" not in str(e.value)
+    p = tmp_path / "model.json"                       # the same through load() from a file
+    p.write_text(json.dumps(bad))
+    with pytest.raises(InputError) as e:
+        CalibratedModel.load(p)
+    assert (e.value.file, e.value.field) == (str(p), field)
+
+
+@pytest.mark.parametrize("doc", [None, [], "model", 5, {"format": "vascsim.model"}])
+def test_model_document_that_is_not_a_model_object(doc):
+    from vascsim.core.modelfile import CalibratedModel
+
+    with pytest.raises(InputError) as e:
+        CalibratedModel.from_dict(doc, file="m.json")
+    assert e.value.file == "m.json"
+
+
+_ROUTE = {"from_opening": 0, "to_opening": 2, "inlet_opening": 0, "opening_count": 3,
+          "junctions": [{"junction": 0, "depth_m": 0.01, "radius_m": 1e-3, "point_m": [0.01, 0.0, 0.0]}]}
+
+
+@pytest.mark.parametrize("path,value,field", [
+    (("route_length_m",), "x", "route_length_m"),
+    (("route_length_m",), 0.5, "route_length_m"),          # not the segments' total
+    (("segment_count",), "3", "segment_count"),
+    (("segment_count",), 4, "segment_count"),
+    (("name",), 5, "name"),
+    (("source",), "x", "source"),
+    (("build",), [1], "build"),
+    (("extra",), 3, "extra"),
+    (("segments",), {"0": {}}, "segments"),
+    (("segments", 1, "index"), "1", "segments[1].index"),
+    (("segments", 1, "radius_m"), None, "segments[1].radius_m"),
+    (("segments", 1, "start_m"), _DEL, "segments[1].start_m"),
+    (("centreline",), "x", "centreline"),
+    (("centreline", "point_m"), [["a", "b", "c"]] * 8, "centreline.point_m"),
+    (("centreline", "tangent"), _DEL, "centreline.tangent"),
+    (("centreline",), _DEL, "centreline"),
+    (("route",), [0, 2], "route"),
+    (("route", "opening_count"), "3", "route.opening_count"),
+    (("route", "to_opening"), 5, "route.to_opening"),         # beyond opening_count
+    (("route", "junctions", 0, "depth_m"), "0.01", "route.junctions[0].depth_m"),
+    (("route", "junctions", 0, "junction"), 1.5, "route.junctions[0].junction"),
+    (("route", "junctions", 0, "point_m"), [0.0, 0.0], "route.junctions[0].point_m"),
+])
+def test_malformed_vessel_is_one_input_error_naming_the_field(path, value, field):
+    v = VesselModel.straight([1.0e-3, 1.1e-3, 1.2e-3], 0.03, samples=8)
+    v.route = _ROUTE
+    doc = v.to_dict()
+    assert VesselModel.from_dict(doc, file="v.json").route == _ROUTE
+    with pytest.raises(InputError) as e:
+        VesselModel.from_dict(_edited(doc, path, value), file="v.json")
+    assert (e.value.file, e.value.field) == ("v.json", field), str(e.value)
