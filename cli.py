@@ -555,8 +555,8 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--duration-s", type=float, default=None)
     sv.add_argument("--status-interval-s", type=float, default=5.0)
     lp = sv.add_mutually_exclusive_group()
-    lp.add_argument("--spin", action="store_true", help="always poll without sleeping (default: poll where two or "
-                    "more cores are usable, else block until just before each expected frame and spin around it)")
+    lp.add_argument("--spin", action="store_true", help="always poll without sleeping (default: poll while frames flow where two or "
+                    "more cores are usable and block when idle, else block until just before each expected frame and spin around it)")
     lp.add_argument("--block", action="store_true", help="always block between frames (saves a core, slower)")
     sv.add_argument("--key", help="key file (vascsim keygen): keyed link (HMAC tag per frame) and model signatures")
     sv.add_argument("--model-key", help="key file for model signatures only (default: --key)")

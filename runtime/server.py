@@ -2,7 +2,8 @@
 
 One bound peer per session (the first HELLO, or the first valid STATE); frames from anyone else are dropped,
 counted and logged with their address. Limits come from the console profile; the model can only lower them.
-Default loop: poll where two or more cores are usable, else spin around each expected frame and block between;
+Default loop: poll while frames flow where two or more cores are usable (block when idle), else spin around each
+expected frame and block between;
 gc frozen and disabled inside the loop.
 """
 
@@ -36,6 +37,7 @@ END_STOP_N_M = 200.0   # a virtual end stop beyond the route's end (N/m of overs
 SPIN_LEAD_S = 150e-6
 SPIN_TAIL_S = 300e-6
 BLOCK_TIMEOUT_S = 0.02
+IDLE_S = 0.05           # no frame for this long: the session is idle, the default loop blocks
 MAX_HAND_SPEED_M_S = 2.0   # 4x the console's force cut-off speed: no catheter is pushed faster
 
 
@@ -144,8 +146,9 @@ class Recorder:
 
 
 class Server:
-    """``spin``: None (default) always polls where the process may use two or more cores, else blocks until
-    just before each expected frame and spins around it; True always spins; False always blocks."""
+    """``spin``: None (default) polls while frames flow where the process may use two or more cores (blocks when
+    idle), else blocks until just before each expected frame and spins around it; True always spins; False
+    always blocks."""
 
     def __init__(self, model: CalibratedModel, transport, profile: ConsoleProfile | None = None,
                  gain: float | None = None, record: str | None = None, model_path: str | None = None,
@@ -409,8 +412,9 @@ class Server:
         next_check = t0 + 1.0
         # default: spin where a core can be spared (a blocked thread's wake-up costs 50-150 us on a loaded
         # machine, more than the whole frame budget); on one core, block until just before each expected frame
-        always = self.spin is True or (self.spin is None and _usable_cores() >= 2)
+        always = self.spin is True
         never = self.spin is False
+        poll = self.spin is None and _usable_cores() >= 2
         period = 1e-3          # estimated frame period (s), an average of the last intervals
         last_frame = -1e9
         gc.collect()
@@ -428,6 +432,9 @@ class Server:
                     timeout = 0.0
                 elif never:
                     timeout = BLOCK_TIMEOUT_S
+                elif poll:
+                    # frames flowing: poll; idle (no frame for IDLE_S): block, so an idle server costs no core
+                    timeout = 0.0 if now - last_frame < IDLE_S else BLOCK_TIMEOUT_S
                 else:
                     expect = last_frame + period
                     wait = expect - SPIN_LEAD_S - now
