@@ -106,7 +106,9 @@ def write_plots(problem, result, out_dir, truth=None) -> list[Path]:
     if true_r is not None:
         ax.bar(seg + w, res_of(true_r), width=w, color="C3", label="true radii")
     ax.set(xlabel="segment (0-based)", ylabel="8 eta L / (pi R^4) (Pa s / m^3)",
-           title=f"Blood-flow resistance per segment, all at the fitted viscosity {eta:.4g} Pa s")
+           title=f"Blood-flow resistance per segment, all at the "
+                 f"{'fitted' if (result.estimates.get('viscosity_Pa_s') or {}).get('ci95') else 'prior (held)'} "
+                 f"viscosity {eta:.4g} Pa s")
     ax.legend(fontsize=8)
     paths.append(_save(fig, out / "resistance.png"))
 
