@@ -137,6 +137,20 @@ def in_route(d: Any, v: Any, ang: Any, length: Any):
     return d >= type(d)(0.0) and d <= length and wp.isfinite(v) and wp.isfinite(ang)
 
 
+@wp.func
+def load_record(rec_in: wp.array3d(dtype=Any), p: int, i: int):
+    """Segment i's packed record of parameter set p: the 13 values a step in that segment reads."""
+    return (rec_in[p, i, 0], rec_in[p, i, 1], rec_in[p, i, 2], rec_in[p, i, 3], rec_in[p, i, 4], rec_in[p, i, 5],
+            rec_in[p, i, 6], rec_in[p, i, 7], rec_in[p, i, 8], rec_in[p, i, 9], rec_in[p, i, 10], rec_in[p, i, 11],
+            rec_in[p, i, 12])
+
+
+@wp.func
+def load_cell(cl_rec: wp.array2d(dtype=Any), g: int):
+    """Curvature cell g: k1 and k2 at its two ends."""
+    return cl_rec[g, 0], cl_rec[g, 1], cl_rec[g, 2], cl_rec[g, 3]
+
+
 @wp.kernel
 def walk_force_kernel(
     # Model:
@@ -214,27 +228,12 @@ def walk_force_kernel(
             i = walk_segment(d, seg_edges, n, i)
             if i != cur:
                 cur = i
-                st = rec_in[p, i, 0]
-                eta = rec_in[p, i, 1]
-                u = rec_in[p, i, 2]
-                al = rec_in[p, i, 3]
-                be = rec_in[p, i, 4]
-                cal = rec_in[p, i, 5]
-                cbe = rec_in[p, i, 6]
-                Rm = rec_in[p, i, 7]
-                Ri = rec_in[p, i, 8]
-                Rp = rec_in[p, i, 9]
-                mm = rec_in[p, i, 10]
-                mi = rec_in[p, i, 11]
-                mp = rec_in[p, i, 12]
+                st, eta, u, al, be, cal, cbe, Rm, Ri, Rp, mm, mi, mp = load_record(rec_in, p, i)
             x = d * cl_inv_ds
             g = wp.min(int(x), G - 1)
             if g != g_cur:
                 g_cur = g
-                ka = cl_rec[g, 0]
-                kb = cl_rec[g, 1]
-                kc1 = cl_rec[g, 2]
-                kd = cl_rec[g, 3]
+                ka, kb, kc1, kd = load_cell(cl_rec, g)
             wg = wp.clamp(x - type(d)(g), zero, type(d)(1.0))
             k1 = ka + wg * (kb - ka)
             k2 = kc1 + wg * (kd - kc1)
@@ -388,27 +387,12 @@ def walk_loss_grad_kernel(
                 a_Rm = zero
                 a_Ri = zero
                 a_Rp = zero
-                st = rec_in[p, i, 0]
-                eta = rec_in[p, i, 1]
-                u = rec_in[p, i, 2]
-                al = rec_in[p, i, 3]
-                be = rec_in[p, i, 4]
-                cal = rec_in[p, i, 5]
-                cbe = rec_in[p, i, 6]
-                Rm = rec_in[p, i, 7]
-                Ri = rec_in[p, i, 8]
-                Rp = rec_in[p, i, 9]
-                mm = rec_in[p, i, 10]
-                mi = rec_in[p, i, 11]
-                mp = rec_in[p, i, 12]
+                st, eta, u, al, be, cal, cbe, Rm, Ri, Rp, mm, mi, mp = load_record(rec_in, p, i)
             x = d * cl_inv_ds
             g = wp.min(int(x), G - 1)
             if g != g_cur:
                 g_cur = g
-                ka = cl_rec[g, 0]
-                kb = cl_rec[g, 1]
-                kc1 = cl_rec[g, 2]
-                kd = cl_rec[g, 3]
+                ka, kb, kc1, kd = load_cell(cl_rec, g)
             wg = wp.clamp(x - type(d)(g), zero, one)
             k1 = ka + wg * (kb - ka)
             k2 = kc1 + wg * (kd - kc1)
