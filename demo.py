@@ -135,7 +135,7 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
 
     base = baseline_errors(pb, res, truth)
     vis = res.estimates["viscosity_Pa_s"]
-    held = {k: v for k, v in res.not_identifiable.items()}
+    held = res.not_identifiable  # theta name -> reason
     _step("5/5 serving the calibrated model to the virtual console over UDP loopback")
     served = serve_to_console(out / "model.json", out / "served_session.csv", 2.0 if quick else 5.0)
     _step("writing the rerun recording (vessel, the simulated insertion, the served session, the calibration)")
@@ -170,7 +170,7 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
                 f"95% CI {vis['ci95'][0] * 1e3:.4f}..{vis['ci95'][1] * 1e3:.4f})")
     else:
         vtxt = (f"viscosity held at the prior {vis['estimate'] * 1e3:.2f} mPa s "
-                f"({held.get('viscosity_Pa_s', res.not_identifiable.get('log_viscosity', 'not identifiable'))})")
+                f"({held.get('log_viscosity', 'not identifiable')})")
     print(f"  calibration: {vtxt}; radii RMS error {base['calibrated_rms']:.2%} calibrated vs "
           f"{base['nominal_rms']:.2%} uncalibrated; 95% intervals cover the truth in {base['covered']} of "
           f"{base['intervals']}; {len(held)} parameters held at the prior (report/report.md says why); "
