@@ -78,8 +78,9 @@ def _files_under(d):
     return sorted(os.path.join(r, f) for r, _, fs in os.walk(d) for f in fs)
 
 
-def _start_and_stop(cmd, env, port, timeout_s=60.0):
-    """Start ``cmd``, wait until something listens on 127.0.0.1:port, then interrupt it; returns (rc, out, err)."""
+def _start_and_stop(cmd, env, port, timeout_s=60.0, settle=None):
+    """Start ``cmd``, wait until something listens on 127.0.0.1:port, then until ``settle()`` is true (at most
+    ``timeout_s``; None: 1.5 s), then interrupt it; returns (rc, out, err, listeners)."""
     import signal
     import socket
     import time
@@ -94,7 +95,11 @@ def _start_and_stop(cmd, env, port, timeout_s=60.0):
                 up = True
                 break
         time.sleep(0.2)
-    time.sleep(1.5)  # let the viewer initialise its analytics, if it were going to
+    if settle is None:
+        time.sleep(1.5)  # let the viewer initialise its analytics, if it were going to
+    else:
+        while time.monotonic() - t0 < timeout_s and proc.poll() is None and not settle():
+            time.sleep(0.2)
     listeners = _listeners(port)
     proc.send_signal(signal.SIGINT)
     try:
@@ -145,13 +150,17 @@ def test_viewing_writes_no_analytics_state_in_a_scratch_home(tmp_path, paper_ves
     paper_vessel.save(vp)
     rrd = tmp_path / "v.rrd"
     assert subprocess.run([sys.executable, "-m", "vascsim", "view", str(vp), "--save", str(rrd)]).returncode == 0
-    base = {k: v for k, v in os.environ.items() if not k.startswith(("XDG_", "RERUN", "FORCE_RERUN"))}
+    # rerun turns its analytics off by itself when `CI` is set (as on the project's CI runner): strip it, or the
+    # control cannot show anything and vascsim's own switch would go untested
+    base = {k: v for k, v in os.environ.items()
+            if not k.startswith(("XDG_", "RERUN", "FORCE_RERUN")) and k != "CI"}
     home = tmp_path / "home_plain"
     home.mkdir()
     web = _free_port()
     rc, out, err, _ = _start_and_stop([rerun_executable(), str(rrd), "--web-viewer", "--bind", "127.0.0.1",
                                        "--port", str(_free_port()), "--web-viewer-port", str(web)],
-                                      dict(base, HOME=str(home), BROWSER="true"), web)
+                                      dict(base, HOME=str(home), BROWSER="true"), web,
+                                      settle=lambda: any(f.endswith("analytics.json") for f in _files_under(home)))
     assert any(f.endswith("analytics.json") for f in _files_under(home)), "control: rerun wrote no analytics state"
     home = tmp_path / "home_vascsim"
     home.mkdir()
