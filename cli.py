@@ -558,6 +558,10 @@ def build_parser() -> argparse.ArgumentParser:
     lp.add_argument("--spin", action="store_true", help="always poll without sleeping (default: poll while frames flow where two or "
                     "more cores are usable and block when idle, else block until just before each expected frame and spin around it)")
     lp.add_argument("--block", action="store_true", help="always block between frames (saves a core, slower)")
+    sv.add_argument("--realtime", choices=("auto", "on", "off"), default="auto",
+                    help="run the loop at a real-time priority (Linux SCHED_FIFO): auto tries and falls back to the "
+                    "ordinary priority where not permitted, on refuses to start without it")
+    sv.add_argument("--rt-priority", type=int, default=40, help="SCHED_FIFO priority of the loop (1-99)")
     sv.add_argument("--key", help="key file (vascsim keygen): keyed link (HMAC tag per frame) and model signatures")
     sv.add_argument("--model-key", help="key file for model signatures only (default: --key)")
     sv.add_argument("--require-signature", action="store_true", help="refuse models (and hot swaps) not signed "

@@ -35,6 +35,7 @@ from vascsim.hardware.keys import LINK_LABEL, load_key, subkey, write_new_key  #
 from vascsim.hardware.profile import ConsoleProfile  # noqa: E402
 from vascsim.hardware.protocol import CLUTCH, Force, LinkKey, State, StreamDecoder, encode  # noqa: E402
 from vascsim.hardware.transport import UdpTransport  # noqa: E402
+from vascsim.runtime import realtime as rt  # noqa: E402
 from vascsim.runtime.evaluator import Evaluator  # noqa: E402
 from vascsim.runtime.server import Server  # noqa: E402
 
@@ -73,6 +74,8 @@ def stop_server(proc) -> dict:
     m = re.search(r"from kernel receive p50 ([\d.]+) p99 ([\d.]+) us", err or "")
     u = re.search(r"latency p50 ([\d.]+) p99 ([\d.]+)", err or "")
     out = {}
+    r = re.search(r"real-time priority: ([^\n]+)", err or "")
+    out["server_realtime"] = r.group(1).strip() if r else "off"
     if m:
         out["server_share_p50_us"], out["server_share_p99_us"] = float(m.group(1)), float(m.group(2))
     if u:
@@ -120,7 +123,7 @@ def spin_client(port, rate_hz, seconds, key: LinkKey | None = None) -> dict:
 WARMUP_S = 1.5
 
 
-def served_run(model_path, rate_hz, seconds, extra=(), key_file=None, flood_hz=0.0) -> dict:
+def served_run(model_path, rate_hz, seconds, extra=(), key_file=None, flood_hz=0.0, rt_client=False) -> dict:
     port = free_port()
     extra = list(extra) + (["--key", str(key_file)] if key_file else [])
     proc = start_server(model_path, port, extra)
@@ -131,9 +134,12 @@ def served_run(model_path, rate_hz, seconds, extra=(), key_file=None, flood_hz=0
                                  stdout=subprocess.PIPE, text=True)
         time.sleep(0.2)
     key = LinkKey(subkey(load_key(key_file), LINK_LABEL), b"C") if key_file else None
+    restore, client_rt = rt.enter("auto") if rt_client else ((lambda: None), "off")
     try:
         r = spin_client(port, rate_hz, seconds, key)
     finally:
+        restore()
+        r["client_realtime"] = client_rt
         if flood is not None:
             out, _ = flood.communicate(timeout=30)
             r["flood_datagrams"] = int(out.strip() or 0)
@@ -235,15 +241,20 @@ def main():
         res["start_to_first_frame_s"] = first_frame(mp)
         print(f"start to first served frame: {res['start_to_first_frame_s']:.3f} s")
         # 2. 1 kHz against a spinning client
-        runs = (("udp_1khz_default", (), None, 0.0), ("udp_1khz_block", ("--block",), None, 0.0),
-                ("udp_1khz_keyed", (), kf, 0.0), ("udp_1khz_zero_flood_2000hz", (), None, 2000.0))
-        for name, extra, key, flood in runs:
-            r = served_run(mp, 1000.0, a.duration_s, extra, key, flood)
+        # the client stands in for the console's microcontroller, at the ordinary priority. (Both at SCHED_FIFO on
+        # a 2-core machine is worse, not better: two spinning real-time threads starve ksoftirqd, which delivers
+        # deferred loopback packets; p50 doubled when tried.)
+        runs = (("udp_1khz_default", (), None, 0.0, False), ("udp_1khz_realtime_off", ("--realtime", "off"), None, 0.0, False),
+                ("udp_1khz_block", ("--block",), None, 0.0, False),
+                ("udp_1khz_keyed", (), kf, 0.0, False), ("udp_1khz_zero_flood_2000hz", (), None, 2000.0, False))
+        for name, extra, key, flood, rtc in runs:
+            r = served_run(mp, 1000.0, a.duration_s, extra, key, flood, rtc)
             res[name] = r
             print(f"{name}: rtt p50 {r['rtt_p50_us']:.0f} p99 {r['rtt_p99_us']:.0f} p99.9 {r['rtt_p999_us']:.0f} "
                   f"max {r['rtt_max_us']:.0f} us, answered {r['answered_share']:.2%} (lost {r['lost']}); server "
                   f"share p50 {r.get('server_share_p50_us', float('nan')):.1f} p99 "
-                  f"{r.get('server_share_p99_us', float('nan')):.1f} us"
+                  f"{r.get('server_share_p99_us', float('nan')):.1f} us; server real-time {r['server_realtime']}, "
+                  f"client {r['client_realtime']}"
                   + (f"; flood {r['flood_rate_hz']:.0f}/s" if flood else ""))
         if a.with_view:
             runs_v = served_run(mp, 1000.0, a.duration_s, ("--view-save", str(Path(tmp) / "live.rrd")))
@@ -261,6 +272,7 @@ def main():
     res["load_average_after"] = os.getloadavg()
     d = res["udp_1khz_default"]
     f = res["udp_1khz_zero_flood_2000hz"]
+    res["cpu_count"] = os.cpu_count()
     res["targets"] = {"default_p99_le_100us": d["rtt_p99_us"] <= 100.0, "default_none_lost": d["lost"] == 0,
                       "flood_answered_ge_99pct": f["answered_share"] >= 0.99, "flood_p99_lt_1ms": f["rtt_p99_us"] < 1000}
     print("targets:", res["targets"])

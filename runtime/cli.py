@@ -16,6 +16,8 @@ from vascsim.runtime.server import Server
 
 
 def serve_main(a) -> int:
+    if not 1 <= a.rt_priority <= 99:
+        raise InputError("must be 1..99", field="--rt-priority")
     if not a.session_timeout_s > 0:
         raise InputError("must be positive", field="--session-timeout-s")
     key = load_key(a.key) if a.key else None
@@ -34,9 +36,15 @@ def serve_main(a) -> int:
         tr = UdpTransport((host, port), key=link_key, timestamps=True)
     else:
         tr = SerialTransport(a.serial, key=link_key)
+    if a.realtime == "on":  # refuse before anything is opened or recorded
+        from vascsim.runtime import realtime as rt
+
+        restore, _ = rt.enter("on", a.rt_priority)
+        restore()
     try:
         srv = Server(model, tr, profile, gain=a.gain, record=a.record, model_path=a.model,
-                     spin=True if a.spin else (False if a.block else None), session_timeout_s=a.session_timeout_s,
+                     spin=True if a.spin else (False if a.block else None), realtime=a.realtime,
+                     rt_priority=a.rt_priority, session_timeout_s=a.session_timeout_s,
                      rebind=a.rebind, model_key=model_key, require_signature=a.require_signature,
                      overwrite=a.overwrite)
     except BaseException:

@@ -26,6 +26,7 @@ from vascsim.hardware.profile import ConsoleProfile
 from vascsim.hardware.protocol import (CLUTCH, FORCE_CLAMPED, FORCE_ENABLED, FORCE_FAULT, Force, Heartbeat, Hello,
                                        State)
 from vascsim.runtime.evaluator import OUT_OF_VESSEL, Evaluator
+from vascsim.runtime import realtime as rt
 from vascsim.runtime.haptics import HapticMap, HardLimits, Safety
 from vascsim.runtime.velocity import VelocityFilter
 
@@ -152,11 +153,14 @@ class Server:
 
     def __init__(self, model: CalibratedModel, transport, profile: ConsoleProfile | None = None,
                  gain: float | None = None, record: str | None = None, model_path: str | None = None,
-                 spin: bool | None = None, *, session_timeout_s: float = 1.0, rebind: bool = False,
+                 spin: bool | None = None, *, realtime: str = "off", rt_priority: int = rt.DEFAULT_PRIORITY,
+                 session_timeout_s: float = 1.0, rebind: bool = False,
                  model_key: bytes | None = None, require_signature: bool = False, overwrite: bool = False,
                  log=None):
         self.tr = transport
         self.spin = spin
+        self.realtime, self.rt_priority = realtime, rt_priority
+        self.realtime_state = "not started"
         self.base_profile = profile or ConsoleProfile()
         self.profile = self.base_profile
         self.gain = gain
@@ -299,6 +303,7 @@ class Server:
     def _load_changed_model(self):
         from vascsim.runtime.modelload import load_model
 
+        rt.leave()  # this thread inherited the loop's real-time policy: loading runs at ordinary priority
         try:
             self.request_swap(load_model(self.model_path, self.model_key, self.require_signature))
             self.log(f"serve: new model {self.model_path} verified and loaded; switching between frames")
@@ -417,6 +422,9 @@ class Server:
         poll = self.spin is None and _usable_cores() >= 2
         period = 1e-3          # estimated frame period (s), an average of the last intervals
         last_frame = -1e9
+        restore_rt, self.realtime_state = rt.enter(self.realtime, self.rt_priority)
+        if self.realtime != "off":
+            self.log(f"serve: real-time priority: {self.realtime_state}")
         gc.collect()
         gc.freeze()          # everything built so far is never scanned again
         gc_was = gc.isenabled()
@@ -468,6 +476,7 @@ class Server:
                     gc.collect(0)
                     next_check = now + 1.0
         finally:
+            restore_rt()
             if gc_was:
                 gc.enable()
             gc.unfreeze()

@@ -283,4 +283,6 @@ def test_default_loop_blocks_when_idle_and_spin_mode_does_not(paper_vessel):
         srv.serve(duration_s=1.0, status_interval_s=0)
         cpu[spin] = time.thread_time() - c0
         host.close()
-    assert cpu[None] < 2 * gc_cost + 0.1 and cpu[True] - cpu[None] > 0.5
+    # spinning takes a core (about 1 s of CPU in 1 s on a quiet machine, 0.4 s with twice as many busy processes
+    # as cores); the default, idle, blocks: only its start-up collection
+    assert cpu[None] < 2 * gc_cost + 0.1 and cpu[True] - cpu[None] > 0.25, cpu
