@@ -24,7 +24,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-LENGTHS = {0x01: 16, 0x02: 12, 0x10: 32, 0x11: 8, 0x12: 8}
+LENGTHS = {0x01: 16, 0x02: 12, 0x10: 32, 0x11: 8, 0x12: 8, 0x13: 20}
 KEY = bytes(range(32))
 
 
@@ -99,9 +99,18 @@ class Checker:
         self.SD, self.LK = StreamDecoder, LinkKey
         outer = self
 
+        from vascsim.hardware.protocol import Force, ForceDetail
+
         class Sink:
+            last = None
+
             def send(self, msg, to=None):
-                outer.answers += 1
+                # a FORCE answers a STATE; a FORCE_DETAIL may only follow the FORCE of the same STATE
+                if isinstance(msg, Force):
+                    outer.answers += 1
+                elif not (isinstance(msg, ForceDetail) and isinstance(self.last, Force) and self.last.seq == msg.seq):
+                    outer.answers += 10 ** 6    # anything else is a false answer
+                self.last = msg
         self.answers = 0
         self.server = Server(CalibratedModel(v, Params(), "paper"), Sink(), ConsoleProfile(), log=lambda s: None)
         self.keyed_dec = StreamDecoder(key=LinkKey(KEY, b"H"))

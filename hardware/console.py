@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -20,7 +21,7 @@ from vascsim.core.session import SessionWriter, read_session
 from vascsim.hardware.coil import Coil
 from vascsim.hardware.encoders import Clutch
 from vascsim.hardware.profile import ConsoleProfile
-from vascsim.hardware.protocol import CLUTCH, Force, State
+from vascsim.hardware.protocol import CLUTCH, Force, ForceDetail, State
 
 
 class Motion:
@@ -80,11 +81,16 @@ class ConsoleLog:
     unsolicited: int = 0    # FORCE answering no recent STATE of ours (or, keyed, with the wrong counter)
     corrupt: int = 0        # FORCE beyond physical limits or not finite: rejected, not clamped
     host_lost: bool = False  # no valid FORCE during the last HOST_LOST_S of the run (or none at all)
+    recording: bool = False
+    recorded: int = 0       # rows written (each with the host's physical force for its own STATE)
+    unrecorded: int = 0     # ticks whose FORCE_DETAIL never came (host lost, frame lost): not written
 
     def summary(self) -> str:
+        rec = (f"; recorded {self.recorded} rows ({self.unrecorded} ticks without the host's physical force not "
+               f"written)") if self.recording else ""
         return (f"sent {self.sent} STATE, got {self.received} FORCE ({self.sent - self.received} missing), "
                 f"{self.out_of_order} out of order, watchdog active {self.watchdog_ticks} ticks; dropped "
-                f"{self.foreign} foreign, {self.unsolicited} unsolicited, {self.corrupt} corrupt")
+                f"{self.foreign} foreign, {self.unsolicited} unsolicited, {self.corrupt} corrupt" + rec)
 
 
 HOST_LOST_S = 0.25
@@ -111,15 +117,24 @@ class VirtualConsole:
         self.sent_at: dict[int, tuple[float, int]] = {}
         self.last_answer = -1
         self.writer = None
+        # recording: a row per tick waits (in tick order) for the host's FORCE_DETAIL of its own STATE, which
+        # carries the physical force behind the rendered one; rows whose detail never comes are not written
+        self._rows: deque = deque()       # [seq, ctr, row list, filled]
+        self._row_of: dict[int, list] = {}
         if record:
             self.writer = SessionWriter(record, ["time_s", "depth_m", "angle_rad", "velocity_m_s", "force_N",
-                                                 "rendered_force_N", "coil_current_A", "watchdog"],
+                                                 "drag_N", "shear_N", "contact_N", "flags", "rendered_force_N",
+                                                 "sensor_force_N", "coil_current_A", "watchdog"],
                                         {"source": "vascsim console", "sample_rate_hz": f"{self.p.frame_rate_hz:g}",
-                                         "sensor_noise_N": f"{sensor_noise_N:g}",
-                                         "sensor_offset_N": f"{sensor_offset_N:g}",
-                                         "force_N": "force sensor reading (rendered force + offset + noise)",
-                                         "rendered_force_N": "force the coil renders into the hand"},
+                                         "sensor_force_noise_N": f"{sensor_noise_N:g}",
+                                         "sensor_force_offset_N": f"{sensor_offset_N:g}",
+                                         "force_N": "physical model force at the catheter for this row's STATE "
+                                                    "(the host's FORCE_DETAIL; what vascsim calibrate fits)",
+                                         "flags": "bit0: beyond the vessel's route (end stop)",
+                                         "rendered_force_N": "force the coil renders into the hand at this tick",
+                                         "sensor_force_N": "handle force sensor model: rendered + offset + noise"},
                                         overwrite=overwrite)
+            self.log.recording = True
         self.trace: list[tuple] = []
 
     def run(self, duration_s: float, stop_host_at_s: float | None = None, on_tick=None) -> ConsoleLog:
@@ -130,7 +145,7 @@ class VirtualConsole:
         prev_depth = 0.0
         feel = 0.0
         self.ctr += 1
-        self.tr.send(replace(self.p.hello(), ctr=self.ctr))
+        self.tr.send(replace(self.p.hello(), ctr=self.ctr, detail=self.writer is not None))
         for k in range(n):
             target = t0 + k * period
             # wait for the tick, taking every answer the moment it arrives (select), spinning the last 0.15 ms
@@ -141,8 +156,7 @@ class VirtualConsole:
                     break
                 if rem > 2.5e-4:
                     for msg, addr in self.tr.recv(rem - 1.5e-4):
-                        if isinstance(msg, Force):
-                            self._on_force(msg, time.perf_counter() - t0, addr)
+                        self._on_msg(msg, addr, t0)
             now = time.perf_counter()
             t = k * period
             depth_cmd, angle = self.motion.at(t) if self.motion else (0.0, 0.0)
@@ -155,6 +169,11 @@ class VirtualConsole:
             st = State(CLUTCH, self.seq, int(t * 1e6), counts_t, counts_r, ctr=self.ctr)
             if on_tick is not None:
                 on_tick(self, k, t)
+            if self.writer is not None:   # registered before sending: the host's detail may come back at once
+                item = [st.seq, st.ctr, [t, depth, angle, vel, None, None, None, None, None, None, None, None, None],
+                        False]
+                self._rows.append(item)
+                self._row_of[st.seq] = item
             self.tr.send(st)
             self.sent_at[self.seq & 0xFFFF] = (now, self.ctr)
             self.sent_at.pop((self.seq - ANSWER_WINDOW) & 0xFFFF, None)
@@ -162,8 +181,7 @@ class VirtualConsole:
             self.log.sent += 1
             # answers that came back since the last tick
             for msg, addr in self.tr.recv(0.0):
-                if isinstance(msg, Force):
-                    self._on_force(msg, time.perf_counter() - t0, addr)
+                self._on_msg(msg, addr, t0)
             out = self.coil.step(t, period, vel)
             if out.watchdog:
                 self.log.watchdog_ticks += 1
@@ -171,7 +189,8 @@ class VirtualConsole:
             sensed = feel + self.offset + (self.rng.normal(0, self.noise) if self.noise > 0 else 0.0)
             self.trace.append((t, depth, out.current_A, out.watchdog))
             if self.writer is not None:
-                self.writer.write_row([t, depth, angle, vel, sensed, feel, out.current_A, int(out.watchdog)])
+                item[2][9:13] = [feel, sensed, out.current_A, int(out.watchdog)]
+                self._flush_rows()
             if stop_host_at_s is not None and t >= stop_host_at_s and self.log.zero_after_stop_s is None \
                     and abs(out.current_A) == 0.0 and self.coil.last_valid_s is not None:
                 # time from the last valid FORCE frame to a zero coil command
@@ -181,11 +200,48 @@ class VirtualConsole:
         self.log.host_lost = n > 0 and (lv is None or end_t - lv > max(HOST_LOST_S, 2 * self.p.watchdog_timeout_s))
         # collect stragglers
         for msg, addr in self.tr.recv(0.01):
-            if isinstance(msg, Force):
-                self._on_force(msg, time.perf_counter() - t0, addr)
+            self._on_msg(msg, addr, t0)
         if self.writer is not None:
+            self._flush_rows(final=True)
             self.writer.close()
         return self.log
+
+    def _on_msg(self, msg, addr, t0: float) -> None:
+        if isinstance(msg, Force):
+            self._on_force(msg, time.perf_counter() - t0, addr)
+        elif isinstance(msg, ForceDetail):
+            self._on_detail(msg, addr)
+
+    def _on_detail(self, msg: ForceDetail, addr=None) -> None:
+        """The physical force behind a FORCE: only from the host, for one of our waiting rows, finite."""
+        peer = getattr(self.tr, "peer", None)
+        if addr is not None and peer is not None and addr != peer:
+            self.log.foreign += 1
+            return
+        item = self._row_of.get(msg.seq)
+        if item is None or item[3] or (self.keyed and item[1] != msg.ctr):
+            self.log.unsolicited += 1
+            return
+        vals = (msg.force_N, msg.drag_N, msg.shear_N, msg.contact_N)
+        if not all(math.isfinite(v) and abs(v) < 1e6 for v in vals):
+            self.log.corrupt += 1
+            return
+        item[2][4:9] = [*vals, msg.flags & 1]
+        item[3] = True
+
+    def _flush_rows(self, final: bool = False) -> None:
+        """Write waiting rows in tick order: filled ones; unfilled ones once ANSWER_WINDOW ticks old (or at the
+        end) are dropped and counted."""
+        q = self._rows
+        while q and (q[0][3] or final or len(q) > ANSWER_WINDOW):
+            seq, _ctr, row, filled = q.popleft()
+            if self._row_of.get(seq) is not None and self._row_of[seq][2] is row:
+                del self._row_of[seq]
+            if filled:
+                self.writer.write_row(row)
+                self.log.recorded += 1
+            else:
+                self.log.unrecorded += 1
 
     def _on_force(self, msg: Force, now_rel: float, addr=None):
         """Only the host's answer to one of our recent STATE frames, within physical limits, feeds the coil."""

@@ -22,7 +22,7 @@ TRAILER_BYTES = CTR_BYTES + TAG_BYTES
 # before any decoding ("oversize"), so bad input costs at most a length check per byte it brings.
 MAX_WIRE = 64
 MIN_BLOCK = 11  # the smallest frame between delimiters: 8-byte payload + 2 CRC + 1 COBS
-T_STATE, T_FORCE, T_HELLO, T_ERROR, T_HEARTBEAT = 0x01, 0x02, 0x10, 0x11, 0x12
+T_STATE, T_FORCE, T_HELLO, T_ERROR, T_HEARTBEAT, T_FORCE_DETAIL = 0x01, 0x02, 0x10, 0x11, 0x12, 0x13
 
 # STATE flags
 CLUTCH = 0x01
@@ -148,11 +148,12 @@ class Hello:
     rotation_reversed: bool = False
     version: int = PROTOCOL_VERSION
     ctr: int = field(default=0, compare=False, repr=False, kw_only=True)
+    detail: bool = field(default=False, kw_only=True)  # flags bit2: send FORCE_DETAIL after each FORCE (recording)
     FMT = struct.Struct("<BBBBffffffI")
     TYPE = T_HELLO
 
     def pack(self) -> bytes:
-        fl = (1 if self.translation_reversed else 0) | (2 if self.rotation_reversed else 0)
+        fl = (1 if self.translation_reversed else 0) | (2 if self.rotation_reversed else 0) | (4 if self.detail else 0)
         return self.FMT.pack(T_HELLO, self.version, fl, 0, self.counts_per_m, self.counts_per_rev,
                              self.slide_length_m, self.coil_N_per_A, self.max_current_A, self.max_force_N,
                              self.watchdog_timeout_us)
@@ -160,7 +161,7 @@ class Hello:
     @classmethod
     def unpack(cls, p: bytes, ctr: int = 0) -> "Hello":
         _, ver, fl, _r, cpm, cpr, sl, k, imax, fmax, wd = cls.FMT.unpack(p)
-        return cls(cpm, cpr, sl, k, imax, fmax, wd, bool(fl & 1), bool(fl & 2), ver, ctr=ctr)
+        return cls(cpm, cpr, sl, k, imax, fmax, wd, bool(fl & 1), bool(fl & 2), ver, ctr=ctr, detail=bool(fl & 4))
 
 
 ERROR_CODES = {1: "watchdog expired", 2: "velocity limit", 3: "force clamp", 4: "bad frame", 5: "encoder error",
@@ -207,7 +208,32 @@ class Heartbeat:
         return cls(fl, seq, t, ctr=ctr)
 
 
-FRAME_TYPES = {c.TYPE: c for c in (State, Force, Hello, Error, Heartbeat)}
+@dataclass(frozen=True)
+class ForceDetail:
+    """Host -> console after each FORCE, only to a console whose HELLO asked for it (it records), 20 bytes: the
+    physical model force at the catheter behind that FORCE and its parts (N), before any haptic gain or limit."""
+
+    flags: int          # bit0: the catheter is beyond the vessel's route (the force is then the end stop's)
+    seq: int            # the STATE answered (the same as its FORCE)
+    force_N: float      # physical force: drag + shear + contact, N
+    drag_N: float
+    shear_N: float
+    contact_N: float
+    ctr: int = field(default=0, compare=False, repr=False, kw_only=True)  # keyed: the answered STATE's ctr
+    FMT = struct.Struct("<BBHffff")
+    TYPE = T_FORCE_DETAIL
+
+    def pack(self) -> bytes:
+        return self.FMT.pack(T_FORCE_DETAIL, self.flags & 0xFF, self.seq & 0xFFFF, self.force_N, self.drag_N,
+                             self.shear_N, self.contact_N)
+
+    @classmethod
+    def unpack(cls, p: bytes, ctr: int = 0) -> "ForceDetail":
+        _, fl, seq, f, d, sh, c = cls.FMT.unpack(p)
+        return cls(fl, seq, f, d, sh, c, ctr=ctr)
+
+
+FRAME_TYPES = {c.TYPE: c for c in (State, Force, Hello, Error, Heartbeat, ForceDetail)}
 
 
 def _i32(x: int) -> int:

@@ -23,8 +23,8 @@ from vascsim.core.errors import InputError
 from vascsim.core.modelfile import CalibratedModel
 from vascsim.core.session import SessionWriter
 from vascsim.hardware.profile import ConsoleProfile
-from vascsim.hardware.protocol import (CLUTCH, FORCE_CLAMPED, FORCE_ENABLED, FORCE_FAULT, Force, Heartbeat, Hello,
-                                       State)
+from vascsim.hardware.protocol import (CLUTCH, FORCE_CLAMPED, FORCE_ENABLED, FORCE_FAULT, Force, ForceDetail,
+                                       Heartbeat, Hello, State)
 from vascsim.runtime.evaluator import OUT_OF_VESSEL, Evaluator
 from vascsim.runtime import realtime as rt
 from vascsim.runtime.haptics import HapticMap, HardLimits, Safety
@@ -161,6 +161,7 @@ class Server:
         self.spin = spin
         self.realtime, self.rt_priority = realtime, rt_priority
         self.realtime_state = "not started"
+        self.detail = False   # the bound console's HELLO asked for FORCE_DETAIL (it records the physical force)
         self.base_profile = profile or ConsoleProfile()
         self.profile = self.base_profile
         self.gain = gain
@@ -230,6 +231,7 @@ class Server:
         self._restart()
         if self.profile is not self.base_profile:
             self._set_limits(self.base_profile)
+        self.detail = False
         if addr is not None:
             self.log(f"serve: session bound to {_fmt(addr)} ({why})" + (f"; was {_fmt(old)}" if old else ""))
 
@@ -283,6 +285,7 @@ class Server:
             self.handle(msg, addr, t_recv)
         elif isinstance(msg, Hello):
             self._set_limits(_profile_from_hello(self.base_profile, msg))
+            self.detail = msg.detail
 
     # ---- model swap ---------------------------------------------------------------------------------
     def request_swap(self, model: CalibratedModel) -> None:
@@ -401,6 +404,9 @@ class Server:
         ima = lim.max_current_A * 1000.0
         ma = int(round(ima if ma > ima else (-ima if ma < -ima else ma)))
         self.tr.send(Force(flags, st.seq, out, ma, ctr=st.ctr), addr)
+        if self.detail:
+            self.tr.send(ForceDetail(1 if fl & OUT_OF_VESSEL else 0, st.seq, phys, drag, shear, contact, ctr=st.ctr),
+                         addr)
         s.frames += 1
         s.latency_us.add((time.perf_counter() - t_recv) * 1e6)
         self.latest = (self.time_s, depth, drag, shear, contact, out)  # one tuple store: no locking needed

@@ -10,7 +10,7 @@ from vascsim.hardware.console import Motion, VirtualConsole
 from vascsim.hardware.echo import EchoHost
 from vascsim.hardware.encoders import Clutch, QuadratureDecoder, delta_i32, quadrature_edges, wrap_i32
 from vascsim.hardware.profile import ConsoleProfile
-from vascsim.hardware.protocol import (Error, Force, Heartbeat, Hello, State, StreamDecoder, cobs_decode,
+from vascsim.hardware.protocol import (Error, Force, ForceDetail, Heartbeat, Hello, State, StreamDecoder, cobs_decode,
                                        cobs_encode, crc16_ccitt_false, encode)
 from vascsim.hardware.transport import UdpTransport
 
@@ -21,6 +21,9 @@ VECTORS = [
     (Heartbeat(0, 7, 123456), "021202070440e2010391d800"),
     (Error(1, 42, 0), "0411012a0101010103324000"),
     (Hello(2e5, 4096, 0.125, 2.0, 1.5, 2.5, 3000), None),
+    (ForceDetail(0, 1, 0.375, 0.25, 0.125, 0.0), "02130201010103c03e0103803e0101023e01010103245000"),
+    (Hello(2e5, 4096, 0.125, 2.0, 1.5, 2.5, 3000, detail=True),
+     "041001040104504348010380450101023e010102400103c03f01052040b80b01035b0f00"),
 ]
 
 

@@ -5,6 +5,7 @@ import subprocess
 import sys
 import threading
 
+import numpy as np
 import pytest
 
 from vascsim.core.errors import InputError
@@ -105,7 +106,9 @@ def test_served_recording_has_physical_and_rendered_force(paper_vessel, tmp_path
     th = threading.Thread(target=srv.serve, kwargs={"duration_s": 5, "status_interval_s": 0, "stop": stop})
     th.start()
     tr = UdpTransport(("127.0.0.1", 0), host.address)
-    VirtualConsole(tr, ConsoleProfile(), Motion("push", 0.5, speed_m_s=0.02)).run(0.5)
+    con = VirtualConsole(tr, ConsoleProfile(), Motion("push", 0.5, speed_m_s=0.02), record=str(tmp_path / "con.csv"),
+                         sensor_noise_N=0.002)
+    log = con.run(0.5)
     stop.set()
     th.join()
     tr.close()
@@ -116,6 +119,17 @@ def test_served_recording_has_physical_and_rendered_force(paper_vessel, tmp_path
     assert s.force_N == pytest.approx(phys, rel=1e-6, abs=1e-12)
     rendered = s.extra["rendered_force_N"]
     assert abs(rendered).max() > 50 * abs(s.force_N).max()   # gains of 300 on the blood-flow forces
+    # the console's recording holds the same physical force for the same depths (the host's FORCE_DETAIL, float32),
+    # the rendered force and the sensor reading in their own columns
+    c = read_session(tmp_path / "con.csv")
+    assert log.recorded == len(c.depth_m) >= 450 and log.recorded + log.unrecorded == log.sent
+    served = dict(zip(np.round(s.depth_m, 9), s.force_N))
+    pairs = [(f, served[d]) for d, f in zip(np.round(c.depth_m, 9), c.force_N) if d in served]
+    assert len(pairs) >= 400
+    got, want = np.array(pairs).T
+    assert got == pytest.approx(want, rel=1e-6, abs=1e-9)
+    assert abs(c.extra["rendered_force_N"]).max() > 50 * abs(c.force_N).max()
+    assert np.std(c.extra["sensor_force_N"] - c.extra["rendered_force_N"]) > 0.001
 
 
 def test_console_profile_bad_json_one_line(tmp_path, model_path):

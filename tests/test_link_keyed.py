@@ -65,7 +65,7 @@ def _keyed_pair(paper_vessel, **kw):
     return srv, host, stop, th
 
 
-def test_keyed_session_end_to_end_and_replays_refused(paper_vessel):
+def test_keyed_session_end_to_end_and_replays_refused(paper_vessel, tmp_path):
     srv, host, stop, th = _keyed_pair(paper_vessel)
     tr = UdpTransport(("127.0.0.1", 0), host.address, key=LinkKey(KEY, b"C"))
     sent_raw = []
@@ -75,8 +75,9 @@ def test_keyed_session_end_to_end_and_replays_refused(paper_vessel):
         sent_raw.append(data)
         orig(data, to)
     tr.send_raw = capture
-    log = VirtualConsole(tr, ConsoleProfile(), Motion("push", 0.5)).run(0.5)
+    log = VirtualConsole(tr, ConsoleProfile(), Motion("push", 0.5), record=str(tmp_path / "k.csv")).run(0.5)
     assert log.received >= 0.97 * log.sent and not log.host_lost
+    assert log.recorded >= 0.97 * log.sent and log.unsolicited == 0   # keyed FORCE_DETAIL frames, one per FORCE
     time.sleep(0.1)
     n = srv.stats.frames
     for raw in sent_raw[-50:]:                  # replayed from the console's own address
