@@ -300,7 +300,7 @@ def cmd_calibrate(a):
 
         truth = read_json(tp)
     if a.report:
-        write_report(pb, res, model, a.report, truth)
+        write_report(pb, res, model, a.report, truth, model_path=a.out, vessel_path=a.vessel, params_path=a.params)
     for key, st in res.estimates.items():
         if "[" in key:
             continue

@@ -128,8 +128,43 @@ def _protocol_lines(res: FitResult) -> list[str]:
     return lines
 
 
-def write_report(pb: Problem, res: FitResult, model: CalibratedModel, out_dir, truth: dict | None = None) -> Path:
-    """report.md, report.json and the plots (calib/plots.py's write_plots where present)."""
+def _input_entry(path, out: Path, sha256: str | None = None) -> dict:
+    """A file the fit used: its path relative to the report folder (absolute where no relative path exists),
+    its absolute path when the fit ran, and its sha256."""
+    import os
+
+    from vascsim.core.hashing import file_sha256
+
+    ab = os.path.abspath(path)
+    try:
+        rel = Path(os.path.relpath(ab, os.path.abspath(out))).as_posix()
+    except ValueError:  # another drive (Windows)
+        rel = ab
+    return {"path": rel, "absolute_path": ab, "sha256": sha256 or file_sha256(ab)}
+
+
+def inputs_block(pb: Problem, out_dir, model_path=None, vessel_path=None, params_path=None) -> dict:
+    """report.json's ``inputs``: the model, vessel, params and session files of the fit (each path relative to
+    the report folder, its absolute path and sha256; sessions with their insertion count), so that
+    ``vascsim view REPORT_DIR`` can show them and tell when one is missing or changed."""
+    from vascsim.core.session import read_session
+
+    out = Path(out_dir)
+    doc = {"paths": "relative to this report folder; absolute_path: where the file was when the fit ran"}
+    for key, p in (("model", model_path), ("vessel", vessel_path), ("params", params_path)):
+        doc[key] = _input_entry(p, out) if p and Path(p).is_file() else None
+    doc["sessions"] = []
+    for f in pb.data.files:
+        e = _input_entry(f, out, pb.data.sha256.get(f))
+        e["insertions"] = len(read_session(f, require_force=False).insertions())
+        doc["sessions"].append(e)
+    return doc
+
+
+def write_report(pb: Problem, res: FitResult, model: CalibratedModel, out_dir, truth: dict | None = None, *,
+                 model_path=None, vessel_path=None, params_path=None) -> Path:
+    """report.md, report.json and the plots (calib/plots.py's write_plots where present). ``model_path``,
+    ``vessel_path``, ``params_path``: the files of the fit, recorded in report.json's ``inputs`` block."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if "proposals" not in res.diagnostics:
@@ -142,7 +177,8 @@ def write_report(pb: Problem, res: FitResult, model: CalibratedModel, out_dir, t
     r = res.residuals if res.residuals is not None else np.zeros(1)
     lag1 = float(np.corrcoef(r[:-1], r[1:])[0, 1]) if len(r) > 3 else float("nan")
     base = baseline_errors(pb, res, truth) if truth is not None else None
-    summary = {"fit": model.fit, "residual_lag1_autocorrelation": lag1, "plots": plots, "trace": res.trace}
+    summary = {"fit": model.fit, "residual_lag1_autocorrelation": lag1, "plots": plots, "trace": res.trace,
+               "inputs": inputs_block(pb, out, model_path, vessel_path, params_path)}
     if truth is not None:
         summary["truth"] = truth
         summary["baseline"] = base

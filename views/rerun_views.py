@@ -4,8 +4,11 @@ Entity paths: ``/vessel`` (3D mesh, centreline, segment points), ``/catheter`` (
 ``/events/contact``, ``/forces/physical/<component>``, ``/forces/rendered/force_N``, ``/served/<column>`` (a
 served or console session), ``/resistance`` (bar chart, Pa s/m^3), ``/calibration/radius_mm/<series>`` (bar
 charts over the 0-based segment index: nominal, estimate, ci95_low, ci95_high, truth),
-``/calibration/residual_N/insertion_<k>``, ``/info/<name>`` (text documents). Timeline ``time`` is a duration
-in seconds everywhere. The blueprint shows only the panels that have data.
+``/calibration/residual_N/insertion_<k>``, ``/info/<name>`` (text documents); a calibration report folder
+(views/report_view.py) adds ``/fit/insertion_<k>/{measured_force_N, model_force_N}``, ``/sessions/<file>/<column>``,
+``/report/report_md`` and ``/plots/<name>`` (the report's PNGs). Timeline ``time`` is a duration in seconds
+everywhere; ``/fit`` also carries the timeline ``depth_um`` (the depth in micrometres, integer), to plot force
+against depth. The blueprint shows only the panels that have data.
 
 Nothing is sent anywhere: the SDK writes .rrd files; a viewer is a local process bound to 127.0.0.1 whose
 analytics are off through a private config folder (vascsim._env.viewer_env); the user's rerun setting is
@@ -78,10 +81,13 @@ PANELS = (
     ("/forces/physical", "series", "Physical force components (N)"),
     ("/forces/rendered", "series", "Rendered force (N)"),
     ("/served", "series", "Served session: force (N) and depth (m)"),
+    ("/fit", "series", "Measured vs calibrated model force (N) per insertion; timeline time (s) or depth_um"),
+    ("/sessions", "series", "Sessions of the fit: force (N), depth (m) against time (s)"),
     ("/calibration/residual_N", "series", "Residuals, fitted - measured (N), per insertion"),
     ("/resistance", "bars", "Resistance per segment (Pa s/m^3), segments 0-based"),
     ("/calibration/radius_mm", "bars", "Radius per segment (mm): nominal, estimate, 95% interval"),
     ("/info", "text", "Notes"),
+    ("/report", "doc", "Calibration report (report.md)"),
 )
 
 
@@ -90,7 +96,7 @@ def blueprint(roots=None):
     import rerun.blueprint as rrb
 
     have = set(PANELS[i][0] for i in range(len(PANELS))) if roots is None else set(roots)
-    series, bars = [], []
+    series, bars, docs = [], [], []
     for root, kind, title in PANELS:
         if root not in have:
             continue
@@ -98,16 +104,25 @@ def blueprint(roots=None):
             series.append(rrb.TimeSeriesView(name=title, origin=root))
         elif kind == "bars":
             bars.append(rrb.BarChartView(name=title, origin=root))
+        elif kind == "doc":
+            docs.append(rrb.TextDocumentView(name=title, origin=root))
         else:
             bars.append(rrb.TextDocumentView(name=title, origin=root))
+    plots = sorted(r for r in have if r.startswith("/plots/"))
+    if plots:  # the report's PNGs: one image per tab
+        docs.append(rrb.Tabs(*[rrb.Spatial2DView(name=r[len("/plots/"):], origin=r) for r in plots],
+                             name="Report plots (PNG)"))
     cols = []
     if roots is None or "/vessel" in have:
         cols.append(rrb.Spatial3DView(name="Vessel and catheter", origin="/",
                                       contents=["/vessel/**", "/catheter/tip", "/catheter/body", "/events/**"]))
     cols += [rrb.Vertical(*series)] if series else []
     cols += [rrb.Vertical(*bars)] if bars else []
-    return rrb.Blueprint(rrb.Horizontal(*cols, column_shares=[3 if k == 0 else 2 for k in range(len(cols))]),
-                         collapse_panels=True)
+    cols += [rrb.Vertical(*docs)] if docs else []
+    parts = [rrb.Horizontal(*cols, column_shares=[3 if k == 0 else 2 for k in range(len(cols))])]
+    if "/fit" in have:  # two timelines: start on time (s); depth_um is one click away
+        parts.append(rrb.TimePanel(timeline="time", state="collapsed"))
+    return rrb.Blueprint(*parts, collapse_panels=True)
 
 
 def send_blueprint() -> None:
@@ -177,7 +192,8 @@ def log_trace(vessel, time_s, depth_m, components: dict, rendered=None, tip_radi
 
 
 def log_session(session, prefix="served") -> None:
-    """Every numeric column of a recorded session under ``/<prefix>/<column>`` against time (s)."""
+    """Every numeric column of a recorded session under ``/<prefix>/<column>`` against time (s) (the panel
+    is the first part of ``prefix``)."""
     rr = _rr()
     for rows in session.insertions():
         idx = [rr.TimeColumn("time", duration=session.time_s[rows])]
@@ -187,13 +203,14 @@ def log_session(session, prefix="served") -> None:
                 continue
             name = k if len(session.insertions()) == 1 else f"insertion_{int(session.insertion_id[rows[0]])}/{k}"
             rr.send_columns(f"{prefix}/{name}", indexes=idx, columns=rr.Scalars.columns(scalars=np.asarray(v)[rows]))
-    _mark(f"/{prefix}")
+    _mark("/" + prefix.split("/")[0])
 
 
-def log_calibration(model, truth=None, nominal_radius_m=None, residuals=None, data=None) -> None:
+def log_calibration(model, truth=None, nominal_radius_m=None, residuals=None, data=None, insertion_ids=None) -> None:
     """Calibration results: radii per segment (mm) with 95% intervals (and the nominal radii and the truth
     where known), the viscosity with its interval, and residuals (fitted - measured, N) per insertion
-    against time when ``residuals`` ((samples,), in ``data.mask`` order) and the ``data`` are given."""
+    against time when ``residuals`` ((samples,), in ``data.mask`` order) and the ``data`` are given;
+    ``insertion_ids`` ((B,) int): the insertions' numbers in the fit (default 0..B-1)."""
     rr = _rr()
     fit = model.fit or {}
     n = model.vessel.segment_count
@@ -241,7 +258,8 @@ def log_calibration(model, truth=None, nominal_radius_m=None, residuals=None, da
             cnt = int(m.sum())
             if k0 + cnt > r.size:
                 break
-            rr.send_columns(f"calibration/residual_N/insertion_{b}", indexes=[rr.TimeColumn("time", duration=data.time_s[b, m])],
+            k = b if insertion_ids is None else int(insertion_ids[b])
+            rr.send_columns(f"calibration/residual_N/insertion_{k}", indexes=[rr.TimeColumn("time", duration=data.time_s[b, m])],
                             columns=rr.Scalars.columns(scalars=r[k0:k0 + cnt]))
             k0 += cnt
         _mark("/calibration/residual_N")
@@ -249,7 +267,7 @@ def log_calibration(model, truth=None, nominal_radius_m=None, residuals=None, da
 
 def build_recording(path, out_rrd, *, vessel_path=None, insertion=0) -> Path:
     """Write a .rrd recording of any vascsim file (vessel.json, model.json, forces.npz, session .csv or
-    .parquet) to ``out_rrd``; returns its path."""
+    .parquet) or of a calibration report folder (views/report_view.py) to ``out_rrd``; returns its path."""
     rr = _rr()
     from vascsim.core.errors import InputError
     from vascsim.core.jsonio import read_json
@@ -259,12 +277,20 @@ def build_recording(path, out_rrd, *, vessel_path=None, insertion=0) -> Path:
     p = Path(path)
     if not p.exists():
         raise InputError("file not found", file=str(p))
+    if p.is_dir():
+        from vascsim.views.report_view import check_report_folder
+
+        check_report_folder(p)  # before anything is written
     _LOGGED.clear()
     Path(out_rrd).parent.mkdir(parents=True, exist_ok=True)
     rr.init("vascsim", spawn=False)
     rr.save(str(out_rrd))
     vessel = VesselModel.load(vessel_path) if vessel_path else None
-    if p.suffix == ".json":
+    if p.is_dir():
+        from vascsim.views.report_view import log_report
+
+        log_report(p)
+    elif p.suffix == ".json":
         doc = read_json(p)
         fmt = doc.get("format") if isinstance(doc, dict) else None
         if fmt == "vascsim.vessel":
@@ -310,8 +336,8 @@ def build_recording(path, out_rrd, *, vessel_path=None, insertion=0) -> Path:
                       None if rendered is None else rendered[rows])
         log_session(s, "served")
     else:
-        raise InputError("view reads vessel.json, model.json, forces.npz, a session .csv/.parquet or a .rrd",
-                         file=str(p))
+        raise InputError("view reads vessel.json, model.json, forces.npz, a session .csv/.parquet, a .rrd or a "
+                         "calibration report folder", file=str(p))
     send_blueprint()
     rr.disconnect()
     return Path(out_rrd)
