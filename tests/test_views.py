@@ -222,7 +222,93 @@ def test_model_and_session_recordings_have_every_panel_filled(tmp_path, paper_ve
     rv.send_blueprint()
     rr.disconnect()
     rows = rows_by_entity(tmp_path / "d.rrd")
-    assert {p[0] for p in rv.PANELS} <= rv._LOGGED
-    for root, _, _ in rv.PANELS:
+    demo_roots = {p[0] for p in rv.PANELS} - set(rv.REPORT_ROOTS)
+    assert demo_roots <= rv._LOGGED
+    for root in demo_roots:
         assert sum(n for e, n in rows.items() if e.startswith(root + "/") or e == root) > 0, root
     assert rows["/calibration/residual_N/insertion_1"] == int(data.mask[1].sum())
+
+
+def test_view_report_folder(tmp_path):
+    """A small fit -> report folder -> `vascsim view DIR --save`: every panel of its blueprint has rows, the
+    model-vs-measured residuals are the fit's; a missing session is left out with one stderr line; a folder
+    that is not a report: exit 2, one line."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    from vascsim.calib.data import load_sessions
+    from vascsim.calib.fit import calibrate
+    from vascsim.calib.problem import Problem
+    from vascsim.calib.report import calibrated_model, write_report
+    from vascsim.calib.synth import synth_sessions
+    from vascsim.core.params import Params
+    from vascsim.core.vessel import VesselModel
+    from vascsim.views import rerun_views as rv
+    from vascsim.views.report_view import log_fit
+
+    v = VesselModel.straight(np.linspace(3e-3, 2.4e-3, 5), 8e-3)
+    v.save(tmp_path / "v.json")
+    clear = Params(tip_bend_rad=0.0, tip_radius_m=0.5e-3)
+    truth = synth_sessions(v, clear, tmp_path / "s", insertions=3, sample_rate_hz=60.0, seed=2)
+    data = load_sessions(truth["files"])
+    pb = Problem(v, clear.replace(viscosity_Pa_s=4e-3), data)
+    res = calibrate(pb)
+    model = calibrated_model(pb, res)
+    model.save(tmp_path / "m.json")
+    rep = tmp_path / "rep"
+    write_report(pb, res, model, rep, truth, model_path=tmp_path / "m.json", vessel_path=tmp_path / "v.json")
+    inputs = json.loads((rep / "report.json").read_text())["inputs"]
+    assert inputs["model"]["path"] == "../m.json" and inputs["vessel"]["path"] == "../v.json"
+    assert [e["path"] for e in inputs["sessions"]] == [f"../s/session_{k:03d}.csv" for k in range(3)]
+    assert all(len(e["sha256"]) == 64 and e["insertions"] == 1 for e in inputs["sessions"])
+    # the model's force against the data is the fit's (residuals fitted - measured)
+    rr.init("t", spawn=False)
+    rr.save(str(tmp_path / "t.rrd"))
+    r, _ = log_fit(model, data, [0, 1, 2])
+    rr.disconnect()
+    scale = np.sqrt(np.mean(res.residuals ** 2))
+    assert r.shape == res.residuals.shape and np.max(np.abs(r - res.residuals)) < 1e-6 * scale + 1e-12
+
+    # every panel of the blueprint has data (the blueprint is built from rv._LOGGED)
+    rv.build_recording(rep, tmp_path / "in.rrd")
+    rows = rows_by_entity(tmp_path / "in.rrd")
+    plots = json.loads((rep / "report.json").read_text())["plots"]
+    assert {"/vessel", "/fit", "/sessions", "/calibration/radius_mm", "/calibration/residual_N", "/resistance",
+            "/report", "/info", "/catheter", "/forces/physical"} | {f"/plots/{Path(p).stem}" for p in plots} <= rv._LOGGED
+    for root in rv._LOGGED:
+        assert sum(n for e, n in rows.items() if e.startswith(root + "/") or e == root) > 0, root
+
+    # the CLI, from another folder (paths resolve relative to the report folder)
+    moved = tmp_path / "moved"
+    shutil.copytree(tmp_path, moved, ignore=shutil.ignore_patterns("*.rrd", "moved"))
+    cli = [sys.executable, "-m", "vascsim", "view"]
+    r = subprocess.run(cli + [str(moved / "rep"), "--save", str(tmp_path / "rep.rrd")], capture_output=True,
+                       text=True, cwd=moved / "s")
+    assert r.returncode == 0 and "note" not in r.stderr, r.stderr
+    assert rows_by_entity(tmp_path / "rep.rrd") == rows
+    for k in range(3):
+        n = int(data.mask[k].sum())
+        assert rows[f"/fit/insertion_{k}/model_force_N"] - 1 == rows[f"/calibration/residual_N/insertion_{k}"] == n  # 1: the style
+    assert rows["/report/report_md"] == 1 and rows["/info/inputs"] == 1
+
+    # a missing session and a changed model: the rest is shown, one stderr line says what is left out
+    (moved / "s" / "session_001.csv").unlink()
+    (moved / "v.json").write_text((moved / "v.json").read_text() + "\n")
+    (tmp_path / "s" / "session_001.csv").unlink()  # the absolute path is not there either
+    r = subprocess.run(cli + [str(moved / "rep"), "--save", str(tmp_path / "part.rrd")], capture_output=True,
+                       text=True)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    note = [x for x in r.stderr.splitlines() if x.startswith("note:")]
+    assert len(note) == 1 and "session ../s/session_001.csv missing" in note[0], r.stderr
+    assert "vessel ../v.json changed since the fit (sha256 differs)" in note[0]
+    part = rows_by_entity(tmp_path / "part.rrd")
+    assert "/fit/insertion_1/model_force_N" not in part and "/calibration/radius_mm/nominal" not in part
+    assert part["/fit/insertion_2/model_force_N"] == rows["/fit/insertion_2/model_force_N"]  # numbered as in the fit
+    assert part["/calibration/residual_N/insertion_2"] == int(data.mask[2].sum())
+
+    # not a report folder
+    r = subprocess.run(cli + [str(tmp_path / "s"), "--save", str(tmp_path / "no.rrd")], capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "no report.json" in r.stderr and str(tmp_path / "s") in r.stderr
+    assert not (tmp_path / "no.rrd").exists()

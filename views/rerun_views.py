@@ -89,6 +89,8 @@ PANELS = (
     ("/info", "text", "Notes"),
     ("/report", "doc", "Calibration report (report.md)"),
 )
+# The panels only a calibration report folder fills (views/report_view.py), with ``/plots/<name>``.
+REPORT_ROOTS = ("/fit", "/sessions", "/report")
 
 
 def blueprint(roots=None):
