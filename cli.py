@@ -603,7 +603,7 @@ def build_parser() -> argparse.ArgumentParser:
     vw.add_argument("--vessel", help="vessel.json (for forces.npz and session files)")
     vw.add_argument("--save", help="write a .rrd recording instead of opening a viewer")
     vw.add_argument("--overwrite", action="store_true", help="replace an existing --save file")
-    vw.add_argument("--insertion", type=int, default=0, help="which insertion of a simulation to show (0-based)")
+    vw.add_argument("--insertion", type=int, default=0, help="which insertion of a simulation, session or report folder to show in 3D (0-based)")
     vw.add_argument("--web", action="store_true",
                     help="serve a web viewer on 127.0.0.1 until Ctrl-C, instead of a native window")
     vw.add_argument("--web-port", type=int, default=9090, help="HTTP port of the web viewer (with --web)")

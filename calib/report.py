@@ -143,9 +143,27 @@ def _input_entry(path, out: Path, sha256: str | None = None) -> dict:
     return {"path": rel, "absolute_path": ab, "sha256": sha256 or file_sha256(ab)}
 
 
+def model_body_sha256(path) -> str | None:
+    """sha256 of a model file's canonical JSON without its ``signature`` and ``content_sha256`` (what a
+    signature covers: unchanged when the model is signed after the fit); None if it is not a JSON object."""
+    import hashlib
+
+    from vascsim.core.hashing import HASH_KEY, canonical_json
+    from vascsim.core.jsonio import read_json
+
+    try:
+        doc = read_json(path)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(doc, dict):
+        return None
+    return hashlib.sha256(canonical_json({k: v for k, v in doc.items() if k not in ("signature", HASH_KEY)})).hexdigest()
+
+
 def inputs_block(pb: Problem, out_dir, model_path=None, vessel_path=None, params_path=None) -> dict:
     """report.json's ``inputs``: the model, vessel, params and session files of the fit (each path relative to
-    the report folder, its absolute path and sha256; sessions with their insertion count), so that
+    the report folder, its absolute path and sha256; the model also ``body_sha256``, see model_body_sha256;
+    sessions with their insertion count), so that
     ``vascsim view REPORT_DIR`` can show them and tell when one is missing or changed."""
     from vascsim.core.session import read_session
 
@@ -153,6 +171,8 @@ def inputs_block(pb: Problem, out_dir, model_path=None, vessel_path=None, params
     doc = {"paths": "relative to this report folder; absolute_path: where the file was when the fit ran"}
     for key, p in (("model", model_path), ("vessel", vessel_path), ("params", params_path)):
         doc[key] = _input_entry(p, out) if p and Path(p).is_file() else None
+    if doc["model"]:
+        doc["model"]["body_sha256"] = model_body_sha256(model_path)
     doc["sessions"] = []
     for f in pb.data.files:
         e = _input_entry(f, out, pb.data.sha256.get(f))

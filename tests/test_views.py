@@ -282,6 +282,10 @@ def test_view_report_folder(tmp_path):
     # the CLI, from another folder (paths resolve relative to the report folder)
     moved = tmp_path / "moved"
     shutil.copytree(tmp_path, moved, ignore=shutil.ignore_patterns("*.rrd", "moved"))
+    from vascsim.runtime.modelload import sign_model_file
+
+    sign_model_file(moved / "m.json", bytes(range(32)))  # signed after the fit: still the fit's model
+    assert (moved / "m.json").read_bytes() != (tmp_path / "m.json").read_bytes()
     cli = [sys.executable, "-m", "vascsim", "view"]
     r = subprocess.run(cli + [str(moved / "rep"), "--save", str(tmp_path / "rep.rrd")], capture_output=True,
                        text=True, cwd=moved / "s")
@@ -296,12 +300,13 @@ def test_view_report_folder(tmp_path):
     (moved / "s" / "session_001.csv").unlink()
     (moved / "v.json").write_text((moved / "v.json").read_text() + "\n")
     (tmp_path / "s" / "session_001.csv").unlink()  # the absolute path is not there either
-    r = subprocess.run(cli + [str(moved / "rep"), "--save", str(tmp_path / "part.rrd")], capture_output=True,
-                       text=True)
+    r = subprocess.run(cli + [str(moved / "rep"), "--save", str(tmp_path / "part.rrd"), "--insertion", "1"],
+                       capture_output=True, text=True)
     assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
     note = [x for x in r.stderr.splitlines() if x.startswith("note:")]
     assert len(note) == 1 and "session ../s/session_001.csv missing" in note[0], r.stderr
     assert "vessel ../v.json changed since the fit (sha256 differs)" in note[0]
+    assert "insertion 1 is not here: the catheter shows insertion 0" in note[0]
     part = rows_by_entity(tmp_path / "part.rrd")
     assert "/fit/insertion_1/model_force_N" not in part and "/calibration/radius_mm/nominal" not in part
     assert part["/fit/insertion_2/model_force_N"] == rows["/fit/insertion_2/model_force_N"]  # numbered as in the fit

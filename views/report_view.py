@@ -71,6 +71,11 @@ def resolve_inputs(folder, report: dict):
             if cand and Path(cand).is_file():
                 if file_sha256(cand) == e["sha256"]:
                     return Path(cand)
+                if what == "model" and isinstance(e.get("body_sha256"), str):
+                    from vascsim.calib.report import model_body_sha256
+
+                    if model_body_sha256(cand) == e["body_sha256"]:
+                        return Path(cand)  # the same model, signed (or resealed) after the fit
                 problems.append(f"{what} {e['path']} changed since the fit (sha256 differs), not shown")
                 return None
         problems.append(f"{what} {e['path']} missing")
@@ -122,9 +127,10 @@ def log_fit(model, data, insertion_ids):
     return (np.concatenate(res) if res else np.zeros(0)), comps
 
 
-def log_report(folder) -> list[str]:
-    """Log a calibration report folder into the current recording (see the module docstring); says what is
-    missing or changed on stderr in one line and returns those phrases."""
+def log_report(folder, insertion: int = 0) -> list[str]:
+    """Log a calibration report folder into the current recording (see the module docstring); the 3D view shows
+    the catheter of ``insertion`` (the fit's 0-based number). Says what is missing or changed on stderr in one
+    line and returns those phrases."""
     from vascsim.core.modelfile import CalibratedModel
     from vascsim.core.session import read_session
     from vascsim.core.vessel import VesselModel
@@ -144,6 +150,8 @@ def log_report(folder) -> list[str]:
             paths.append(p)
             ids += list(range(first, first + e["insertions"]))
         first += e["insertions"]
+    if found["sessions"] and not 0 <= insertion < first:
+        raise InputError(f"insertion {insertion} does not exist (the fit has 0..{first - 1})", field="--insertion")
     data = None
     if paths:
         from vascsim.calib.data import load_sessions
@@ -164,10 +172,15 @@ def log_report(folder) -> list[str]:
         if model.fit:
             rv.log_calibration(model, truth=truth, nominal_radius_m=nominal, residuals=residuals, data=data,
                                insertion_ids=ids)
-        if comps:  # the catheter of the first insertion shown, with the model's force components
-            m = data.mask[0]
-            rv.log_trace(model.vessel, data.time_s[0, m], data.depth_m[0, m],
-                         {k: comps[0][k] for k in ("drag_N", "shear_N", "contact_N")})
+        if comps:  # the catheter of one insertion, with the model's force components
+            if insertion in ids:
+                b = ids.index(insertion)
+            else:  # its session file is missing or changed
+                b = 0
+                problems.append(f"insertion {insertion} is not here: the catheter shows insertion {ids[0]}")
+            m = data.mask[b]
+            rv.log_trace(model.vessel, data.time_s[b, m], data.depth_m[b, m],
+                         {k: comps[b][k] for k in ("drag_N", "shear_N", "contact_N")})
     elif vessel is not None:
         rv.log_vessel(vessel, label="nominal radius_m (the calibrated model is not here)")
     used: set = set()

@@ -282,6 +282,9 @@ def build_recording(path, out_rrd, *, vessel_path=None, insertion=0) -> Path:
     if p.is_dir():
         from vascsim.views.report_view import check_report_folder
 
+        if vessel_path:
+            raise InputError("a report folder names its own vessel (report.json inputs): leave out --vessel",
+                             field="--vessel")
         check_report_folder(p)  # before anything is written
     _LOGGED.clear()
     Path(out_rrd).parent.mkdir(parents=True, exist_ok=True)
@@ -291,7 +294,7 @@ def build_recording(path, out_rrd, *, vessel_path=None, insertion=0) -> Path:
     if p.is_dir():
         from vascsim.views.report_view import log_report
 
-        log_report(p)
+        log_report(p, insertion=insertion)
     elif p.suffix == ".json":
         doc = read_json(p)
         fmt = doc.get("format") if isinstance(doc, dict) else None
