@@ -42,6 +42,7 @@ def test_view_cli_refuses_unknown_files(tmp_path):
     r = subprocess.run([sys.executable, "-m", "vascsim", "view", str(tmp_path / "x.json"), "--save",
                         str(tmp_path / "x.rrd")], capture_output=True, text=True)
     assert r.returncode == 2 and "not a vascsim" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "x.rrd").exists()  # no half-written recording
 
 
 def test_live_view_streams_from_outside_the_loop(tmp_path, paper_vessel):
@@ -253,7 +254,7 @@ def test_view_report_folder(tmp_path):
     truth = synth_sessions(v, clear, tmp_path / "s", insertions=3, sample_rate_hz=60.0, seed=2)
     data = load_sessions(truth["files"])
     pb = Problem(v, clear.replace(viscosity_Pa_s=4e-3), data)
-    res = calibrate(pb)
+    res = calibrate(pb, starts=2)
     model = calibrated_model(pb, res)
     model.save(tmp_path / "m.json")
     rep = tmp_path / "rep"

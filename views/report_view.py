@@ -197,17 +197,22 @@ def log_report(folder, insertion: int = 0) -> list[str]:
     plots = report.get("plots") if isinstance(report.get("plots"), list) else sorted(x.name for x in folder.glob("*.png"))
     used = set()
     for name in plots:
-        png = folder / str(name)
+        name = str(name)
+        png = folder / name
+        if Path(name).name != name or png.suffix.lower() != ".png":  # only the report's own PNGs, in its folder
+            problems.append(f"plot {name!r} is not a .png in the report folder, not shown")
+            continue
         if not png.is_file():
             problems.append(f"plot {name} missing")
             continue
-        ent = f"plots/{_name(Path(str(name)).stem, used)}"
+        ent = f"plots/{_name(png.stem, used)}"
         rr.log(ent, rr.EncodedImage(path=png), static=True)
         rv._mark("/" + ent)
 
     lines = [f"Calibration report {folder}", ""]
+    inp = report.get("inputs") or {}
     for k in ("model", "vessel", "params"):
-        lines.append(f"- {k}: {found[k] if found[k] else 'not shown'}")
+        lines.append(f"- {k}: {found[k] or ('left out (below)' if inp.get(k) else 'not recorded')}")
     lines.append(f"- sessions: {len(paths)} of {len(found['sessions'])} shown ({len(ids)} insertions)")
     lines += [f"- {x}" for x in problems]
     if model is None:

@@ -272,9 +272,6 @@ def build_recording(path, out_rrd, *, vessel_path=None, insertion=0) -> Path:
     .parquet) or of a calibration report folder (views/report_view.py) to ``out_rrd``; returns its path."""
     rr = _rr()
     from vascsim.core.errors import InputError
-    from vascsim.core.jsonio import read_json
-    from vascsim.core.modelfile import CalibratedModel
-    from vascsim.core.vessel import VesselModel
 
     p = Path(path)
     if not p.exists():
@@ -290,6 +287,24 @@ def build_recording(path, out_rrd, *, vessel_path=None, insertion=0) -> Path:
     Path(out_rrd).parent.mkdir(parents=True, exist_ok=True)
     rr.init("vascsim", spawn=False)
     rr.save(str(out_rrd))
+    try:
+        _log_any(p, vessel_path, insertion)
+    except InputError:  # no half-written recording left behind
+        rr.disconnect()
+        Path(out_rrd).unlink(missing_ok=True)
+        raise
+    send_blueprint()
+    rr.disconnect()
+    return Path(out_rrd)
+
+
+def _log_any(p: Path, vessel_path, insertion: int) -> None:
+    """Log any vascsim file or report folder into the current recording (build_recording's body)."""
+    from vascsim.core.errors import InputError
+    from vascsim.core.jsonio import read_json
+    from vascsim.core.modelfile import CalibratedModel
+    from vascsim.core.vessel import VesselModel
+
     vessel = VesselModel.load(vessel_path) if vessel_path else None
     if p.is_dir():
         from vascsim.views.report_view import log_report
@@ -343,9 +358,6 @@ def build_recording(path, out_rrd, *, vessel_path=None, insertion=0) -> Path:
     else:
         raise InputError("view reads vessel.json, model.json, forces.npz, a session .csv/.parquet, a .rrd or a "
                          "calibration report folder", file=str(p))
-    send_blueprint()
-    rr.disconnect()
-    return Path(out_rrd)
 
 
 def _free_port() -> int:
