@@ -15,6 +15,19 @@ def rows_by_entity(path):
     return c
 
 
+def blueprint_origins(path):
+    """{origin: view kind} of every view in the blueprint saved in a .rrd."""
+    r = rr.chunk.RrdReader(str(path))
+    out = {}
+    for ch in r.stream(store=r.blueprints()[0]).to_chunks():
+        rb = ch.to_record_batch()
+        if "ViewBlueprint:space_origin" in rb.schema.names:
+            for o, k in zip(rb.column("ViewBlueprint:space_origin").to_pylist(),
+                            rb.column("ViewBlueprint:class_identifier").to_pylist()):
+                out[o[0]] = k[0]
+    return out
+
+
 def test_vessel_and_simulation_recordings(tmp_path, paper_vessel):
     from vascsim.core.params import Params
     from vascsim.kernels.simulator import Simulator, motion_batch
@@ -292,6 +305,11 @@ def test_view_report_folder(tmp_path):
                        text=True, cwd=moved / "s")
     assert r.returncode == 0 and "note" not in r.stderr, r.stderr
     assert rows_by_entity(tmp_path / "rep.rrd") == rows
+    views = blueprint_origins(tmp_path / "rep.rrd")  # every panel of the saved layout has data
+    assert views["/report"] == "TextDocument" and views["/plots/force"] == "2D" and views["/"] == "3D"
+    assert {"/fit", "/sessions", "/calibration/residual_N", "/calibration/radius_mm"} <= set(views)
+    for origin in set(views) - {"/"}:
+        assert sum(n for e, n in rows.items() if e.startswith(origin + "/") or e == origin) > 0, origin
     for k in range(3):
         n = int(data.mask[k].sum())
         assert rows[f"/fit/insertion_{k}/model_force_N"] - 1 == rows[f"/calibration/residual_N/insertion_{k}"] == n  # 1: the style
