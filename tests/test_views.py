@@ -243,7 +243,7 @@ def test_model_and_session_recordings_have_every_panel_filled(tmp_path, paper_ve
     assert rows["/calibration/residual_N/insertion_1"] == int(data.mask[1].sum())
 
 
-def test_view_report_folder(tmp_path):
+def test_view_report_folder(tmp_path, capsys):
     """A small fit -> report folder -> `vascsim view DIR --save`: every panel of its blueprint has rows, the
     model-vs-measured residuals are the fit's; a missing session is left out with one stderr line; a folder
     that is not a report: exit 2, one line."""
@@ -330,6 +330,17 @@ def test_view_report_folder(tmp_path):
     assert "/fit/insertion_1/model_force_N" not in part and "/calibration/radius_mm/nominal" not in part
     assert part["/fit/insertion_2/model_force_N"] == rows["/fit/insertion_2/model_force_N"]  # numbered as in the fit
     assert part["/calibration/residual_N/insertion_2"] == int(data.mask[2].sum())
+
+    # a report written before the inputs block: its text and plots, and a note saying why only those
+    doc = json.loads((moved / "rep" / "report.json").read_text())
+    del doc["inputs"]
+    (moved / "rep" / "report.json").write_text(json.dumps(doc))
+    capsys.readouterr()
+    rv.build_recording(moved / "rep", tmp_path / "old.rrd")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no inputs block" in err[0]
+    old = rows_by_entity(tmp_path / "old.rrd")
+    assert old["/report/report_md"] == 1 and old["/plots/force"] == 1 and "/vessel/mesh" not in old
 
     # not a report folder
     r = subprocess.run(cli + [str(tmp_path / "s"), "--save", str(tmp_path / "no.rrd")], capture_output=True, text=True)
