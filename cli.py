@@ -300,7 +300,7 @@ def cmd_calibrate(a):
 
         truth = read_json(tp)
     if a.report:
-        write_report(pb, res, model, a.report, truth)
+        write_report(pb, res, model, a.report, truth, model_path=a.out, vessel_path=a.vessel, params_path=a.params)
     for key, st in res.estimates.items():
         if "[" in key:
             continue
@@ -597,15 +597,17 @@ def build_parser() -> argparse.ArgumentParser:
     kg.add_argument("--overwrite", action="store_true")
     kg.set_defaults(func=cmd_keygen)
 
-    vw = sub.add_parser("view", help="open any recording: vessel.json, model.json, forces.npz, a session CSV/Parquet "
-                                     "or a .rrd",
+    vw = sub.add_parser("view", help="open any recording: vessel.json, model.json, forces.npz, a session CSV/Parquet, "
+                                     "a .rrd or a calibration report folder",
                         description="Open any vascsim file in the rerun viewer (analytics off for that viewer only; "
-                                    "your own rerun setting is not changed), or --save it as a .rrd.")
-    vw.add_argument("file", help="vessel.json, model.json, forces.npz, session .csv/.parquet or .rrd")
+                                    "your own rerun setting is not changed), or --save it as a .rrd. A calibration "
+                                    "report folder (calibrate --report DIR) shows the fit: the calibrated vessel, the "
+                                    "sessions with the model against the data, the residuals, the report and its plots.")
+    vw.add_argument("file", help="vessel.json, model.json, forces.npz, session .csv/.parquet, .rrd or a report folder")
     vw.add_argument("--vessel", help="vessel.json (for forces.npz and session files)")
     vw.add_argument("--save", help="write a .rrd recording instead of opening a viewer")
     vw.add_argument("--overwrite", action="store_true", help="replace an existing --save file")
-    vw.add_argument("--insertion", type=int, default=0, help="which insertion of a simulation to show (0-based)")
+    vw.add_argument("--insertion", type=int, default=0, help="which insertion of a simulation, session or report folder to show in 3D (0-based)")
     vw.add_argument("--web", action="store_true",
                     help="serve a web viewer on 127.0.0.1 until Ctrl-C, instead of a native window")
     vw.add_argument("--web-port", type=int, default=9090, help="HTTP port of the web viewer (with --web)")
