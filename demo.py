@@ -130,7 +130,7 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
     res = calibrate(pb, backend="torch", progress=True)
     model = calibrated_model(pb, res)
     model.save(out / "model.json")
-    write_report(pb, res, model, out / "report", truth)
+    write_report(pb, res, model, out / "report", truth, model_path=out / "model.json", vessel_path=out / "vessel.json")
     from vascsim.calib.report import baseline_errors
 
     base = baseline_errors(pb, res, truth)

@@ -64,7 +64,8 @@ def _calibration(spec: dict, out: Path) -> dict:
     model = calibrated_model(pb, res)
     model.save(out / "model.json")
     if st.get("report", True):
-        write_report(pb, res, model, out / "report")
+        write_report(pb, res, model, out / "report", model_path=out / "model.json", vessel_path=spec["vessel"],
+                     params_path=spec.get("params"))
     row = {"loss_N2": res.loss, "converged": res.converged, "message": res.message, "iterations": res.iterations,
            "model": str(out / "model.json"), "estimates": res.estimates}
     vis = res.estimates.get("viscosity_Pa_s")
