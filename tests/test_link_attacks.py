@@ -190,13 +190,17 @@ def test_decoding_cost_is_bounded_per_byte_whatever_the_content():
 
     from vascsim.hardware.protocol import StreamDecoder
 
-    def cost(data, reps=200):
+    def cost(data, reps=40, trials=9):
+        # the least of several trials: a preemption on a busy machine lengthens one trial, not the least
         dec = StreamDecoder()
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            dec.feed(data)
-            dec.decode_datagram(data)
-        return (time.perf_counter() - t0) / reps
+        best = float("inf")
+        for _ in range(trials):
+            t0 = time.perf_counter()
+            for _ in range(reps):
+                dec.feed(data)
+                dec.decode_datagram(data)
+            best = min(best, (time.perf_counter() - t0) / reps)
+        return best
     zeros, rand, ones = bytes(2048), _os.urandom(2048), b"\x01" * 2048
     c = [cost(x) for x in (zeros, rand, ones)]
     assert max(c) < 100e-6                      # was 560 us for the zeros
