@@ -40,6 +40,7 @@ CASES = [("carotids_beamadapter.stl", 0, 2), ("vascular_phantom_beamadapter.obj"
 if __import__("os").environ.get("VMTK_CASE"):
     CASES = [CASES[int(__import__("os").environ["VMTK_CASE"])]]
 SEGMENTS = 30
+VMTK_TIMEOUT_S = 300
 SIDE = Path(__file__).resolve().parent / "_vmtk_side.py"
 
 
@@ -63,19 +64,90 @@ def _polyline_distance(p, line):
     return np.linalg.norm(p[:, None, :] - q, axis=2).min(axis=1)
 
 
-def run_case(name, start, end, vmtk_python, work: Path):
-    path = MESH_DIR / name
-    t0 = time.perf_counter()
-    model = build_vessel(path, units="mm", start=start, end=end, segment_count=SEGMENTS)
-    build_s = time.perf_counter() - t0
-    loaded = load_mesh(path, units="mm")
+SCALES_M = (0.5e-3, 1.0e-3, 2.0e-3, 3.0e-3)   # widths of the common low-pass for the route-length check
+
+
+def _resample(p, h):
+    """The polyline p resampled every h (m) of arc length (the ends kept)."""
+    s = arc_length(p)
+    keep = np.concatenate([[True], np.diff(s) > 1e-12])
+    p, s = p[keep], s[keep]
+    q = np.linspace(0.0, s[-1], max(2, int(math.ceil(s[-1] / h)) + 1))
+    return np.stack([np.interp(q, s, p[:, j]) for j in range(3)], 1)
+
+
+def low_pass(p, sigma_m, h=0.05e-3):
+    """p after a Gaussian filter of width sigma_m in arc length (resampled every h); the ends stay fixed (odd
+    reflection about them), so a straight line keeps its length and only wiggles shorter than ~sigma go."""
+    from scipy.ndimage import gaussian_filter1d
+
+    q = _resample(p, h)
+    k = sigma_m / h
+    pad = min(int(4 * k) + 1, len(q) - 1)
+    x = np.concatenate([2 * q[0] - q[1:pad + 1][::-1], q, 2 * q[-1] - q[-pad - 1:-1][::-1]])
+    return gaussian_filter1d(x, k, axis=0, mode="nearest")[pad:-pad]
+
+
+def lengths(vsim, vmtk, vmtk_smoothed, exact_m=None) -> dict:
+    """Route lengths (m) of both tools' centrelines: as built, and after the same low-pass at each of SCALES_M
+    (a length definition both share: wiggles shorter than the scale do not count); against the exact length
+    when there is one. ``zigzag_rms_m``: RMS distance of VMTK's raw points from its own 1 mm low-pass."""
+    ln = lambda p: float(arc_length(p)[-1])  # noqa: E731
+    out = {"vascsim": ln(vsim), "vmtk": ln(vmtk), "vmtk_smoothed": ln(vmtk_smoothed)}
+    out["rel_diff"] = out["vascsim"] / out["vmtk"] - 1.0
+    out["rel_diff_smoothed"] = out["vascsim"] / out["vmtk_smoothed"] - 1.0
+    out["by_scale"] = []
+    for sg in SCALES_M:
+        a, b = ln(low_pass(vsim, sg)), ln(low_pass(vmtk, sg))
+        row = {"sigma_m": sg, "vascsim": a, "vmtk": b, "rel_diff": a / b - 1.0}
+        if exact_m is not None:
+            row["vascsim_vs_exact"], row["vmtk_vs_exact"] = a / exact_m - 1.0, b / exact_m - 1.0
+        out["by_scale"].append(row)
+    fine = _resample(vmtk, 0.05e-3)
+    out["vmtk_zigzag_rms_m"] = float(np.sqrt(np.mean(np.sum((fine - low_pass(vmtk, 1e-3)) ** 2, axis=1))))
+    if exact_m is not None:
+        out["exact"] = exact_m
+        for k in ("vascsim", "vmtk", "vmtk_smoothed"):
+            out[f"{k}_vs_exact"] = out[k] / exact_m - 1.0
+    return out
+
+
+def _project(p, line):
+    """Arc length along ``line`` of the nearest point to each of p, and the distance to it (m)."""
+    s = arc_length(line)
+    a, b = line[:-1], line[1:]
+    ab = b - a
+    t = np.clip(np.einsum("pkj,kj->pk", p[:, None, :] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-30), 0, 1)
+    d = np.linalg.norm(p[:, None, :] - (a[None] + t[..., None] * ab[None]), axis=2)
+    k = d.argmin(axis=1)
+    i = np.arange(len(p))
+    return s[k] + t[i, k] * np.linalg.norm(ab[k], axis=1), d[i, k]
+
+
+def along_route(vsim, vmtk, stations: int = 10) -> dict:
+    """Where the lengths part: at equal fractions of VMTK's route, VMTK's arc length, vascsim's arc length at
+    the nearest point of its centreline, and their difference (m); the distances between the two start and the
+    two end points."""
+    s_m = arc_length(vmtk)
+    idx = np.unique(np.round(np.linspace(0, len(vmtk) - 1, stations + 1)).astype(int))
+    s_v, dev = _project(vmtk[idx], vsim)
+    return {"vmtk_s_m": s_m[idx].tolist(), "vascsim_s_m": s_v.tolist(), "diff_m": (s_v - s_m[idx]).tolist(),
+            "distance_m": dev.tolist(), "vascsim_beyond_vmtk_end_m": float(arc_length(vsim)[-1] - s_v[-1]),
+            "start_points_apart_m": float(np.linalg.norm(vsim[0] - vmtk[0])),
+            "end_points_apart_m": float(np.linalg.norm(vsim[-1] - vmtk[-1]))}
+
+
+def _prepare(path, units, start, end, vmtk_python, work: Path, stem: str):
+    """The repaired surface (outward normals) written in mm, VMTK run on it from opening start to end (the tree
+    to every other opening too). Returns (loaded, lumen, job, VMTK's output, VMTK seconds)."""
+    loaded = load_mesh(path, units=units)
     lumen = Lumen(loaded.mesh.vertices, loaded.mesh.faces, loaded.openings)
     mesh = loaded.mesh.copy()
     if lumen.orient():
         mesh.invert()
         lumen = Lumen(mesh.vertices, mesh.faces, loaded.openings, pitch_m=lumen.pitch)
         lumen.orient()
-    stl = work / (Path(name).stem + "_mm.stl")
+    stl = work / (stem + "_mm.stl")
     mm = mesh.copy()
     mm.vertices = mm.vertices * 1e3
     mm.export(stl)
@@ -84,13 +156,23 @@ def run_case(name, start, end, vmtk_python, work: Path):
     job = {"surface_stl_mm": str(stl), "source_mm": (ops[start].centroid_m * 1e3).tolist(),
            "target_mm": (ops[end].centroid_m * 1e3).tolist(), "inlet_mm": (ops[inlet].centroid_m * 1e3).tolist(),
            "others_mm": [(o.centroid_m * 1e3).tolist() for o in ops if o.index not in (start, end)],
-           "step_mm": 0.2, "clipped_vtp": str(work / (Path(name).stem + "_clipped.vtp"))}
-    jp, op = work / (Path(name).stem + "_job.json"), work / (Path(name).stem + "_vmtk.json")
+           "step_mm": 0.2, "clipped_vtp": str(work / (stem + "_clipped.vtp"))}
+    jp, op = work / (stem + "_job.json"), work / (stem + "_vmtk.json")
     jp.write_text(json.dumps(job))
     t0 = time.perf_counter()
-    subprocess.run([vmtk_python, str(SIDE), str(jp), str(op)], check=True, capture_output=True, text=True)
+    subprocess.run([vmtk_python, str(SIDE), str(jp), str(op)], check=True, capture_output=True, text=True,
+                   timeout=VMTK_TIMEOUT_S)
     vmtk_s = time.perf_counter() - t0
-    v = json.loads(op.read_text())
+    return loaded, lumen, job, json.loads(op.read_text()), vmtk_s
+
+
+def run_case(name, start, end, vmtk_python, work: Path):
+    path = MESH_DIR / name
+    t0 = time.perf_counter()
+    model = build_vessel(path, units="mm", start=start, end=end, segment_count=SEGMENTS)
+    build_s = time.perf_counter() - t0
+    loaded, lumen, job, v, vmtk_s = _prepare(path, "mm", start, end, vmtk_python, work, Path(name).stem)
+    ops = loaded.openings
     vp = np.array(v["points_mm"]) * 1e-3
     clipped = "clipped_section_area_mm2" in v
     reference = ("VMTK sections (vmtkcenterlinesections) of the branch-clipped surface" if clipped
@@ -129,7 +211,9 @@ def run_case(name, start, end, vmtk_python, work: Path):
         # VMTK runs from target to source
         vp, va, closed, wa, wclosed = vp[::-1], va[::-1], closed[::-1], wa[::-1], wclosed[::-1]
     vs = arc_length(vp)
-    smoothed_len = float(arc_length(np.array(v["smoothed_points_mm"]) * 1e-3)[-1])
+    vsm = np.array(v["smoothed_points_mm"]) * 1e-3
+    if np.linalg.norm(vsm[0] - vp[0]) > np.linalg.norm(vsm[-1] - vp[0]):
+        vsm = vsm[::-1]
     # a branch-clipped section is never wider than the whole surface's one (where it is, the clipped
     # surface's open cut gave a spurious contour): take the smaller
     va = np.where(wclosed & (wa > 0), np.minimum(va, wa), va)
@@ -153,10 +237,8 @@ def run_case(name, start, end, vmtk_python, work: Path):
     dev = _polyline_distance(model.centreline_m[::2], vp)
     res = {
         "route": [start, end], "build_s": build_s, "vmtk_s": vmtk_s,
-        "route_length_m": {"vascsim": model.route_length_m, "vmtk": float(vs[-1]),
-                           "rel_diff": model.route_length_m / float(vs[-1]) - 1.0,
-                           "vmtk_smoothed": smoothed_len,
-                           "rel_diff_smoothed": model.route_length_m / smoothed_len - 1.0},
+        "route_length_m": lengths(model.centreline_m, vp, vsm),
+        "length_along_route": along_route(model.centreline_m, vp),
         "segments": [{"index": i, "vascsim_radius_m": float(r_vsim[i]),
                       "vmtk_radius_m": None if not np.isfinite(r_vmtk[i]) else float(r_vmtk[i]),
                       "vmtk_whole_surface_radius_m": None if not np.isfinite(r_whole[i]) else float(r_whole[i]),
@@ -185,10 +267,56 @@ def run_case(name, start, end, vmtk_python, work: Path):
         "mean_within_2pct": abs(res["mean_radius_rel_diff"]) <= 0.02,
         "route_length_within_1pct": abs(res["route_length_m"]["rel_diff"]) <= 0.01,
         "route_length_within_1pct_of_smoothed_vmtk": abs(res["route_length_m"]["rel_diff_smoothed"]) <= 0.01,
+        "route_length_within_1pct_of_vmtk_at_1mm_low_pass": abs(res["route_length_m"]["by_scale"][1]["rel_diff"]) <= 0.01,
         "centreline_0p3mm_inside": res["vascsim_min_wall_distance_m"] >= 0.3e-3,
         "build_under_5s": build_s < 5.0,
     }
     return res
+
+
+def synth_meshes():
+    """Synthetic meshes of exact centreline length: (label, SynthVessel, route as (from, to) opening names)."""
+    from vascsim.geometry.synth import synth_bifurcation, synth_vessel
+
+    y = dict(lengths_m=(20e-3, 25e-3, 25e-3))
+    return [
+        ("curved tube r 3 mm, bend 25 mm, 64 per ring, 1 mm rings, irregular", synth_vessel("curved", ring_step_m=1e-3, irregular_seed=0), None),
+        ("curved tube r 3 mm, bend 25 mm, 10 per ring, 1.9 mm rings, irregular (carotid-like facets)",
+         synth_vessel("curved", ring_vertices=10, ring_step_m=1.9e-3, irregular_seed=1), None),
+        ("curved tube r 3 mm, bend 8 mm, 10 per ring, 1.9 mm rings, irregular",
+         synth_vessel("curved", ring_vertices=10, ring_step_m=1.9e-3, irregular_seed=2, bend_radius_m=8e-3), None),
+        ("Y parent 3 mm -> daughter 2.4 mm (30 deg), marching cubes 0.3 mm", synth_bifurcation(voxel_m=0.3e-3, **y),
+         ("parent", "daughter_1")),
+        ("Y parent 3 mm -> daughter 2.4 mm (30 deg), marching cubes 0.6 mm", synth_bifurcation(voxel_m=0.6e-3, **y),
+         ("parent", "daughter_1")),
+    ]
+
+
+def run_synth(label, sv, route, vmtk_python, work: Path, k: int):
+    """Both tools on a synthetic mesh (written in metres) against its exact centreline length."""
+    path = work / f"synth{k}.stl"
+    sv.trimesh().export(path)
+    ops = load_mesh(path, units="m").openings
+    ends = ((sv.centreline_m[0], sv.centreline_m[-1]) if route is None
+            else (sv.openings_m[route[0]], sv.openings_m[route[1]]))
+    a, b = (int(np.argmin([np.linalg.norm(o.centroid_m - e) for o in ops])) for e in ends)
+    t0 = time.perf_counter()
+    model = build_vessel(path, units="m", start=a, end=b, segment_count=SEGMENTS)
+    build_s = time.perf_counter() - t0
+    loaded, lumen, job, v, vmtk_s = _prepare(path, "m", a, b, vmtk_python, work, f"synth{k}")
+    vp = np.array(v["points_mm"]) * 1e-3
+    vsm = np.array(v["smoothed_points_mm"]) * 1e-3
+    if np.linalg.norm(vp[0] - ops[a].centroid_m) > np.linalg.norm(vp[-1] - ops[a].centroid_m):
+        vp = vp[::-1]
+    if np.linalg.norm(vsm[0] - vp[0]) > np.linalg.norm(vsm[-1] - vp[0]):
+        vsm = vsm[::-1]
+    exact = sv.centreline_m
+    return {"label": label, "openings": [a, b], "build_s": build_s, "vmtk_s": vmtk_s,
+            "mesh_median_edge_m": float(np.median(sv.trimesh().edges_unique_length)),
+            "route_length_m": lengths(model.centreline_m, vp, vsm, exact_m=sv.route_length_m),
+            "max_distance_to_exact_centreline_m": {"vascsim": float(_project(model.centreline_m, exact)[1].max()),
+                                                   "vmtk": float(_project(vp, exact)[1].max())},
+            "vascsim_min_wall_distance_m": model.build["lumen_check"]["min_wall_distance_m"]}
 
 
 def main():
@@ -212,13 +340,26 @@ def main():
                   f"wall >= {r['vascsim_min_wall_distance_m'] * 1e3:.2f} mm (VMTK's "
                   f"{r['vmtk_min_wall_distance_m'] * 1e3:.2f} mm), build {r['build_s']:.2f} s; "
                   f"pass {all(r['pass'].values())} {r['pass']}")
+            print("   length by low-pass width: " + ", ".join(
+                f"{b['sigma_m'] * 1e3:.1f} mm {b['rel_diff']:+.2%}" for b in r["route_length_m"]["by_scale"]))
+            al = r["length_along_route"]
+            print("   vascsim - VMTK arc length along the route (mm): " + " ".join(f"{x * 1e3:+.2f}" for x in al["diff_m"]))
             for sg in r["segments"]:
                 print(f"   {sg['index']:3d} vascsim {sg['vascsim_radius_m'] * 1e3:6.3f} mm  vmtk "
                       f"{(sg['vmtk_radius_m'] or float('nan')) * 1e3:6.3f} mm (whole surface "
                       f"{(sg['vmtk_whole_surface_radius_m'] or float('nan')) * 1e3:6.3f})  "
                       f"{(sg['rel_diff'] if sg['rel_diff'] is not None else float('nan')):+7.2%}"
                       f"{'  zone' if sg['bifurcation_zone'] else ''}")
-    write("vmtk_compare", {"vmtk_version": ver, "segments": SEGMENTS, "cases": res}, a.out)
+        synth = []
+        for k, (label, sv, route) in enumerate(synth_meshes()):
+            r = run_synth(label, sv, route, a.vmtk_python, Path(d), k)
+            synth.append(r)
+            L = r["route_length_m"]
+            print(f"{label}: exact {L['exact'] * 1e3:.2f} mm; vascsim {L['vascsim_vs_exact']:+.2%}, VMTK raw "
+                  f"{L['vmtk_vs_exact']:+.2%}, VMTK smoothed {L['vmtk_smoothed_vs_exact']:+.2%}; 1 mm low-pass: "
+                  f"vascsim {L['by_scale'][1]['vascsim_vs_exact']:+.2%}, VMTK {L['by_scale'][1]['vmtk_vs_exact']:+.2%}")
+    write("vmtk_compare", {"vmtk_version": ver, "segments": SEGMENTS, "cases": res, "synthetic_exact_length": synth},
+          a.out)
 
 
 if __name__ == "__main__":

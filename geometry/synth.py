@@ -99,8 +99,15 @@ def _profile(kind: str, s: np.ndarray, length: float) -> np.ndarray:
     raise AssertionError(kind)
 
 
-def synth_vessel(kind: str, ring_vertices: int = 64, seed: int = 7) -> SynthVessel:
-    """Build a synthetic vessel of ``kind`` (one of SYNTH_KINDS) with ``ring_vertices`` per ring."""
+def synth_vessel(kind: str, ring_vertices: int = 64, seed: int = 7, *, bend_radius_m: float | None = None,
+                 ring_step_m: float | None = None, irregular_seed: int | None = None) -> SynthVessel:
+    """Build a synthetic vessel of ``kind`` (one of SYNTH_KINDS) with ``ring_vertices`` per ring.
+
+    For ``curved`` only, any of the keywords builds the exact curve instead (two 15 mm legs and a half turn of
+    ``bend_radius_m``, default 25 mm, radius 3 mm): rings every ``ring_step_m`` (default 1 mm) of exact arc
+    length, their vertices on the exact tube; ``irregular_seed`` jitters the rings along the curve (up to a
+    quarter step) and turns each by a random angle, an irregular triangulation like a scanned mesh's. The truth
+    (``route_length_m`` = 30 mm + pi * bend radius) is the smooth curve's length."""
     if kind == "bifurcation":
         return synth_bifurcation()
     if kind not in SYNTH_KINDS:
@@ -108,6 +115,8 @@ def synth_vessel(kind: str, ring_vertices: int = 64, seed: int = 7) -> SynthVess
                          field="KIND")
     if ring_vertices < 8:
         raise InputError("need at least 8 vertices per ring", field="ring_vertices")
+    if kind == "curved" and (bend_radius_m is not None or ring_step_m is not None or irregular_seed is not None):
+        return _exact_curve(ring_vertices, bend_radius_m or 25e-3, ring_step_m or 1e-3, irregular_seed)
     if kind == "curved":
         leg, rc = 15e-3, 25e-3
         n_leg, n_arc = 16, 80
@@ -150,6 +159,42 @@ def synth_vessel(kind: str, ring_vertices: int = 64, seed: int = 7) -> SynthVess
     # (n, b, t) is right-handed, so (a0, a1, b1) winds outward
     faces = np.concatenate([np.stack([a0, a1, b1], -1).reshape(-1, 3), np.stack([a0, b1, b0], -1).reshape(-1, 3)])
     return SynthVessel(kind, verts.reshape(-1, 3), faces.astype(np.int64), s, radius, centre)
+
+
+def _tube_faces(k: int, m: int) -> np.ndarray:
+    idx = np.arange(k * m).reshape(k, m)
+    a0, a1 = idx[:-1], np.roll(idx[:-1], -1, axis=1)
+    b0, b1 = idx[1:], np.roll(idx[1:], -1, axis=1)
+    # (n, b, t) is right-handed, so (a0, a1, b1) winds outward
+    return np.concatenate([np.stack([a0, a1, b1], -1).reshape(-1, 3),
+                           np.stack([a0, b1, b0], -1).reshape(-1, 3)]).astype(np.int64)
+
+
+def _exact_curve(ring_vertices: int, rc: float, step: float, irregular_seed: int | None) -> SynthVessel:
+    """The curved tube on its exact centreline (see ``synth_vessel``): legs along y at x = 0 and x = 2 rc."""
+    if not (rc > 3.0e-3 and step > 0):
+        raise InputError("bend radius must exceed the 3 mm tube radius and the ring step be positive",
+                         field="bend_radius_m")
+    leg, r = 15e-3, 3.0e-3
+    total = 2 * leg + math.pi * rc
+    k = max(3, int(math.ceil(total / step)) + 1)
+    s = np.linspace(0.0, total, k)
+    rng = np.random.default_rng(irregular_seed) if irregular_seed is not None else None
+    if rng is not None:
+        s[1:-1] += rng.uniform(-0.25, 0.25, k - 2) * (total / (k - 1))
+    th = np.clip((s - leg) / rc, 0.0, math.pi)
+    on_arc = (s > leg) & (s < leg + math.pi * rc)
+    c = np.where(s[:, None] <= leg, np.stack([0 * s, s, 0 * s], 1),
+                 np.where(on_arc[:, None], np.stack([rc - rc * np.cos(th), leg + rc * np.sin(th), 0 * s], 1),
+                          np.stack([np.full_like(s, 2 * rc), leg - (s - leg - math.pi * rc), 0 * s], 1)))
+    t = np.stack([np.sin(th), np.cos(th), 0 * s], 1)       # exact unit tangent (legs: th = 0 and pi)
+    b = np.tile([0.0, 0.0, 1.0], (k, 1))
+    n = np.cross(b, t)                                      # (n, b, t) right-handed
+    phi = np.linspace(0.0, 2 * math.pi, ring_vertices, endpoint=False)[None, :]
+    if rng is not None:
+        phi = phi + rng.uniform(0.0, 2 * math.pi / ring_vertices, (k, 1))
+    verts = c[:, None, :] + r * (np.cos(phi)[..., None] * n[:, None, :] + np.sin(phi)[..., None] * b[:, None, :])
+    return SynthVessel("curved", verts.reshape(-1, 3), _tube_faces(k, ring_vertices), s, np.full(k, r), c)
 
 
 def bifurcation_sdf(x: np.ndarray, parent_radius_m: float, daughter_radii_m, angles_deg, lengths_m) -> np.ndarray:
