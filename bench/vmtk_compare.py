@@ -10,9 +10,14 @@ clipped to the route's branch groups (vmtkbranchextractor + vmtkbranchclipper on
 from the route's start to every other opening; a clipped section is taken no wider than the whole one). Both routes are cut into the same 30 equal fractions of their
 own length; a segment's radius is sqrt(mean closed section area / pi) (equal volume). A segment is in a
 bifurcation zone when it overlaps the stretch of the route within 1 mm of a VMTK bifurcation group (blanked).
-Route lengths are compared with VMTK's raw centreline and with it after vmtkcenterlinesmoothing at its
-defaults (the raw Voronoi path zigzags at the resampling step, which adds length). Writes
-bench/results/vmtk_compare.json.
+Route lengths are compared with VMTK's raw centreline, with it after vmtkcenterlinesmoothing at its defaults,
+and with both centrelines after the same Gaussian low-pass (ends fixed) at 0.5-3 mm; the difference is traced
+along the route (``length_along_route``). Which tool's length is right is checked on synthetic meshes of exact
+centreline length through the same path (``synthetic_exact_length``: faceted, rough and tightly bent tubes, Y
+bifurcations) and on the bundled meshes after a Taubin smoothing of the surface with the openings fixed
+(``smoothed_surface``: how much of each length is facet-scale roughness). Writes
+bench/results/vmtk_compare.json (about 4 minutes on 2 cores). VMTK's Delaunay step stalls on tubes with many
+co-circular vertices per ring (64), so the synthetic tubes have 10 (as coarse as the carotid's facets).
 """
 
 from __future__ import annotations
@@ -237,6 +242,8 @@ def run_case(name, start, end, vmtk_python, work: Path):
     dev = _polyline_distance(model.centreline_m[::2], vp)
     res = {
         "route": [start, end], "build_s": build_s, "vmtk_s": vmtk_s,
+        "mesh_median_edge_m": float(np.median(loaded.mesh.edges_unique_length)),
+        "surface_roughness_m": surface_roughness(loaded.mesh),
         "route_length_m": lengths(model.centreline_m, vp, vsm),
         "length_along_route": along_route(model.centreline_m, vp),
         "segments": [{"index": i, "vascsim_radius_m": float(r_vsim[i]),
@@ -267,7 +274,8 @@ def run_case(name, start, end, vmtk_python, work: Path):
         "mean_within_2pct": abs(res["mean_radius_rel_diff"]) <= 0.02,
         "route_length_within_1pct": abs(res["route_length_m"]["rel_diff"]) <= 0.01,
         "route_length_within_1pct_of_smoothed_vmtk": abs(res["route_length_m"]["rel_diff_smoothed"]) <= 0.01,
-        "route_length_within_1pct_of_vmtk_at_1mm_low_pass": abs(res["route_length_m"]["by_scale"][1]["rel_diff"]) <= 0.01,
+        "route_length_within_1pct_of_vmtk_at_1mm_low_pass":
+            abs(res["route_length_m"]["by_scale"][1]["rel_diff"]) <= 0.01,
         "centreline_0p3mm_inside": res["vascsim_min_wall_distance_m"] >= 0.3e-3,
         "build_under_5s": build_s < 5.0,
     }
@@ -279,17 +287,40 @@ def synth_meshes():
     from vascsim.geometry.synth import synth_bifurcation, synth_vessel
 
     y = dict(lengths_m=(20e-3, 25e-3, 25e-3))
+    coarse = dict(ring_vertices=10, ring_step_m=1.9e-3)     # the carotid's median edge is 1.87 mm
     return [
-        ("curved tube r 3 mm, bend 25 mm, 64 per ring, 1 mm rings, irregular", synth_vessel("curved", ring_step_m=1e-3, irregular_seed=0), None),
         ("curved tube r 3 mm, bend 25 mm, 10 per ring, 1.9 mm rings, irregular (carotid-like facets)",
-         synth_vessel("curved", ring_vertices=10, ring_step_m=1.9e-3, irregular_seed=1), None),
+         synth_vessel("curved", irregular_seed=1, **coarse), None),
         ("curved tube r 3 mm, bend 8 mm, 10 per ring, 1.9 mm rings, irregular",
-         synth_vessel("curved", ring_vertices=10, ring_step_m=1.9e-3, irregular_seed=2, bend_radius_m=8e-3), None),
+         synth_vessel("curved", irregular_seed=2, bend_radius_m=8e-3, **coarse), None),
+        ("curved tube r 3 mm, bend 25 mm, 1.9 mm facets, rough: 0.2 mm radial noise (the carotid's roughness)",
+         synth_vessel("curved", irregular_seed=1, radial_noise_m=0.2e-3, **coarse), None),
+        ("curved tube r 3 mm, bend 25 mm, 1.9 mm facets, rough: 0.3 mm radial noise",
+         synth_vessel("curved", irregular_seed=1, radial_noise_m=0.3e-3, **coarse), None),
+        ("curved tube r 3 mm, bend 8 mm, 1.9 mm facets, rough: 0.2 mm radial noise",
+         synth_vessel("curved", irregular_seed=2, bend_radius_m=8e-3, radial_noise_m=0.2e-3, **coarse), None),
         ("Y parent 3 mm -> daughter 2.4 mm (30 deg), marching cubes 0.3 mm", synth_bifurcation(voxel_m=0.3e-3, **y),
          ("parent", "daughter_1")),
         ("Y parent 3 mm -> daughter 2.4 mm (30 deg), marching cubes 0.6 mm", synth_bifurcation(voxel_m=0.6e-3, **y),
          ("parent", "daughter_1")),
     ]
+
+
+def surface_roughness(mesh) -> float:
+    """Standard deviation (m) over the interior vertices of the normal component of the umbrella vector (mean of
+    the neighbours minus the vertex): a facet-scale roughness index. It also holds the smooth curvature's part
+    (0.10 mm on the noise-free 1.9 mm-faceted tube of radius 3 mm), so compare meshes of like facet size."""
+    import trimesh
+
+    m = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)
+    edges = m.edges_sorted
+    _, inv, cnt = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+    boundary = np.zeros(len(m.vertices), dtype=bool)
+    boundary[edges[cnt[inv.ravel()] == 1].ravel()] = True
+    vn = m.vertex_normals
+    val = [float((m.vertices[nb].mean(axis=0) - m.vertices[i]) @ vn[i])
+           for i, nb in enumerate(m.vertex_neighbors) if nb and not boundary[i]]
+    return float(np.std(val))
 
 
 def run_synth(label, sv, route, vmtk_python, work: Path, k: int):
@@ -313,9 +344,60 @@ def run_synth(label, sv, route, vmtk_python, work: Path, k: int):
     exact = sv.centreline_m
     return {"label": label, "openings": [a, b], "build_s": build_s, "vmtk_s": vmtk_s,
             "mesh_median_edge_m": float(np.median(sv.trimesh().edges_unique_length)),
+            "surface_roughness_m": surface_roughness(sv.trimesh()),
             "route_length_m": lengths(model.centreline_m, vp, vsm, exact_m=sv.route_length_m),
             "max_distance_to_exact_centreline_m": {"vascsim": float(_project(model.centreline_m, exact)[1].max()),
                                                    "vmtk": float(_project(vp, exact)[1].max())},
+            "vascsim_min_wall_distance_m": model.build["lumen_check"]["min_wall_distance_m"]}
+
+
+def taubin_pinned(mesh, passes: int, lam: float = 0.5, mu: float = -0.53):
+    """The mesh after ``passes`` Taubin (lambda | mu) smoothing passes, equal weights, boundary (opening) vertices
+    fixed: removes facet-scale roughness without shrinking the lumen or moving the openings."""
+    import trimesh
+    from trimesh.smoothing import laplacian_calculation
+
+    lap = laplacian_calculation(mesh, equal_weight=True)
+    edges = mesh.edges_sorted
+    _, inv, cnt = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+    fixed = np.zeros(len(mesh.vertices), dtype=bool)
+    fixed[edges[cnt[inv.ravel()] == 1].ravel()] = True
+    v = np.array(mesh.vertices, dtype=np.float64)
+    for _ in range(passes):
+        for f in (lam, mu):
+            d = lap.dot(v) - v
+            d[fixed] = 0.0
+            v = v + f * d
+    return trimesh.Trimesh(v, mesh.faces, process=False)
+
+
+SMOOTHED_SURFACE_PASSES = (3, 10)
+
+
+def run_smoothed_surface(name, start, end, passes, vmtk_python, work: Path):
+    """Both tools on the bundled mesh after ``taubin_pinned``: how much of each route length is the surface's
+    roughness."""
+    first = load_mesh(MESH_DIR / name, units="mm")
+    base = first.mesh
+    sm = taubin_pinned(base, passes)
+    path = work / f"{Path(name).stem}_taubin{passes}.stl"
+    sm.export(path)
+    # the openings keep their rims, but equal-sized ones may be numbered differently: match them by centre
+    ops = load_mesh(path, units="m").openings
+    start, end = (int(np.argmin([np.linalg.norm(o.centroid_m - first.openings[k].centroid_m) for o in ops]))
+                  for k in (start, end))
+    model = build_vessel(path, units="m", start=start, end=end, segment_count=SEGMENTS)
+    loaded, lumen, job, v, vmtk_s = _prepare(path, "m", start, end, vmtk_python, work, path.stem)
+    ops = loaded.openings
+    vp = np.array(v["points_mm"]) * 1e-3
+    vsm = np.array(v["smoothed_points_mm"]) * 1e-3
+    if np.linalg.norm(vp[0] - ops[start].centroid_m) > np.linalg.norm(vp[-1] - ops[start].centroid_m):
+        vp = vp[::-1]
+    if np.linalg.norm(vsm[0] - vp[0]) > np.linalg.norm(vsm[-1] - vp[0]):
+        vsm = vsm[::-1]
+    return {"taubin_passes": passes, "median_vertex_move_m": float(np.median(np.linalg.norm(sm.vertices - base.vertices,
+                                                                                             axis=1))),
+            "surface_roughness_m": surface_roughness(sm), "route_length_m": lengths(model.centreline_m, vp, vsm),
             "vascsim_min_wall_distance_m": model.build["lumen_check"]["min_wall_distance_m"]}
 
 
@@ -333,6 +415,15 @@ def main():
         for name, s, e in CASES:
             r = run_case(name, s, e, a.vmtk_python, Path(d))
             res[f"{name} {s}->{e}"] = r
+            r["smoothed_surface"] = []
+            for n in SMOOTHED_SURFACE_PASSES:
+                q = run_smoothed_surface(name, s, e, n, a.vmtk_python, Path(d))
+                r["smoothed_surface"].append(q)
+                L = q["route_length_m"]
+                print(f"   surface Taubin-smoothed ({n} passes, openings fixed; vertices moved "
+                      f"{q['median_vertex_move_m'] * 1e3:.2f} mm median, roughness {r['surface_roughness_m'] * 1e3:.3f}"
+                      f" -> {q['surface_roughness_m'] * 1e3:.3f} mm): vascsim {L['vascsim'] * 1e3:.2f} mm, VMTK raw "
+                      f"{L['vmtk'] * 1e3:.2f} mm ({L['rel_diff']:+.2%}), smoothed {L['rel_diff_smoothed']:+.2%}")
             print(f"{name} {s}->{e}: length {r['route_length_m']['rel_diff']:+.2%} (smoothed VMTK "
                   f"{r['route_length_m']['rel_diff_smoothed']:+.2%}), radii outside zones "
                   f"max {r['max_abs_rel_diff_outside_zones']:.1%}, inside "
@@ -343,7 +434,8 @@ def main():
             print("   length by low-pass width: " + ", ".join(
                 f"{b['sigma_m'] * 1e3:.1f} mm {b['rel_diff']:+.2%}" for b in r["route_length_m"]["by_scale"]))
             al = r["length_along_route"]
-            print("   vascsim - VMTK arc length along the route (mm): " + " ".join(f"{x * 1e3:+.2f}" for x in al["diff_m"]))
+            print("   vascsim - VMTK arc length along the route (mm): "
+                  + " ".join(f"{x * 1e3:+.2f}" for x in al["diff_m"]))
             for sg in r["segments"]:
                 print(f"   {sg['index']:3d} vascsim {sg['vascsim_radius_m'] * 1e3:6.3f} mm  vmtk "
                       f"{(sg['vmtk_radius_m'] or float('nan')) * 1e3:6.3f} mm (whole surface "

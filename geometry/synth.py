@@ -100,14 +100,17 @@ def _profile(kind: str, s: np.ndarray, length: float) -> np.ndarray:
 
 
 def synth_vessel(kind: str, ring_vertices: int = 64, seed: int = 7, *, bend_radius_m: float | None = None,
-                 ring_step_m: float | None = None, irregular_seed: int | None = None) -> SynthVessel:
+                 ring_step_m: float | None = None, irregular_seed: int | None = None,
+                 radial_noise_m: float = 0.0) -> SynthVessel:
     """Build a synthetic vessel of ``kind`` (one of SYNTH_KINDS) with ``ring_vertices`` per ring.
 
     For ``curved`` only, any of the keywords builds the exact curve instead (two 15 mm legs and a half turn of
     ``bend_radius_m``, default 25 mm, radius 3 mm): rings every ``ring_step_m`` (default 1 mm) of exact arc
     length, their vertices on the exact tube; ``irregular_seed`` jitters the rings along the curve (up to a
-    quarter step) and turns each by a random angle, an irregular triangulation like a scanned mesh's. The truth
-    (``route_length_m`` = 30 mm + pi * bend radius) is the smooth curve's length."""
+    quarter step) and turns each by a random angle, an irregular triangulation like a scanned mesh's;
+    ``radial_noise_m`` moves each vertex off the tube along its radius by a normal deviate of that standard
+    deviation (a rough surface; the end rings stay exact). The truth (``route_length_m`` = 30 mm + pi * bend
+    radius) is the smooth curve's length."""
     if kind == "bifurcation":
         return synth_bifurcation()
     if kind not in SYNTH_KINDS:
@@ -115,8 +118,10 @@ def synth_vessel(kind: str, ring_vertices: int = 64, seed: int = 7, *, bend_radi
                          field="KIND")
     if ring_vertices < 8:
         raise InputError("need at least 8 vertices per ring", field="ring_vertices")
-    if kind == "curved" and (bend_radius_m is not None or ring_step_m is not None or irregular_seed is not None):
-        return _exact_curve(ring_vertices, bend_radius_m or 25e-3, ring_step_m or 1e-3, irregular_seed)
+    if kind == "curved" and (bend_radius_m is not None or ring_step_m is not None or irregular_seed is not None
+                             or radial_noise_m):
+        return _exact_curve(ring_vertices, bend_radius_m or 25e-3, ring_step_m or 1e-3, irregular_seed,
+                            radial_noise_m)
     if kind == "curved":
         leg, rc = 15e-3, 25e-3
         n_leg, n_arc = 16, 80
@@ -170,7 +175,8 @@ def _tube_faces(k: int, m: int) -> np.ndarray:
                            np.stack([a0, b1, b0], -1).reshape(-1, 3)]).astype(np.int64)
 
 
-def _exact_curve(ring_vertices: int, rc: float, step: float, irregular_seed: int | None) -> SynthVessel:
+def _exact_curve(ring_vertices: int, rc: float, step: float, irregular_seed: int | None,
+                 radial_noise_m: float = 0.0) -> SynthVessel:
     """The curved tube on its exact centreline (see ``synth_vessel``): legs along y at x = 0 and x = 2 rc."""
     if not (rc > 3.0e-3 and step > 0):
         raise InputError("bend radius must exceed the 3 mm tube radius and the ring step be positive",
@@ -193,7 +199,13 @@ def _exact_curve(ring_vertices: int, rc: float, step: float, irregular_seed: int
     phi = np.linspace(0.0, 2 * math.pi, ring_vertices, endpoint=False)[None, :]
     if rng is not None:
         phi = phi + rng.uniform(0.0, 2 * math.pi / ring_vertices, (k, 1))
-    verts = c[:, None, :] + r * (np.cos(phi)[..., None] * n[:, None, :] + np.sin(phi)[..., None] * b[:, None, :])
+    radial = np.full((k, ring_vertices), r)
+    if radial_noise_m:
+        noise = np.random.default_rng(irregular_seed).normal(0.0, radial_noise_m, radial.shape)
+        noise[[0, -1]] = 0.0
+        radial = radial + noise
+    verts = c[:, None, :] + radial[..., None] * (np.cos(phi)[..., None] * n[:, None, :]
+                                                 + np.sin(phi)[..., None] * b[:, None, :])
     return SynthVessel("curved", verts.reshape(-1, 3), _tube_faces(k, ring_vertices), s, np.full(k, r), c)
 
 

@@ -137,6 +137,36 @@ def test_default_route_starts_at_the_inlet():
     assert pick_inlet(loaded) == 0     # the widest
 
 
+@pytest.mark.parametrize("bend_mm, noise_mm", [(25, 0.0), (8, 0.0), (8, 0.2)])
+def test_route_length_of_faceted_curved_tubes_is_the_exact_length(tmp_path, bend_mm, noise_mm):
+    # coarse irregular facets like the carotid's (10 per ring, 1.9 mm rings), a tight bend (8 mm for a 3 mm
+    # lumen), a rough surface: the route is the smooth curve's length within 0.5% (-0.4% at worst measured;
+    # without the re-centring passes it is -1.2%), and it runs from one opening's centre to the other's
+    import math
+
+    sv = synth_vessel("curved", ring_vertices=10, ring_step_m=1.9e-3, irregular_seed=2,
+                      bend_radius_m=bend_mm * 1e-3, radial_noise_m=noise_mm * 1e-3)
+    assert sv.route_length_m == pytest.approx(30e-3 + math.pi * bend_mm * 1e-3, rel=1e-12)
+    if noise_mm == 0:   # the vertices lie on the exact tube
+        from scipy.spatial import cKDTree
+
+        rc, th = bend_mm * 1e-3, np.linspace(0, math.pi, 20001)
+        leg = np.linspace(0, 15e-3, 2001)
+        c = np.concatenate([np.stack([0 * leg, leg, 0 * leg], 1),
+                            np.stack([rc - rc * np.cos(th), 15e-3 + rc * np.sin(th), 0 * th], 1),
+                            np.stack([0 * leg + 2 * rc, leg, 0 * leg], 1)])
+
+        d, _ = cKDTree(c).query(sv.vertices_m)
+        assert np.all(np.abs(d - 3e-3) < 0.02e-3)
+    p = tmp_path / "c.stl"
+    sv.trimesh().export(p)
+    ops = load_mesh(p, units="m").openings
+    a = int(np.argmin([np.linalg.norm(o.centroid_m - sv.centreline_m[0]) for o in ops]))
+    m = build_vessel(p, units="m", start=a, end=1 - a, segment_count=10)
+    assert m.route_length_m == pytest.approx(sv.route_length_m, rel=0.005)
+    np.testing.assert_allclose(m.centreline_m[[0, -1]], sv.centreline_m[[0, -1]], atol=0.05e-3)
+
+
 @pytest.fixture(scope="module")
 def yshape(tmp_path_factory):
     from vascsim.geometry.synth import synth_bifurcation
@@ -159,7 +189,7 @@ def test_synthetic_bifurcation_radii_within_one_percent_outside_the_carina(yshap
     np.testing.assert_allclose(m.segment_radius_m[out], truth[out], rtol=0.01)
     # inside the zone: the route's own lumen, not the two branches together (within 15%)
     np.testing.assert_allclose(m.segment_radius_m[~out], truth[~out], rtol=0.15)
-    assert m.route_length_m == pytest.approx(sv.route_length_m, rel=0.01)
+    assert m.route_length_m == pytest.approx(sv.route_length_m, rel=0.005)   # -0.3% (bench/vmtk_compare.py)
     assert m.build["lumen_check"]["min_wall_distance_m"] > 0.3e-3
     (j,) = m.route["junctions"]
     assert abs(j["depth_m"] - 20e-3) < 3e-3
