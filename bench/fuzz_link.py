@@ -24,7 +24,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-LENGTHS = {0x01: 16, 0x02: 12, 0x10: 32, 0x11: 8, 0x12: 8, 0x13: 20}
+LENGTHS = {0x01: 16, 0x02: 12, 0x10: 32, 0x11: 8, 0x12: 8, 0x13: 32}
 KEY = bytes(range(32))
 
 

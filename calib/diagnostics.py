@@ -52,7 +52,7 @@ def runs_test(r: np.ndarray, mask: np.ndarray) -> dict:
         R += 1 + int(np.count_nonzero(s[1:] != s[:-1]))
         E += 1 + 2 * n1 * n2 / n
         V += 2 * n1 * n2 * (2 * n1 * n2 - n) / (n * n * (n - 1))
-    z = (R - E) / math.sqrt(V) if V > 0 else math.nan
+    z = (R - E) / math.sqrt(V) if V > 0 else None   # None: no insertion has residuals of both signs
     return {"runs": R, "expected": E, "z": z}
 
 
@@ -85,8 +85,9 @@ def diagnose(problem, res, J) -> dict:
     # 2. runs of residual signs per insertion, lag-1 autocorrelation
     rt = runs_test(r, m)
     out["runs"] = rt
-    out["lag1_autocorrelation"] = float(np.corrcoef(r[:-1], r[1:])[0, 1]) if n > 3 else math.nan
-    if math.isfinite(rt["z"]) and rt["z"] < -Z_FLAG:
+    out["lag1_autocorrelation"] = (float(np.corrcoef(r[:-1], r[1:])[0, 1])
+                                   if n > 3 and np.std(r[:-1]) > 0 and np.std(r[1:]) > 0 else None)
+    if rt["z"] is not None and rt["z"] < -Z_FLAG:
         flags.append(f"residuals keep their sign in long runs (runs test z = {rt['z']:.1f}): structure the model "
                      "does not explain; the intervals are too narrow")
     # 3. structure against depth: residual means in bins of depth (quarter segments) and motion direction
@@ -183,10 +184,11 @@ def diagnose(problem, res, J) -> dict:
                              "the physical force in N? (a recording of the rendered force, with a haptic gain, is not)")
             if not flags:
                 flags.append(f"the recorded force spans {ratio:.3g} times the nominal model's")
-    # a recording of the model's own output (e.g. `serve --record`: force_N is the model force) fits to
-    # round-off: structure at that level is arithmetic, not misfit
+    # a recording of the model's own output (`serve --record`, or `console --record` through float32 on the
+    # wire: force_N is the model force) fits to round-off: structure at that level is arithmetic, not misfit. No
+    # force sensor resolves a part per million of its signal's RMS.
     rms = float(np.sqrt(np.mean(problem.measured ** 2))) if problem.measured.size else 0.0
-    if rms > 0 and res.residual_std_N < 1e-9 * rms:
+    if rms > 0 and res.residual_std_N < 1e-6 * rms:
         out["round_off_fit"] = True
         out["note"] = (f"the residuals are at round-off ({res.residual_std_N / rms:.1e} of the RMS force): the data "
                        "are a model's own output (e.g. `serve --record`), not a measurement; the estimates "

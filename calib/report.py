@@ -181,6 +181,11 @@ def inputs_block(pb: Problem, out_dir, model_path=None, vessel_path=None, params
     return doc
 
 
+def _num(x, fmt: str) -> str:
+    """A statistic for the text, 'n/a' where it does not exist (None or not finite)."""
+    return format(x, fmt) if isinstance(x, (int, float)) and np.isfinite(x) else "n/a"
+
+
 def write_report(pb: Problem, res: FitResult, model: CalibratedModel, out_dir, truth: dict | None = None, *,
                  model_path=None, vessel_path=None, params_path=None) -> Path:
     """report.md, report.json and the plots (calib/plots.py's write_plots where present). ``model_path``,
@@ -195,7 +200,8 @@ def write_report(pb: Problem, res: FitResult, model: CalibratedModel, out_dir, t
 
     plots = [Path(p).name for p in write_plots(pb, res, out, truth=truth)]
     r = res.residuals if res.residuals is not None else np.zeros(1)
-    lag1 = float(np.corrcoef(r[:-1], r[1:])[0, 1]) if len(r) > 3 else float("nan")
+    lag1 = (float(np.corrcoef(r[:-1], r[1:])[0, 1])
+            if len(r) > 3 and np.std(r[:-1]) > 0 and np.std(r[1:]) > 0 else None)   # None: residuals all 0
     base = baseline_errors(pb, res, truth) if truth is not None else None
     summary = {"fit": model.fit, "residual_lag1_autocorrelation": lag1, "plots": plots, "trace": res.trace,
                "inputs": inputs_block(pb, out, model_path, vessel_path, params_path)}
@@ -213,7 +219,7 @@ def write_report(pb: Problem, res: FitResult, model: CalibratedModel, out_dir, t
              f"- condition number of the scaled J^T J of the kept parameters: {res.condition_number:.3g}",
              f"- noise: {dg.get('noise_source', '?')}, {dg.get('noise_declared_N') or dg.get('noise_estimated_N'):.3g} N; "
              f"residual sd / noise {dg.get('residual_sd_over_noise', float('nan')):.3f}; runs test z "
-             f"{dg.get('runs', {}).get('z', float('nan')):.2f}; lag-1 autocorrelation {lag1:.3f}; depth structure "
+             f"{_num(dg.get('runs', {}).get('z'), '.2f')}; lag-1 autocorrelation {_num(lag1, '.3f')}; depth structure "
              f"p = {dg.get('depth_structure', {}).get('p_value', float('nan')):.3g}"]
     if res.start_spread.get("start_losses_N2"):
         lines.append(f"- multi-start: best start losses {', '.join(f'{x:.4g}' for x in res.start_spread['start_losses_N2'])} N^2")

@@ -123,13 +123,17 @@ class VirtualConsole:
         self._row_of: dict[int, list] = {}
         if record:
             self.writer = SessionWriter(record, ["time_s", "depth_m", "angle_rad", "velocity_m_s", "force_N",
-                                                 "drag_N", "shear_N", "contact_N", "flags", "rendered_force_N",
-                                                 "sensor_force_N", "coil_current_A", "watchdog"],
+                                                 "drag_N", "shear_N", "contact_N", "flags", "hand_depth_m",
+                                                 "rendered_force_N", "sensor_force_N", "coil_current_A",
+                                                 "watchdog"],
                                         {"source": "vascsim console", "sample_rate_hz": f"{self.p.frame_rate_hz:g}",
                                          "sensor_force_noise_N": f"{sensor_noise_N:g}",
                                          "sensor_force_offset_N": f"{sensor_offset_N:g}",
-                                         "force_N": "physical model force at the catheter for this row's STATE "
+                                         "force_N": "model force at the catheter for this row's STATE "
                                                     "(the host's FORCE_DETAIL; what vascsim calibrate fits)",
+                                         "depth_m": "depth the host computed the force at (encoder counts)",
+                                         "velocity_m_s": "the host's filtered velocity behind the force",
+                                         "hand_depth_m": "the console's own catheter depth (before the encoder)",
                                          "flags": "bit0: beyond the vessel's route (end stop)",
                                          "rendered_force_N": "force the coil renders into the hand at this tick",
                                          "sensor_force_N": "handle force sensor model: rendered + offset + noise"},
@@ -170,8 +174,8 @@ class VirtualConsole:
             if on_tick is not None:
                 on_tick(self, k, t)
             if self.writer is not None:   # registered before sending: the host's detail may come back at once
-                item = [st.seq, st.ctr, [t, depth, angle, vel, None, None, None, None, None, None, None, None, None],
-                        False]
+                item = [st.seq, st.ctr, [t, None, angle, None, None, None, None, None, None, depth, None, None, None,
+                                         None], False]
                 self._rows.append(item)
                 self._row_of[st.seq] = item
             self.tr.send(st)
@@ -189,7 +193,7 @@ class VirtualConsole:
             sensed = feel + self.offset + (self.rng.normal(0, self.noise) if self.noise > 0 else 0.0)
             self.trace.append((t, depth, out.current_A, out.watchdog))
             if self.writer is not None:
-                item[2][9:13] = [feel, sensed, out.current_A, int(out.watchdog)]
+                item[2][10:14] = [feel, sensed, out.current_A, int(out.watchdog)]
                 self._flush_rows()
             if stop_host_at_s is not None and t >= stop_host_at_s and self.log.zero_after_stop_s is None \
                     and abs(out.current_A) == 0.0 and self.coil.last_valid_s is not None:
@@ -222,11 +226,13 @@ class VirtualConsole:
         if item is None or item[3] or (self.keyed and item[1] != msg.ctr):
             self.log.unsolicited += 1
             return
-        vals = (msg.force_N, msg.drag_N, msg.shear_N, msg.contact_N)
+        vals = (msg.force_N, msg.drag_N, msg.shear_N, msg.contact_N, msg.depth_m, msg.velocity_m_s)
         if not all(math.isfinite(v) and abs(v) < 1e6 for v in vals):
             self.log.corrupt += 1
             return
-        item[2][4:9] = [*vals, msg.flags & 1]
+        row = item[2]
+        row[1], row[3] = msg.depth_m, msg.velocity_m_s
+        row[4:9] = [*vals[:4], msg.flags & 1]
         item[3] = True
 
     def _flush_rows(self, final: bool = False) -> None:

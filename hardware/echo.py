@@ -40,5 +40,5 @@ class EchoHost:
                 elif isinstance(msg, State) and not self.paused:
                     self.tr.send(Force(FORCE_ENABLED, msg.seq, self.force_N, int(self.force_N / 2.0 * 1000)), addr)
                     if addr in self.detail_to:
-                        self.tr.send(ForceDetail(0, msg.seq, self.force_N, self.force_N, 0.0, 0.0), addr)
+                        self.tr.send(ForceDetail(0, msg.seq, self.force_N, self.force_N, 0.0, 0.0, 0.0, 0.0), addr)
                     self.answered += 1

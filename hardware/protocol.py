@@ -210,27 +210,30 @@ class Heartbeat:
 
 @dataclass(frozen=True)
 class ForceDetail:
-    """Host -> console after each FORCE, only to a console whose HELLO asked for it (it records), 20 bytes: the
-    physical model force at the catheter behind that FORCE and its parts (N), before any haptic gain or limit."""
+    """Host -> console after each FORCE, only to a console whose HELLO asked for it (it records), 32 bytes: the
+    model force behind that FORCE and its parts (N), before any haptic gain or limit, and the depth (m) and
+    velocity (m/s) the host computed it at (the encoder's depth; the host's filtered velocity)."""
 
     flags: int          # bit0: the catheter is beyond the vessel's route (the force is then the end stop's)
     seq: int            # the STATE answered (the same as its FORCE)
-    force_N: float      # physical force: drag + shear + contact, N
+    force_N: float      # model force: drag + shear + contact (+ the model's fitted sensor offset), N
     drag_N: float
     shear_N: float
     contact_N: float
+    depth_m: float
+    velocity_m_s: float
     ctr: int = field(default=0, compare=False, repr=False, kw_only=True)  # keyed: the answered STATE's ctr
-    FMT = struct.Struct("<BBHffff")
+    FMT = struct.Struct("<BBHffffdf")  # depth in binary64: the force is a steep function of it in contact
     TYPE = T_FORCE_DETAIL
 
     def pack(self) -> bytes:
         return self.FMT.pack(T_FORCE_DETAIL, self.flags & 0xFF, self.seq & 0xFFFF, self.force_N, self.drag_N,
-                             self.shear_N, self.contact_N)
+                             self.shear_N, self.contact_N, self.depth_m, self.velocity_m_s)
 
     @classmethod
     def unpack(cls, p: bytes, ctr: int = 0) -> "ForceDetail":
-        _, fl, seq, f, d, sh, c = cls.FMT.unpack(p)
-        return cls(fl, seq, f, d, sh, c, ctr=ctr)
+        _, fl, seq, f, d, sh, c, x, v = cls.FMT.unpack(p)
+        return cls(fl, seq, f, d, sh, c, x, v, ctr=ctr)
 
 
 FRAME_TYPES = {c.TYPE: c for c in (State, Force, Hello, Error, Heartbeat, ForceDetail)}

@@ -405,8 +405,8 @@ class Server:
         ma = int(round(ima if ma > ima else (-ima if ma < -ima else ma)))
         self.tr.send(Force(flags, st.seq, out, ma, ctr=st.ctr), addr)
         if self.detail:
-            self.tr.send(ForceDetail(1 if fl & OUT_OF_VESSEL else 0, st.seq, phys, drag, shear, contact, ctr=st.ctr),
-                         addr)
+            self.tr.send(ForceDetail(1 if fl & OUT_OF_VESSEL else 0, st.seq, phys, drag, shear, contact, depth, v,
+                                     ctr=st.ctr), addr)
         s.frames += 1
         s.latency_us.add((time.perf_counter() - t_recv) * 1e6)
         self.latest = (self.time_s, depth, drag, shear, contact, out)  # one tuple store: no locking needed

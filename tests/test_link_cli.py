@@ -123,11 +123,13 @@ def test_served_recording_has_physical_and_rendered_force(paper_vessel, tmp_path
     # the rendered force and the sensor reading in their own columns
     c = read_session(tmp_path / "con.csv")
     assert log.recorded == len(c.depth_m) >= 450 and log.recorded + log.unrecorded == log.sent
-    served = dict(zip(np.round(s.depth_m, 9), s.force_N))
-    pairs = [(f, served[d]) for d, f in zip(np.round(c.depth_m, 9), c.force_N) if d in served]
-    assert len(pairs) >= 400
-    got, want = np.array(pairs).T
+    served = {round(t, 6): (d, v, f) for t, d, v, f in zip(s.time_s, s.depth_m, s.velocity_m_s, s.force_N)}
+    pairs = [(row, served[round(t, 6)]) for t, *row in zip(c.time_s, c.depth_m, c.velocity_m_s, c.force_N)
+             if round(t, 6) in served]
+    assert len(pairs) >= 400     # the same frames: the same depth, velocity and force (float32 on the wire)
+    got, want = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
     assert got == pytest.approx(want, rel=1e-6, abs=1e-9)
+    assert np.abs(c.extra["hand_depth_m"] - c.depth_m).max() < 1e-5          # the encoder's quantisation
     assert abs(c.extra["rendered_force_N"]).max() > 50 * abs(c.force_N).max()
     assert np.std(c.extra["sensor_force_N"] - c.extra["rendered_force_N"]) > 0.001
 
