@@ -8,6 +8,8 @@ Scenarios (each over --seeds seeds, default `calibrate` settings: --fit auto, 8 
   shear_clear tip clear of the wall (blood-flow forces only), shear coefficient 1.5x: must be flagged
   shear_u40   as shear, fitted with --shear-uncertainty 0.4 (the shear coefficient's uncertainty propagated)
   physical    physical mode, defaults plus the offset
+  unmodelled  tip clear in the model, but the data's tip touches the wall softly (about 9% of the samples, peak
+              about 3 noise sd): a small unmodelled contact
 Per scenario: converged fits, coverage of the 95% intervals of the parameters called identifiable, any such
 interval wider than a factor 10, calibrated vs nominal radius RMS error, misfit flags, seconds per fit.
 """
@@ -37,7 +39,12 @@ from vascsim.core.vessel import VesselModel  # noqa: E402
 from vascsim.geometry.synth import synth_vessel  # noqa: E402
 
 OFFSET_N = 3.0e-3
+ROBUST = "auto"
 CLEAR = dict(tip_bend_rad=0.0, tip_radius_m=0.5e-3)
+# a small contact the fitted model lacks: the data's tip is bent (0.13 rad, 1.25 mm ball) and touches the wall
+# softly in the deep segments (about 9% of the samples, peak about 3 noise sd); the model's tip is CLEAR's
+TOUCH = dict(tip_bend_rad=0.13, tip_radius_m=1.25e-3, contact_stiffness_N_m=0.3, contact_damping_N_s_m=0.0,
+             friction_coefficient=0.0)
 SCENARIOS = {
     "offset": dict(mode="paper", data={}, model={}, offset=OFFSET_N),
     "clear": dict(mode="paper", data=CLEAR, model=CLEAR, offset=0.0),
@@ -47,6 +54,7 @@ SCENARIOS = {
     "shear_u40": dict(mode="paper", data={"shear_coefficient": 1.5 * 2 * math.pi}, model={}, offset=OFFSET_N,
                       shear_uncertainty=0.4),
     "physical": dict(mode="physical", data={}, model={}, offset=OFFSET_N),
+    "unmodelled": dict(mode="paper", data=TOUCH, model=CLEAR, offset=0.0),
 }
 
 
@@ -64,7 +72,7 @@ def run_case(vessel, name, sc, seed, tmp):
     data = load_sessions(sorted(glob.glob(str(d / "session_*.csv"))))
     t0, c0 = time.perf_counter(), time.process_time()
     pb = Problem(vessel, Params(**sc["model"]), data, mode=sc["mode"])
-    res = calibrate(pb, shear_uncertainty=sc.get("shear_uncertainty", 0.0))
+    res = calibrate(pb, shear_uncertainty=sc.get("shear_uncertainty", 0.0), robust=ROBUST)
     sec, cpu = time.perf_counter() - t0, time.process_time() - c0
     pairs, wide = [], []
     for k, st in res.estimates.items():
@@ -76,13 +84,22 @@ def run_case(vessel, name, sc, seed, tmp):
         if k != "force_offset_N" and (lo <= 0 or hi / lo > 10):
             wide.append(k)
     be = baseline_errors(pb, res, truth)
+    rel = {k: st["estimate"] / true_value(k, truth) - 1 for k, st in res.estimates.items()
+           if st["identifiable"] and k != "force_offset_N"}
+    worst = max(rel, key=lambda k: abs(rel[k]), default=None)
+    rb = res.diagnostics.get("robust", {})
     return {"seed": seed, "converged": res.converged, "seconds": sec, "cpu_seconds": cpu, "identifiable": len(pairs),
             "covered": sum(c for _, c in pairs), "missed": [k for k, c in pairs if not c], "wide_identifiable": wide,
             "held": len(res.held), "radius_rms_calibrated": be["calibrated_rms"], "radius_rms_nominal": be["nominal_rms"],
             "misfit": res.diagnostics["misfit"], "flags": res.diagnostics["flags"],
             "causes": res.diagnostics["likely_causes"],
             "viscosity": res.estimates["viscosity_Pa_s"]["estimate"],
-            "viscosity_identifiable": res.estimates["viscosity_Pa_s"]["identifiable"]}
+            "viscosity_identifiable": res.estimates["viscosity_Pa_s"]["identifiable"],
+            "viscosity_rel_error": res.estimates["viscosity_Pa_s"]["estimate"] / truth["parameters"]["viscosity_Pa_s"] - 1,
+            "worst_identifiable": worst, "worst_rel_error": rel[worst] if worst else None,
+            "worst_rel_se": (res.estimates[worst]["std_error"] / res.estimates[worst]["estimate"]) if worst else None,
+            "robust": rb.get("method", "off"), "down_weighted": rb.get("down_weighted", 0),
+            "below_half_weight": rb.get("below_half_weight", 0)}
 
 
 def main():
@@ -90,11 +107,14 @@ def main():
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
     ap.add_argument("--physical-seeds", type=int, default=None, help="seeds for the physical scenario (default --seeds)")
+    ap.add_argument("--robust", default="auto", choices=("auto", "huber", "off"))
     ap.add_argument("--out")
     a = ap.parse_args()
+    global ROBUST
+    ROBUST = a.robust
     sv = synth_vessel("paper")
     vessel = VesselModel.from_profile(sv.centreline_m, sv.segment_radius_m(30))
-    out = {"seeds": a.seeds, "offset_N": OFFSET_N, "noise_fraction_of_rms": 0.05, "insertions": 10,
+    out = {"seeds": a.seeds, "robust": a.robust, "offset_N": OFFSET_N, "noise_fraction_of_rms": 0.05, "insertions": 10,
            "sample_rate_hz": 200.0, "scenarios": {}}
     with tempfile.TemporaryDirectory() as tmp:
         for name in a.scenarios:
@@ -106,7 +126,7 @@ def main():
                 r = rows[-1]
                 print(f"{name:12s} seed {seed:3d}: conv {r['converged']!s:5s} {r['covered']:2d}/{r['identifiable']:2d} "
                       f"held {r['held']:2d} rms {r['radius_rms_calibrated']:.3%} vs {r['radius_rms_nominal']:.3%} "
-                      f"misfit {r['misfit']!s:5s} {r['seconds']:5.1f} s ({r['cpu_seconds']:.1f} s cpu)  missed {r['missed']}",
+                      f"misfit {r['misfit']!s:5s} rob {r['robust'][:5]} eta {r['viscosity_rel_error']:+.1%} {r['seconds']:5.1f} s ({r['cpu_seconds']:.1f} s cpu)  missed {r['missed']}",
                       flush=True)
             cov = sum(r["covered"] for r in rows)
             tot = sum(r["identifiable"] for r in rows)
@@ -118,6 +138,13 @@ def main():
                     "calibrated_below_nominal": sum(r["radius_rms_calibrated"] < r["radius_rms_nominal"] for r in rows),
                     "misfit_flagged": sum(r["misfit"] for r in rows),
                     "viscosity_identifiable": sum(r["viscosity_identifiable"] for r in rows),
+                    "viscosity_rel_error_mean": float(np.mean([r["viscosity_rel_error"] for r in rows])),
+                    "viscosity_rel_error_mean_identifiable": float(np.mean([r["viscosity_rel_error"] for r in rows
+                                                                             if r["viscosity_identifiable"]]))
+                    if any(r["viscosity_identifiable"] for r in rows) else None,
+                    "worst_identifiable_abs_rel_error_median": float(np.median([abs(r["worst_rel_error"] or 0)
+                                                                               for r in rows])),
+                    "robust_fired": sum(r["robust"] == "huber" for r in rows),
                     "seconds_per_fit_median": float(np.median([r["seconds"] for r in rows])),
                     "seconds_per_fit_max": float(np.max([r["seconds"] for r in rows])),
                     "cpu_seconds_per_fit_median": float(np.median([r["cpu_seconds"] for r in rows]))}

@@ -35,6 +35,17 @@ def noise_estimate(problem) -> float:
     return float(1.4826 * np.median(np.abs(x - np.median(x))) / math.sqrt(6.0))
 
 
+def depth_bins(problem) -> np.ndarray:
+    """(samples,) bin of each sample (mask order): quarter segment x motion direction, key (seg * 4 + q) * 2 + dir."""
+    d = problem.data
+    m = d.mask
+    seg = problem.vessel.segment_index(np.where(m, d.depth_m, -1.0))[m]
+    start = problem.vessel.segment_start_m[np.maximum(seg, 0)]
+    q = np.clip(((d.depth_m[m] - start) / problem.vessel.segment_length_m[np.maximum(seg, 0)] * 4).astype(int), 0, 3)
+    sgn = (d.velocity_m_s[m] >= 0).astype(int)
+    return (np.maximum(seg, 0) * 4 + q) * 2 + sgn
+
+
 def runs_test(r: np.ndarray, mask: np.ndarray) -> dict:
     """Wald-Wolfowitz runs of the residual signs, summed over insertions: z < 0 means too few runs
     (residuals that stay on one side: structure the model does not explain)."""
@@ -90,11 +101,7 @@ def diagnose(problem, res, J) -> dict:
         flags.append(f"residuals keep their sign in long runs (runs test z = {rt['z']:.1f}): structure the model "
                      "does not explain; the intervals are too narrow")
     # 3. structure against depth: residual means in bins of depth (quarter segments) and motion direction
-    seg = problem.vessel.segment_index(np.where(m, d.depth_m, -1.0))[m]
-    start = problem.vessel.segment_start_m[np.maximum(seg, 0)]
-    q = np.clip(((d.depth_m[m] - start) / problem.vessel.segment_length_m[np.maximum(seg, 0)] * 4).astype(int), 0, 3)
-    sgn = (d.velocity_m_s[m] >= 0).astype(int)
-    key = (np.maximum(seg, 0) * 4 + q) * 2 + sgn
+    key = depth_bins(problem)
     cnt = np.bincount(key)
     sm = np.bincount(key, weights=r)
     use = cnt >= 10
@@ -115,6 +122,16 @@ def diagnose(problem, res, J) -> dict:
         out["measured_above_model_3sd"] = hi
         out["measured_below_model_3sd"] = lo
         out["expected_beyond_3sd_each_side"] = ez
+        z_hi, z_both = (hi - ez) / sz, (hi + lo - 2 * ez) / (math.sqrt(2.0) * sz)
+        out["spikes_z"] = {"above": z_hi, "both": z_both}
+        # what --robust auto acts on: spikes above the model (unmodelled contact) or on both sides (outliers)
+        if z_hi > Z_FLAG and hi > 2 * lo:
+            out["spikes"] = (f"{hi} samples more than 3 sd above the model (noise alone: {ez:.0f}; z = {z_hi:.1f}): "
+                             "force spikes the model does not produce")
+        elif z_both > Z_FLAG:
+            out["spikes"] = (f"{hi + lo} samples more than 3 sd from the model (noise alone: {2 * ez:.0f}; z = "
+                             f"{z_both:.1f}): outliers")
+            flags.append(out["spikes"])
         if (hi - ez) / sz > Z_FLAG and hi > 2 * lo:
             flags.append(f"{hi} samples lie more than 3 sd above the model (noise alone: {ez:.0f}): force spikes "
                          "the model does not produce")
@@ -200,6 +217,38 @@ def diagnose(problem, res, J) -> dict:
     out["flags"] = flags
     out["likely_causes"] = causes
     out["misfit"] = bool(flags)
+    return out
+
+
+def robust_summary(problem, w, c, sigma, rounds) -> dict:
+    """Which samples a Huber fit down-weighted (weight < 1) and where: count, fraction, depth range,
+    segments and insertions (Dataset rows, with their file where one file holds one insertion)."""
+    d = problem.data
+    m = d.mask
+    w = np.asarray(w, dtype=np.float64)
+    down = w < 1.0
+    depth = d.depth_m[m]
+    row = np.broadcast_to(np.arange(m.shape[0])[:, None], m.shape)[m]
+    seg = problem.vessel.segment_index(depth)
+    out = {"method": "huber", "threshold_sd": float(c), "threshold_N": float(c * sigma), "noise_N": float(sigma),
+           "irls_rounds": int(rounds), "samples": int(w.size), "down_weighted": int(down.sum()),
+           "down_weighted_fraction": float(down.mean()) if w.size else 0.0,
+           "below_half_weight": int((w < 0.5).sum()),
+           "expected_down_weighted_gaussian": float(2 * stats.norm.sf(c) * w.size),
+           "covariance": "sandwich A^-1 B A^-1 (A: the inliers' J^T J; B: their mean square times A plus "
+                         "(c sigma)^2 times the clipped samples' J^T J)"}
+    if down.any():
+        strong = w < 0.5
+        sel = strong if strong.sum() >= 10 else down
+        out["depth_range_m"] = [float(np.percentile(depth[sel], 5)), float(np.percentile(depth[sel], 95))]
+        segs, cnt = np.unique(seg[sel], return_counts=True)
+        tot = np.bincount(seg[seg >= 0], minlength=problem.vessel.segment_count)
+        out["segments"] = {int(k): round(float(c_ / max(tot[k], 1)), 3) for k, c_ in zip(segs, cnt) if k >= 0
+                           and c_ >= 0.05 * max(tot[k], 1)}
+        rows, rc = np.unique(row[sel], return_counts=True)
+        names = d.files if len(d.files) == m.shape[0] else None
+        out["insertions"] = {(names[k] if names else str(int(k))): int(c_) for k, c_ in zip(rows, rc)}
+        out["selection"] = "weight < 0.5" if sel is strong else "weight < 1"
     return out
 
 

@@ -41,6 +41,14 @@ MAX_ROUNDS = 6
 _DEBUG = bool(__import__("os").environ.get("VASCSIM_FIT_DEBUG"))
 CHECK_PROFILE = True
 MAX_PROFILES = 2      # parameters given a true profile-likelihood interval (refits) per fit
+# robust fit (--robust huber): Huber weights min(1, c sigma / |r|) on the residuals standardised by the noise
+# level sigma; c = 1.345 keeps 95% of least squares' efficiency under Gaussian noise
+HUBER_C = 1.345
+# a depth bin whose standardised mean residual exceeds this is left out of a robust fit (the diagnostics' z level)
+BIN_REJECT_Z = 5.0
+IRLS_ROUNDS = 6       # reweighting rounds at most (each a warm-started LM polish)
+IRLS_TOL = 0.02       # stop when no weight changes by more than this
+ROBUST_MODES = ("auto", "huber", "off")
 
 
 class FitError(RuntimeError):
@@ -80,6 +88,7 @@ class FitResult:
     held: list = field(default_factory=list)           # theta names held at the prior
     hint: str = ""                                     # what to change when the fit did not converge
     covariance_data: np.ndarray | None = None          # from the data alone (no prior propagation)
+    weights: np.ndarray | None = None                  # (samples,) robust weights of the residuals (None: all 1)
 
 
 def _progress(enabled):
@@ -94,14 +103,38 @@ def _progress(enabled):
 
 
 def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", starts: int = 8, seed: int = 0,
-              max_iterations: int = 200, progress: bool = False, shear_uncertainty: float = 0.0) -> FitResult:
+              max_iterations: int = 200, progress: bool = False, shear_uncertainty: float = 0.0,
+              robust: str = "auto", huber_c: float = HUBER_C) -> FitResult:
     """Fit ``problem``; see the module docstring. ``starts``: starting points evaluated in one launch
     (1: the prior only); ``max_iterations``: residual evaluations of each local polish;
     ``shear_uncertainty``: relative 1-sd uncertainty of the (not fitted) shear coefficient to propagate into
-    the intervals (0: the intervals are conditional on params.json's value, as a well-specified model's)."""
+    the intervals (0: the intervals are conditional on params.json's value, as a well-specified model's);
+    ``robust``: "off" least squares; "huber" Huber M-estimate (IRLS, weights min(1, huber_c sigma / |r|),
+    sandwich covariance); "auto" least squares, refitted with Huber when the diagnostics find force spikes
+    beyond the noise's tail (unmodelled contact, outliers)."""
+    if robust not in ROBUST_MODES:
+        raise InputError(f"unknown robust mode {robust!r}; choose {', '.join(ROBUST_MODES)}", field="--robust")
+    if not huber_c > 0:
+        raise InputError(f"the Huber threshold must be positive, got {huber_c!r}", field="--robust")
     problem._nuisance = {"shear_coefficient": float(shear_uncertainty)} if shear_uncertainty > 0 else {}
     try:
-        return _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
+        if robust == "huber":
+            res = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, huber_c)
+            res.diagnostics["robust"]["why"] = "requested (--robust huber)"
+            return res
+        res = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, None)
+        why = res.diagnostics.get("spikes")
+        if robust == "auto" and why:
+            plain = {"loss_N2": res.loss, "converged": res.converged,
+                     "estimates": {k: st["estimate"] for k, st in res.estimates.items()}}
+            t_plain = res.seconds
+            res = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, huber_c)
+            res.diagnostics["robust"].update(why=f"auto: {why}", least_squares_fit=plain)
+            res.seconds += t_plain
+        else:
+            res.diagnostics["robust"] = {"method": "off" if robust == "off" else "off (auto: no force spikes beyond "
+                                         "the noise's tail)", "down_weighted": 0}
+        return res
     except FitError as e:
         r = getattr(problem, "force_scale_ratio", 1.0)
         if r > 10 or r < 0.1:
@@ -122,8 +155,11 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
                        "(--fit, --fix)") from None
 
 
-def _calibrate(problem, backend, method, starts, seed, max_iterations, progress):
+def _calibrate(problem, backend, method, starts, seed, max_iterations, progress, huber_c=None):
+    """One fit; ``huber_c`` not None: the Huber M-estimate (IRLS with weights min(1, c sigma / |r|))."""
     t0 = time.perf_counter()
+    robust = huber_c is not None
+    problem.weight = problem.data.mask.astype(np.float64)   # batch_losses' per-sample weights
     if method not in ("lm", "adam"):
         raise InputError(f"unknown method {method!r}; choose lm or adam", field="--method")
     be = make_backend(backend, problem)
@@ -146,7 +182,10 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
             raise FitError(f"the fit ran into invalid parameters ({e.message}); fit fewer parameters "
                            "(--fit, --fix) or start nearer (--params)") from None
 
-    def full_res(th):
+    m = problem.data.sample_count
+    sw = np.ones(m)       # sqrt of the robust weights of the data rows (the smoothness rows keep weight 1)
+
+    def raw_res(th):
         key = th.tobytes()
         if key not in cache:
             cache.clear()
@@ -155,12 +194,59 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
                 raise FitError("the model gave non-finite forces during the fit (a radius or parameter ran "
                                "out of range); try --fix for the contact parameters or fewer parameters")
             cache[key] = r
-            cost = float(r @ r)
+            rw = r.copy()
+            rw[:m] *= sw
+            cost = float(rw @ rw)
             trace.append({"evaluation": len(trace) + 1, "cost": cost})
             show(be.evaluations, cost)
         return cache[key]
 
+    def full_res(th):
+        r = raw_res(th)
+        if not robust:
+            return r
+        r = r.copy()
+        r[:m] *= sw
+        return r
+
     def full_jac(th):
+        J = raw_jac(th)
+        if not robust:
+            return J
+        J = J.copy()
+        J[:m] *= sw[:, None]
+        return J
+
+    def set_weights(r_raw, bins=True):
+        """Huber weights at the raw residuals: per sample min(1, c sigma / |r|), times per depth bin (quarter
+        segment x direction, >= 10 samples) min(1, c / |z_b|), z_b = sum r / (sigma sqrt(n_b)) the bin's
+        standardised mean (a coherent bump of a few sd, e.g. soft contact, is not a per-sample outlier), and 0
+        beyond |z_b| > BIN_REJECT_Z (such a bin still pulls by c standard errors each under Huber; many of them
+        in a row bias the parameters that reach them). Returns the largest weight change."""
+        w_old = sw ** 2
+        w = np.minimum(1.0, huber_c * sig / np.maximum(np.abs(r_raw[:m]), 1e-300))
+        if bins:
+            cnt = np.bincount(bin_key)
+            zb = np.bincount(bin_key, weights=r_raw[:m]) / (sig * np.sqrt(np.maximum(cnt, 1)))
+            wb = np.where(cnt >= 10, np.minimum(1.0, huber_c / np.maximum(np.abs(zb), 1e-300)), 1.0)
+            wb[(cnt >= 10) & (np.abs(zb) > BIN_REJECT_Z)] = 0.0
+            w = w * wb[bin_key]
+        sw[:] = np.sqrt(w)
+        problem.weight[problem.data.mask] = w
+        return float(np.max(np.abs(w - w_old))) if m else 0.0
+
+    def s2_of(r_w, p, truncated=False):
+        """Residual variance: least squares s^2 = sum r^2 / (m - p); robust: the inliers' (weight 1) mean square
+        over the dof, divided by the Gaussian truncation factor tau(c) (a consistent noise variance) unless
+        ``truncated`` (the sandwich's B wants the inliers' own mean square)."""
+        if not robust:
+            return float(r_w[:m] @ r_w[:m]) / max(1, m - p)
+        inl = sw >= 1.0
+        rr = r_w[:m][inl]
+        s2i = float(rr @ rr) / max(1, int(inl.sum()) - p)
+        return s2i if truncated else s2i / huber_tau(huber_c)
+
+    def raw_jac(th):
         key = th.tobytes()
         if key not in jcache:
             jcache.clear()
@@ -178,7 +264,6 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
     if not np.all(np.isfinite(r0)):
         raise InputError("the model gives non-finite forces at the starting parameters; check params.json",
                          field="params")
-    m = problem.data.sample_count
     if "force_offset_N" in problem.names:
         k = problem.names.index("force_offset_N")
         prior_off = prior.copy()
@@ -189,15 +274,21 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
         x0 = prior_off
     else:
         x0 = prior.copy()
+    from vascsim.calib.diagnostics import noise_estimate
+
+    sig = _noise_level(problem, noise_estimate(problem))
+    if robust:    # the first weights from the start: the samples the model cannot produce stand out there
+        from vascsim.calib.diagnostics import depth_bins
+
+        bin_key = depth_bins(problem)
+        set_weights(raw_res(x0), bins=False)   # (at the start every bin is off by the radii's own errors)
+        r0 = full_res(x0)
     # ---- screen: parameters the data cannot see even alone are held at the prior before any step ------
     # (a step along a direction the data hardly see is huge and lands anywhere, e.g. a radius shrunk until
     # the model's own wall contact switches on)
     not_id = dict(problem.not_identifiable)
     held: list[str] = []
     free = np.ones(n, dtype=bool)
-    from vascsim.calib.diagnostics import noise_estimate
-
-    sig = _noise_level(problem, noise_estimate(problem))
     J0 = full_jac(x0)
     cn0 = np.linalg.norm(J0[:m], axis=0)
     for j, name in enumerate(problem.names):
@@ -239,6 +330,29 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
         polish.append(_local(full_res, full_jac, c, free, method, max_iterations, be, show))
     polish.sort(key=lambda p: p[4])
     theta, converged, msg, nit, best_loss = polish[0]
+    irls = 0
+    if robust:    # iteratively reweighted: new weights at the fit, polish again, until the weights settle
+        for irls in range(1, IRLS_ROUNDS + 1):
+            if set_weights(raw_res(theta)) <= IRLS_TOL:
+                break
+            # a parameter whose data the weights took away (e.g. a segment whose every bin is left out) is held
+            cn_w = np.linalg.norm(full_jac(theta)[:m], axis=0)
+            for j in np.flatnonzero(free):
+                name = problem.names[j]
+                rel_c = _rel_se(problem, name, prior[j], sig / cn_w[j] if cn_w[j] > 0 else math.inf)
+                if not rel_c <= _limit(name):
+                    free[j] = False
+                    theta = theta.copy()
+                    theta[j] = prior[j]
+                    not_id[name] = (f"the robust fit down-weighted its data (force the model does not produce): "
+                                    f"relative standard error {rel_c:.3g} > {_limit(name):g} even with every other "
+                                    "parameter known; held at the prior")
+                    held.append(name)
+            if not free.any():
+                raise FitError("the robust fit down-weighted the data of every parameter: the model does not "
+                               "describe these recordings; check the tip geometry and the mode, or use --robust off")
+            theta, c2, msg, nit2, _ = _local(full_res, full_jac, theta, free, method, max_iterations, be, show)
+            converged, nit = c2, nit + nit2
     # ---- identifiability: hold what the data cannot constrain at the prior, refit the rest ------------
     exempt: set[int] = set()     # held once, but the data reject the prior: profiled instead
     for _ in range(MAX_ROUNDS):
@@ -247,14 +361,14 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
         nonlinear = True
         weak = _edge_pinned(problem, theta, prior, free & ~_mask(n, exempt))
         if not weak:
-            weak = _weak_parameters(problem, theta, r, J, free, m)
+            weak = _weak_parameters(problem, theta, r, J, free, m, s2=s2_of(r, int(free.sum())) if robust else None)
             nonlinear = False
         if not weak and CHECK_PROFILE:
             weak = _open_intervals(problem, theta, r, J, free, m, exempt)
             nonlinear = True
         if not weak:
             break
-        loss_before, s2_before = float(r @ r), float(r[:m] @ r[:m]) / max(1, m - int(free.sum()))
+        loss_before, s2_before = float(r @ r), s2_of(r, int(free.sum()))
         trial_free = free.copy()
         trial = theta.copy()
         for j in weak:
@@ -288,8 +402,9 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
         kept = np.flatnonzero(free)
         dof = max(1, m - len(kept))
         loss = float(r @ r)
-        s2 = float(r[:m] @ r[:m]) / dof
+        s2 = s2_of(r, len(kept))
         cov = np.full((n, n), np.nan)
+        cov_chk = None
         cov_data = np.full((n, n), np.nan)
         se = np.full(n, np.nan)
         cond, eig, wk = math.inf, [], {}
@@ -302,23 +417,33 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
             cond = float((sv[0] / sv[-1]) ** 2) if sv[-1] > 0 else math.inf   # of the scaled J^T J
             eig = [float(e) for e in np.sort(sv ** 2)]
             JtJs = Js.T @ Js
-            cov_s = s2 * np.linalg.pinv(JtJs)
-            cov_k = cov_s / np.outer(scale, scale)
+            Pinv = np.linalg.pinv(JtJs) / np.outer(scale, scale)    # (J^T W J)^-1 of the kept parameters
+            if robust:
+                cov_k = sandwich_covariance(raw_jac(theta)[:, kept], sw ** 2, s2_of(r, len(kept), truncated=True),
+                                            huber_c * sig, m)
+                cov_wls = s2 * Pinv     # the fixed-weight least squares' own: for the profile-path checks
+            else:
+                cov_k = s2 * Pinv
             cov_k_lap = cov_k.copy()
             cov_data[np.ix_(kept, kept)] = cov_k_lap
             # the parameters held at their prior are not known exactly: propagate their prior uncertainty into
             # the kept ones (A = d theta_kept / d theta_held at the optimum)
             hi_ = np.flatnonzero(~free)
+            extra = np.zeros_like(cov_k)
             if hi_.size:
-                A = -(cov_k_lap / s2) @ (Jk.T @ J[:, hi_])
+                A = -Pinv @ (Jk.T @ J[:, hi_])
                 sp = np.array([_prior_sd(problem, problem.names[h], prior[h]) for h in hi_])
-                cov_k = cov_k + (A * sp ** 2) @ A.T
+                extra += (A * sp ** 2) @ A.T
             # model constants the fit does not free, with a stated uncertainty (--shear-uncertainty): propagated
             # the same way
             for col, rel_sd in _nuisance_columns(problem, theta, m):
-                a_ = -(cov_k_lap / s2) @ (Jk[:m].T @ col)
-                cov_k = cov_k + rel_sd ** 2 * np.outer(a_, a_)
+                a_ = -Pinv @ (Jk[:m].T @ (col * sw))
+                extra += rel_sd ** 2 * np.outer(a_, a_)
+            cov_k = cov_k + extra
             cov[np.ix_(kept, kept)] = cov_k
+            if robust:
+                cov_chk = np.full((n, n), np.nan)
+                cov_chk[np.ix_(kept, kept)] = cov_wls + extra
             se[kept] = np.sqrt(np.maximum(np.diag(cov_k), 0.0))
             w, V = np.linalg.eigh(JtJs)
             vk = V[:, 0]
@@ -326,12 +451,20 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
         with np.errstate(invalid="ignore", divide="ignore"):
             corr = cov / np.outer(se, se)
         # ---- Laplace checked along each parameter's profile path (one batched launch) --------------------
-        intervals, how = _intervals(problem, theta, cov, se, kept, s2)
+        if robust:
+            # the paths and profiles run on the fixed-weight least-squares objective with its own covariance;
+            # every interval is then widened to the sandwich (Huber) bounds where narrower (below)
+            se_chk = np.sqrt(np.maximum(np.diag(np.nan_to_num(cov_chk)), 0.0))
+            intervals, how = _intervals(problem, theta, cov_chk, se_chk, kept, s2)
+        else:
+            se_chk = se
+            intervals, how = _intervals(problem, theta, cov, se, kept, s2)
         profiled = [j for j in kept if j in exempt or how[j] != "laplace"]
         # the worst first: the largest path/Laplace disagreement gets the refit profile
         for k, j in enumerate(profiled):
             if k < MAX_PROFILES:
-                (plo, phi), _ = _profile(full_res, full_jac, theta, free, j, cov, se[j], s2, method, be, show)
+                (plo, phi), _ = _profile(full_res, full_jac, theta, free, j, cov if cov_chk is None else cov_chk,
+                                         se_chk[j], s2, method, be, show)
                 label = "profile likelihood (widened to Laplace where narrower)"
             else:
                 (plo, phi) = intervals[j]
@@ -341,6 +474,12 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
             lo_l, hi_l = theta[j] - Z95 * se[j], theta[j] + Z95 * se[j]
             intervals[j] = (lo_l if not plo < lo_l else plo, hi_l if not phi > hi_l else phi)
             how[j] = label
+        if robust:
+            for j in kept:
+                lo_l, hi_l = theta[j] - Z95 * se[j], theta[j] + Z95 * se[j]
+                lo, hi = intervals[j]
+                intervals[j] = (min(lo, lo_l), max(hi, hi_l))
+                how[j] = "sandwich (Huber)" if how[j] == "laplace" else how[j] + ", at least the sandwich (Huber)"
         # the final intervals obey the same rule as the Laplace ones: wider than REL_SE_MAX -> held, refit once
         wide = {}
         for j in kept:
@@ -395,11 +534,46 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress)
         condition_number=cond, eigenvalues=eig, weakest_direction=wk, residuals=r[:m], starts=starts,
         trace=trace, start_spread=spread, interval_method={keys[j]: how[j] for j in kept},
         prior={keys[j]: phys_prior[keys[j]] for j in range(n)}, held=held, hint=hint, covariance_data=cov_data)
-    from vascsim.calib.diagnostics import diagnose
+    if robust:
+        r_raw = raw_res(theta)
+        res.residuals = r_raw[:m]
+        res.weights = sw ** 2
+    from vascsim.calib.diagnostics import diagnose, robust_summary
 
     res.diagnostics = diagnose(problem, res, J)
+    if robust:
+        res.diagnostics["robust"] = robust_summary(problem, res.weights, huber_c, sig, irls)
     res.seconds = time.perf_counter() - t0
     return res
+
+
+def huber_tau(c: float) -> float:
+    """E[u^2 | |u| < c] for a standard normal u: the inliers' mean square of Gaussian noise clipped at c sd."""
+    from scipy.stats import norm
+
+    if not math.isfinite(c):
+        return 1.0
+    return 1.0 - 2.0 * c * norm.pdf(c) / (2.0 * norm.cdf(c) - 1.0)
+
+
+def sandwich_covariance(J, w, s2, clip, m=None) -> np.ndarray:
+    """Covariance (p, p) of a Huber M-estimate from its sandwich A^-1 B A^-1: A = sum of J_i J_i^T over the
+    inliers (weight 1, psi' = 1; the clipped samples' psi' is 0), B = s2 A + clip^2 C, C = sum of J_i J_i^T over
+    the clipped samples (weight < 1: their psi is exactly +-clip, whatever their size). J (rows, p): the
+    unweighted Jacobian (rows beyond m, e.g. smoothness rows, count as inliers); w (m,) the weights; s2 the
+    inliers' residual variance; clip = c sigma (N). With every weight 1 it is the least-squares Laplace
+    s2 (J^T J)^-1."""
+    m = len(w) if m is None else m
+    inl = np.ones(J.shape[0], dtype=bool)
+    inl[:m] = np.asarray(w) >= 1.0
+    Ji, Jc = J[inl], J[~inl]
+    scale = np.linalg.norm(J, axis=0)
+    scale[scale == 0] = 1.0
+    A = (Ji / scale).T @ (Ji / scale)
+    Ai = np.linalg.pinv(A)
+    C = (Jc / scale).T @ (Jc / scale)
+    cov_s = s2 * Ai + clip ** 2 * (Ai @ C @ Ai)
+    return cov_s / np.outer(scale, scale)
 
 
 def _local(full_res, full_jac, x0, free, method, max_iterations, be, show, tol=1e-10):

@@ -152,7 +152,8 @@ class Problem:
         return info
 
     def batch_losses(self, thetas: np.ndarray) -> np.ndarray:
-        """Sum of squared residuals (N^2) of P parameter vectors (P, n), all in ONE kernel launch: insertion j
+        """Sum of (``self.weight``-weighted: robust fits) squared residuals (N^2) of P parameter vectors (P, n),
+        all in ONE kernel launch: insertion j
         of set k sits at batch index j P + k, which uses parameter row k."""
         th = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
         P = th.shape[0]
@@ -169,7 +170,8 @@ class Problem:
         d = self.data
         f = self.sim.rollout(np.repeat(d.depth_m, P, 0), np.repeat(d.velocity_m_s, P, 0),
                              np.repeat(d.angle_rad, P, 0), params=rows, radius_correction=corrs).force_N
-        err = ((f - np.repeat(d.force_N, P, 0)) ** 2 * np.repeat(d.mask, P, 0)).sum(axis=1)
+        w = self.weight if getattr(self, "weight", None) is not None else d.mask
+        err = ((f - np.repeat(d.force_N, P, 0)) ** 2 * np.repeat(w * d.mask, P, 0)).sum(axis=1)
         loss = err.reshape(self.B, P).sum(axis=0)
         sm = np.array([float(np.sum(self.smooth_rows(t) ** 2)) for t in th])
         return np.where(np.isfinite(loss) & ~bad, loss + sm, np.inf)
