@@ -18,6 +18,9 @@ MESH_SHIFT_TOL = 0.05
 BLOOD_VISCOSITY_RANGE = (2.0e-3, 6.0e-3)
 Z_FLAG = 5.0          # a statistic this many standard deviations from its null expectation is flagged
 P_FLAG = 1e-6
+# --robust auto refits with Huber weights when the excess of samples > 3 sd above the model has z above this
+# (and they outnumber those below by 2:1)
+Z_ROBUST = 3.0
 
 
 def noise_estimate(problem) -> float:
@@ -110,7 +113,10 @@ def diagnose(problem, res, J) -> dict:
     nb = int(use.sum())
     chi_b = float(zb @ zb)
     p_b = float(stats.chi2.sf(chi_b, max(1, nb - len(res.names) // 2))) if nb else math.nan
-    out["depth_structure"] = {"bins": nb, "chi2": chi_b, "p_value": p_b, "worst_bin_z": float(np.max(np.abs(zb))) if nb else None}
+    above = int(np.count_nonzero(zb < -Z_FLAG))   # r = model - measured: bins where the data lie far above the model
+    below = int(np.count_nonzero(zb > Z_FLAG))
+    out["depth_structure"] = {"bins": nb, "chi2": chi_b, "p_value": p_b, "worst_bin_z": float(np.max(np.abs(zb))) if nb else None,
+                              "bins_above_model_5se": above, "bins_below_model_5se": below}
     if nb and p_b < P_FLAG:
         flags.append(f"residuals vary with depth and direction (chi2 {chi_b:.0f} over {nb} bins, p = {p_b:.1e})")
     # 4. unmodelled contact: force spikes above the model beyond the noise's tail
@@ -124,10 +130,15 @@ def diagnose(problem, res, J) -> dict:
         out["expected_beyond_3sd_each_side"] = ez
         z_hi, z_both = (hi - ez) / sz, (hi + lo - 2 * ez) / (math.sqrt(2.0) * sz)
         out["spikes_z"] = {"above": z_hi, "both": z_both}
-        # what --robust auto acts on: spikes above the model (unmodelled contact) or on both sides (outliers)
-        if z_hi > Z_FLAG and hi > 2 * lo:
+        # what --robust auto acts on: spikes above the model (unmodelled contact: a lower bar than the flag's,
+        # since a false alarm costs only a robust refit) or on both sides (outliers)
+        if z_hi > Z_ROBUST and hi > 2 * lo:
             out["spikes"] = (f"{hi} samples more than 3 sd above the model (noise alone: {ez:.0f}; z = {z_hi:.1f}): "
                              "force spikes the model does not produce")
+        elif above + below >= 2:
+            out["spikes"] = (f"{above + below} depth bins (quarter segment x direction) whose mean residual is beyond "
+                             f"5 standard errors ({above} with the data above the model, {below} below): force the "
+                             "model does not produce, localised in depth")
         elif z_both > Z_FLAG:
             out["spikes"] = (f"{hi + lo} samples more than 3 sd from the model (noise alone: {2 * ez:.0f}; z = "
                              f"{z_both:.1f}): outliers")
