@@ -287,7 +287,7 @@ def cmd_calibrate(a):
          + (", wall contact in the data" if pb.contact["in_data"] else "") + ")")
     try:
         res = calibrate(pb, backend=a.backend, method=a.method, starts=a.starts, max_iterations=a.max_evaluations,
-                        progress=True, shear_uncertainty=a.shear_uncertainty)
+                        progress=True, shear_uncertainty=a.shear_uncertainty, robust=a.robust)
     except FitError as e:
         _say(f"vascsim: fit failed: {e}")
         return 3
@@ -326,6 +326,17 @@ def cmd_calibrate(a):
             _say(f"radius RMS error against the truth: calibrated {be_['calibrated_rms']:.2%}, uncalibrated "
                  f"(nominal) {be_['nominal_rms']:.2%}; 95% intervals cover {be_['covered']} of {be_['intervals']}")
     dg = res.diagnostics
+    rb = dg.get("robust", {})
+    if rb.get("method") == "huber":
+        where = ""
+        if rb.get("down_weighted"):
+            lo, hi = rb.get("depth_range_m", [math.nan, math.nan])
+            segs = ", ".join(str(k) for k in rb.get("segments", {}))
+            where = (f"; {rb['below_half_weight']} below half weight, at depth {lo * 1e3:.1f}-{hi * 1e3:.1f} mm"
+                     + (f" (segments {segs})" if segs else "") + f", in {len(rb.get('insertions', {}))} insertions")
+        _say(f"robust fit (Huber, c = {rb['threshold_sd']:g} sd of {rb['noise_N']:.3g} N; {rb.get('why', '')}): "
+             f"{rb['down_weighted']} of {rb['samples']} samples down-weighted (Gaussian noise alone: about "
+             f"{rb['expected_down_weighted_gaussian']:.0f}){where}; intervals from the sandwich covariance")
     if dg.get("round_off_fit"):
         _say(f"note: {dg['note']}")
     for f in dg.get("flags", []):
@@ -523,6 +534,10 @@ def build_parser() -> argparse.ArgumentParser:
     ca.add_argument("--shear-uncertainty", type=float, default=0.0,
                     help="relative 1-sd uncertainty of the shear coefficient (not fitted) to include in the intervals "
                          "(default 0: intervals conditional on params.json's shear_coefficient)")
+    ca.add_argument("--robust", choices=["auto", "huber", "off"], default="auto",
+                    help="auto (default): least squares, refitted with Huber weights (per sample and per depth bin, "
+                         "sandwich covariance) when the residuals show force the model does not produce (spikes above "
+                         "the model, depth bins beyond 5 standard errors); huber: always; off: never")
     ca.add_argument("--max-evaluations", type=int, default=200,
                     help="residual evaluations of each local polish (default 200)")
     ca.add_argument("--smoothness", type=float, default=0.0, help="weight of the radius smoothness penalty")

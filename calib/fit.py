@@ -47,7 +47,8 @@ HUBER_C = 1.345
 # a depth bin whose standardised mean residual exceeds this is left out of a robust fit (the diagnostics' z level)
 BIN_REJECT_Z = 5.0
 IRLS_ROUNDS = 6       # reweighting rounds at most (each a warm-started LM polish)
-IRLS_TOL = 0.02       # stop when no weight changes by more than this
+IRLS_TOL = 0.02       # a weight "changed" when it moved by more than this
+IRLS_SETTLED = 0.005  # stop reweighting when at most this fraction of the weights changed
 ROBUST_MODES = ("auto", "huber", "off")
 
 
@@ -222,7 +223,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         segment x direction, >= 10 samples) min(1, c / |z_b|), z_b = sum r / (sigma sqrt(n_b)) the bin's
         standardised mean (a coherent bump of a few sd, e.g. soft contact, is not a per-sample outlier), and 0
         beyond |z_b| > BIN_REJECT_Z (such a bin still pulls by c standard errors each under Huber; many of them
-        in a row bias the parameters that reach them). Returns the largest weight change."""
+        in a row bias the parameters that reach them). Returns the fraction of weights that changed."""
         w_old = sw ** 2
         w = np.minimum(1.0, huber_c * sig / np.maximum(np.abs(r_raw[:m]), 1e-300))
         if bins:
@@ -233,7 +234,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             w = w * wb[bin_key]
         sw[:] = np.sqrt(w)
         problem.weight[problem.data.mask] = w
-        return float(np.max(np.abs(w - w_old))) if m else 0.0
+        return float(np.mean(np.abs(w - w_old) > IRLS_TOL)) if m else 0.0
 
     def s2_of(r_w, p, truncated=False):
         """Residual variance: least squares s^2 = sum r^2 / (m - p); robust: the inliers' (weight 1) mean square
@@ -333,7 +334,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
     irls = 0
     if robust:    # iteratively reweighted: new weights at the fit, polish again, until the weights settle
         for irls in range(1, IRLS_ROUNDS + 1):
-            if set_weights(raw_res(theta)) <= IRLS_TOL:
+            if set_weights(raw_res(theta)) <= IRLS_SETTLED:
                 break
             # a parameter whose data the weights took away (e.g. a segment whose every bin is left out) is held
             cn_w = np.linalg.norm(full_jac(theta)[:m], axis=0)
@@ -351,7 +352,8 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             if not free.any():
                 raise FitError("the robust fit down-weighted the data of every parameter: the model does not "
                                "describe these recordings; check the tip geometry and the mode, or use --robust off")
-            theta, c2, msg, nit2, _ = _local(full_res, full_jac, theta, free, method, max_iterations, be, show)
+            theta, c2, msg, nit2, _ = _local(full_res, full_jac, theta, free, method, max_iterations, be, show,
+                                             tol=1e-8)
             converged, nit = c2, nit + nit2
     # ---- identifiability: hold what the data cannot constrain at the prior, refit the rest ------------
     exempt: set[int] = set()     # held once, but the data reject the prior: profiled instead

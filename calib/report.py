@@ -159,6 +159,20 @@ def write_report(pb: Problem, res: FitResult, model: CalibratedModel, out_dir, t
              f"residual sd / noise {dg.get('residual_sd_over_noise', float('nan')):.3f}; runs test z "
              f"{dg.get('runs', {}).get('z', float('nan')):.2f}; lag-1 autocorrelation {lag1:.3f}; depth structure "
              f"p = {dg.get('depth_structure', {}).get('p_value', float('nan')):.3g}"]
+    rb = dg.get("robust", {})
+    if rb.get("method") == "huber":
+        line = (f"- robust fit: Huber M-estimate ({rb.get('why', '')}), weights min(1, c sigma / |r|) per sample and "
+                f"min(1, c / |z|) per depth bin (bins beyond 5 standard errors left out), c = {rb['threshold_sd']:g}, "
+                f"sigma = {rb['noise_N']:.3g} N, {rb['irls_rounds']} reweighting rounds; {rb['down_weighted']} of "
+                f"{rb['samples']} samples down-weighted ({rb['below_half_weight']} below half weight; Gaussian noise "
+                f"alone: about {rb['expected_down_weighted_gaussian']:.0f})")
+        if "depth_range_m" in rb:
+            line += (f", depth {rb['depth_range_m'][0] * 1e3:.1f}-{rb['depth_range_m'][1] * 1e3:.1f} mm, segments "
+                     + ", ".join(f"{k} ({v:.0%})" for k, v in rb.get("segments", {}).items())
+                     + f", {len(rb.get('insertions', {}))} insertions")
+        lines.append(line + "; intervals from the sandwich covariance")
+    else:
+        lines.append(f"- robust fit: {rb.get('method', 'off')}")
     if res.start_spread.get("start_losses_N2"):
         lines.append(f"- multi-start: best start losses {', '.join(f'{x:.4g}' for x in res.start_spread['start_losses_N2'])} N^2")
     if base:
