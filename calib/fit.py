@@ -331,11 +331,15 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         polish.append(_local(full_res, full_jac, c, free, method, max_iterations, be, show))
     polish.sort(key=lambda p: p[4])
     theta, converged, msg, nit, best_loss = polish[0]
-    irls = 0
-    if robust:    # iteratively reweighted: new weights at the fit, polish again, until the weights settle
-        for irls in range(1, IRLS_ROUNDS + 1):
+    irls_total = [0]
+
+    def reweight(theta, free, converged, nit):
+        """IRLS: new weights at the fit, polish again, until the weights settle (robust fits; after every
+        hold too: a held parameter moves the residuals, and the old weights would let its data pull the rest)."""
+        for _k in range(IRLS_ROUNDS):
             if set_weights(raw_res(theta)) <= IRLS_SETTLED:
                 break
+            irls_total[0] += 1
             # a parameter whose data the weights took away (e.g. a segment whose every bin is left out) is held
             cn_w = np.linalg.norm(full_jac(theta)[:m], axis=0)
             for j in np.flatnonzero(free):
@@ -352,9 +356,13 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             if not free.any():
                 raise FitError("the robust fit down-weighted the data of every parameter: the model does not "
                                "describe these recordings; check the tip geometry and the mode, or use --robust off")
-            theta, c2, msg, nit2, _ = _local(full_res, full_jac, theta, free, method, max_iterations, be, show,
-                                             tol=1e-8)
-            converged, nit = c2, nit + nit2
+            theta, c2, msg_, nit2, _ = _local(full_res, full_jac, theta, free, method, max_iterations, be, show,
+                                              tol=1e-8)
+            converged, nit = converged and c2, nit + nit2
+        return theta, converged, nit
+
+    if robust:
+        theta, converged, nit = reweight(theta, free, converged, nit)
     # ---- identifiability: hold what the data cannot constrain at the prior, refit the rest ------------
     exempt: set[int] = set()     # held once, but the data reject the prior: profiled instead
     for _ in range(MAX_ROUNDS):
@@ -392,6 +400,8 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             nit += nit3
         free, theta = trial_free, t2
         converged, msg = converged and c2, msg2
+        if robust:
+            theta, converged, nit = reweight(theta, free, converged, nit)
         for j, reason in weak.items():
             not_id[problem.names[j]] = reason
             held.append(problem.names[j])
@@ -506,6 +516,8 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             break
         theta, c2, msg2, nit2, _ = _local(full_res, full_jac, theta, free, method, max_iterations, be, show, tol=1e-8)
         converged, msg, nit = converged and c2, msg2, nit + nit2
+        if robust:
+            theta, converged, nit = reweight(theta, free, converged, nit)
     phys = problem.physical(theta)
     phys_prior = problem.physical(prior)
     keys = list(phys)
@@ -544,7 +556,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
 
     res.diagnostics = diagnose(problem, res, J)
     if robust:
-        res.diagnostics["robust"] = robust_summary(problem, res.weights, huber_c, sig, irls)
+        res.diagnostics["robust"] = robust_summary(problem, res.weights, huber_c, sig, irls_total[0])
     res.seconds = time.perf_counter() - t0
     return res
 
@@ -574,7 +586,7 @@ def sandwich_covariance(J, w, s2, clip, m=None) -> np.ndarray:
     A = (Ji / scale).T @ (Ji / scale)
     Ai = np.linalg.pinv(A)
     C = (Jc / scale).T @ (Jc / scale)
-    cov_s = s2 * Ai + clip ** 2 * (Ai @ C @ Ai)
+    cov_s = s2 * Ai + (clip ** 2 * (Ai @ C @ Ai) if Jc.shape[0] else 0.0)
     return cov_s / np.outer(scale, scale)
 
 

@@ -205,3 +205,60 @@ def test_unmodelled_contact_is_named(tmp_path):
     res = calibrate(Problem(v, CLEAR, data))     # the model's tip never touches the wall
     dg = res.diagnostics
     assert dg["misfit"] and any(c.startswith("contact") for c in dg["likely_causes"])
+
+
+# ---- issue 12: robust fit of an unmodelled contact -----------------------------------------------------
+def test_robust_fit_covers_radii_that_least_squares_biases(tmp_path):
+    """The data's bent tip touches the wall softly in the deep segments (peak about 3 noise sd); the fitted
+    model's tip is clear. Least squares shrinks/widens the deep radii to mimic the contact force with tight
+    intervals that miss the truth; the Huber fit (what --robust auto chooses here) covers them or holds them."""
+    from vascsim.geometry.synth import synth_vessel
+
+    sv = synth_vessel("paper")
+    v = VesselModel.from_profile(sv.centreline_m, sv.segment_radius_m(15))
+    touch = Params(tip_bend_rad=0.13, tip_radius_m=1.25e-3, contact_stiffness_N_m=0.3, contact_damping_N_s_m=0.0,
+                   friction_coefficient=0.0)
+    truth = synth_sessions(v, touch, tmp_path, insertions=4, sample_rate_hz=100.0, seed=1)
+    data = load_sessions(sorted(glob.glob(str(tmp_path / "session_*.csv"))))
+
+    def missed(res):
+        out = []
+        for i, tr in enumerate(truth["radius_m"]):
+            ci = res.estimates[f"radius_m[{i}]"]["ci95"]
+            if ci is not None and not ci[0] <= tr <= ci[1]:
+                out.append(i)
+        return out
+
+    plain = calibrate(Problem(v, CLEAR, data), robust="off")
+    assert plain.diagnostics["robust"]["method"] == "off" and plain.weights is None
+    bad = missed(plain)
+    assert bad and all(i >= 12 for i in bad)           # the deep radii, called identifiable, intervals off
+    rob = calibrate(Problem(v, CLEAR, data))           # auto: the spikes above the model switch Huber on
+    rb = rob.diagnostics["robust"]
+    assert rb["method"] == "huber" and rb["why"].startswith("auto")
+    assert not set(bad) & set(missed(rob))
+    assert rb["below_half_weight"] > 0 and set(rb["segments"]) <= {12, 13, 14}
+    assert rob.weights.shape == (data.sample_count,) and rob.weights.min() >= 0 and rob.weights.max() == 1.0
+
+
+def test_sandwich_equals_laplace_with_unit_weights(small_case):
+    from vascsim.calib.fit import sandwich_covariance
+
+    rng = np.random.default_rng(0)
+    J = rng.normal(size=(200, 4)) * [1.0, 1e3, 1e-3, 10.0]
+    np.testing.assert_allclose(sandwich_covariance(J, np.ones(200), 2.5, 7.0), 2.5 * np.linalg.inv(J.T @ J),
+                               rtol=1e-9)
+    w = np.ones(200)
+    w[:20] = 0.3                                    # clipped samples: psi' = 0 (out of A), psi^2 = clip^2 in B
+    Ji = J[20:]
+    Ai = np.linalg.inv(Ji.T @ Ji)
+    np.testing.assert_allclose(sandwich_covariance(J, w, 2.5, 7.0),
+                               2.5 * Ai + 49.0 * Ai @ (J[:20].T @ J[:20]) @ Ai, rtol=1e-9)
+    # the whole fit: Huber with an infinite threshold (every weight 1) is least squares, covariance included
+    v, truth, files = small_case
+    data = load_sessions(files)
+    a = calibrate(Problem(v, CLEAR, data), robust="off")
+    b = calibrate(Problem(v, CLEAR, data), robust="huber", huber_c=np.inf)
+    assert b.diagnostics["robust"]["down_weighted"] == 0
+    np.testing.assert_allclose(b.theta, a.theta, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(b.covariance, a.covariance, rtol=1e-6, atol=0)
