@@ -21,6 +21,9 @@ P_FLAG = 1e-6
 # --robust auto refits with Huber weights when the excess of samples > 3 sd above the model has z above this
 # (and they outnumber those below by 2:1)
 Z_ROBUST = 3.0
+# ... or when at least 2, and at most this fraction, of the depth bins are beyond 5 standard errors (a local bump;
+# structure everywhere is a model-scale misfit, which reweighting cannot fix)
+BIN_MINORITY = 0.2
 
 
 def noise_estimate(problem) -> float:
@@ -128,19 +131,27 @@ def diagnose(problem, res, J) -> dict:
         out["measured_above_model_3sd"] = hi
         out["measured_below_model_3sd"] = lo
         out["expected_beyond_3sd_each_side"] = ez
-        z_hi, z_both = (hi - ez) / sz, (hi + lo - 2 * ez) / (math.sqrt(2.0) * sz)
-        out["spikes_z"] = {"above": z_hi, "both": z_both}
-        # what --robust auto acts on: spikes above the model (unmodelled contact: a lower bar than the flag's,
-        # since a false alarm costs only a robust refit) or on both sides (outliers)
-        if z_hi > Z_ROBUST and hi > 2 * lo:
-            out["spikes"] = (f"{hi} samples more than 3 sd above the model (noise alone: {ez:.0f}; z = {z_hi:.1f}): "
+        # what --robust auto acts on, from the residuals less their median, in units of the noise level (declared,
+        # or from second differences: a constant misfit such as an unfitted offset is not a spike, and the spikes
+        # do not inflate the scale as they inflate the residual sd): samples above
+        # the model beyond 3 sd (unmodelled contact; a lower bar than the flag's, since a false alarm costs only
+        # a robust refit), a minority of depth bins beyond 5 standard errors (a local force bump), or spikes on
+        # both sides (outliers)
+        rc = r - np.median(r)
+        s_c = sigma if math.isfinite(sigma) and sigma > 0 else s_ref
+        hc, lc = int(np.count_nonzero(rc < -3 * s_c)), int(np.count_nonzero(rc > 3 * s_c))
+        z_hi, z_both = (hc - ez) / sz, (hc + lc - 2 * ez) / (math.sqrt(2.0) * sz)
+        zc = np.bincount(key, weights=rc)[use] / (s_c * np.sqrt(cnt[use]))
+        nbad = int(np.count_nonzero(np.abs(zc) > Z_FLAG))
+        out["spikes_z"] = {"above": z_hi, "both": z_both, "bins_beyond_5se": nbad}
+        if z_hi > Z_ROBUST and hc > 2 * lc:
+            out["spikes"] = (f"{hc} samples more than 3 sd above the model (noise alone: {ez:.0f}; z = {z_hi:.1f}): "
                              "force spikes the model does not produce")
-        elif above + below >= 2:
-            out["spikes"] = (f"{above + below} depth bins (quarter segment x direction) whose mean residual is beyond "
-                             f"5 standard errors ({above} with the data above the model, {below} below): force the "
-                             "model does not produce, localised in depth")
+        elif 2 <= nbad <= BIN_MINORITY * nb:
+            out["spikes"] = (f"{nbad} of {nb} depth bins (quarter segment x direction) have a mean residual beyond 5 "
+                             "standard errors: force the model does not produce, localised in depth")
         elif z_both > Z_FLAG:
-            out["spikes"] = (f"{hi + lo} samples more than 3 sd from the model (noise alone: {2 * ez:.0f}; z = "
+            out["spikes"] = (f"{hc + lc} samples more than 3 sd from the model (noise alone: {2 * ez:.0f}; z = "
                              f"{z_both:.1f}): outliers")
             flags.append(out["spikes"])
         if (hi - ez) / sz > Z_FLAG and hi > 2 * lo:

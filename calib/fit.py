@@ -129,7 +129,14 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
             plain = {"loss_N2": res.loss, "converged": res.converged,
                      "estimates": {k: st["estimate"] for k, st in res.estimates.items()}}
             t_plain = res.seconds
-            res = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, huber_c)
+            try:
+                rres = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, huber_c)
+            except FitError as e:   # keep the least-squares fit, and say why
+                problem.weight = problem.data.mask.astype(np.float64)
+                res.diagnostics["robust"] = {"method": "off", "down_weighted": 0,
+                                             "why": f"auto: {why}; the robust refit failed ({e}): least squares kept"}
+                return res
+            res = rres
             res.diagnostics["robust"].update(why=f"auto: {why}", least_squares_fit=plain)
             res.seconds += t_plain
         else:

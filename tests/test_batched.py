@@ -61,7 +61,8 @@ def test_batched_estimates_equal_separate_fits(problems):
     # and the least-squares fit of calib.fit (Levenberg-Marquardt) finds the same minimum
     from vascsim.calib.fit import calibrate
 
-    lm = calibrate(problems[1], backend="torch")
+    lm = calibrate(problems[1], backend="torch", robust="off")   # least squares (its smoothness penalty leaves
+    # structure that --robust auto would reweight)
     np.testing.assert_allclose(together.theta[1], lm.theta, rtol=1e-5, atol=1e-7)
     assert abs(together.estimates[1]["viscosity_Pa_s"] / 2.8e-3 - 1) < 0.05
 
