@@ -439,7 +439,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             Pinv = np.linalg.pinv(JtJs) / np.outer(scale, scale)    # (J^T W J)^-1 of the kept parameters
             if robust:
                 cov_k = sandwich_covariance(raw_jac(theta)[:, kept], sw ** 2, s2_of(r, len(kept), truncated=True),
-                                            huber_c * sig, m)
+                                            huber_c * sig, m, psi2=(sw * r[:m]) ** 2)
                 cov_wls = s2 * Pinv     # the fixed-weight least squares' own: for the profile-path checks
             else:
                 cov_k = s2 * Pinv
@@ -577,11 +577,12 @@ def huber_tau(c: float) -> float:
     return 1.0 - 2.0 * c * norm.pdf(c) / (2.0 * norm.cdf(c) - 1.0)
 
 
-def sandwich_covariance(J, w, s2, clip, m=None) -> np.ndarray:
+def sandwich_covariance(J, w, s2, clip, m=None, psi2=None) -> np.ndarray:
     """Covariance (p, p) of a Huber M-estimate from its sandwich A^-1 B A^-1: A = sum of J_i J_i^T over the
-    inliers (weight 1, psi' = 1; the clipped samples' psi' is 0), B = s2 A + clip^2 C, C = sum of J_i J_i^T over
-    the clipped samples (weight < 1: their psi is exactly +-clip, whatever their size). J (rows, p): the
-    unweighted Jacobian (rows beyond m, e.g. smoothness rows, count as inliers); w (m,) the weights; s2 the
+    inliers (weight 1, psi' = 1; a down-weighted sample's psi' is 0), B = s2 A + sum over the down-weighted
+    samples of psi_i^2 J_i J_i^T, psi_i^2 = clip^2 (a per-sample clip: psi is exactly +-clip, whatever the
+    residual) unless ``psi2`` (m,) gives each one's (w r)^2 (bin weights; 0 for a left-out sample). J (rows, p):
+    the unweighted Jacobian (rows beyond m, e.g. smoothness rows, count as inliers); w (m,) the weights; s2 the
     inliers' residual variance; clip = c sigma (N). With every weight 1 it is the least-squares Laplace
     s2 (J^T J)^-1."""
     m = len(w) if m is None else m
@@ -592,8 +593,9 @@ def sandwich_covariance(J, w, s2, clip, m=None) -> np.ndarray:
     scale[scale == 0] = 1.0
     A = (Ji / scale).T @ (Ji / scale)
     Ai = np.linalg.pinv(A)
-    C = (Jc / scale).T @ (Jc / scale)
-    cov_s = s2 * Ai + (clip ** 2 * (Ai @ C @ Ai) if Jc.shape[0] else 0.0)
+    p2 = np.full(int((~inl).sum()), clip ** 2) if psi2 is None else np.asarray(psi2)[~inl[:m]]
+    C = (Jc / scale).T @ ((Jc / scale) * p2[:, None])
+    cov_s = s2 * Ai + (Ai @ C @ Ai if Jc.shape[0] else 0.0)
     return cov_s / np.outer(scale, scale)
 
 
