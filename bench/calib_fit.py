@@ -10,8 +10,11 @@ Scenarios (each over --seeds seeds, default `calibrate` settings: --fit auto, 8 
   physical    physical mode, defaults plus the offset
   unmodelled  tip clear in the model, but the data's tip touches the wall softly (about 9% of the samples, peak
               about 3 noise sd): a small unmodelled contact
+`--robust off` reruns them with least squares only (the default is calibrate's, auto; the unmodelled row of
+bench/RESULTS.md compares both).
 Per scenario: converged fits, coverage of the 95% intervals of the parameters called identifiable, any such
-interval wider than a factor 10, calibrated vs nominal radius RMS error, misfit flags, seconds per fit.
+interval wider than a factor 10, calibrated vs nominal radius RMS error, misfit flags, viscosity error, the
+largest relative error of a parameter called identifiable, how often the robust refit fired, seconds per fit.
 """
 
 from __future__ import annotations
