@@ -46,6 +46,8 @@ MAX_PROFILES = 2      # parameters given a true profile-likelihood interval (ref
 HUBER_C = 1.345
 # a depth bin whose standardised mean residual exceeds this is left out of a robust fit (the diagnostics' z level)
 BIN_REJECT_Z = 5.0
+# a robust fit holds a radius when more than this fraction of its segment's samples are below half weight
+ROBUST_SEGMENT_LOW = 0.5
 IRLS_ROUNDS = 6       # reweighting rounds at most (each a warm-started LM polish)
 IRLS_TOL = 0.02       # a weight "changed" when it moved by more than this
 IRLS_SETTLED = 0.005  # stop reweighting when at most this fraction of the weights changed
@@ -347,12 +349,25 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             if set_weights(raw_res(theta)) <= IRLS_SETTLED:
                 break
             irls_total[0] += 1
-            # a parameter whose data the weights took away (e.g. a segment whose every bin is left out) is held
+            # a parameter whose data the weights took away (e.g. a segment whose every bin is left out) is held;
+            # so is a radius most of whose segment's samples are below half weight (what is left of it is a
+            # subset the fit can match by moving the radius far: the contact samples it turns into "inliers")
             cn_w = np.linalg.norm(full_jac(theta)[:m], axis=0)
+            seg_s = bin_key // 8
+            low = np.bincount(seg_s, weights=(sw ** 2 < 0.5).astype(float)) / np.maximum(np.bincount(seg_s), 1)
             for j in np.flatnonzero(free):
                 name = problem.names[j]
                 rel_c = _rel_se(problem, name, prior[j], sig / cn_w[j] if cn_w[j] > 0 else math.inf)
-                if not rel_c <= _limit(name):
+                i_seg = int(name[7:-1]) if name.startswith("radius[") else -1
+                if 0 <= i_seg < low.size and low[i_seg] > ROBUST_SEGMENT_LOW and rel_c <= _limit(name):
+                    free[j] = False
+                    theta = theta.copy()
+                    theta[j] = prior[j]
+                    not_id[name] = (f"the robust fit down-weighted {low[i_seg]:.0%} of its segment's samples below "
+                                    "half weight (force the model does not produce there): what is left does not "
+                                    "fix the radius; held at the nominal radius")
+                    held.append(name)
+                elif not rel_c <= _limit(name):
                     free[j] = False
                     theta = theta.copy()
                     theta[j] = prior[j]
