@@ -18,6 +18,12 @@ MESH_SHIFT_TOL = 0.05
 BLOOD_VISCOSITY_RANGE = (2.0e-3, 6.0e-3)
 Z_FLAG = 5.0          # a statistic this many standard deviations from its null expectation is flagged
 P_FLAG = 1e-6
+# --robust auto refits with Huber weights when the excess of samples > 3 sd above the model has z above this
+# (and they outnumber those below by 2:1)
+Z_ROBUST = 3.0
+# ... or when at least 2, and at most this fraction, of the depth bins are beyond 5 standard errors (a local bump;
+# structure everywhere is a model-scale misfit, which reweighting cannot fix)
+BIN_MINORITY = 0.2
 
 
 def noise_estimate(problem) -> float:
@@ -33,6 +39,17 @@ def noise_estimate(problem) -> float:
         return math.nan
     x = np.concatenate(parts)
     return float(1.4826 * np.median(np.abs(x - np.median(x))) / math.sqrt(6.0))
+
+
+def depth_bins(problem) -> np.ndarray:
+    """(samples,) bin of each sample (mask order): quarter segment x motion direction, key (seg * 4 + q) * 2 + dir."""
+    d = problem.data
+    m = d.mask
+    seg = problem.vessel.segment_index(np.where(m, d.depth_m, -1.0))[m]
+    start = problem.vessel.segment_start_m[np.maximum(seg, 0)]
+    q = np.clip(((d.depth_m[m] - start) / problem.vessel.segment_length_m[np.maximum(seg, 0)] * 4).astype(int), 0, 3)
+    sgn = (d.velocity_m_s[m] >= 0).astype(int)
+    return (np.maximum(seg, 0) * 4 + q) * 2 + sgn
 
 
 def runs_test(r: np.ndarray, mask: np.ndarray) -> dict:
@@ -91,11 +108,7 @@ def diagnose(problem, res, J) -> dict:
         flags.append(f"residuals keep their sign in long runs (runs test z = {rt['z']:.1f}): structure the model "
                      "does not explain; the intervals are too narrow")
     # 3. structure against depth: residual means in bins of depth (quarter segments) and motion direction
-    seg = problem.vessel.segment_index(np.where(m, d.depth_m, -1.0))[m]
-    start = problem.vessel.segment_start_m[np.maximum(seg, 0)]
-    q = np.clip(((d.depth_m[m] - start) / problem.vessel.segment_length_m[np.maximum(seg, 0)] * 4).astype(int), 0, 3)
-    sgn = (d.velocity_m_s[m] >= 0).astype(int)
-    key = (np.maximum(seg, 0) * 4 + q) * 2 + sgn
+    key = depth_bins(problem)
     cnt = np.bincount(key)
     sm = np.bincount(key, weights=r)
     use = cnt >= 10
@@ -104,7 +117,10 @@ def diagnose(problem, res, J) -> dict:
     nb = int(use.sum())
     chi_b = float(zb @ zb)
     p_b = float(stats.chi2.sf(chi_b, max(1, nb - len(res.names) // 2))) if nb else math.nan
-    out["depth_structure"] = {"bins": nb, "chi2": chi_b, "p_value": p_b, "worst_bin_z": float(np.max(np.abs(zb))) if nb else None}
+    above = int(np.count_nonzero(zb < -Z_FLAG))   # r = model - measured: bins where the data lie far above the model
+    below = int(np.count_nonzero(zb > Z_FLAG))
+    out["depth_structure"] = {"bins": nb, "chi2": chi_b, "p_value": p_b, "worst_bin_z": float(np.max(np.abs(zb))) if nb else None,
+                              "bins_above_model_5se": above, "bins_below_model_5se": below}
     if nb and p_b < P_FLAG:
         flags.append(f"residuals vary with depth and direction (chi2 {chi_b:.0f} over {nb} bins, p = {p_b:.1e})")
     # 4. unmodelled contact: force spikes above the model beyond the noise's tail
@@ -116,6 +132,29 @@ def diagnose(problem, res, J) -> dict:
         out["measured_above_model_3sd"] = hi
         out["measured_below_model_3sd"] = lo
         out["expected_beyond_3sd_each_side"] = ez
+        # what --robust auto acts on, from the residuals less their median, in units of the noise level (declared,
+        # or from second differences: a constant misfit such as an unfitted offset is not a spike, and the spikes
+        # do not inflate the scale as they inflate the residual sd): samples above
+        # the model beyond 3 sd (unmodelled contact; a lower bar than the flag's, since a false alarm costs only
+        # a robust refit), a minority of depth bins beyond 5 standard errors (a local force bump), or spikes on
+        # both sides (outliers)
+        rc = r - np.median(r)
+        s_c = sigma if math.isfinite(sigma) and sigma > 0 else s_ref
+        hc, lc = int(np.count_nonzero(rc < -3 * s_c)), int(np.count_nonzero(rc > 3 * s_c))
+        z_hi, z_both = (hc - ez) / sz, (hc + lc - 2 * ez) / (math.sqrt(2.0) * sz)
+        zc = np.bincount(key, weights=rc)[use] / (s_c * np.sqrt(cnt[use]))
+        nbad = int(np.count_nonzero(np.abs(zc) > Z_FLAG))
+        out["spikes_z"] = {"above": z_hi, "both": z_both, "bins_beyond_5se": nbad}
+        if z_hi > Z_ROBUST and hc > 2 * lc:
+            out["spikes"] = (f"{hc} samples more than 3 sd above the model (noise alone: {ez:.0f}; z = {z_hi:.1f}): "
+                             "force spikes the model does not produce")
+        elif 2 <= nbad <= BIN_MINORITY * nb:
+            out["spikes"] = (f"{nbad} of {nb} depth bins (quarter segment x direction) have a mean residual beyond 5 "
+                             "standard errors: force the model does not produce, localised in depth")
+        elif z_both > Z_FLAG:
+            out["spikes"] = (f"{hc + lc} samples more than 3 sd from the model (noise alone: {2 * ez:.0f}; z = "
+                             f"{z_both:.1f}): outliers")
+            flags.append(out["spikes"])
         if (hi - ez) / sz > Z_FLAG and hi > 2 * lo:
             flags.append(f"{hi} samples lie more than 3 sd above the model (noise alone: {ez:.0f}): force spikes "
                          "the model does not produce")
@@ -202,6 +241,38 @@ def diagnose(problem, res, J) -> dict:
     out["flags"] = flags
     out["likely_causes"] = causes
     out["misfit"] = bool(flags)
+    return out
+
+
+def robust_summary(problem, w, c, sigma, rounds) -> dict:
+    """Which samples a Huber fit down-weighted (weight < 1) and where: count, fraction, depth range,
+    segments and insertions (Dataset rows, with their file where one file holds one insertion)."""
+    d = problem.data
+    m = d.mask
+    w = np.asarray(w, dtype=np.float64)
+    down = w < 1.0
+    depth = d.depth_m[m]
+    row = np.broadcast_to(np.arange(m.shape[0])[:, None], m.shape)[m]
+    seg = problem.vessel.segment_index(depth)
+    out = {"method": "huber", "threshold_sd": float(c), "threshold_N": float(c * sigma), "noise_N": float(sigma),
+           "irls_rounds": int(rounds), "samples": int(w.size), "down_weighted": int(down.sum()),
+           "down_weighted_fraction": float(down.mean()) if w.size else 0.0,
+           "below_half_weight": int((w < 0.5).sum()),
+           "expected_down_weighted_gaussian": float(2 * stats.norm.sf(c) * w.size),
+           "covariance": "sandwich A^-1 B A^-1 (A: the inliers' J^T J; B: their mean square times A plus "
+                         "(c sigma)^2 times the clipped samples' J^T J)"}
+    if down.any():
+        strong = w < 0.5
+        sel = strong if strong.sum() >= 10 else down
+        out["depth_range_m"] = [float(np.percentile(depth[sel], 5)), float(np.percentile(depth[sel], 95))]
+        segs, cnt = np.unique(seg[sel], return_counts=True)
+        tot = np.bincount(seg[seg >= 0], minlength=problem.vessel.segment_count)
+        out["segments"] = {int(k): round(float(c_ / max(tot[k], 1)), 3) for k, c_ in zip(segs, cnt) if k >= 0
+                           and c_ >= 0.05 * max(tot[k], 1)}
+        rows, rc = np.unique(row[sel], return_counts=True)
+        names = d.files if len(d.files) == m.shape[0] else None
+        out["insertions"] = {(names[k] if names else str(int(k))): int(c_) for k, c_ in zip(rows, rc)}
+        out["selection"] = "weight < 0.5" if sel is strong else "weight < 1"
     return out
 
 
