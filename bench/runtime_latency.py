@@ -123,7 +123,13 @@ def spin_client(port, rate_hz, seconds, key: LinkKey | None = None) -> dict:
 WARMUP_S = 1.5
 
 
-def served_run(model_path, rate_hz, seconds, extra=(), key_file=None, flood_hz=0.0, rt_client=False) -> dict:
+BURN = "import time, sys\nt = time.time() + float(sys.argv[1])\nwhile time.time() < t: pass\n"
+
+
+def served_run(model_path, rate_hz, seconds, extra=(), key_file=None, flood_hz=0.0, rt_client=False,
+               burners=0) -> dict:
+    """``burners``: that many CPU-bound processes at the ordinary priority run beside server and client (a
+    compile, a fit, a viewer on the same machine)."""
     port = free_port()
     extra = list(extra) + (["--key", str(key_file)] if key_file else [])
     proc = start_server(model_path, port, extra)
@@ -133,13 +139,17 @@ def served_run(model_path, rate_hz, seconds, extra=(), key_file=None, flood_hz=0
         flood = subprocess.Popen([sys.executable, "-c", FLOOD, str(port), str(flood_hz), str(seconds + 0.5)],
                                  stdout=subprocess.PIPE, text=True)
         time.sleep(0.2)
+    burn = [subprocess.Popen([sys.executable, "-c", BURN, str(seconds + 1.0)]) for _ in range(burners)]
     key = LinkKey(subkey(load_key(key_file), LINK_LABEL), b"C") if key_file else None
     restore, client_rt = rt.enter("auto") if rt_client else ((lambda: None), "off")
     try:
         r = spin_client(port, rate_hz, seconds, key)
     finally:
         restore()
+        for p in burn:
+            p.wait()
         r["client_realtime"] = client_rt
+        r["cpu_burners"] = burners
         if flood is not None:
             out, _ = flood.communicate(timeout=30)
             r["flood_datagrams"] = int(out.strip() or 0)
@@ -244,11 +254,14 @@ def main():
         # the client stands in for the console's microcontroller, at the ordinary priority. (Both at SCHED_FIFO on
         # a 2-core machine is worse, not better: two spinning real-time threads starve ksoftirqd, which delivers
         # deferred loopback packets; p50 doubled when tried.)
+        nb = os.cpu_count() or 2
         runs = (("udp_1khz_default", (), None, 0.0, False), ("udp_1khz_realtime_off", ("--realtime", "off"), None, 0.0, False),
+                ("udp_1khz_default_busy_machine", (), None, 0.0, False, nb),
+                ("udp_1khz_realtime_off_busy_machine", ("--realtime", "off"), None, 0.0, False, nb),
                 ("udp_1khz_block", ("--block",), None, 0.0, False),
                 ("udp_1khz_keyed", (), kf, 0.0, False), ("udp_1khz_zero_flood_2000hz", (), None, 2000.0, False))
-        for name, extra, key, flood, rtc in runs:
-            r = served_run(mp, 1000.0, a.duration_s, extra, key, flood, rtc)
+        for name, extra, key, flood, rtc, *burn in runs:
+            r = served_run(mp, 1000.0, a.duration_s, extra, key, flood, rtc, burn[0] if burn else 0)
             res[name] = r
             print(f"{name}: rtt p50 {r['rtt_p50_us']:.0f} p99 {r['rtt_p99_us']:.0f} p99.9 {r['rtt_p999_us']:.0f} "
                   f"max {r['rtt_max_us']:.0f} us, answered {r['answered_share']:.2%} (lost {r['lost']}); server "

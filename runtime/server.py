@@ -2,9 +2,10 @@
 
 One bound peer per session (the first HELLO, or the first valid STATE); frames from anyone else are dropped,
 counted and logged with their address. Limits come from the console profile; the model can only lower them.
-Default loop: poll while frames flow where two or more cores are usable (block when idle), else spin around each
-expected frame and block between;
-gc frozen and disabled inside the loop.
+Loop: at a real-time priority (``realtime="auto"``, `vascsim serve`'s default, where permitted) spin around each
+expected frame and block between; at the ordinary priority (the class default) poll while frames flow where two
+or more cores are usable (block when idle), else spin around each expected frame; gc frozen and disabled inside
+the loop.
 """
 
 from __future__ import annotations
@@ -423,14 +424,20 @@ class Server:
         next_check = t0 + 1.0
         # default: spin where a core can be spared (a blocked thread's wake-up costs 50-150 us on a loaded
         # machine, more than the whole frame budget); on one core, block until just before each expected frame
-        always = self.spin is True
-        never = self.spin is False
-        poll = self.spin is None and _usable_cores() >= 2
-        period = 1e-3          # estimated frame period (s), an average of the last intervals
-        last_frame = -1e9
         restore_rt, self.realtime_state = rt.enter(self.realtime, self.rt_priority)
         if self.realtime != "off":
             self.log(f"serve: real-time priority: {self.realtime_state}")
+        always = self.spin is True
+        never = self.spin is False
+        if always and self.realtime_state.startswith("SCHED_FIFO"):
+            self.log("serve: --spin at a real-time priority: Linux throttles a real-time thread that never sleeps "
+                     "(it stops 50 ms of every second); the default loop spins only around each frame")
+        # at a real-time priority the loop must not spin all the time: Linux throttles a real-time thread that
+        # runs for more than sched_rt_runtime_us of every second (95%), which stops it for the last 50 ms of each
+        # second (5% of the frames lost, measured); spin only around each expected frame instead
+        poll = self.spin is None and _usable_cores() >= 2 and not self.realtime_state.startswith("SCHED_FIFO")
+        period = 1e-3          # estimated frame period (s), an average of the last intervals
+        last_frame = -1e9
         gc.collect()
         gc.freeze()          # everything built so far is never scanned again
         gc_was = gc.isenabled()
