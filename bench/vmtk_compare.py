@@ -335,12 +335,7 @@ def run_synth(label, sv, route, vmtk_python, work: Path, k: int):
     model = build_vessel(path, units="m", start=a, end=b, segment_count=SEGMENTS)
     build_s = time.perf_counter() - t0
     loaded, lumen, job, v, vmtk_s = _prepare(path, "m", a, b, vmtk_python, work, f"synth{k}")
-    vp = np.array(v["points_mm"]) * 1e-3
-    vsm = np.array(v["smoothed_points_mm"]) * 1e-3
-    if np.linalg.norm(vp[0] - ops[a].centroid_m) > np.linalg.norm(vp[-1] - ops[a].centroid_m):
-        vp = vp[::-1]
-    if np.linalg.norm(vsm[0] - vp[0]) > np.linalg.norm(vsm[-1] - vp[0]):
-        vsm = vsm[::-1]
+    vp, vsm = _vmtk_paths(v, ops[a].centroid_m)
     exact = sv.centreline_m
     return {"label": label, "openings": [a, b], "build_s": build_s, "vmtk_s": vmtk_s,
             "mesh_median_edge_m": float(np.median(sv.trimesh().edges_unique_length)),
@@ -349,6 +344,18 @@ def run_synth(label, sv, route, vmtk_python, work: Path, k: int):
             "max_distance_to_exact_centreline_m": {"vascsim": float(_project(model.centreline_m, exact)[1].max()),
                                                    "vmtk": float(_project(vp, exact)[1].max())},
             "vascsim_min_wall_distance_m": model.build["lumen_check"]["min_wall_distance_m"]}
+
+
+def _vmtk_paths(v: dict, start_m) -> tuple:
+    """VMTK's raw and smoothed centreline points (m), both oriented to start at ``start_m`` (VMTK may run from
+    the target to the source)."""
+    vp = np.array(v["points_mm"]) * 1e-3
+    vsm = np.array(v["smoothed_points_mm"]) * 1e-3
+    if np.linalg.norm(vp[0] - start_m) > np.linalg.norm(vp[-1] - start_m):
+        vp = vp[::-1]
+    if np.linalg.norm(vsm[0] - vp[0]) > np.linalg.norm(vsm[-1] - vp[0]):
+        vsm = vsm[::-1]
+    return vp, vsm
 
 
 def taubin_pinned(mesh, passes: int, lam: float = 0.5, mu: float = -0.53):
@@ -389,12 +396,7 @@ def run_smoothed_surface(name, start, end, passes, vmtk_python, work: Path):
     model = build_vessel(path, units="m", start=start, end=end, segment_count=SEGMENTS)
     loaded, lumen, job, v, vmtk_s = _prepare(path, "m", start, end, vmtk_python, work, path.stem)
     ops = loaded.openings
-    vp = np.array(v["points_mm"]) * 1e-3
-    vsm = np.array(v["smoothed_points_mm"]) * 1e-3
-    if np.linalg.norm(vp[0] - ops[start].centroid_m) > np.linalg.norm(vp[-1] - ops[start].centroid_m):
-        vp = vp[::-1]
-    if np.linalg.norm(vsm[0] - vp[0]) > np.linalg.norm(vsm[-1] - vp[0]):
-        vsm = vsm[::-1]
+    vp, vsm = _vmtk_paths(v, ops[start].centroid_m)
     return {"taubin_passes": passes, "median_vertex_move_m": float(np.median(np.linalg.norm(sm.vertices - base.vertices,
                                                                                              axis=1))),
             "surface_roughness_m": surface_roughness(sm), "route_length_m": lengths(model.centreline_m, vp, vsm),
