@@ -170,7 +170,8 @@ def test_udp_console_against_echo_host(tmp_path):
     from vascsim.calib.data import load_sessions
 
     ds = load_sessions([rec])  # a recorded session feeds the calibration loader unchanged
-    assert ds.sample_count == 1000
+    # a row per frame whose physical force (FORCE_DETAIL) came back; the others are counted, not written
+    assert ds.sample_count == log.recorded >= 990 and log.recorded + log.unrecorded == log.sent
     from vascsim.core.session import read_session
 
     s = read_session(rec)
