@@ -287,7 +287,8 @@ def cmd_calibrate(a):
          + (", wall contact in the data" if pb.contact["in_data"] else "") + ")")
     try:
         res = calibrate(pb, backend=a.backend, method=a.method, starts=a.starts, max_iterations=a.max_evaluations,
-                        progress=True, shear_uncertainty=a.shear_uncertainty, robust=a.robust)
+                        progress=True, shear_uncertainty=a.shear_uncertainty, robust=a.robust,
+                        radius_accuracy=a.radius_accuracy)
     except FitError as e:
         _say(f"vascsim: fit failed: {e}")
         return 3
@@ -534,6 +535,9 @@ def build_parser() -> argparse.ArgumentParser:
     ca.add_argument("--shear-uncertainty", type=float, default=0.0,
                     help="relative 1-sd uncertainty of the shear coefficient (not fitted) to include in the intervals "
                          "(default 0: intervals conditional on params.json's shear_coefficient)")
+    ca.add_argument("--radius-accuracy", type=float, default=0.05,
+                    help="the mesh's radius accuracy (relative, 1 sd): a radius is fitted only where the data know it "
+                         "at least this well, else the nominal radius is kept (default 0.05: 5%%)")
     ca.add_argument("--robust", choices=["auto", "huber", "off"], default="auto",
                     help="auto (default): least squares, refitted with Huber weights (per sample and per depth bin, "
                          "sandwich covariance) when the residuals show force the model does not produce (spikes above "

@@ -58,6 +58,8 @@ SCENARIOS = {
                       shear_uncertainty=0.4),
     "physical": dict(mode="physical", data={}, model={}, offset=OFFSET_N),
     "unmodelled": dict(mode="paper", data=TOUCH, model=CLEAR, offset=0.0),
+    # physical mode with the mesh's real accuracy stated: `vascsim synth` perturbs the radii by U(-3%, +3%), sd 1.7%
+    "physical_mesh2pct": dict(mode="physical", data={}, model={}, offset=OFFSET_N, radius_accuracy=0.02),
 }
 
 
@@ -75,7 +77,8 @@ def run_case(vessel, name, sc, seed, tmp):
     data = load_sessions(sorted(glob.glob(str(d / "session_*.csv"))))
     t0, c0 = time.perf_counter(), time.process_time()
     pb = Problem(vessel, Params(**sc["model"]), data, mode=sc["mode"])
-    res = calibrate(pb, shear_uncertainty=sc.get("shear_uncertainty", 0.0), robust=ROBUST)
+    res = calibrate(pb, shear_uncertainty=sc.get("shear_uncertainty", 0.0), robust=ROBUST,
+                    radius_accuracy=sc.get("radius_accuracy", 0.05))
     sec, cpu = time.perf_counter() - t0, time.process_time() - c0
     pairs, wide = [], []
     for k, st in res.estimates.items():

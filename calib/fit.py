@@ -31,8 +31,10 @@ REL_SE_MAX = 0.25
 RADIUS_REL_SE_MAX = 0.05
 
 
-def _limit(name: str) -> float:
-    return RADIUS_REL_SE_MAX if name.startswith("radius[") else REL_SE_MAX
+def _limit(name: str, problem=None) -> float:
+    if name.startswith("radius["):
+        return getattr(problem, "radius_accuracy", RADIUS_REL_SE_MAX)
+    return REL_SE_MAX
 # a direction of the column-scaled Jacobian with a singular value below this fraction of the largest is null
 NULL_SV = 1e-6
 # |correlation| above this with another weak parameter: "confounded with" it
@@ -107,14 +109,21 @@ def _progress(enabled):
 
 def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", starts: int = 8, seed: int = 0,
               max_iterations: int = 200, progress: bool = False, shear_uncertainty: float = 0.0,
-              robust: str = "auto", huber_c: float = HUBER_C) -> FitResult:
+              robust: str = "auto", huber_c: float = HUBER_C,
+              radius_accuracy: float = RADIUS_REL_SE_MAX) -> FitResult:
     """Fit ``problem``; see the module docstring. ``starts``: starting points evaluated in one launch
     (1: the prior only); ``max_iterations``: residual evaluations of each local polish;
     ``shear_uncertainty``: relative 1-sd uncertainty of the (not fitted) shear coefficient to propagate into
     the intervals (0: the intervals are conditional on params.json's value, as a well-specified model's);
     ``robust``: "off" least squares; "huber" Huber M-estimate (IRLS, weights min(1, huber_c sigma / |r|),
     sandwich covariance); "auto" least squares, refitted with Huber when the diagnostics find force spikes
-    beyond the noise's tail (unmodelled contact, outliers)."""
+    beyond the noise's tail (unmodelled contact, outliers); ``radius_accuracy``: the mesh's radius accuracy
+    (relative, 1 sd): a radius is fitted only where the data know it at least this well, else the nominal
+    radius (the better estimate) is kept."""
+    if not (isinstance(radius_accuracy, (int, float)) and 0 < radius_accuracy < 1):
+        raise InputError(f"must be a fraction between 0 and 1 (the mesh's relative radius accuracy, 1 sd), not "
+                         f"{radius_accuracy!r}", field="--radius-accuracy")
+    problem.radius_accuracy = float(radius_accuracy)
     if robust not in ROBUST_MODES:
         raise InputError(f"unknown robust mode {robust!r}; choose {', '.join(ROBUST_MODES)}", field="--robust")
     if not huber_c > 0:
@@ -303,7 +312,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
     cn0 = np.linalg.norm(J0[:m], axis=0)
     for j, name in enumerate(problem.names):
         rel_c = _rel_se(problem, name, x0[j], sig / cn0[j] if cn0[j] > 0 else math.inf)
-        if not rel_c <= _limit(name):
+        if not rel_c <= _limit(name, problem):
             free[j] = False
             not_id[name] = _below_noise_reason(problem, name, rel_c)
             held.append(name)
@@ -359,7 +368,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
                 name = problem.names[j]
                 rel_c = _rel_se(problem, name, prior[j], sig / cn_w[j] if cn_w[j] > 0 else math.inf)
                 i_seg = int(name[7:-1]) if name.startswith("radius[") else -1
-                if 0 <= i_seg < low.size and low[i_seg] > ROBUST_SEGMENT_LOW and rel_c <= _limit(name):
+                if 0 <= i_seg < low.size and low[i_seg] > ROBUST_SEGMENT_LOW and rel_c <= _limit(name, problem):
                     free[j] = False
                     theta = theta.copy()
                     theta[j] = prior[j]
@@ -367,12 +376,12 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
                                     "half weight (force the model does not produce there): what is left does not "
                                     "fix the radius; held at the nominal radius")
                     held.append(name)
-                elif not rel_c <= _limit(name):
+                elif not rel_c <= _limit(name, problem):
                     free[j] = False
                     theta = theta.copy()
                     theta[j] = prior[j]
                     not_id[name] = (f"the robust fit down-weighted its data (force the model does not produce): "
-                                    f"relative standard error {rel_c:.3g} > {_limit(name):g} even with every other "
+                                    f"relative standard error {rel_c:.3g} > {_limit(name, problem):g} even with every other "
                                     "parameter known; held at the prior")
                     held.append(name)
             if not free.any():
@@ -523,9 +532,9 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
                 continue
             plo, phi = _to_phys(problem, name, lo), _to_phys(problem, name, hi)
             rel = math.log(phi / plo) / (2 * Z95) if plo > 0 and math.isfinite(phi) else math.inf
-            if rel > _limit(name):
+            if rel > _limit(name, problem):
                 wide[j] = (f"its 95% interval ({how[j]}) {plo:.4g} .. {phi:.4g} spans a factor {phi / plo:.3g} "
-                           f"(relative standard error {rel:.3g} > {_limit(name):g}); held at the prior")
+                           f"(relative standard error {rel:.3g} > {_limit(name, problem):g}); held at the prior")
         if not wide:
             break
         for j, reason in wide.items():
@@ -577,6 +586,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
     from vascsim.calib.diagnostics import diagnose, robust_summary
 
     res.diagnostics = diagnose(problem, res, J)
+    res.diagnostics["radius_accuracy"] = getattr(problem, "radius_accuracy", RADIUS_REL_SE_MAX)
     if robust:
         res.diagnostics["robust"] = robust_summary(problem, res.weights, huber_c, sig, irls_total[0])
     res.seconds = time.perf_counter() - t0
@@ -713,7 +723,7 @@ def _weak_parameters(problem, theta, r, J, free, m, s2=None) -> dict[int, str]:
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(se, se)
     out: dict[int, str] = {}
-    lim = np.array([_limit(problem.names[kept[j]]) for j in range(n_k)])
+    lim = np.array([_limit(problem.names[kept[j]], problem) for j in range(n_k)])
     bad = [j for j in range(n_k) if j in null or not rel[j] <= lim[j]]
     # 1. weak on its own: even with everything else known the data hardly see it
     for j in bad:
@@ -932,7 +942,8 @@ def _below_noise_reason(problem, name, rel_c):
     if name.startswith("radius["):
         return (f"its force (blood flow only, no wall contact in this segment) is too small against the noise: "
                 f"relative standard error {rel_c:.3g} even with every other parameter known, more than the mesh's "
-                f"own {RADIUS_REL_SE_MAX:.0%}; held at the nominal radius")
+                f"own {getattr(problem, 'radius_accuracy', RADIUS_REL_SE_MAX):.3g} (--radius-accuracy); held at "
+                f"the nominal radius")
     if name in ("log_contact_stiffness", "log_friction_coefficient"):
         return (f"too little wall contact in the data: relative standard error {rel_c:.3g} even with every other "
                 "parameter known; held at the prior")

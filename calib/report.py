@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from vascsim import __version__
-from vascsim.calib.fit import REL_SE_MAX, FitResult
+from vascsim.calib.fit import RADIUS_REL_SE_MAX, REL_SE_MAX, FitResult
 from vascsim.calib.problem import Problem
 from vascsim.core.jsonio import write_json
 from vascsim.core.modelfile import CalibratedModel
@@ -42,8 +42,10 @@ def calibrated_model(pb: Problem, res: FitResult) -> CalibratedModel:
         "estimates": res.estimates,
         "held_at_prior": res.held,
         "interval_method": res.interval_method,
-        "identifiability_rule": f"identifiable: relative standard error <= {REL_SE_MAX:g}, no (near-)null direction "
-                                "of the scaled Jacobian, a bounded profile path that agrees with Laplace",
+        "identifiability_rule": f"identifiable: relative standard error <= {REL_SE_MAX:g} (radii: <= the mesh's "
+                                f"radius accuracy, {res.diagnostics.get('radius_accuracy', RADIUS_REL_SE_MAX):g}), "
+                                "no (near-)null direction of the scaled Jacobian, a bounded profile path that agrees "
+                                "with Laplace",
         "correlation": [[None if not math.isfinite(x) else float(x) for x in row_] for row_ in res.correlation],
         "condition_number": res.condition_number if math.isfinite(res.condition_number) else None,
         "condition_number_of": "column-scaled J^T J of the parameters kept (not held)",

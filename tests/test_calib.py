@@ -262,3 +262,20 @@ def test_sandwich_equals_laplace_with_unit_weights(small_case):
     assert b.diagnostics["robust"]["down_weighted"] == 0
     np.testing.assert_allclose(b.theta, a.theta, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(b.covariance, a.covariance, rtol=1e-6, atol=0)
+
+
+def test_radius_accuracy_decides_which_radii_are_fitted(small_case):
+    """A radius is fitted only where the data know it better than the mesh: a mesh stated at 0.01% accuracy keeps
+    every radius nominal (with the reason); the default 5% fits them; a nonsense accuracy is one clear error."""
+    v, truth, files = small_case
+    data = load_sessions(files)
+    res = calibrate(Problem(v, CLEAR, data), starts=1)
+    fitted = [k for k in res.names if k.startswith("radius[") and k not in res.held]
+    assert fitted and res.diagnostics["radius_accuracy"] == 0.05
+    tight = calibrate(Problem(v, CLEAR, data), starts=1, radius_accuracy=1e-4)
+    assert set(fitted) <= set(tight.held)
+    assert all("(--radius-accuracy)" in tight.not_identifiable[k] for k in fitted)
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(InputError) as e:
+            calibrate(Problem(v, CLEAR, data), radius_accuracy=bad)
+        assert e.value.field == "--radius-accuracy"
