@@ -115,14 +115,19 @@ class Calibration:
         return write_plots(self.problem, self.result, out_dir, truth)
 
 
-def calibrate(vessel, sessions, params=None, *, fit=("viscosity", "radius"), mode="paper", backend="torch",
-              method="lm", starts=1, smoothness=0.0, progress=False) -> Calibration:
-    """Fit viscosity and per-segment radius corrections (and optionally flow, contact, offset) to recorded
-    forces in one call.
+def calibrate(vessel, sessions, params=None, *, fit="auto", fix=(), mode="paper", backend="torch", method="lm",
+              starts=8, smoothness=0.0, robust="auto", radius_accuracy=0.05, shear_uncertainty=0.0,
+              max_evaluations=200, device="cpu", progress=False) -> Calibration:
+    """Fit viscosity and per-segment radius corrections (and the sensor offset, contact and more) to recorded
+    forces in one call, with the same defaults as `vascsim calibrate` (docs/calibration.md).
 
     ``vessel``: VesselModel or vessel.json; ``sessions``: session file paths or globs, or a Dataset;
-    ``params``: starting and fixed values (Params, dict, params.json or None). Returns a :class:`Calibration`.
-    A fit that did not converge is returned with ``converged`` False (check it).
+    ``params``: starting and fixed values (Params, dict, params.json or None); ``fit`` / ``fix``: parameter groups
+    (comma string or sequence; "auto": viscosity, radii, offset, plus contact stiffness and friction when the data
+    hold contact); ``robust``: "auto" | "huber" | "off"; ``radius_accuracy``: the mesh's relative radius accuracy
+    (1 sd); ``shear_uncertainty``: relative 1-sd uncertainty of the shear coefficient carried into the intervals.
+    Returns a :class:`Calibration`. A fit that did not converge is returned with ``converged`` False (check it);
+    a fit that cannot proceed raises ``vascsim.calib.fit.FitError`` with the reason.
     """
     from vascsim.calib.data import Dataset
     from vascsim.calib.fit import calibrate as _fit
@@ -130,10 +135,11 @@ def calibrate(vessel, sessions, params=None, *, fit=("viscosity", "radius"), mod
     from vascsim.calib.report import calibrated_model
 
     data = sessions if isinstance(sessions, Dataset) else load_sessions(sessions)
-    if isinstance(fit, str):
-        fit = tuple(x.strip() for x in fit.split(",") if x.strip())
-    pb = Problem(_vessel(vessel), _params(params), data, mode=mode, fit=tuple(fit), smoothness=smoothness)
-    res = _fit(pb, backend=backend, method=method, starts=starts, progress=progress)
+    groups = lambda x: tuple(y.strip() for y in x.split(",") if y.strip()) if isinstance(x, str) else tuple(x)  # noqa: E731
+    pb = Problem(_vessel(vessel), _params(params), data, mode=mode, fit=groups(fit), fix=groups(fix),
+                 smoothness=smoothness, device=device)
+    res = _fit(pb, backend=backend, method=method, starts=starts, max_iterations=max_evaluations, progress=progress,
+               shear_uncertainty=shear_uncertainty, robust=robust, radius_accuracy=radius_accuracy)
     return Calibration(pb, res, calibrated_model(pb, res))
 
 
