@@ -131,12 +131,11 @@ def calibrate(vessel, sessions, params=None, *, fit="auto", fix=(), mode="paper"
     """
     from vascsim.calib.data import Dataset
     from vascsim.calib.fit import calibrate as _fit
-    from vascsim.calib.problem import Problem
+    from vascsim.calib.problem import Problem, parse_groups
     from vascsim.calib.report import calibrated_model
 
     data = sessions if isinstance(sessions, Dataset) else load_sessions(sessions)
-    groups = lambda x: tuple(y.strip() for y in x.split(",") if y.strip()) if isinstance(x, str) else tuple(x)  # noqa: E731
-    pb = Problem(_vessel(vessel), _params(params), data, mode=mode, fit=groups(fit), fix=groups(fix),
+    pb = Problem(_vessel(vessel), _params(params), data, mode=mode, fit=parse_groups(fit), fix=parse_groups(fix),
                  smoothness=smoothness, device=device)
     res = _fit(pb, backend=backend, method=method, starts=starts, max_iterations=max_evaluations, progress=progress,
                shear_uncertainty=shear_uncertainty, robust=robust, radius_accuracy=radius_accuracy)

@@ -266,7 +266,7 @@ def cmd_calibrate(a):
 
     from vascsim.calib.data import load_sessions
     from vascsim.calib.fit import FitError, calibrate
-    from vascsim.calib.problem import Problem
+    from vascsim.calib.problem import Problem, parse_groups
     from vascsim.calib.report import baseline_errors, calibrated_model, write_report
 
     vessel, params = _load_vp(a)
@@ -277,9 +277,8 @@ def cmd_calibrate(a):
     data = load_sessions(files)
     for w in data.warnings:
         _say(f"note: {w}")
-    split = lambda x: tuple(y.strip() for y in (x or "").split(",") if y.strip())  # noqa: E731
-    pb = Problem(vessel, params, data, mode=a.mode, fit=split(a.fit), fix=split(a.fix), smoothness=a.smoothness,
-                 device=a.device)
+    pb = Problem(vessel, params, data, mode=a.mode, fit=parse_groups(a.fit), fix=parse_groups(a.fix),
+                 smoothness=a.smoothness, device=a.device)
     for note in pb.notes:
         _say(f"note: {note}")
     _say(f"calibrating {', '.join(pb.fit)} on {data.sample_count} samples from {len(files)} files "

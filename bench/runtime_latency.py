@@ -35,7 +35,6 @@ from vascsim.hardware.keys import LINK_LABEL, load_key, subkey, write_new_key  #
 from vascsim.hardware.profile import ConsoleProfile  # noqa: E402
 from vascsim.hardware.protocol import CLUTCH, Force, LinkKey, State, StreamDecoder, encode  # noqa: E402
 from vascsim.hardware.transport import UdpTransport  # noqa: E402
-from vascsim.runtime import realtime as rt  # noqa: E402
 from vascsim.runtime.evaluator import Evaluator  # noqa: E402
 from vascsim.runtime.server import Server  # noqa: E402
 
@@ -126,8 +125,7 @@ WARMUP_S = 1.5
 BURN = "import time, sys\nt = time.time() + float(sys.argv[1])\nwhile time.time() < t: pass\n"
 
 
-def served_run(model_path, rate_hz, seconds, extra=(), key_file=None, flood_hz=0.0, rt_client=False,
-               burners=0) -> dict:
+def served_run(model_path, rate_hz, seconds, extra=(), key_file=None, flood_hz=0.0, burners=0) -> dict:
     """``burners``: that many CPU-bound processes at the ordinary priority run beside server and client (a
     compile, a fit, a viewer on the same machine)."""
     port = free_port()
@@ -141,14 +139,11 @@ def served_run(model_path, rate_hz, seconds, extra=(), key_file=None, flood_hz=0
         time.sleep(0.2)
     burn = [subprocess.Popen([sys.executable, "-c", BURN, str(seconds + 1.0)]) for _ in range(burners)]
     key = LinkKey(subkey(load_key(key_file), LINK_LABEL), b"C") if key_file else None
-    restore, client_rt = rt.enter("auto") if rt_client else ((lambda: None), "off")
     try:
         r = spin_client(port, rate_hz, seconds, key)
     finally:
-        restore()
         for p in burn:
             p.wait()
-        r["client_realtime"] = client_rt
         r["cpu_burners"] = burners
         if flood is not None:
             out, _ = flood.communicate(timeout=30)
@@ -255,19 +250,18 @@ def main():
         # a 2-core machine is worse, not better: two spinning real-time threads starve ksoftirqd, which delivers
         # deferred loopback packets; p50 doubled when tried.)
         nb = os.cpu_count() or 2
-        runs = (("udp_1khz_default", (), None, 0.0, False), ("udp_1khz_realtime_off", ("--realtime", "off"), None, 0.0, False),
-                ("udp_1khz_default_busy_machine", (), None, 0.0, False, nb),
-                ("udp_1khz_realtime_off_busy_machine", ("--realtime", "off"), None, 0.0, False, nb),
-                ("udp_1khz_block", ("--block",), None, 0.0, False),
-                ("udp_1khz_keyed", (), kf, 0.0, False), ("udp_1khz_zero_flood_2000hz", (), None, 2000.0, False))
-        for name, extra, key, flood, rtc, *burn in runs:
-            r = served_run(mp, 1000.0, a.duration_s, extra, key, flood, rtc, burn[0] if burn else 0)
+        runs = (("udp_1khz_default", (), None, 0.0), ("udp_1khz_realtime_off", ("--realtime", "off"), None, 0.0),
+                ("udp_1khz_default_busy_machine", (), None, 0.0, nb),
+                ("udp_1khz_realtime_off_busy_machine", ("--realtime", "off"), None, 0.0, nb),
+                ("udp_1khz_block", ("--block",), None, 0.0),
+                ("udp_1khz_keyed", (), kf, 0.0), ("udp_1khz_zero_flood_2000hz", (), None, 2000.0))
+        for name, extra, key, flood, *burn in runs:
+            r = served_run(mp, 1000.0, a.duration_s, extra, key, flood, burn[0] if burn else 0)
             res[name] = r
             print(f"{name}: rtt p50 {r['rtt_p50_us']:.0f} p99 {r['rtt_p99_us']:.0f} p99.9 {r['rtt_p999_us']:.0f} "
                   f"max {r['rtt_max_us']:.0f} us, answered {r['answered_share']:.2%} (lost {r['lost']}); server "
                   f"share p50 {r.get('server_share_p50_us', float('nan')):.1f} p99 "
-                  f"{r.get('server_share_p99_us', float('nan')):.1f} us; server real-time {r['server_realtime']}, "
-                  f"client {r['client_realtime']}"
+                  f"{r.get('server_share_p99_us', float('nan')):.1f} us; server real-time {r['server_realtime']}"
                   + (f"; flood {r['flood_rate_hz']:.0f}/s" if flood else ""))
         if a.with_view:
             runs_v = served_run(mp, 1000.0, a.duration_s, ("--view-save", str(Path(tmp) / "live.rrd")))

@@ -52,6 +52,14 @@ def depth_bins(problem) -> np.ndarray:
     return (np.maximum(seg, 0) * 4 + q) * 2 + sgn
 
 
+def lag1_autocorrelation(r: np.ndarray) -> float | None:
+    """Lag-1 autocorrelation of the residuals; None where it does not exist (fewer than 4, or constant)."""
+    r = np.asarray(r)
+    if r.size <= 3 or not (np.std(r[:-1]) > 0 and np.std(r[1:]) > 0):
+        return None
+    return float(np.corrcoef(r[:-1], r[1:])[0, 1])
+
+
 def runs_test(r: np.ndarray, mask: np.ndarray) -> dict:
     """Wald-Wolfowitz runs of the residual signs, summed over insertions: z < 0 means too few runs
     (residuals that stay on one side: structure the model does not explain)."""
@@ -102,8 +110,7 @@ def diagnose(problem, res, J) -> dict:
     # 2. runs of residual signs per insertion, lag-1 autocorrelation
     rt = runs_test(r, m)
     out["runs"] = rt
-    out["lag1_autocorrelation"] = (float(np.corrcoef(r[:-1], r[1:])[0, 1])
-                                   if n > 3 and np.std(r[:-1]) > 0 and np.std(r[1:]) > 0 else None)
+    out["lag1_autocorrelation"] = lag1_autocorrelation(r)
     if rt["z"] is not None and rt["z"] < -Z_FLAG:
         flags.append(f"residuals keep their sign in long runs (runs test z = {rt['z']:.1f}): structure the model "
                      "does not explain; the intervals are too narrow")

@@ -26,6 +26,13 @@ from vascsim.core.vessel import VesselModel
 from vascsim.kernels.simulator import Simulator
 
 FITTABLE = ("viscosity", "radius", "flow", "contact", "offset", "shear", "friction", "stiffness")
+
+
+def parse_groups(x) -> tuple[str, ...]:
+    """Parameter groups from a comma list ("auto,shear") or a sequence; None or "" -> ()."""
+    if x is None or isinstance(x, str):
+        return tuple(y.strip() for y in (x or "").split(",") if y.strip())
+    return tuple(x)
 # groups of --fit -> parameter names (radius expands per segment)
 GROUPS = {"viscosity": ("log_viscosity",), "flow": None, "contact": ("log_contact_stiffness", "log_friction_coefficient"),
           "stiffness": ("log_contact_stiffness",), "friction": ("log_friction_coefficient",),

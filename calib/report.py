@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from vascsim import __version__
+from vascsim.calib.diagnostics import lag1_autocorrelation
 from vascsim.calib.fit import RADIUS_REL_SE_MAX, REL_SE_MAX, FitResult
 from vascsim.calib.problem import Problem
 from vascsim.core.jsonio import write_json
@@ -202,8 +203,7 @@ def write_report(pb: Problem, res: FitResult, model: CalibratedModel, out_dir, t
 
     plots = [Path(p).name for p in write_plots(pb, res, out, truth=truth)]
     r = res.residuals if res.residuals is not None else np.zeros(1)
-    lag1 = (float(np.corrcoef(r[:-1], r[1:])[0, 1])
-            if len(r) > 3 and np.std(r[:-1]) > 0 and np.std(r[1:]) > 0 else None)   # None: residuals all 0
+    lag1 = lag1_autocorrelation(r)
     base = baseline_errors(pb, res, truth) if truth is not None else None
     summary = {"fit": model.fit, "residual_lag1_autocorrelation": lag1, "plots": plots, "trace": res.trace,
                "inputs": inputs_block(pb, out, model_path, vessel_path, params_path)}

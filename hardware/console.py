@@ -94,6 +94,8 @@ class ConsoleLog:
 
 
 HOST_LOST_S = 0.25
+RECORD_COLUMNS = ("time_s", "depth_m", "angle_rad", "velocity_m_s", "force_N", "drag_N", "shear_N", "contact_N",
+                  "flags", "hand_depth_m", "rendered_force_N", "sensor_force_N", "coil_current_A", "watchdog")
 ANSWER_WINDOW = 64  # a FORCE must answer one of our last 64 STATE frames
 
 
@@ -119,13 +121,10 @@ class VirtualConsole:
         self.writer = None
         # recording: a row per tick waits (in tick order) for the host's FORCE_DETAIL of its own STATE, which
         # carries the physical force behind the rendered one; rows whose detail never comes are not written
-        self._rows: deque = deque()       # [seq, ctr, row list, filled]
+        self._rows: deque = deque()       # [seq, ctr, row (column -> value), filled]
         self._row_of: dict[int, list] = {}
         if record:
-            self.writer = SessionWriter(record, ["time_s", "depth_m", "angle_rad", "velocity_m_s", "force_N",
-                                                 "drag_N", "shear_N", "contact_N", "flags", "hand_depth_m",
-                                                 "rendered_force_N", "sensor_force_N", "coil_current_A",
-                                                 "watchdog"],
+            self.writer = SessionWriter(record, list(RECORD_COLUMNS),
                                         {"source": "vascsim console", "sample_rate_hz": f"{self.p.frame_rate_hz:g}",
                                          "sensor_force_noise_N": f"{sensor_noise_N:g}",
                                          "sensor_force_offset_N": f"{sensor_offset_N:g}",
@@ -174,8 +173,7 @@ class VirtualConsole:
             if on_tick is not None:
                 on_tick(self, k, t)
             if self.writer is not None:   # registered before sending: the host's detail may come back at once
-                item = [st.seq, st.ctr, [t, None, angle, None, None, None, None, None, None, depth, None, None, None,
-                                         None], False]
+                item = [st.seq, st.ctr, {"time_s": t, "angle_rad": angle, "hand_depth_m": depth}, False]
                 self._rows.append(item)
                 self._row_of[st.seq] = item
             self.tr.send(st)
@@ -193,7 +191,8 @@ class VirtualConsole:
             sensed = feel + self.offset + (self.rng.normal(0, self.noise) if self.noise > 0 else 0.0)
             self.trace.append((t, depth, out.current_A, out.watchdog))
             if self.writer is not None:
-                item[2][10:14] = [feel, sensed, out.current_A, int(out.watchdog)]
+                item[2].update(rendered_force_N=feel, sensor_force_N=sensed, coil_current_A=out.current_A,
+                               watchdog=int(out.watchdog))
                 self._flush_rows()
             if stop_host_at_s is not None and t >= stop_host_at_s and self.log.zero_after_stop_s is None \
                     and abs(out.current_A) == 0.0 and self.coil.last_valid_s is not None:
@@ -210,6 +209,14 @@ class VirtualConsole:
             self.writer.close()
         return self.log
 
+    def _from_host(self, addr) -> bool:
+        """A frame from the host's address (else counted as foreign)."""
+        peer = getattr(self.tr, "peer", None)
+        if addr is not None and peer is not None and addr != peer:
+            self.log.foreign += 1
+            return False
+        return True
+
     def _on_msg(self, msg, addr, t0: float) -> None:
         if isinstance(msg, Force):
             self._on_force(msg, time.perf_counter() - t0, addr)
@@ -218,9 +225,7 @@ class VirtualConsole:
 
     def _on_detail(self, msg: ForceDetail, addr=None) -> None:
         """The physical force behind a FORCE: only from the host, for one of our waiting rows, finite."""
-        peer = getattr(self.tr, "peer", None)
-        if addr is not None and peer is not None and addr != peer:
-            self.log.foreign += 1
+        if not self._from_host(addr):
             return
         item = self._row_of.get(msg.seq)
         if item is None or item[3] or (self.keyed and item[1] != msg.ctr):
@@ -230,9 +235,8 @@ class VirtualConsole:
         if not all(math.isfinite(v) and abs(v) < 1e6 for v in vals):
             self.log.corrupt += 1
             return
-        row = item[2]
-        row[1], row[3] = msg.depth_m, msg.velocity_m_s
-        row[4:9] = [*vals[:4], msg.flags & 1]
+        item[2].update(force_N=msg.force_N, drag_N=msg.drag_N, shear_N=msg.shear_N, contact_N=msg.contact_N,
+                       flags=msg.flags & 1, depth_m=msg.depth_m, velocity_m_s=msg.velocity_m_s)
         item[3] = True
 
     def _flush_rows(self, final: bool = False) -> None:
@@ -240,20 +244,19 @@ class VirtualConsole:
         end) are dropped and counted."""
         q = self._rows
         while q and (q[0][3] or final or len(q) > ANSWER_WINDOW):
-            seq, _ctr, row, filled = q.popleft()
-            if self._row_of.get(seq) is not None and self._row_of[seq][2] is row:
+            item = q.popleft()
+            seq, _ctr, row, filled = item
+            if self._row_of.get(seq) is item:
                 del self._row_of[seq]
             if filled:
-                self.writer.write_row(row)
+                self.writer.write_row([row[c] for c in RECORD_COLUMNS])
                 self.log.recorded += 1
             else:
                 self.log.unrecorded += 1
 
     def _on_force(self, msg: Force, now_rel: float, addr=None):
         """Only the host's answer to one of our recent STATE frames, within physical limits, feeds the coil."""
-        peer = getattr(self.tr, "peer", None)
-        if addr is not None and peer is not None and addr != peer:
-            self.log.foreign += 1
+        if not self._from_host(addr):
             return
         sent = self.sent_at.get(msg.seq)
         if sent is None or (self.keyed and sent[1] != msg.ctr):

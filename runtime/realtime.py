@@ -41,6 +41,14 @@ def enter(mode: str = "auto", priority: int = DEFAULT_PRIORITY):
     return restore, f"SCHED_FIFO {priority}"
 
 
+def active() -> bool:
+    """The calling thread runs under SCHED_FIFO."""
+    try:
+        return hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) == os.SCHED_FIFO
+    except OSError:
+        return False
+
+
 def leave() -> None:
     """Put the calling thread (a helper thread started by the real-time loop, which inherits its policy) back at
     the ordinary policy, so that work off the loop (loading a model) never competes with the loop or the console."""

@@ -161,7 +161,6 @@ class Server:
         self.tr = transport
         self.spin = spin
         self.realtime, self.rt_priority = realtime, rt_priority
-        self.realtime_state = "not started"
         self.detail = False   # the bound console's HELLO asked for FORCE_DETAIL (it records the physical force)
         self.base_profile = profile or ConsoleProfile()
         self.profile = self.base_profile
@@ -424,18 +423,19 @@ class Server:
         next_check = t0 + 1.0
         # default: spin where a core can be spared (a blocked thread's wake-up costs 50-150 us on a loaded
         # machine, more than the whole frame budget); on one core, block until just before each expected frame
-        restore_rt, self.realtime_state = rt.enter(self.realtime, self.rt_priority)
+        restore_rt, rt_what = rt.enter(self.realtime, self.rt_priority)
         if self.realtime != "off":
-            self.log(f"serve: real-time priority: {self.realtime_state}")
+            self.log(f"serve: real-time priority: {rt_what}")
         always = self.spin is True
         never = self.spin is False
-        if always and self.realtime_state.startswith("SCHED_FIFO"):
+        rt_on = rt.active()
+        if always and rt_on:
             self.log("serve: --spin at a real-time priority: Linux throttles a real-time thread that never sleeps "
                      "(it stops 50 ms of every second); the default loop spins only around each frame")
         # at a real-time priority the loop must not spin all the time: Linux throttles a real-time thread that
         # runs for more than sched_rt_runtime_us of every second (95%), which stops it for the last 50 ms of each
         # second (5% of the frames lost, measured); spin only around each expected frame instead
-        poll = self.spin is None and _usable_cores() >= 2 and not self.realtime_state.startswith("SCHED_FIFO")
+        poll = self.spin is None and _usable_cores() >= 2 and not rt_on
         period = 1e-3          # estimated frame period (s), an average of the last intervals
         last_frame = -1e9
         gc.collect()
