@@ -427,6 +427,37 @@ def calibrations(device, Kc, ins, T, check_alone=3):
     return out
 
 
+# ---- the product's fit on the GPU against the same fit on the CPU ---------------------------------------------
+def device_match(device, ins=10, T=2000, starts=2):
+    """`vascsim.calibrate(..., device=...)` (the product's path, paper mode, viscosity + radii + offset) on the
+    CPU and on this device from the same sessions: the estimates must agree within 1e-5 relative."""
+    from vascsim import api
+    from vascsim.calib.data import Dataset
+
+    vessel = vessel_with(30)
+    truth = Params(viscosity_Pa_s=4.2e-3)
+    rng = np.random.default_rng(3)
+    cpu = Simulator(vessel, truth, "paper", device="cpu", dtype=np.float64)
+    dcpu, vcpu, acpu = motion(wp.get_device("cpu"), vessel, ins, T)
+    dn, vn, an = (x.numpy().T.astype(np.float64) for x in (dcpu, vcpu, acpu))
+    f = cpu.fused_forces(dn, vn, an)
+    rms = float(np.sqrt(np.mean(f ** 2)))
+    meas = f + 0.003 + rng.normal(0, 0.05 * rms, f.shape)
+    ds = Dataset(dn, vn, an, meas, np.tile(np.arange(T) * 1e-3, (ins, 1)), np.ones((ins, T), bool))
+    out = {"insertions": ins, "T": T, "starts": starts}
+    est = {}
+    for dev in ("cpu", str(device)):
+        t0 = time.perf_counter()
+        cal = api.calibrate(vessel, ds, Params(), fit="viscosity,radius,offset", starts=starts, device=dev)
+        out[f"wall_s_{dev}"] = time.perf_counter() - t0
+        out[f"converged_{dev}"] = bool(cal.converged)
+        est[dev] = np.array([float(v) for v in cal.result.theta], np.float64)
+    a_, b_ = est["cpu"], est[str(device)]
+    out["estimate_rel_diff_max"] = float(np.max(np.abs(a_ - b_) / np.maximum(np.abs(a_), 1e-12)))
+    out["checks_pass"] = bool(out["estimate_rel_diff_max"] < 1e-5)
+    return out
+
+
 def main():
     global BUDGET
     ap = argparse.ArgumentParser()
@@ -538,6 +569,13 @@ def main():
         res["calibrations"] = cal
         print(f"{Kc} calibrations of {ci} insertions ({cal['parameters_each']} parameters each): "
               f"{cal['wall_s']:.1f} s, {cal['converged']} converged", flush=True)
+    # 3b) the product's fit on this device against the CPU
+    if cuda or a.quick:
+        dm = part("device match", 60 if cuda else 1, lambda: device_match(device, *((10, 2000) if cuda and not a.quick else (2, 200))))
+        if dm:
+            res["device_match"] = dm
+            print(f"calibrate on {device} vs cpu: estimates within {dm['estimate_rel_diff_max']:.1e} relative "
+                  f"({dm['wall_s_cpu']:.1f} s cpu, {dm[f'wall_s_{device}']:.1f} s {device})", flush=True)
     # 4) the PyTorch peer (paper mode, the largest size of the grid that torch fits; compile last)
     if torch is not None:
         peer = []
@@ -556,6 +594,7 @@ def main():
     res["all_checks_pass"] = bool(all(r.get("checks_pass") for r in res["rows"])
                                   and res.get("multi_sets", {}).get("checks_pass", False)
                                   and res.get("calibrations", {}).get("checks_pass", False)
+                                  and res.get("device_match", {}).get("checks_pass", True)
                                   and all(p.get("check_torch_vs_warp_forward", 1) < 1e-3
                                           for p in res.get("torch_peer", [])))
     res["wall_s"] = time.perf_counter() - T0
