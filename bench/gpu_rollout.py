@@ -427,6 +427,43 @@ def calibrations(device, Kc, ins, T, check_alone=3):
     return out
 
 
+# ---- a Gauss-Newton pass (J^T W J, J^T W r from one walking pass) against the forward ---------------------------
+def gauss_newton_row(device, n_seg, B, T, corr_row):
+    """Time of the fused Gauss-Newton kernel (per-segment local J^T J and J^T r sums, no per-step Jacobian) over
+    the same steps as the forward kernel, and its result checked against the per-sample Jacobian in float64."""
+    from vascsim.kernels import walk as W
+
+    vessel = vessel_with(n_seg)
+    sim = Simulator(vessel, Params(), "paper", device=device, dtype=np.float32)
+    d, v, a = motion(device, vessel, B, T)
+    rows, corr = sim.pack(), corr_row[None, :n_seg]
+    rec = sim.records(rows, corr)
+    f = wp.empty((T, B), dtype=float, device=device)
+    st_f = sim.steps(d, v, a)
+    t_f = timed(lambda: sim.force_of(rec, st_f, out=f), sim.device, 10, 10)
+    meas = wp.empty((T, B), dtype=float, device=device)
+    wp.launch(scale_kernel, dim=(T, B), inputs=[f, 0.9], outputs=[meas], device=device)
+    st = sim.steps(d, v, a, meas, per_set=B)
+    groups = min(B, 1024) if sim.device.is_cuda else 1
+    t_gn = timed(lambda: W.launch_walk_gauss_newton(sim.model, rec.params, rec.segments, st, sim.threads(st),
+                                                     groups, sim.types), sim.device, 10, 10)
+    t_gn_all = timed(lambda: sim.normal_of(rows, corr, st, groups), sim.device, 5, 1)
+    row = {"segments": n_seg, "B": B, "T": T, "forward_kernel_s": t_f, "gauss_newton_kernel_s": t_gn,
+           "gn_over_forward": t_gn / t_f, "gauss_newton_with_host_chain_s": t_gn_all}
+    # check on a few insertions in float64: J^T J from the fused pass against the per-sample Jacobian's
+    few = min(B, 8)
+    sim64 = Simulator(vessel, Params(), "paper", device=device, dtype=np.float64)
+    dn, vn, an = (x.numpy()[:, :few].T.astype(np.float64) for x in (d, v, a))
+    mn = meas.numpy()[:, :few].T.astype(np.float64)
+    _, jtj, jtr = sim64.gauss_newton(dn, mn, vn, an, radius_correction=corr[0])
+    J = sim64.jacobian(dn, vn, an, radius_correction=corr[0]).reshape(few * T, -1)
+    r = (sim64.fused_forces(dn, vn, an, radius_correction=corr[0]) - mn).reshape(-1)
+    row["check_jtj_vs_per_sample_f64"] = rel_err(jtj[0], J.T @ J)
+    row["check_jtr_vs_per_sample_f64"] = rel_err(jtr[0], J.T @ r)
+    row["checks_pass"] = bool(row["check_jtj_vs_per_sample_f64"] < 1e-9 and row["check_jtr_vs_per_sample_f64"] < 1e-9)
+    return row
+
+
 # ---- the product's fit on the GPU against the same fit on the CPU ---------------------------------------------
 def device_match(device, ins=10, T=2000, starts=2):
     """`vascsim.calibrate(..., device=...)` (the product's path, paper mode, viscosity + radii + offset) on the
@@ -529,6 +566,18 @@ def main():
                 print(f"N={n_seg:3d} {mode:8s} B={B:8d}: forward {row['forward_steps_s']:.3e} steps/s "
                       f"({row['share_of_floor']:.0%} of floor), fwd+bwd {row['fb_over_f']:.2f}x forward, "
                       f"checks {'ok' if row['checks_pass'] else 'FAILED'}", flush=True)
+    # 1a) a Gauss-Newton pass against the forward (the fused calibration kernels)
+    if hasattr(Simulator, "normal_of"):
+        gn = []
+        for n_seg in (30, 300):
+            r = part(f"gauss-newton N={n_seg}", 10 if cuda else 1, lambda: gauss_newton_row(device, n_seg, sizes[0], T, corr_row))
+            if r:
+                gn.append(r)
+                print(f"N={n_seg:3d} Gauss-Newton pass {r['gn_over_forward']:.2f}x the forward kernel "
+                      f"(checks {'ok' if r['checks_pass'] else 'FAILED'})", flush=True)
+        res["gauss_newton"] = gn
+    else:
+        res["skipped"].append("gauss-newton: this checkout has no fused Gauss-Newton kernel")
     # 1b) steps per thread (chunk), 30 segments, paper mode, at the first size: informs default_chunk
     def chunk_sweep():
         B = sizes[0]
@@ -595,6 +644,7 @@ def main():
                                   and res.get("multi_sets", {}).get("checks_pass", False)
                                   and res.get("calibrations", {}).get("checks_pass", False)
                                   and res.get("device_match", {}).get("checks_pass", True)
+                                  and all(r.get("checks_pass") for r in res.get("gauss_newton", []))
                                   and all(p.get("check_torch_vs_warp_forward", 1) < 1e-3
                                           for p in res.get("torch_peer", [])))
     res["wall_s"] = time.perf_counter() - T0
