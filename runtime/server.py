@@ -13,7 +13,6 @@ from __future__ import annotations
 import gc
 import math
 import os
-import queue
 import sys
 import threading
 import time
@@ -22,7 +21,6 @@ from dataclasses import dataclass, field
 
 from vascsim.core.errors import InputError
 from vascsim.core.modelfile import CalibratedModel
-from vascsim.core.session import SessionWriter
 from vascsim.hardware.profile import ConsoleProfile
 from vascsim.hardware.protocol import (CLUTCH, FORCE_CLAMPED, FORCE_ENABLED, FORCE_FAULT, Force, ForceDetail,
                                        Heartbeat, Hello, State)
@@ -30,6 +28,8 @@ from vascsim.runtime.evaluator import OUT_OF_VESSEL, Evaluator
 from vascsim.runtime import realtime as rt
 from vascsim.runtime.haptics import HapticMap, HardLimits, Safety
 from vascsim.runtime.velocity import VelocityFilter
+
+from .recording import Recorder
 
 END_STOP_N_M = 200.0   # a virtual end stop beyond the route's end (N/m of overshoot), before the clamp
 # Adaptive loop (default): the console sends at a steady rate, so the next STATE is expected one period after the
@@ -107,44 +107,6 @@ class Stats:
                 f"{decoder_stats.get('oversize', 0)} auth {decoder_stats.get('auth', 0)} foreign {self.foreign}"
                 f" replay {self.replays}]  clamps {self.clamps} faults {self.faults} outside {self.out_of_vessel} "
                 f"swaps {self.swaps}")
-
-
-class Recorder:
-    """Session CSV written by a thread from a queue, so the loop never waits on the disk.
-
-    ``force_N`` is the physical model force at the catheter (what ``vascsim calibrate`` fits);
-    ``rendered_force_N`` the force sent to the hand (after haptic gains, clamp and slew limit)."""
-
-    COLUMNS = ["time_s", "depth_m", "angle_rad", "velocity_m_s", "force_N", "rendered_force_N", "drag_N", "shear_N",
-               "contact_N", "segment", "flags"]
-
-    def __init__(self, path: str, metadata: dict, overwrite: bool = False, log=None):
-        self.q: queue.SimpleQueue = queue.SimpleQueue()
-        self.writer = SessionWriter(path, self.COLUMNS, metadata, overwrite=overwrite)
-        self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
-        self.failed = False
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-
-    def put(self, row) -> None:
-        if not self.failed:
-            self.q.put(row)
-
-    def _run(self):
-        try:
-            while True:
-                row = self.q.get()
-                if row is None:
-                    break
-                self.writer.write_row(row)
-            self.writer.close()
-        except Exception as e:  # a full disk must not stop the loop; say so once
-            self.failed = True
-            self.log(f"serve: recording stopped: {type(e).__name__}: {e}")
-
-    def close(self):
-        self.q.put(None)
-        self.thread.join(timeout=5)
 
 
 class Server:
