@@ -11,8 +11,13 @@ columns (pyarrow, imported only for them).
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import os
+import sys
+import tempfile
+import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from vascsim.core.errors import InputError
+from vascsim.core.hashing import file_sha256
 
 FORMAT = "vascsim.session"
 VERSION = 2
@@ -111,6 +117,7 @@ def read_session(path: str | Path, *, require_force: bool = True) -> Session:
         header_line = None
     else:
         header, header_line, cols, lines, warnings, metadata, version = _read_csv(path, require_force)
+    lines = _drop_fault_rows(fname, metadata, cols, lines, warnings)
     return _validate(fname, header, header_line, cols, lines, warnings, metadata, version, require_force)
 
 
@@ -128,12 +135,59 @@ def _read_sidecar(path: Path, warnings: list[str]) -> dict:
     return doc
 
 
-def _count_lines(path: Path) -> int:
+def _count_lines(path: Path, sha: bool = False) -> tuple[int, str | None]:
+    """(number of newlines + 1, sha256 of the bytes if ``sha``) in one pass."""
     n = 0
+    h = hashlib.sha256() if sha else None
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             n += block.count(b"\n")
-    return n + 1
+            if h is not None:
+                h.update(block)
+    return n + 1, (h.hexdigest() if h is not None else None)
+
+
+def _check_status(fname: str, metadata: dict, sha: str | None, rows: int, dropped: list, warnings: list) -> None:
+    """What the sidecar says of the recording: finalised ones must match the file, others are said."""
+    status = metadata.get("status")
+    sc = sidecar_path(fname)
+    if status == STATUS_COMPLETE:
+        want_sha, want_rows = metadata.get("sha256"), metadata.get("rows")
+        if (isinstance(want_sha, str) and sha is not None and want_sha != sha) or (
+                isinstance(want_rows, int) and want_rows != rows):
+            bad = f"; lines {', '.join(map(str, dropped[:_MAX_WARNED_ROWS]))} fail their {CRC_COLUMN}" if dropped \
+                else ""
+            raise InputError(f"does not match its finalised sidecar {sc} (it says {want_rows} rows, sha256 "
+                             f"{str(want_sha)[:12]}...; the file has {rows} rows, sha256 {str(sha)[:12]}...{bad}): "
+                             f"changed or cut after it was recorded (if on purpose, delete the sidecar)", file=fname)
+    elif status == STATUS_INCOMPLETE:
+        warnings.append(f"{fname}: the recording was not finalised (its sidecar says status 'incomplete': the "
+                        f"recorder was killed or crashed, or is still writing); read up to its last whole row")
+    elif status == STATUS_FAILED:
+        st = metadata.get("stopped_at") if isinstance(metadata.get("stopped_at"), dict) else {}
+        warnings.append(f"{fname}: the recording stopped early (its sidecar says status 'failed': "
+                        f"{st.get('error', 'a write failed')}, after row {st.get('row')} at time_s "
+                        f"{st.get('time_s')}); read the rows before it")
+
+
+def _drop_fault_rows(fname, metadata, cols, lines, warnings):
+    """Leave out rows the recorder flagged as model faults (their non-finite values were written as 0)."""
+    ff = metadata.get("fault_flag") if isinstance(metadata, dict) else None
+    if not isinstance(ff, dict) or ff.get("column") not in cols or not isinstance(ff.get("bit"), int) \
+            or isinstance(ff.get("bit"), bool):
+        return lines
+    fl = np.nan_to_num(cols[ff["column"]]).astype(np.int64)
+    bad = (fl & ff["bit"]) != 0
+    if not bad.any():
+        return lines
+    keep = ~bad
+    first = ", ".join(str(int(x)) for x in lines[bad][:_MAX_WARNED_ROWS])
+    warnings.append(f"{fname}: left out {int(bad.sum())} row(s) flagged as model faults (a non-finite force "
+                    f"written as 0, bit {ff['bit']} of '{ff['column']}'; lines {first}"
+                    f"{' ...' if bad.sum() > _MAX_WARNED_ROWS else ''}); kept the other {int(keep.sum())}")
+    for k in cols:
+        cols[k] = cols[k][keep]
+    return lines[keep]
 
 
 def _check_header(fname, header, header_line, require_force):
@@ -153,7 +207,8 @@ def _read_csv(path: Path, require_force: bool):
     warnings: list[str] = []
     metadata: dict[str, Any] = {}
     version = VERSION
-    capacity = _count_lines(path)
+    side = _read_sidecar(path, warnings)
+    capacity, sha = _count_lines(path, sha=side.get("status") == STATUS_COMPLETE)
     with open(path, "rb") as f:
         header = None
         lineno = 0
@@ -180,14 +235,14 @@ def _read_csv(path: Path, require_force: bool):
             raise InputError("no header row (expected columns time_s, depth_m, force_N)", file=fname)
         header_line = lineno
         if version == 2:
-            metadata = _read_sidecar(path, warnings)
+            metadata = side
         has_crc = bool(header) and header[-1] == CRC_COLUMN
         names = header[:-1] if has_crc else header
         _check_header(fname, names, header_line, require_force)
         ncol = len(header)
         cols = {n: np.empty(capacity, dtype=np.float64) for n in names}
         lines = np.empty(capacity, dtype=np.int64)
-        state = {"n": 0, "dropped": 0, "dropped_lines": []}
+        state = {"n": 0, "dropped": 0, "dropped_lines": [], "partial": 0}
         chunk: list[tuple[int, bytes]] = []
         last: tuple[int, bytes] | None = None
         for raw in f:
@@ -203,10 +258,14 @@ def _read_csv(path: Path, require_force: bool):
             if raw.endswith(b"\n") or (has_crc and raw.strip()):
                 chunk.append(last)  # a row with its check is verified like any other
             elif raw.strip():
+                state["partial"] = 1
                 warnings.append(f"{fname}:{ln}: file ends in a partial row (an interrupted recording?) with no "
                                 f"{CRC_COLUMN} to verify it: dropped it, kept the rows before it")
         _parse_chunk(fname, chunk, names, ncol, has_crc, cols, lines, state)
     n = state["n"]
+    if version == 2:
+        _check_status(fname, metadata, sha, n + state["dropped"] + state["partial"], state["dropped_lines"],
+                      warnings)
     if state["dropped"]:
         shown = ", ".join(str(x) for x in state["dropped_lines"][:_MAX_WARNED_ROWS])
         more = f" and {state['dropped'] - _MAX_WARNED_ROWS} more" if state["dropped"] > _MAX_WARNED_ROWS else ""
@@ -283,6 +342,8 @@ def _read_parquet(path: Path):
         raise InputError(f"not a readable Parquet file ({str(e).splitlines()[0]})", file=str(path)) from None
     warnings: list[str] = []
     metadata = _read_sidecar(path, warnings)
+    sha = file_sha256(path) if metadata.get("status") == STATUS_COMPLETE else None
+    _check_status(str(path), metadata, sha, table.num_rows, [], warnings)
     header = [n for n in table.column_names if n != CRC_COLUMN]
     _check_header(str(path), header, None, False)
     cols = {}
@@ -359,6 +420,13 @@ def _validate(fname, header, header_line, cols, row_lines, warnings, metadata, v
 
 
 # ---- writing ----------------------------------------------------------------------------------------------
+FAULT_BIT = 0x80      # in a recording's flags column: a non-finite value of the row (a model fault) written as 0
+FLUSH_S = 0.02        # live recorders hand rows to the OS at least this often: a crash (SIGKILL) loses no more
+FSYNC_S = 1.0         # ... and fsync at least this often: what a power cut can lose
+STATUS_INCOMPLETE, STATUS_COMPLETE, STATUS_FAILED = "incomplete", "complete", "failed"
+_SIDECAR_RESERVE = 4096  # live recorders pad their sidecar so that its last version fits in place on a full disk
+
+
 def format_value(v) -> str:
     """A value as written: integers as integers, floats as the shortest text that round-trips."""
     if isinstance(v, (bool, np.bool_)):
@@ -396,7 +464,8 @@ def _open_exclusive(path: Path, overwrite: bool):
 
 def _sidecar_doc(columns: list[str], metadata: dict | None, check: bool) -> dict:
     meta = dict(metadata or {})
-    for k in ("format", "version", "columns"):
+    for k in ("format", "version", "columns", "status", "rows", "sha256", "started", "finished", "stopped_at",
+              "events", "fault_flag", "fault_rows"):
         if k in meta:
             raise InputError(f"metadata key {k!r} is reserved", field=k)
     doc = {"format": FORMAT, "version": VERSION, "columns": list(columns) + ([CRC_COLUMN] if check else [])}
@@ -406,19 +475,42 @@ def _sidecar_doc(columns: list[str], metadata: dict | None, check: bool) -> dict
     return doc
 
 
+def _utc_now() -> str:
+    import datetime as _dt
+
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
+
+
+def _os_error(e: OSError) -> str:
+    import errno
+
+    name = errno.errorcode.get(e.errno, type(e).__name__) if e.errno else type(e).__name__
+    return f"{name}: {e.strerror or e}"
+
+
 class SessionWriter:
     """Crash-safe session writer (CSV version 2, or Parquet for a ``.parquet`` path).
 
     ``columns``: names in order (``time_s`` and ``depth_m`` required); ``metadata``: JSON-able values for the
-    sidecar ``<path>.json``; ``overwrite``: replace an existing file (else InputError). Rows are buffered and
-    written in blocks of ``block_rows``, each flushed (and fsynced if ``fsync``); every CSV row ends with its
-    ``row_crc32``. After a kill the file holds every complete block; a loader drops a torn last row with a
-    warning. Holds an exclusive lock (``fcntl.flock``) on the file until closed. A Parquet file is complete
-    only once closed (recorders write CSV).
+    sidecar ``<path>.json``; ``overwrite``: replace an existing file (else InputError). Every CSV row ends with
+    its ``row_crc32``. Rows are buffered and handed to the OS (one ``write`` per block) when ``block_rows`` are
+    waiting or, with ``flush_s``, when the last flush is ``flush_s`` seconds old (live recorders: ``FLUSH_S``,
+    so a killed process loses at most that much); fsynced (``fsync``) at most every ``fsync_s`` and at close.
+
+    The sidecar is written when the file is opened (``status: "incomplete"``, ``started``) and finalised by
+    ``close`` (``status: "complete"``, ``rows``, ``sha256`` of the file's bytes, ``finished``). A failed write
+    (full disk, EIO) never raises: the writer stops, cuts the file back to its last whole row, says on
+    ``log`` (stderr) and in the sidecar (``status: "failed"``, ``stopped_at {row, time_s, error}``) where the
+    recording stopped, and counts the rows it could not keep (``rows_lost``); ``failed`` is then that dict.
+    ``fault_flag = (column, bit)``: a row holding a non-finite value is written with 0 there and ``bit`` set in
+    ``column`` (readers leave such rows out, with a warning). ``event(dict)``: a note (a model hot swap) kept
+    in the sidecar's ``events`` with the row it precedes. Holds an exclusive lock (``fcntl.flock``) on the
+    file until closed. A Parquet file is complete only once closed (recorders write CSV).
     """
 
     def __init__(self, path: str | Path, columns: list[str], metadata: dict | None = None, *,
-                 overwrite: bool = False, block_rows: int = 500, fsync: bool = True):
+                 overwrite: bool = False, block_rows: int = 500, fsync: bool = True, flush_s: float | None = None,
+                 fsync_s: float = FSYNC_S, fault_flag: tuple[str, int] | None = None, log=None):
         for c in ("time_s", "depth_m"):
             if c not in columns:
                 raise InputError(f"a session needs the column {c!r}", field=c)
@@ -431,32 +523,109 @@ class SessionWriter:
         self.columns = list(columns)
         self.block_rows = max(1, int(block_rows))
         self.fsync = fsync
+        self.flush_s = flush_s
+        self.fsync_s = fsync_s
         self.parquet = self.path.suffix.lower() == ".parquet"
+        self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+        self._t_col = self.columns.index("time_s")
+        self._fault = None
+        if fault_flag is not None:
+            if fault_flag[0] not in self.columns:
+                raise InputError("the fault flag's column is not a column", field=str(fault_flag[0]))
+            self._fault = (self.columns.index(fault_flag[0]), int(fault_flag[1]))
         self._buf: list = []
-        self.rows_written = 0
+        self._buf_t = None
+        self.rows_written = 0        # rows handed to the OS (in the file)
+        self.last_time_s = None      # time_s of the last of them
+        self.rows_lost = 0           # rows given after a failed write (not recorded)
+        self.fault_rows = 0
+        self.failed: dict | None = None
+        self.events: list[dict] = []
+        self._sha = hashlib.sha256()
+        self._good_bytes = 0
+        self._sidecar = sidecar_path(self.path)
+        self._sidecar_size = 0
+        self._reserve = _SIDECAR_RESERVE if flush_s is not None else 0
         self._fd = _open_exclusive(self.path, overwrite)
-        from vascsim.core.jsonio import write_json
-
-        write_json(sidecar_path(self.path), _sidecar_doc(self.columns, metadata, check=not self.parquet))
+        try:
+            doc = _sidecar_doc(self.columns, metadata, check=not self.parquet)
+            doc["status"] = STATUS_INCOMPLETE
+            doc["started"] = _utc_now()
+            if self._fault is not None:
+                doc["fault_flag"] = {"column": fault_flag[0], "bit": self._fault[1],
+                                     "meaning": "a value of this row was not finite (a model fault) and is "
+                                                "written as 0; readers leave the row out"}
+            self._doc = doc
+            err = self._write_sidecar()
+            if err:
+                raise OSError(err)
+            self._f = os.fdopen(self._fd, "wb", buffering=0)
+        except BaseException:
+            os.close(self._fd)
+            raise
         if self.parquet:
             self._pq = None
-            self._f = os.fdopen(self._fd, "wb")
         else:
-            self._f = os.fdopen(self._fd, "w", encoding="utf-8", newline="\n")
-            self._f.write(",".join(self.columns + [CRC_COLUMN]) + "\n")
-            self._flush_file()
+            head = (",".join(self.columns + [CRC_COLUMN]) + "\n").encode()
+            try:
+                self._write_all(head)  # a disk that cannot take the header: an error now, nothing recorded
+            except BaseException:
+                self._f.close()
+                raise
+            self._sha.update(head)
+            self._good_bytes = len(head)
+            self._flush_file(force=True)
+        now = time.monotonic()
+        self._last_flush = self._last_fsync = now
 
+    # ---- rows --------------------------------------------------------------------------------------------
     def write_row(self, values) -> None:
         """Append one row (values in column order)."""
         if len(values) != len(self.columns):
             raise InputError(f"expected {len(self.columns)} values, got {len(values)}", file=str(self.path))
+        if self.failed is not None:
+            self.rows_lost += 1
+            return
+        if self._fault is not None:
+            values = self._finite(values)
         if self.parquet:
             self._buf.append(tuple(values))
         else:
             text = format_row(values)
             self._buf.append(f"{text},{zlib.crc32(text.encode())}")
-        if len(self._buf) >= self.block_rows:
+        self._buf_t = values[self._t_col]
+        if len(self._buf) >= self.block_rows or (
+                self.flush_s is not None and time.monotonic() - self._last_flush >= self.flush_s):
             self.flush()
+
+    def _finite(self, values):
+        out = None
+        for i, v in enumerate(values):
+            if isinstance(v, (float, np.floating)) and not math.isfinite(v):
+                if out is None:
+                    out = list(values)
+                out[i] = 0.0
+        if out is None:
+            return values
+        j, bit = self._fault
+        out[j] = int(out[j]) | bit
+        self.fault_rows += 1
+        return out
+
+    def flush_due_in(self) -> float | None:
+        """Seconds until the buffered rows are due (``flush_s``); None when nothing waits or no ``flush_s``."""
+        if not self._buf or self.flush_s is None:
+            return None
+        return self.flush_s - (time.monotonic() - self._last_flush)
+
+    def event(self, ev: dict) -> None:
+        """Keep a note in the sidecar's ``events`` (rewritten now), with ``row``: the index of the next row."""
+        ev = {"row": self.rows_written + len(self._buf), **ev}
+        self.events.append(ev)
+        self._doc["events"] = self.events
+        err = self._write_sidecar()
+        if err:
+            self.log(f"{self.path}: {err} (the event is kept for the final sidecar)")
 
     def write_columns(self, columns: dict) -> None:
         """Append whole columns at once (arrays of one length, keyed by the writer's column names)."""
@@ -468,6 +637,8 @@ class SessionWriter:
             self.flush()
             self._write_parquet_block(arrays)
             self.rows_written += n
+            if n:
+                self.last_time_s = float(arrays[self._t_col][-1])
             return
         fmt = [(lambda a: [str(int(x)) for x in a.tolist()]) if a.dtype.kind in "iub"
                else (lambda a: [repr(float(x)) for x in a.tolist()]) for a in arrays]
@@ -475,6 +646,7 @@ class SessionWriter:
         for k in range(0, n, step):
             texts = [",".join(r) for r in zip(*(f(a[k:k + step]) for f, a in zip(fmt, arrays)))]
             self._buf.extend(f"{t},{zlib.crc32(t.encode())}" for t in texts)
+            self._buf_t = arrays[self._t_col][min(k + step, n) - 1]
             self.flush()
 
     def _write_parquet_block(self, arrays):
@@ -487,37 +659,223 @@ class SessionWriter:
         self._pq.write_table(table)
 
     def flush(self) -> None:
-        """Write the buffered rows as one block."""
+        """Hand the buffered rows to the OS as one block (a failed write: see the class)."""
+        if self.failed is not None:
+            self.rows_lost += len(self._buf)
+            self._buf.clear()
+            return
         if self._buf:
-            if self.parquet:
-                cols = list(zip(*self._buf))
-                self._write_parquet_block([np.asarray(c) for c in cols])
-            else:
-                self._f.write("\n".join(self._buf) + "\n")
-            self.rows_written += len(self._buf)
+            n = len(self._buf)
+            try:
+                if self.parquet:
+                    cols = list(zip(*self._buf))
+                    self._write_parquet_block([np.asarray(c) for c in cols])
+                else:
+                    data = ("\n".join(self._buf) + "\n").encode()
+                    self._write_all(data)
+                    self._sha.update(data)
+                    self._good_bytes += len(data)
+            except OSError as e:
+                self._fail(e)
+                return
+            self.rows_written += n
+            self.last_time_s = float(self._buf_t)
             self._buf.clear()
         self._flush_file()
 
-    def _flush_file(self):
-        self._f.flush()
-        if self.fsync:
-            os.fsync(self._f.fileno())
+    def _write_all(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            n = self._f.write(view)
+            if not n:
+                raise OSError(28, "write returned 0 bytes")
+            view = view[n:]
+
+    def _flush_file(self, force: bool = False):
+        now = time.monotonic()
+        self._last_flush = now
+        if self.fsync and (force or now - self._last_fsync >= self.fsync_s):
+            self._last_fsync = now
+            try:
+                self._f.flush()
+                os.fsync(self._f.fileno())
+            except OSError as e:
+                self._fail(e)
+
+    def _fail(self, e: OSError) -> None:
+        """A write failed: stop here, keep the whole rows written so far, say where in the sidecar and the log."""
+        if self.failed is not None:
+            return
+        self.rows_lost += len(self._buf)
+        self._buf.clear()
+        err = _os_error(e)
+        t = self.last_time_s
+        self.failed = {"row": self.rows_written, "time_s": t, "error": err}
+        if not self.parquet:
+            try:  # a block written in part leaves a torn row: cut the file back to its last whole row
+                os.ftruncate(self._f.fileno(), self._good_bytes)
+            except (OSError, ValueError):
+                pass
+        self._doc.update(status=STATUS_FAILED, stopped_at=dict(self.failed), rows=self.rows_written)
+        if not self.parquet:
+            self._doc["sha256"] = self._sha.hexdigest()
+        note = self._write_sidecar()
+        when = "before its first row" if t is None else f"after row {self.rows_written} (time_s {t!r})"
+        self.log(f"{self.path}: recording stopped {when}: {err}; the {self.rows_written} rows before it are "
+                 f"kept, later rows are not recorded" + (f"; {note}" if note else ""))
+
+    def _write_sidecar(self) -> str:
+        """Write the sidecar atomically ('' on success); on a full disk, in place into the space it already
+        holds (live recorders pad it); else the reason, as text."""
+        from vascsim.core.jsonio import _umask
+
+        text = json.dumps(self._doc, indent=1, allow_nan=False) + "\n"
+        data = text.encode() + b" " * self._reserve
+        tmp = None
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=self._sidecar.name + ".", suffix=".tmp", dir=self._sidecar.parent)
+            with os.fdopen(fd, "wb") as f:
+                os.fchmod(f.fileno(), 0o666 & ~_umask())
+                f.write(data)
+            os.replace(tmp, self._sidecar)
+            self._sidecar_size = len(data)
+            return ""
+        except OSError as e:
+            if tmp is not None and os.path.exists(tmp):
+                try:
+                    os.unlink(tmp)
+                except OSError:
+                    pass
+            first = _os_error(e)
+        body = text.encode()
+        if 0 < len(body) <= self._sidecar_size:
+            try:
+                with open(self._sidecar, "r+b") as f:
+                    f.write(body + b" " * (self._sidecar_size - len(body)))
+                    f.flush()
+                    os.fsync(f.fileno())
+                return ""
+            except OSError:
+                pass
+        return f"could not write its sidecar {self._sidecar} ({first})"
 
     def close(self) -> None:
-        """Flush and close (releases the lock)."""
-        if not self._f.closed:
-            self.flush()
+        """Flush, close (releases the lock) and finalise the sidecar (status, rows, sha256, finished)."""
+        if self._f.closed:
+            return
+        self.flush()
+        try:
             if self.parquet:
-                if self._pq is None:  # no rows: still a valid file with the columns
-                    self._write_parquet_block([np.zeros(0) for _ in self.columns])
-                self._pq.close()
+                if self.failed is None:
+                    if self._pq is None:  # no rows: still a valid file with the columns
+                        self._write_parquet_block([np.zeros(0) for _ in self.columns])
+                    self._pq.close()
+            elif self.failed is None and self.fsync:
+                os.fsync(self._f.fileno())
+        except OSError as e:
+            self._fail(e)
+        try:
             self._f.close()
+        except OSError as e:
+            self._fail(e)
+        if self.failed is not None:
+            self._doc["rows_not_recorded"] = self.rows_lost
+        else:
+            self._doc.update(status=STATUS_COMPLETE, rows=self.rows_written,
+                             sha256=file_sha256(self.path) if self.parquet else self._sha.hexdigest())
+        self._doc["finished"] = _utc_now()
+        if self._fault is not None:
+            self._doc["fault_rows"] = self.fault_rows
+        err = self._write_sidecar()
+        if err and self.failed is None:
+            self.failed = {"row": self.rows_written, "time_s": self.last_time_s, "error": err}
+            self.log(f"{self.path}: the recording's {self.rows_written} rows are complete but {err}: it reads as "
+                     f"not finalised")
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
+
+
+class _Stop:
+    pass
+
+
+class BackgroundWriter:
+    """A live recorder: a ``SessionWriter`` fed from a queue by its own thread, so that a real-time loop never
+    waits on the disk nor stops for it. Rows are handed to the OS every ``flush_s`` (a killed process loses at
+    most that, plus what the queue holds: microseconds); a failed write stops the recording only (the
+    writer's log and sidecar say where), never the loop. ``failed``: True once the recording stopped early;
+    ``failure``: ``{row, time_s, error}``."""
+
+    def __init__(self, path: str | Path, columns: list[str], metadata: dict | None = None, *,
+                 overwrite: bool = False, flush_s: float = FLUSH_S, fsync_s: float = FSYNC_S,
+                 fault_flag: tuple[str, int] | None = None, log=None):
+        import queue
+        import threading
+
+        self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+        self.writer = SessionWriter(path, columns, metadata, overwrite=overwrite, block_rows=1 << 20,
+                                    flush_s=flush_s, fsync_s=fsync_s, fault_flag=fault_flag, log=self.log)
+        self.q = queue.SimpleQueue()
+        self._empty = queue.Empty
+        self._error: dict | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True, name="vascsim-recorder")
+        self.thread.start()
+
+    @property
+    def failed(self) -> bool:
+        return self.writer.failed is not None or self._error is not None
+
+    @property
+    def failure(self) -> dict | None:
+        return self.writer.failed or self._error
+
+    def put(self, row) -> None:
+        """Queue one row (values in column order); never blocks."""
+        if self._error is None:
+            self.q.put(row)
+
+    def event(self, **ev) -> None:
+        """Queue a note for the sidecar's ``events`` (placed before the next row put after it)."""
+        if self._error is None:
+            self.q.put(ev)
+
+    def _run(self):
+        w, get = self.writer, self.q.get
+        try:
+            while True:
+                due = w.flush_due_in()
+                try:
+                    item = get() if due is None else get(timeout=max(due, 0.0))
+                except self._empty:
+                    w.flush()
+                    continue
+                if isinstance(item, dict):
+                    w.event(item)
+                elif isinstance(item, _Stop):
+                    break
+                else:
+                    w.write_row(item)
+            w.close()
+        except Exception as e:  # noqa: BLE001 - a bug here must stop the recording only, and say so
+            self._error = {"row": w.rows_written, "time_s": w.last_time_s, "error": f"{type(e).__name__}: {e}"}
+            self.log(f"{w.path}: recording stopped after row {w.rows_written}: {type(e).__name__}: {e}")
+            try:
+                w.close()
+            except Exception:  # noqa: BLE001
+                pass
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Write what is queued, finalise the sidecar, stop the thread."""
+        self.q.put(_Stop())
+        self.thread.join(timeout=timeout_s)
+        if self.thread.is_alive() and self._error is None:
+            self._error = {"row": self.writer.rows_written, "time_s": self.writer.last_time_s,
+                           "error": f"the disk did not take the last rows within {timeout_s:g} s"}
+            self.log(f"{self.writer.path}: recording not finalised: {self._error['error']}")
 
 
 def write_csv_table(path: str | Path, columns: dict[str, np.ndarray], *, overwrite: bool = False) -> Path:

@@ -93,19 +93,36 @@ def test_session_roundtrip_and_torn_last_row(tmp_path):
     assert s.metadata["sensor"] == "test" and s.metadata["version"] == 2 and s.version == 2
     good = p.read_text()
     with open(p, "a") as f:
-        f.write("0.006,0.0")  # a recording killed mid-row
+        f.write("0.006,0.0")  # a recording killed mid-row...
+    with pytest.raises(InputError, match="does not match its finalised sidecar"):
+        read_session(p)     # ... cannot be a finalised one: a complete sidecar must match the file
+    _unfinalise(p)          # what a killed recorder leaves
     s = read_session(p)
-    assert len(s) == 5 and "row_crc32" in s.warnings[0] and "line 7" in s.warnings[0].replace("lines", "line")
+    assert len(s) == 5 and "not finalised" in s.warnings[0]
+    assert "row_crc32" in s.warnings[1] and "line 7" in s.warnings[1].replace("lines", "line")
 
 
 def _rows(text):
     return text.splitlines(keepends=True)
 
 
+def _unfinalise(p):
+    """Mark a session's sidecar as a recorder that was killed before closing leaves it."""
+    from vascsim.core.session import sidecar_path
+
+    sc = sidecar_path(p)
+    doc = json.loads(sc.read_text())
+    doc["status"] = "incomplete"
+    for k in ("rows", "sha256", "finished"):
+        doc.pop(k, None)
+    sc.write_text(json.dumps(doc))
+
+
 def test_torn_or_corrupted_rows_are_dropped_never_misread(tmp_path):
     p = tmp_path / "s.csv"
     t = np.arange(6) * 0.125
     write_session(p, {"time_s": t, "depth_m": t * 0.01, "force_N": 0.25 + t})
+    _unfinalise(p)  # as a killed recorder leaves it (a finalised file must match its sidecar)
     full = p.read_text()
     lines = _rows(full)
     # a cut inside the last field of the last row (its check): dropped, the 5 rows before it kept
@@ -117,12 +134,12 @@ def test_torn_or_corrupted_rows_are_dropped_never_misread(tmp_path):
     # the last row complete but for its newline: verified by its check and kept
     p.write_text(full[:-1])
     s = read_session(p)
-    assert len(s) == 6 and not s.warnings
+    assert len(s) == 6 and len(s.warnings) == 1 and "not finalised" in s.warnings[0]
     # a corrupted digit in a middle row: that row is dropped, the others kept
     bad = lines[3].replace("0.01", "0.02", 1) if "0.01" in lines[3] else lines[3].replace("2", "3", 1)
     p.write_text("".join(lines[:3] + [bad] + lines[4:]))
     s = read_session(p)
-    assert len(s) == 5 and "line" in s.warnings[0] and "4" in s.warnings[0]
+    assert len(s) == 5 and "line" in s.warnings[-1] and "4" in s.warnings[-1]
     assert 0.25 + t[2] not in s.force_N
     # a file without the check column: an unterminated last line is dropped with a warning
     q = tmp_path / "plain.csv"
