@@ -122,7 +122,7 @@ def _reject_constant(name: str):
 def _finite_float(tok: str) -> float:
     v = float(tok)
     if not math.isfinite(v):
-        raise _BadNumber(f"number {tok} is out of range for a float (finite values up to 1.8e308)", tok)
+        raise _BadNumber(f"number {tok} is out of range for a float (not finite: floats end at 1.8e308)", tok)
     return v
 
 

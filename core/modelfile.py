@@ -10,7 +10,8 @@ from pathlib import Path
 from typing import Any
 
 from vascsim.core.errors import InputError
-from vascsim.core.jsonio import check_header, read_json, seal, verify_hash, write_json
+from vascsim.core.hashing import HASH_KEY
+from vascsim.core.jsonio import check_header, read_json_sha256, seal, verify_hash, write_json
 from vascsim.core.params import MODES, Params
 from vascsim.core.vessel import VesselModel
 
@@ -42,6 +43,11 @@ class CalibratedModel:
     fit: dict | None = None          # estimates, errors, correlations, provenance (None: nominal model)
     radius_stats: list | None = None  # per segment {estimate, std_error, ci95} where fitted
     viscosity_stats: dict | None = None
+    # where a loaded model came from (not part of its document): the file, the sha256 of its bytes as read
+    # (``sha256sum``'s), and its own content_sha256 field
+    file: str | None = field(default=None, compare=False, repr=False)
+    file_sha256: str | None = field(default=None, compare=False, repr=False)
+    content_sha256: str | None = field(default=None, compare=False, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
         vdoc = self.vessel.to_dict()
@@ -147,12 +153,15 @@ class CalibratedModel:
                 bad(f"must be a finite number, got {v!r}", f"haptic.{k}")
             haptic[k] = float(v)
         return cls(vessel, params, mode, haptic, doc.get("fit"), stats if any(stats) else None,
-                   vis if isinstance(vis, dict) else None)
+                   vis if isinstance(vis, dict) else None, file=file, content_sha256=doc.get(HASH_KEY))
 
     @classmethod
     def load(cls, path: str | Path) -> "CalibratedModel":
         """Read and verify a model.json (format, version, content hash, every field)."""
-        return cls.from_dict(read_json(path), file=str(path))
+        doc, sha = read_json_sha256(path, "model file")
+        model = cls.from_dict(doc, file=str(path))
+        model.file_sha256 = sha
+        return model
 
 
 def _is_number(v) -> bool:

@@ -1,4 +1,5 @@
-"""``vascsim console``: the virtual console process. Exits 1 when it lost its host."""
+"""``vascsim console``: the virtual console process. Exits 1 when it lost its host, 3 when its recording stopped
+early (the run went on)."""
 
 from __future__ import annotations
 
@@ -46,4 +47,8 @@ def console_main(a) -> int:
         print("console: error: lost the host (no valid FORCE frame at the end of the run); the coil was ramped to 0",
               file=sys.stderr)
         return 1
+    if log.recording_failed:
+        print(f"console: error: recording {a.record} stopped early ({log.recording_failed['error']})",
+              file=sys.stderr)
+        return 3
     return 0

@@ -17,7 +17,7 @@ import numpy as np
 
 from vascsim.core.errors import InputError
 from vascsim.core.motion import PROFILES, motion_profile
-from vascsim.core.session import SessionWriter, read_session
+from vascsim.core.session import FAULT_BIT, BackgroundWriter, read_session
 from vascsim.hardware.coil import Coil
 from vascsim.hardware.encoders import Clutch
 from vascsim.hardware.profile import ConsoleProfile
@@ -84,10 +84,14 @@ class ConsoleLog:
     recording: bool = False
     recorded: int = 0       # rows written (each with the host's physical force for its own STATE)
     unrecorded: int = 0     # ticks whose FORCE_DETAIL never came (host lost, frame lost): not written
+    recording_failed: dict | None = None  # the recording stopped early: {row, time_s, error} (the run went on)
 
     def summary(self) -> str:
         rec = (f"; recorded {self.recorded} rows ({self.unrecorded} ticks without the host's physical force not "
                f"written)") if self.recording else ""
+        if self.recording_failed:
+            f = self.recording_failed
+            rec += f"; the recording stopped after row {f['row']} (time_s {f['time_s']}): {f['error']}"
         return (f"sent {self.sent} STATE, got {self.received} FORCE ({self.sent - self.received} missing), "
                 f"{self.out_of_order} out of order, watchdog active {self.watchdog_ticks} ticks; dropped "
                 f"{self.foreign} foreign, {self.unsolicited} unsolicited, {self.corrupt} corrupt" + rec)
@@ -124,7 +128,7 @@ class VirtualConsole:
         self._rows: deque = deque()       # [seq, ctr, row (column -> value), filled]
         self._row_of: dict[int, list] = {}
         if record:
-            self.writer = SessionWriter(record, list(RECORD_COLUMNS),
+            self.writer = BackgroundWriter(record, list(RECORD_COLUMNS),
                                         {"source": "vascsim console", "sample_rate_hz": f"{self.p.frame_rate_hz:g}",
                                          "sensor_force_noise_N": f"{sensor_noise_N:g}",
                                          "sensor_force_offset_N": f"{sensor_offset_N:g}",
@@ -136,7 +140,7 @@ class VirtualConsole:
                                          "flags": "bit0: beyond the vessel's route (end stop)",
                                          "rendered_force_N": "force the coil renders into the hand at this tick",
                                          "sensor_force_N": "handle force sensor model: rendered + offset + noise"},
-                                        overwrite=overwrite)
+                                        overwrite=overwrite, fault_flag=("flags", FAULT_BIT))
             self.log.recording = True
         self.trace: list[tuple] = []
 
@@ -207,6 +211,7 @@ class VirtualConsole:
         if self.writer is not None:
             self._flush_rows(final=True)
             self.writer.close()
+            self.log.recording_failed = self.writer.failure
         return self.log
 
     def _from_host(self, addr) -> bool:
@@ -249,7 +254,7 @@ class VirtualConsole:
             if self._row_of.get(seq) is item:
                 del self._row_of[seq]
             if filled:
-                self.writer.write_row([row[c] for c in RECORD_COLUMNS])
+                self.writer.put([row[c] for c in RECORD_COLUMNS])  # a thread writes: the loop never waits
                 self.log.recorded += 1
             else:
                 self.log.unrecorded += 1

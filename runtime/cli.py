@@ -75,4 +75,9 @@ def serve_main(a) -> int:
         live.close()
     print(stats.line(tr.decoder.stats, 1.0).replace("frames/s", "frames"), file=sys.stderr)
     tr.close()
+    if srv.recorder is not None and srv.recorder.failed:  # the session ran, its recording stopped early
+        f = srv.recorder.failure
+        print(f"serve: error: recording {a.record} stopped after row {f['row']} ({f['error']}); the rows before "
+              f"it are kept", file=sys.stderr)
+        return 3
     return 0

@@ -1,6 +1,7 @@
 """The serve's load boundary for model files: one clear InputError for anything wrong, never a traceback.
 
-``load_model`` reads the JSON strictly (hardware/safejson.py: no 1e400, NaN or nesting deeper than 64 levels),
+``load_model`` reads the JSON strictly (core/jsonio.py, the one reader: no 1e400, NaN, nesting deeper than 64
+levels or file above the size cap),
 validates the ``haptic`` block (runtime/haptics.py), checks a keyed signature when a key is
 given (required with ``require_signature``), then builds the CalibratedModel; an unexpected failure inside
 (a wrong type where an object belongs, ``vessel: null``) is turned into an InputError naming the file.
@@ -19,10 +20,9 @@ from pathlib import Path
 
 from vascsim.core.errors import InputError
 from vascsim.core.hashing import HASH_KEY, canonical_json
-from vascsim.core.jsonio import seal, write_json
+from vascsim.core.jsonio import read_json_sha256, seal, write_json
 from vascsim.core.modelfile import CalibratedModel
 from vascsim.hardware.keys import MODEL_LABEL, subkey
-from vascsim.hardware.safejson import read_json_strict
 from vascsim.runtime.haptics import validate_haptic
 
 SIG_KEY = "signature"
@@ -30,10 +30,15 @@ SIG_ALG = "hmac-sha256"
 
 
 def read_model_json(path: str | Path) -> dict:
-    doc = read_json_strict(path, "model file")
+    return _read_model_json(path)[0]
+
+
+def _read_model_json(path: str | Path) -> tuple[dict, str]:
+    """(document, sha256 of the file's bytes as read)."""
+    doc, sha = read_json_sha256(path, "model file")
     if not isinstance(doc, dict):
         raise InputError("a model file is a JSON object", file=str(path))
-    return doc
+    return doc, sha
 
 
 def _signed_bytes(doc: dict) -> bytes:
@@ -72,7 +77,7 @@ def check_signature(doc: dict, key: bytes | None, required: bool, file: str | No
 
 def load_model(path: str | Path, key: bytes | None = None, require_signature: bool = False) -> CalibratedModel:
     f = str(path)
-    doc = read_model_json(path)
+    doc, sha = _read_model_json(path)
     for k, types, what in (("parameters", dict, "an object"), ("vessel", dict, "an object"),
                            ("fit", (dict, type(None)), "an object or null")):
         if k in doc and not isinstance(doc[k], types):
@@ -80,7 +85,9 @@ def load_model(path: str | Path, key: bytes | None = None, require_signature: bo
     validate_haptic(doc.get("haptic"), f)
     check_signature(doc, key, require_signature, f)
     try:
-        return CalibratedModel.from_dict(doc, file=f)
+        model = CalibratedModel.from_dict(doc, file=f)
+        model.file_sha256 = sha  # the bytes checked are the bytes served: sha256sum of the file as loaded
+        return model
     except InputError:
         raise
     except RecursionError:

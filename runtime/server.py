@@ -29,7 +29,7 @@ from vascsim.runtime import realtime as rt
 from vascsim.runtime.haptics import HapticMap, HardLimits, Safety
 from vascsim.runtime.velocity import VelocityFilter
 
-from .recording import Recorder
+from .recording import Recorder, model_identity
 
 END_STOP_N_M = 200.0   # a virtual end stop beyond the route's end (N/m of overshoot), before the clamp
 # Adaptive loop (default): the console sends at a steady rate, so the next STATE is expected one period after the
@@ -142,8 +142,7 @@ class Server:
         self.last_seq: int | None = None
         self.last_time_us: int | None = None
         self.time_s = 0.0
-        self.recorder = Recorder(record, {"source": "vascsim serve", "model_sha256":
-                                          model.to_dict()["content_sha256"][:16],
+        self.recorder = Recorder(record, {"source": "vascsim serve", **model_identity(model),
                                           "force_N": "physical model force at the catheter",
                                           "rendered_force_N": "force sent to the hand (gains, clamp, slew)"},
                                  overwrite=overwrite, log=self.log) if record else None
@@ -285,11 +284,14 @@ class Server:
     # ---- one frame ----------------------------------------------------------------------------------
     def handle(self, st: State, addr, t_recv: float) -> None:
         if self._pending is not None:
+            old_model = self.evaluator.model
             self.evaluator, self._hmap_model = self._pending
             self.hmap = self._hmap_model.limited(self.limits)
             self.safety.h = self.hmap
             self._pending = None
             self.stats.swaps += 1
+            if self.recorder is not None:
+                self.recorder.swap(self.time_s, old_model, self.evaluator.model)
         s = self.stats
         if self.last_seq is not None:
             ds = (st.seq - self.last_seq) & 0xFFFF
