@@ -22,16 +22,17 @@ MAX_DEPTH = 64          # nesting deeper than this is no vascsim document
 MAX_BYTES = 256 << 20   # no vascsim JSON document is larger (a 100k-sample vessel is about 30 MB)
 
 
-def read_json(path: str | Path, what: str = "JSON file", max_bytes: int = MAX_BYTES) -> Any:
+def read_json(path: str | Path, what: str = "JSON file", max_bytes: int | None = None) -> Any:
     """Parse a JSON file strictly (the one reader of every vascsim JSON input): no NaN/Infinity, no number
     that overflows a float (1e400) or integer of more than 300 digits, nesting at most MAX_DEPTH deep, at most
-    ``max_bytes``; every failure is an InputError naming the file (and line). Memory is linear in the input
+    ``max_bytes`` (default ``MAX_BYTES``); every failure is an InputError naming the file (and line). Memory is linear in the input
     (the text, then the parsed document)."""
     return read_json_sha256(path, what, max_bytes)[0]
 
 
-def read_json_sha256(path: str | Path, what: str = "JSON file", max_bytes: int = MAX_BYTES) -> tuple[Any, str]:
+def read_json_sha256(path: str | Path, what: str = "JSON file", max_bytes: int | None = None) -> tuple[Any, str]:
     """``read_json`` that also returns the sha256 (hex) of the file's bytes as read (what ``sha256sum`` says)."""
+    max_bytes = MAX_BYTES if max_bytes is None else max_bytes
     path = Path(path)
     f = str(path)
     try:

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from vascsim.core.bounds import HAPTIC as HAPTIC_BOUNDS, check_number
 from vascsim.core.errors import InputError
 from vascsim.core.hashing import HASH_KEY
 from vascsim.core.jsonio import check_header, read_json_sha256, seal, verify_hash, write_json
@@ -149,9 +150,8 @@ class CalibratedModel:
         for k, v in (doc.get("haptic") or {}).items():
             if k not in DEFAULT_HAPTIC:
                 bad(f"unknown key; known: {', '.join(DEFAULT_HAPTIC)}", f"haptic.{k}")
-            if not _is_number(v) or not math.isfinite(v):
-                bad(f"must be a finite number, got {v!r}", f"haptic.{k}")
-            haptic[k] = float(v)
+            lo, hi, why = HAPTIC_BOUNDS[k]
+            haptic[k] = check_number(v, lo, hi, file=file, field=f"haptic.{k}", why=why)
         return cls(vessel, params, mode, haptic, doc.get("fit"), stats if any(stats) else None,
                    vis if isinstance(vis, dict) else None, file=file, content_sha256=doc.get(HASH_KEY))
 
@@ -186,8 +186,10 @@ def _estimate(v, file, fld) -> float:
         if se is not None and not (_is_number(se) and se >= 0):
             raise InputError(f"must be a non-negative number or null, got {se!r}", file=file,
                              field=f"{fld}.std_error")
+        if se is not None and not math.isfinite(se):
+            raise InputError(f"must be finite, got {se!r}", file=file, field=f"{fld}.std_error")
         if ci is not None and not (isinstance(ci, list) and len(ci) == 2 and all(_is_number(x) for x in ci)
-                                   and ci[0] <= ci[1]):
+                                   and all(math.isfinite(x) for x in ci) and ci[0] <= ci[1]):
             raise InputError(f"must be [lo, hi] (two numbers, lo <= hi) or null, got {ci!r}", file=file,
                              field=f"{fld}.ci95")
         for key in ("identifiable", "held_at_prior"):

@@ -1,7 +1,7 @@
 """Physical parameters of the force model: a flat JSON object of SI values (``params.json``).
 
 Every key has a documented default (docs/model.md); an unknown key is an error, so a typo never passes
-silently. Values and their sources: docs/model.md, section "Parameters".
+silently; a value read from a file must lie in its physical range (core/bounds.py). Values and their sources: docs/model.md, section "Parameters".
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from vascsim.core.bounds import PARAMS as PARAMS_BOUNDS, check_number
 from vascsim.core.errors import InputError
 from vascsim.core.jsonio import read_json, write_json
 
@@ -112,9 +113,16 @@ class Params:
                 raise InputError(f"unknown parameter{hint}; known: {', '.join(sorted(known))}", file=file,
                                  field=str(k))
         try:
-            return cls(**doc)
+            p = cls(**doc)
+            p.check_plausible(file)
+            return p
         except InputError as e:
             raise InputError(e.message, file=file, field=e.field) from None
+
+    def check_plausible(self, file: str | None = None) -> None:
+        """Every value within its physical range (core/bounds.py PARAMS); applied to what files hold."""
+        for k, (lo, hi, why) in PARAMS_BOUNDS.items():
+            check_number(getattr(self, k), lo, hi, file=file, field=k, why=why)
 
     @classmethod
     def load(cls, path: str | Path) -> "Params":

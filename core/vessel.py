@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from vascsim.core import bounds as B
+from vascsim.core.bounds import numbers_only
 from vascsim.core.errors import InputError
 from vascsim.core.frames import arc_length, bishop_frames
 from vascsim.core.jsonio import check_header, read_json, seal, verify_hash, write_json
@@ -268,6 +270,9 @@ class VesselModel:
         def arr(key):
             if key not in c:
                 bad("missing key", f"centreline.{key}")
+            if not isinstance(c[key], list):
+                bad(f"must be an array of numbers, got {_jtype(c[key])}", f"centreline.{key}")
+            numbers_only(c[key], file=file, field=f"centreline.{key}")  # true/false is no number here
             try:
                 a = np.asarray(c[key])
             except (TypeError, ValueError):
@@ -291,7 +296,36 @@ class VesselModel:
                 bad(f"must be a number, got {v!r}", "route_length_m")
             if not math.isfinite(v) or abs(v - model.route_length_m) > 1e-9 * model.route_length_m:
                 bad(f"{v!r} m differs from the segments' total {model.route_length_m!r} m", "route_length_m")
+        model.check_plausible(file)
         return model
+
+    def check_plausible(self, file: str | None = None) -> None:
+        """Every number within its physical range (core/bounds.py); applied to what files hold (``from_dict``).
+        Radii up to 5 cm, lengths and arc length up to 2 m, points within 10 m, unit frame vectors, curvature
+        up to 1e4 1/m."""
+        def bad(msg, fld):
+            raise InputError(msg, file=file, field=fld)
+
+        for name, arr, hi, why in (("radius_m", self.segment_radius_m, B.MAX_RADIUS_M, "is it in mm?"),
+                                   ("length_m", self.segment_length_m, B.MAX_ROUTE_M, "a route is at most 2 m"),
+                                   ("start_m", self.segment_start_m, B.MAX_ROUTE_M, "a route is at most 2 m")):
+            i = _first(~(np.abs(arr) <= hi))
+            if i is not None:
+                bad(f"{arr[i]!r} m is outside the plausible range (at most {hi:g} m: {why})", f"segments[{i}].{name}")
+        if not self.route_length_m <= B.MAX_ROUTE_M:
+            bad(f"route of {self.route_length_m!r} m is longer than {B.MAX_ROUTE_M:g} m: is it in mm?", "segments")
+        B.check_array(self.centreline_s_m, 0.0, B.MAX_ROUTE_M * (1 + 1e-9), file=file, field="centreline.s_m",
+                      why="arc length within the route")
+        B.check_array(self.centreline_m, -B.MAX_COORDINATE_M, B.MAX_COORDINATE_M, file=file,
+                      field="centreline.point_m", why="m, in the mesh frame")
+        for name in ("tangent", "normal", "binormal"):
+            norm = np.linalg.norm(getattr(self, name), axis=1)
+            i = _first(~(np.abs(norm - 1.0) <= B.UNIT_TOLERANCE))
+            if i is not None:
+                bad(f"sample {i}: length {norm[i]!r}, expected a unit vector", f"centreline.{name}[{i}]")
+        for name in ("kappa_normal_1_m", "kappa_binormal_1_m"):
+            B.check_array(getattr(self, name), -B.MAX_CURVATURE_1_M, B.MAX_CURVATURE_1_M, file=file,
+                          field=f"centreline.{name}", why="1/m: a radius of curvature of at least 0.1 mm")
 
     def save(self, path: str | Path) -> dict:
         doc = self.to_dict()
@@ -376,12 +410,13 @@ def _validate_route(route, length_m: float, bad) -> None:
         if d < last:
             bad("junctions must be listed by increasing depth", f + ".depth_m")
         last = d
-        if not isinstance(r, (int, float)) or isinstance(r, bool) or not (r > 0 and math.isfinite(r)):
-            bad(f"radius must be a positive number, got {r!r}", f + ".radius_m")
+        if not isinstance(r, (int, float)) or isinstance(r, bool) or not (0 < r <= B.MAX_RADIUS_M):
+            bad(f"radius must be a positive number of at most {B.MAX_RADIUS_M:g} m, got {r!r}", f + ".radius_m")
         k = j.get("junction")
         if k is not None and (not _is_int(k) or k < 0):
             bad(f"must be a non-negative integer junction index, got {k!r}", f + ".junction")
         p = j.get("point_m")
         if p is not None and not (isinstance(p, list) and len(p) == 3
-                                  and all(_is_number(x) and math.isfinite(x) for x in p)):
-            bad(f"must be a list of 3 finite numbers (x, y, z in metres), got {p!r}", f + ".point_m")
+                                  and all(_is_number(x) and abs(x) <= B.MAX_COORDINATE_M for x in p)):
+            bad(f"must be a list of 3 numbers (x, y, z in metres, within {B.MAX_COORDINATE_M:g} m), got {p!r}",
+                f + ".point_m")

@@ -364,7 +364,7 @@ def test_fitted_model_roundtrips_through_a_file(tmp_path):
     (("vessel", "segments", 1, "radius_m", "std_error"), "x", "vessel.segments[1].radius_m.std_error"),
     (("vessel", "segments", 2, "length_m"), "0.01", "vessel.segments[2].length_m"),
     (("vessel", "centreline"), None, "vessel.centreline"),
-    (("vessel", "centreline", "s_m"), ["0"] * 8, "vessel.centreline.s_m"),
+    (("vessel", "centreline", "s_m"), ["0"] * 8, "vessel.centreline.s_m[0]"),
     (("vessel", "route_length_m"), "x", "vessel.route_length_m"),
     (("vessel", "name"), ["a"], "vessel.name"),
     (("vessel", "build"), "x", "vessel.build"),
@@ -412,7 +412,7 @@ _ROUTE = {"from_opening": 0, "to_opening": 2, "inlet_opening": 0, "opening_count
     (("segments", 1, "radius_m"), None, "segments[1].radius_m"),
     (("segments", 1, "start_m"), _DEL, "segments[1].start_m"),
     (("centreline",), "x", "centreline"),
-    (("centreline", "point_m"), [["a", "b", "c"]] * 8, "centreline.point_m"),
+    (("centreline", "point_m"), [["a", "b", "c"]] * 8, "centreline.point_m[0][0]"),
     (("centreline", "tangent"), _DEL, "centreline.tangent"),
     (("centreline",), _DEL, "centreline"),
     (("route",), [0, 2], "route"),
@@ -430,3 +430,128 @@ def test_malformed_vessel_is_one_input_error_naming_the_field(path, value, field
     with pytest.raises(InputError) as e:
         VesselModel.from_dict(_edited(doc, path, value), file="v.json")
     assert (e.value.file, e.value.field) == ("v.json", field), str(e.value)
+
+
+# ---- plausibility bounds: numbers only, physical ranges (issue 21 item 8) --------------------------------------
+
+def _vessel_doc():
+    return VesselModel.straight([1.0e-3, 1.1e-3, 1.2e-3], 0.03, samples=8).to_dict()
+
+
+@pytest.mark.parametrize("key,value,field", [
+    ("s_m", lambda a: a[:3] + [True] + a[4:], "centreline.s_m[3]"),
+    ("kappa_normal_1_m", lambda a: [True] * len(a), "centreline.kappa_normal_1_m[0]"),
+    ("point_m", lambda a: a[:2] + [[a[2][0], True, 0.0]] + a[3:], "centreline.point_m[2][1]"),
+    ("point_m", lambda a: a[:2] + [[a[2][0], None, 0.0]] + a[3:], "centreline.point_m[2][1]"),
+    ("normal", lambda a: a[:5] + [[0.0, 1e30, 0.0]] + a[6:], "centreline.normal[5]"),
+    ("tangent", lambda a: [[2.0, 0.0, 0.0]] + a[1:], "centreline.tangent[0]"),
+    ("kappa_binormal_1_m", lambda a: a[:4] + [1e30] + a[5:], "centreline.kappa_binormal_1_m[4]"),
+    ("kappa_normal_1_m", lambda a: a[:1] + [-1e5] + a[2:], "centreline.kappa_normal_1_m[1]"),
+    ("point_m", lambda a: a[:6] + [[a[6][0], 0.0, 1e6]] + a[7:], "centreline.point_m[6][2]"),
+])
+def test_vessel_arrays_hold_plausible_numbers_only(key, value, field):
+    from vascsim.core.jsonio import seal
+
+    doc = _vessel_doc()
+    doc["centreline"][key] = value(doc["centreline"][key])
+    with pytest.raises(InputError) as e:
+        VesselModel.from_dict(seal(doc), file="v.json")
+    assert (e.value.file, e.value.field) == ("v.json", field), str(e.value)
+
+
+def test_vessel_in_mm_read_as_metres_is_refused():
+    from vascsim.core.jsonio import seal
+
+    doc = _vessel_doc()
+    doc["segments"][1]["radius_m"] = 1.1        # 1.1 mm written as m
+    with pytest.raises(InputError, match="mm") as e:
+        VesselModel.from_dict(seal(doc), file="v.json")
+    assert e.value.field == "segments[1].radius_m"
+    doc = _vessel_doc()
+    doc["route"] = {"from_opening": 0, "to_opening": 1, "junctions": [{"depth_m": 0.01, "radius_m": 1e300}]}
+    with pytest.raises(InputError) as e:
+        VesselModel.from_dict(seal(doc), file="v.json")
+    assert e.value.field == "route.junctions[0].radius_m"
+
+
+def test_every_parameter_has_a_range_and_a_file_outside_it_is_refused(tmp_path):
+    from vascsim.core.bounds import PARAMS
+
+    assert set(PARAMS) == set(Params.keys()) - {"viscosity_model"}
+    d = Params().to_dict()
+    for k, (lo, hi, _) in PARAMS.items():
+        assert lo <= d[k] <= hi, k                  # the defaults are plausible
+        if k == "flow_direction":
+            continue
+        for v in (hi * 10 + 1.0, 1e308, True):
+            p = tmp_path / "p.json"
+            p.write_text(json.dumps({k: v}))
+            with pytest.raises(InputError) as e:
+                Params.load(p)
+            assert (e.value.file, e.value.field) == (str(p), k), (k, v, str(e.value))
+    assert Params(contact_stiffness_N_m=1e7).contact_stiffness_N_m == 1e7   # code may (tests of limits do)
+
+
+def test_model_with_absurd_values_is_refused_by_both_loaders(tmp_path, paper_vessel):
+    from vascsim.core.jsonio import seal
+    from vascsim.core.modelfile import CalibratedModel
+    from vascsim.runtime.modelload import load_model
+
+    doc = CalibratedModel(paper_vessel, Params(), "paper").to_dict()
+    for path, value, field in (
+            (("parameters", "contact_stiffness_N_m"), 1e308, "parameters.contact_stiffness_N_m"),
+            (("parameters", "tip_radius_m"), True, "parameters.tip_radius_m"),
+            (("viscosity_Pa_s",), 1e3, "parameters.viscosity_Pa_s"),
+            (("haptic", "drag_gain"), 1e308, "haptic.drag_gain"),
+            (("haptic", "offset_N"), True, "haptic.offset_N"),
+            (("vessel", "segments", 2, "radius_m"), {"estimate": 2.0, "std_error": 0.1, "ci95": [1.8, 2.2]},
+             "vessel.segments[2].radius_m"),
+            (("vessel", "centreline", "normal", 3), [0.0, 0.0, 1e30], "vessel.centreline.normal[3]")):
+        d = _edited(doc, path, value)
+        if path[0] == "vessel":
+            d["vessel"] = seal({k: v for k, v in d["vessel"].items() if k != "content_sha256"})
+            d = seal({k: v for k, v in d.items() if k != "content_sha256"})
+        p = tmp_path / "m.json"
+        p.write_text(json.dumps(d))
+        for load in (CalibratedModel.load, load_model):
+            with pytest.raises(InputError) as e:
+                load(p)
+            assert e.value.file == str(p) and e.value.field == field, (load, str(e.value))
+
+
+def test_one_strict_json_reader_with_a_size_cap_and_linear_memory(tmp_path, monkeypatch):
+    import tracemalloc
+
+    import vascsim.core.jsonio as jsonio
+    from vascsim.hardware import safejson
+
+    p = tmp_path / "big.json"
+    # more brackets than the fast path allows, and one long string (issue 21: 11.6 GB for 100 MB before)
+    p.write_text(json.dumps({"a": [[0.0, 1.0, 2.0]] * 70, "name": "x" * (8 << 20)}))
+    size = p.stat().st_size
+    tracemalloc.start()
+    doc = jsonio.read_json(p)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert len(doc["name"]) == 8 << 20 and peak < 3.5 * size, (peak, size)
+    # the console side reads with the same reader (profiles and model files alike)
+    assert safejson.read_json_strict(p, "console profile")["a"] == doc["a"]
+    monkeypatch.setattr(jsonio, "MAX_BYTES", 1 << 20)
+    for read in (lambda q: jsonio.read_json(q, "vessel file", max_bytes=1 << 20),
+                 lambda q: safejson.read_json_strict(q, "console profile")):
+        with pytest.raises(InputError, match=r"larger than the 1 MiB limit") as e:
+            read(p)
+        assert e.value.file == str(p)
+    q = tmp_path / "deep.json"
+    for n, ok in ((64, True), (65, False)):
+        q.write_text("[" * n + "]" * n)
+        if ok:
+            jsonio.read_json(q)
+        else:
+            with pytest.raises(InputError, match="nested deeper than 64"):
+                jsonio.read_json(q)
+    q.write_text(json.dumps(["[" * 75, "{" * 75]))
+    assert jsonio.read_json(q) == ["[" * 75, "{" * 75]   # brackets inside strings do not nest
+    q.write_bytes(b'{"a": "\xff"}')
+    with pytest.raises(InputError, match="UTF-8"):
+        jsonio.read_json(q)
