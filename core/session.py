@@ -558,7 +558,7 @@ class SessionWriter:
             self._doc = doc
             err = self._write_sidecar()
             if err:
-                raise OSError(err)
+                raise InputError(err, file=str(self.path))
             self._f = os.fdopen(self._fd, "wb", buffering=0)
         except BaseException:
             os.close(self._fd)
@@ -569,6 +569,9 @@ class SessionWriter:
             head = (",".join(self.columns + [CRC_COLUMN]) + "\n").encode()
             try:
                 self._write_all(head)  # a disk that cannot take the header: an error now, nothing recorded
+            except OSError as e:
+                self._f.close()
+                raise InputError(f"cannot write ({_os_error(e)})", file=str(self.path)) from None
             except BaseException:
                 self._f.close()
                 raise

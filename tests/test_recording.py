@@ -270,7 +270,7 @@ def test_serve_exit_code_says_the_recording_failed(paper_vessel, tmp_path):
     port = _free_port()
     rec = tmp_path / "served.csv"
     proc = subprocess.Popen([sys.executable, str(script), "serve", "--model", str(mp), "--udp",
-                             f"127.0.0.1:{port}", "--record", str(rec), "--duration-s", "4", "--insecure"],
+                             f"127.0.0.1:{port}", "--record", str(rec), "--duration-s", "3", "--insecure"],
                             stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 30
     while not sidecar_path(rec).exists() and time.time() < deadline:
@@ -321,3 +321,26 @@ def test_console_recording_failure_keeps_the_run_and_is_reported(paper_vessel, t
     assert f and "ENOSPC" in f["error"] and "recording stopped" in log.summary()
     s = read_session(rec)
     assert len(s) == f["row"] and "stopped early" in s.warnings[0]
+
+
+def test_full_disk_sidecar_is_updated_in_the_space_it_reserved(tmp_path, monkeypatch):
+    import tempfile
+
+    p = tmp_path / "r.csv"
+    w = BackgroundWriter(p, COLS, {"source": "test"}, log=lambda s: None)
+    size = sidecar_path(p).stat().st_size
+
+    def no_space(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(tempfile, "mkstemp", no_space)        # no room for a new sidecar either
+    w.writer._f = FullDisk(w.writer._f, budget=1000)
+    for k in range(200):
+        w.put((k * 1e-3, 0.0, 0.0, 0))
+        if k % 10 == 0:
+            time.sleep(0.025)                                 # blocks of about 10 rows
+    w.close()
+    monkeypatch.undo()
+    assert sidecar_path(p).stat().st_size == size             # rewritten in place
+    doc = _sidecar(p)
+    assert doc["status"] == "failed" and doc["stopped_at"]["row"] == len(read_session(p)) > 0
