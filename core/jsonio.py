@@ -25,8 +25,8 @@ MAX_BYTES = 256 << 20   # no vascsim JSON document is larger (a 100k-sample vess
 def read_json(path: str | Path, what: str = "JSON file", max_bytes: int | None = None) -> Any:
     """Parse a JSON file strictly (the one reader of every vascsim JSON input): no NaN/Infinity, no number
     that overflows a float (1e400) or integer of more than 300 digits, nesting at most MAX_DEPTH deep, at most
-    ``max_bytes`` (default ``MAX_BYTES``); every failure is an InputError naming the file (and line). Memory is linear in the input
-    (the text, then the parsed document)."""
+    ``max_bytes`` (default ``MAX_BYTES``); every failure is an InputError naming the file (and line). Memory is
+    linear in the input (the bytes, the text, then the parsed document)."""
     return read_json_sha256(path, what, max_bytes)[0]
 
 

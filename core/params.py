@@ -1,7 +1,8 @@
 """Physical parameters of the force model: a flat JSON object of SI values (``params.json``).
 
 Every key has a documented default (docs/model.md); an unknown key is an error, so a typo never passes
-silently; a value read from a file must lie in its physical range (core/bounds.py). Values and their sources: docs/model.md, section "Parameters".
+silently; a value read from a file must lie in its physical range (core/bounds.py). Values and their sources:
+docs/model.md, section "Parameters".
 """
 
 from __future__ import annotations

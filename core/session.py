@@ -207,7 +207,10 @@ def _read_csv(path: Path, require_force: bool):
     warnings: list[str] = []
     metadata: dict[str, Any] = {}
     version = VERSION
-    side = _read_sidecar(path, warnings)
+    try:
+        side, side_error = _read_sidecar(path, warnings), None
+    except InputError as e:  # an error only for a version 2 file (a version 1 file has its metadata inside)
+        side, side_error = {}, e
     capacity, sha = _count_lines(path, sha=side.get("status") == STATUS_COMPLETE)
     with open(path, "rb") as f:
         header = None
@@ -235,6 +238,8 @@ def _read_csv(path: Path, require_force: bool):
             raise InputError("no header row (expected columns time_s, depth_m, force_N)", file=fname)
         header_line = lineno
         if version == 2:
+            if side_error is not None:
+                raise side_error
             metadata = side
         has_crc = bool(header) and header[-1] == CRC_COLUMN
         names = header[:-1] if has_crc else header
