@@ -18,12 +18,21 @@ from vascsim.core.hashing import file_sha256
 from vascsim.core.vessel import VesselModel
 from vascsim.geometry.sections import Slicer
 
+_LAST: dict = {}
 MESH_SUFFIXES = (".stl", ".obj", ".ply")
 # a tree point is on a sibling branch once the route's centreline is this many of its lumen radii away (the
 # bifurcation region, where VMTK's branch extractor blanks the centrelines, stays with the route)
-SIBLING_FACTOR = 1.5
+SIBLING_FACTOR = 2.5
+PATH_SMOOTH = 0.0
 MAX_VOXELS_RETRY = 3.2e7   # the finer grid's budget when the first finds no path
 MIN_EXTENT_M, MAX_EXTENT_M = 1.0e-3, 1.0   # plausible vessel mesh sizes
+UNIT_SCALE = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}   # --units choices, metres per unit
+MIN_LUMEN_RADIUS_M, MAX_LUMEN_RADIUS_M = 0.5e-3, 30e-3   # human vessels (radius of the openings)
+# openings and holes (docs/geometry.md, "Openings and holes")
+RIM_PLANARITY = 0.2       # an opening's rim: RMS distance from its best-fit plane / its radius, at most
+LUMEN_FIT = (0.7, 1.4)    # an opening's rim: the lumen just inside it (equal-area radius) / the rim radius
+HOLE_FIT_RESIDUAL = 0.1   # the quadric fitted around a hole: median distance of the wall from it / rim radius, at most
+GAP_FACING = 3.0          # two rims facing each other closer than this many (summed) radii: a missing stretch
 
 
 @dataclass
@@ -51,6 +60,7 @@ class LoadedMesh:
     repairs: list[str] = field(default_factory=list)
     openings: list[Opening] = field(default_factory=list)
     component_count: int = 1
+    holes: list[dict] = field(default_factory=list)      # holes in the wall found (and filled) on loading
 
 
 def load_mesh(path: str | Path, units: str | None = None) -> LoadedMesh:
@@ -67,8 +77,8 @@ def load_mesh(path: str | Path, units: str | None = None) -> LoadedMesh:
     if suf not in MESH_SUFFIXES + VTK_SUFFIXES + VOLUME_SUFFIXES:
         raise InputError(f"unsupported mesh type {path.suffix!r}; use STL, OBJ, PLY, VTP, VTK, or a label volume "
                          f"(NIfTI .nii/.nii.gz, NRRD)", file=fname)
-    if units not in (None, "m", "mm"):
-        raise InputError(f"units must be 'm' or 'mm', got {units!r}", field="--units")
+    if units not in (None,) + tuple(UNIT_SCALE):
+        raise InputError(f"units must be one of {', '.join(UNIT_SCALE)}, got {units!r}", field="--units")
     pre: list[str] = []
     if suf in VOLUME_SUFFIXES:
         v, f, vol_units = label_volume_surface(path)
@@ -95,15 +105,17 @@ def load_mesh(path: str | Path, units: str | None = None) -> LoadedMesh:
         raise InputError(f"vertex {bad} has NaN or infinite coordinates", file=fname)
     repairs: list[str] = pre
     ext = float(np.max(mesh.extents))
+    declared = units is not None
     if units is None:
         units = "mm" if ext > 2.0 else "m"
         repairs.append(f"units not given: extents {ext:.4g} look like {units} (pass --units to be explicit)")
-    scale = 1e-3 if units == "mm" else 1.0
+    scale = UNIT_SCALE[units]
     ext_m = ext * scale
     if not (MIN_EXTENT_M <= ext_m <= MAX_EXTENT_M):
-        other = "mm" if units == "m" else "m"
+        other = min((u for u in UNIT_SCALE if u != units), key=lambda u: abs(math.log(ext * UNIT_SCALE[u] / 0.1)))
         raise InputError(f"largest extent is {ext_m:.4g} m with --units {units}, not a plausible vessel "
-                         f"({MIN_EXTENT_M:g}..{MAX_EXTENT_M:g} m): is the mesh in {other}?", file=fname)
+                         f"({MIN_EXTENT_M:g}..{MAX_EXTENT_M:g} m): is the mesh in {other}? use --units {other}",
+                         file=fname)
     nv0, nf0 = len(mesh.vertices), len(mesh.faces)
     mesh = trimesh.Trimesh(v * scale, np.asarray(mesh.faces), process=False)
     mesh.merge_vertices(digits_vertex=12)
@@ -122,6 +134,9 @@ def load_mesh(path: str | Path, units: str | None = None) -> LoadedMesh:
     loaded = LoadedMesh(mesh, fname, file_sha256(path), units, repairs)
     _fill_small_holes(loaded)
     loaded.openings, loaded.component_count = find_openings(loaded.mesh)
+    if loaded.openings:
+        _tell_holes_from_openings(loaded)
+        _check_lumen_units(loaded, ext, declared, suf in VOLUME_SUFFIXES)
     if suf in VOLUME_SUFFIXES and not loaded.openings:
         raise InputError("the labelled vessel does not reach the volume's faces, so its surface is closed (no "
                          "openings): crop the volume so that the vessel runs out through its faces at the "
@@ -174,6 +189,311 @@ def _fill_small_holes(loaded: LoadedMesh) -> None:
     if filled:
         loaded.mesh = trimesh.Trimesh(np.concatenate(new_v), np.concatenate(new_f), process=False)
         loaded.repairs.append(f"filled {filled} small hole(s) in the wall")
+
+
+def _rim(mesh, vids: np.ndarray, e: np.ndarray, slicer: Slicer) -> dict:
+    """A boundary loop's centre, radius (perimeter / 2 pi), planarity (RMS distance from its best-fit plane /
+    radius) and lumen fit (equal-area radius of the section half a radius inside it, parallel to the rim,
+    over the rim radius; NaN where that section is no closed loop: a hole in the side of a tube)."""
+    v = mesh.vertices
+    p = v[vids]
+    c = p.mean(axis=0)
+    r = float(np.linalg.norm(v[e[:, 1]] - v[e[:, 0]], axis=1).sum()) / (2 * math.pi)
+    n = np.linalg.svd(p - c, full_matrices=False)[2][-1]
+    planarity = float(np.sqrt(np.mean(((p - c) @ n) ** 2))) / max(r, 1e-300)
+    near = v[np.linalg.norm(v - c, axis=1) < 3 * r]
+    if (near - c).mean(axis=0) @ n < 0:
+        n = -n
+    sec = slicer.section(c + 0.5 * r * n, n, 3.0 * r)
+    fit = math.sqrt(sec.area_m2 / math.pi) / r if sec.valid else float("nan")
+    return {"centre": c, "radius": r, "normal_in": n, "planarity": planarity, "lumen_fit": fit}
+
+
+def _tell_holes_from_openings(loaded: LoadedMesh) -> None:
+    """Openings are planar rims whose size fits the lumen they end; other boundary loops are holes in the wall:
+    each is filled (a patch fitted to the wall around it) and said, or the mesh is refused (InputError)."""
+    mesh = loaded.mesh
+    loops = _boundary_loops(mesh)
+    if len(loops) < 2:
+        return
+    slicer = Slicer(mesh.vertices, mesh.faces, mesh.face_normals, mesh.face_adjacency)
+    rims = [_rim(mesh, vids, e, slicer) for e, vids in loops]
+    ok = [x["planarity"] <= RIM_PLANARITY and LUMEN_FIT[0] <= x["lumen_fit"] <= LUMEN_FIT[1] for x in rims]
+    if not any(ok):
+        return      # nothing looks like a vessel end: leave the loops to the route's own checks and messages
+    why = {}
+    for i, x in enumerate(rims):
+        if not ok[i]:
+            why[i] = (f"not planar: {x['planarity']:.2f} radii off its plane" if x["planarity"] > RIM_PLANARITY
+                      else "no lumen behind it" if not np.isfinite(x["lumen_fit"])
+                      else f"the lumen behind it is {x['lumen_fit']:.2f} x its size")
+    # two rims facing each other across a short gap: the vessel is cut through (a missing stretch of wall)
+    for i in range(len(rims)):
+        for j in range(i + 1, len(rims)):
+            a, b = rims[i], rims[j]
+            d = b["centre"] - a["centre"]
+            dist = float(np.linalg.norm(d))
+            if dist < 0.5 * min(a["radius"], b["radius"]) or dist > GAP_FACING * (a["radius"] + b["radius"]):
+                continue
+            if (-a["normal_in"]) @ d > 0.7 * dist and (-b["normal_in"]) @ (-d) > 0.7 * dist:
+                c = 0.5 * (a["centre"] + b["centre"]) * 1e3
+                raise InputError(f"the vessel is cut through at ({c[0]:.1f}, {c[1]:.1f}, {c[2]:.1f}) mm: two rims "
+                                 f"(radius {a['radius'] * 1e3:.2f} and {b['radius'] * 1e3:.2f} mm) face each other "
+                                 f"{dist * 1e3:.1f} mm apart, a missing stretch of wall that cannot be filled "
+                                 f"safely: repair the mesh", file=loaded.path)
+    holes = [i for i in range(len(rims)) if not ok[i]]
+    if not holes:
+        return
+    new_v, new_f = [mesh.vertices], [mesh.faces]
+    nv = len(mesh.vertices)
+    graph = _vertex_graph(mesh)
+    for i in holes:
+        e, vids = loops[i]
+        x = rims[i]
+        c = x["centre"] * 1e3
+        where = f"({c[0]:.1f}, {c[1]:.1f}, {c[2]:.1f}) mm (rim radius {x['radius'] * 1e3:.2f} mm; {why[i]})"
+        patch = _hole_patch(mesh, graph, e, x, nv)
+        if isinstance(patch, str):
+            raise InputError(f"the wall has a hole at {where} that cannot be filled safely ({patch}): close it "
+                             f"in a mesh editor", file=loaded.path)
+        pv, pf = patch
+        new_v.append(pv)
+        new_f.append(pf)
+        nv += len(pv)
+        loaded.holes.append({"position_m": [float(t) for t in x["centre"]], "rim_radius_m": x["radius"],
+                             "reason": why[i], "action": "filled", "triangles": int(len(pf))})
+        loaded.repairs.append(f"hole in the wall at {where}: filled with {len(pf)} triangles fitted to the wall "
+                              f"around it")
+    import trimesh
+
+    loaded.mesh = trimesh.Trimesh(np.concatenate(new_v), np.concatenate(new_f), process=False)
+    loaded.openings, loaded.component_count = find_openings(loaded.mesh)
+
+
+def _check_lumen_units(loaded: LoadedMesh, extent: float, declared: bool, volume: bool) -> None:
+    """Refuse a lumen implausible for the units (human vessels: 0.5-30 mm radius), naming the likely unit;
+    with no --units, take the one unit whose extents and opening radii are both plausible (said)."""
+    radii = np.array([o.radius_m for o in loaded.openings])
+    lo, hi = float(radii.min()), float(radii.max())
+    if hi >= MIN_LUMEN_RADIUS_M and lo <= MAX_LUMEN_RADIUS_M:
+        return
+    cur = UNIT_SCALE[loaded.units]
+    fits = [u for u in UNIT_SCALE if u != loaded.units
+            and hi * UNIT_SCALE[u] / cur >= MIN_LUMEN_RADIUS_M and lo * UNIT_SCALE[u] / cur <= MAX_LUMEN_RADIUS_M
+            and MIN_EXTENT_M <= extent * UNIT_SCALE[u] <= MAX_EXTENT_M]
+    said = (f"opening radii {lo * 1e3:.2g}-{hi * 1e3:.2g} mm" if len(radii) > 1 else f"opening radius {lo * 1e3:.2g} mm")
+    if not declared and not volume and len(fits) == 1:
+        f = UNIT_SCALE[fits[0]] / cur
+        loaded.mesh.vertices = loaded.mesh.vertices * f
+        for o in loaded.openings:
+            o.centroid_m = o.centroid_m * f
+            o.radius_m *= f
+        for h in loaded.holes:
+            h["position_m"] = [x * f for x in h["position_m"]]
+            h["rim_radius_m"] *= f
+        loaded.repairs = [r for r in loaded.repairs if not r.startswith("units not given")]
+        loaded.repairs.insert(0, f"units not given: {said} in {loaded.units} would be no human vessel "
+                                 f"(0.5-30 mm radius); extents {extent:.4g} and radii fit {fits[0]} (pass --units "
+                                 f"to be explicit)")
+        loaded.units = fits[0]
+        return
+    how = ("the volume's spacing" if volume else f"--units {loaded.units}" if declared
+           else f"units guessed as {loaded.units} from the extents")
+    hint = (f": is the mesh in {fits[0]}? use --units {fits[0]}" if fits and not volume
+            else ": check the units" if not volume else ": check the volume's voxel spacing")
+    raise InputError(f"{said} with {how}: not a human vessel (lumen radius 0.5-30 mm){hint}", file=loaded.path)
+
+
+def _ordered_loop(e: np.ndarray) -> np.ndarray:
+    """Vertex ids of a boundary loop in the order of its directed edges (the faces' winding)."""
+    nxt = dict(zip(e[:, 0].tolist(), e[:, 1].tolist()))
+    start = int(e[0, 0])
+    out = [start]
+    while True:
+        k = nxt[out[-1]]
+        if k == start or len(out) > len(e):
+            break
+        out.append(k)
+    return np.array(out)
+
+
+def _hole_patch(mesh, graph, e: np.ndarray, rim: dict, first_id: int):
+    """Rings from the hole's rim to its centre (a grid relaxed to the discrete harmonic map of the rim seen
+    along its axis), lifted along the axis onto a quadric fitted to the wall around the hole (a cylinder or a
+    sphere is one exactly): (new vertices (k, 3), faces (f, 3) indexed into the mesh's vertices then from
+    ``first_id``), or a string saying why the hole cannot be filled safely."""
+    v = mesh.vertices
+    loop = _ordered_loop(e)
+    if len(loop) != len(e):
+        return "its rim is not a simple loop"
+    c, r, n = rim["centre"], rim["radius"], rim["normal_in"]
+    p = v[loop] - c
+    u = np.linalg.svd(p, full_matrices=False)[2][0]
+    u = u - (u @ n) * n
+    u /= np.linalg.norm(u)
+    w = np.cross(n, u)
+    rim2 = np.stack([p @ u, p @ w], 1) / r
+    # the wall around the hole: vertices within 1.5 rim radii along the surface
+    d = dijkstra(graph, indices=loop, min_only=True, limit=1.5 * r)
+    around = v[np.isfinite(d)] - c
+    if len(around) < 2 * len(loop):
+        return "too little wall around it to fit"
+    x = around / r
+    A = np.stack([x[:, 0] ** 2, x[:, 1] ** 2, x[:, 2] ** 2, x[:, 0] * x[:, 1], x[:, 0] * x[:, 2], x[:, 1] * x[:, 2],
+                  x[:, 0], x[:, 1], x[:, 2], np.ones(len(x))], 1)
+    q = np.linalg.svd(A, full_matrices=False)[2][-1]
+    Q = np.array([[q[0], q[3] / 2, q[4] / 2], [q[3] / 2, q[1], q[5] / 2], [q[4] / 2, q[5] / 2, q[2]]])
+    g = 2 * x @ Q + q[6:9]
+    resid = np.abs(A @ q) / np.maximum(np.linalg.norm(g, axis=1), 1e-12)     # first-order distance, in radii
+    if float(np.median(resid)) > HOLE_FIT_RESIDUAL:
+        return f"the wall around it is no smooth surface (fit residual {np.median(resid):.2f} rim radii)"
+    # the side of the fitted wall's normal that the mesh's faces at the rim turn to
+    rim_faces = np.flatnonzero(np.isin(mesh.faces, loop).any(axis=1))
+    gr = 2 * ((mesh.triangles_center[rim_faces] - c) / r) @ Q + q[6:9]
+    side = 1.0 if np.median(np.einsum("ij,ij->i", gr, mesh.face_normals[rim_faces])) > 0 else -1.0
+    # the grid: K - 1 interior rings of m nodes and a centre node, spaced like the rim's edges
+    edge = float(np.mean(np.linalg.norm(np.diff(v[np.append(loop, loop[0])], axis=0), axis=1)))
+    K = max(2, int(math.ceil(r / max(edge, 1e-12))))
+    m = len(loop)
+    grid = np.concatenate([rim2[None] * (1 - k / K) for k in range(K)] + [np.zeros((1, m, 2))])   # (K+1, m, 2)
+    for _ in range(40 * K * K):     # Jacobi sweeps of the discrete Laplace equation, the rim fixed
+        cen = grid[K - 1].mean(axis=0)
+        new = grid.copy()
+        new[1:K] = 0.25 * (np.roll(grid[1:K], 1, axis=1) + np.roll(grid[1:K], -1, axis=1) + grid[0:K - 1]
+                           + grid[2:K + 1])
+        new[K] = cen
+        grid = new
+    pts2 = np.concatenate([grid[0:K].reshape(-1, 2), grid[K, :1]])   # rim, rings 1..K-1, centre
+    ring = [np.arange(m) + k * m for k in range(K)]
+    centre = K * m
+    tris = []
+    for k in range(K - 1):
+        a, b = ring[k], ring[k + 1]
+        tris += [np.stack([np.roll(a, -1), a, b], 1), np.stack([np.roll(a, -1), b, np.roll(b, -1)], 1)]
+    tris.append(np.stack([np.roll(ring[-1], -1), ring[-1], np.full(m, centre)], 1))
+    tris = np.concatenate(tris)
+    t2 = pts2[tris]
+    if not (np.all(_area2(t2) > 0) or np.all(_area2(t2) < 0)):
+        # a notched rim (long thin faces removed): ear-clip its outline, then split each triangle at its
+        # centroid twice (no edge is split, so the patch meets the mesh edge to edge)
+        # a notched rim (long thin faces removed): ear-clip its outline, then halve every edge but the rim's
+        # twice, each new node lifted onto the fitted wall (the patch meets the mesh edge to edge)
+        ears = _ear_clip(rim2)
+        if ears is None:
+            return "its rim seen along its axis crosses itself (it wraps round the vessel)"
+        pts3, tris = p / r, ears[:, ::-1]
+        for _ in range(2):
+            pts3, tris = _halve_inner_edges(pts3, tris, m)
+            y = _project(pts3[m:], Q, q)
+            if isinstance(y, str):
+                return y
+            pts3[m:] = y
+    else:
+        y = _project(pts2[m:, 0:1] * u + pts2[m:, 1:2] * w, Q, q)   # interior nodes, from the rim's plane
+        if isinstance(y, str):
+            return y
+        pts3 = np.concatenate([p / r, y])
+    # no fold: every patch face turned like the mesh's faces at the rim, against the fitted wall's normal
+    tri = pts3[tris]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    gc = 2 * tri.mean(axis=1) @ Q + q[6:9]
+    size = np.linalg.norm(fn, axis=1)
+    cos = np.einsum("ij,ij->i", fn, gc) * side / np.maximum(size * np.linalg.norm(gc, axis=1), 1e-300)
+    # (slivers along a straight rim and steep faces at a jagged rim do not count; a fold turns faces over)
+    if np.any((cos < -0.3) & (size > 1e-3)) or size[cos < 0].sum() > 0.02 * size.sum():
+        return "a patch on the wall fitted around it would fold (the hole wraps round the vessel)"
+    new_v = c + r * pts3[m:]
+    # node ids: the rim's are the mesh's own; each rim edge is used against its direction (winding kept)
+    ids = np.concatenate([loop, first_id + np.arange(len(new_v))])
+    return new_v, ids[tris].astype(np.int64)
+
+
+def _halve_inner_edges(pts: np.ndarray, tris: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Split every edge except the rim's (nodes 0..m-1 in loop order) at its midpoint; winding kept."""
+    rim = {(min(i, (i + 1) % m), max(i, (i + 1) % m)) for i in range(m)}
+    mid: dict = {}
+    extra = []
+
+    def half(a, b):
+        key = (min(a, b), max(a, b))
+        if key in rim:
+            return -1
+        if key not in mid:
+            mid[key] = len(pts) + len(extra)
+            extra.append(0.5 * (pts[a] + pts[b]))
+        return mid[key]
+
+    out = []
+    for tri in tris.tolist():
+        for rot in range(3):     # rotate so that the split edges come first: ab, then bc
+            a, b, c = tri[rot:] + tri[:rot]
+            s = [half(a, b), half(b, c), half(c, a)]
+            if s[0] >= 0 and (s[1] >= 0 or s[2] < 0):
+                break
+        else:
+            out.append(tri)      # no edge split
+            continue
+        ab, bc, ca = s
+        if ca >= 0 and bc >= 0:
+            out += [[a, ab, ca], [ab, b, bc], [ca, bc, c], [ab, bc, ca]]
+        elif bc >= 0:
+            out += [[ab, b, bc], [a, ab, bc], [a, bc, c]]
+        else:
+            out += [[a, ab, c], [ab, b, c]]
+    return np.concatenate([pts, np.array(extra).reshape(-1, 3)]), np.array(out, dtype=np.int64)
+
+
+def _area2(t2: np.ndarray) -> np.ndarray:
+    """Twice the signed areas of 2D triangles (k, 3, 2)."""
+    return ((t2[:, 1, 0] - t2[:, 0, 0]) * (t2[:, 2, 1] - t2[:, 0, 1])
+            - (t2[:, 1, 1] - t2[:, 0, 1]) * (t2[:, 2, 0] - t2[:, 0, 0]))
+
+
+def _ear_clip(xy: np.ndarray) -> np.ndarray | None:
+    """Triangles (k, 3) of a simple polygon (m, 2) by ear clipping, each in the polygon's own order; None if
+    the polygon is not simple."""
+    idx = list(range(len(xy)))
+    sign = 1.0 if np.sum(xy[:, 0] * np.roll(xy[:, 1], -1) - np.roll(xy[:, 0], -1) * xy[:, 1]) > 0 else -1.0
+    out = []
+    while len(idx) > 3:
+        for k in range(len(idx)):
+            i0, i1, i2 = idx[k - 1], idx[k], idx[(k + 1) % len(idx)]
+            tri = xy[[i0, i1, i2]][None]
+            if sign * _area2(tri)[0] <= 0:
+                continue            # a reflex corner
+            rest = [j for j in idx if j not in (i0, i1, i2)]
+            if rest:
+                pt = xy[rest]
+                inside = np.ones(len(rest), dtype=bool)
+                for a, b in ((i0, i1), (i1, i2), (i2, i0)):
+                    inside &= sign * _area2(np.stack([np.broadcast_to(xy[a], pt.shape),
+                                                      np.broadcast_to(xy[b], pt.shape), pt], 1)) >= 0
+                if inside.any():
+                    continue
+            out.append((i0, i1, i2))
+            idx.pop(k)
+            break
+        else:
+            return None
+    out.append(tuple(idx))
+    return np.array(out, dtype=np.int64)
+
+
+def _project(x: np.ndarray, Q: np.ndarray, q: np.ndarray):
+    """The nearest points of the fitted quadric to points x (k, 3) (Newton steps along its gradient; rim radii),
+    or why there are none within half a rim radius."""
+    y = x.copy()
+    for _ in range(30):
+        val = np.einsum("ij,jk,ik->i", y, Q, y) + y @ q[6:9] + q[9]
+        g = 2 * y @ Q + q[6:9]
+        y = y - (val / np.maximum((g * g).sum(1), 1e-300))[:, None] * g
+    val = np.einsum("ij,jk,ik->i", y, Q, y) + y @ q[6:9] + q[9]
+    g = 2 * y @ Q + q[6:9]
+    if not np.all(np.abs(val) / np.maximum(np.linalg.norm(g, axis=1), 1e-300) < 1e-3):
+        return "the wall fitted around it does not span it"
+    if np.max(np.linalg.norm(y - x, axis=1)) > 0.5:
+        return "the wall fitted around it lies more than half a rim radius off the rim's plane"
+    return y
 
 
 def find_openings(mesh) -> tuple[list[Opening], int]:
@@ -341,8 +661,10 @@ def _other_branches(tree, route_pts: np.ndarray, lumen) -> tuple[np.ndarray, np.
         p = br["points_m"]
         if len(p) < 2:
             continue
-        if len(p) >= 5:
-            sm = np.stack([np.convolve(np.pad(p[:, j], 2, mode="edge"), np.ones(5) / 5, mode="valid")
+        win = max(5, 2 * int(round(PATH_SMOOTH * float(np.median(lumen.radius_at(p))) / lumen.pitch)) + 1)
+        if len(p) >= win:
+            h = win // 2
+            sm = np.stack([np.convolve(np.pad(p[:, j], h, mode="edge"), np.ones(win) / win, mode="valid")
                            for j in range(3)], 1)
             sm[0], sm[-1] = p[0], p[-1]
             p = sm
@@ -572,13 +894,15 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
             f"{int((~ok).sum())} of {len(q)} cross-sections were not closed loops around the centreline, at depths "
             + ", ".join(f"{x * 1e3:.1f}-{y * 1e3:.1f} mm" for x, y in unclosed["depth_ranges_m"])
             + ": their areas are interpolated between the closed (branch-cut) sections on either side")
+    _LAST.update(q=q, area=area.copy(), clipped=clipped.copy(), ok=ok.copy(), pts=pts, s=s, lumen=lumen, tree=tree, bslicer=bslicer)
     mean_area = area.reshape(segment_count, sub).mean(axis=1)
     radius = np.sqrt(mean_area / math.pi)
     build = {"segment_count": segment_count, "segment_length_m": seg_len,
              "from_opening": a.index, "to_opening": None if b is None else b.index,
              "samples_per_segment": sub, "refine_iterations": refine_iterations,
              "repairs": loaded.repairs, "method": method, "unclosed_sections": unclosed,
-             "branch_cut_sections": {"count": int(clipped.sum()), "depth_ranges_m": _runs(q, clipped)}}
+             "branch_cut_sections": {"count": int(clipped.sum()), "depth_ranges_m": _runs(q, clipped)},
+             "wall_holes": loaded.holes}
     route = None
     if lumen is not None:
         wall = lumen.wall_distance(pts)

@@ -282,3 +282,28 @@ def synth_bifurcation(parent_radius_m: float = 3.0e-3, daughter_radii_m=(2.4e-3,
     return SynthVessel("bifurcation", np.asarray(mesh.vertices), np.asarray(mesh.faces, dtype=np.int64),
                        ring_s, ring_r, centre, carina_s_m=float(carina), zone_m=2.0 * r0,
                        openings_m={"parent": ends[0], "daughter_1": ends[1], "daughter_2": ends[2]})
+
+
+def punch_hole(vertices_m: np.ndarray, faces: np.ndarray, centre_m, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """A broken copy of a mesh: the faces whose centroid lies within ``radius_m`` of ``centre_m`` removed (a
+    hole in the wall around a wall point), unreferenced vertices dropped. Returns (vertices (V', 3), faces)."""
+    v = np.asarray(vertices_m, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    keep = np.linalg.norm(v[f].mean(axis=1) - np.asarray(centre_m, dtype=np.float64), axis=1) > radius_m
+    f = f[keep]
+    used = np.unique(f)
+    remap = np.full(len(v), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return v[used], remap[f]
+
+
+def vertex_noise(vertices_m: np.ndarray, faces: np.ndarray, sd_m: float, seed: int = 0
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """A noisy copy of a mesh: coincident vertices merged (so that the surface stays closed where it was), then
+    each vertex moved by an isotropic Gaussian of ``sd_m`` per coordinate. Returns (vertices, faces)."""
+    import trimesh
+
+    m = trimesh.Trimesh(np.asarray(vertices_m, dtype=np.float64), np.asarray(faces, dtype=np.int64), process=False)
+    m.merge_vertices()
+    v = np.asarray(m.vertices) + np.random.default_rng(seed).normal(0.0, sd_m, (len(m.vertices), 3))
+    return v, np.asarray(m.faces, dtype=np.int64)
