@@ -80,6 +80,12 @@ def cmd_vessel_info(a):
 
     v = VesselModel.load(a.vessel)
     print(v.table(a.viscosity_Pa_s))
+    for w in (v.build or {}).get("widenings", []):
+        _say(f"flag: segment {w['segment']}: the wall lies {w['max_wall_distance_m'] * 1e3:.2f} mm from the route, "
+             f"{w['max_wall_distance_over_radius']:.2f} x its radius (a widening or side opening not cut)")
+    for h in (v.build or {}).get("wall_holes", []):
+        x = [c * 1e3 for c in h["position_m"]]
+        _say(f"note: a hole in the wall at ({x[0]:.1f}, {x[1]:.1f}, {x[2]:.1f}) mm was {h['action']} ({h['reason']})")
     if v.route:
         js = ", ".join(f"{j['depth_m'] * 1e3:.1f} mm" for j in v.route.get("junctions", [])) or "none"
         _say(f"route: opening {v.route['from_opening']} -> {v.route['to_opening']} "
@@ -106,6 +112,11 @@ def cmd_vessel_tree(a):
     m = load_mesh(a.mesh, a.units)
     for r in m.repairs:
         _say(f"note: {r}")
+    from vascsim.geometry.build import blind_tree_lines, lumen_openings
+
+    if len(lumen_openings(m)) == 1 and a.inlet is None:   # one open end: the lumen ends blind
+        print("\n".join(blind_tree_lines(m)))
+        return 0
     if len(m.openings) < 2:
         raise InputError("a branch tree needs at least two openings (see `vascsim vessel openings`)", file=a.mesh)
     inlet = pick_inlet(m) if a.inlet is None else a.inlet
@@ -461,7 +472,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = vs.add_parser("build", help="mesh (STL/OBJ/PLY/VTP/VTK), label volume (NIfTI/NRRD) or VMTK centreline "
                                     "(.vtp) -> vessel.json")
     b.add_argument("mesh")
-    b.add_argument("--units", choices=["mm", "m"], help="units of the mesh coordinates (default: guessed, said)")
+    b.add_argument("--units", choices=["mm", "cm", "m"], help="units of the mesh coordinates (default: guessed, said)")
     b.add_argument("--segments", type=int, default=None, help="segment count (default 30, the paper's)")
     b.add_argument("--segment-length-m", type=float, default=None, help="segment length in metres instead")
     b.add_argument("--from", dest="from_", type=int, help="start opening index (see `vessel openings`)")
@@ -474,11 +485,11 @@ def build_parser() -> argparse.ArgumentParser:
     i.set_defaults(func=cmd_vessel_info)
     o = vs.add_parser("openings", help="list the open ends of a mesh")
     o.add_argument("mesh")
-    o.add_argument("--units", choices=["mm", "m"])
+    o.add_argument("--units", choices=["mm", "cm", "m"])
     o.set_defaults(func=cmd_vessel_openings)
     tr = vs.add_parser("tree", help="branch graph of a mesh: openings (inlet named), junctions, branches")
     tr.add_argument("mesh")
-    tr.add_argument("--units", choices=["mm", "m"])
+    tr.add_argument("--units", choices=["mm", "cm", "m"])
     tr.add_argument("--inlet", type=int, help="opening the tree starts from (default: the widest)")
     tr.set_defaults(func=cmd_vessel_tree)
     s = vs.add_parser("synth", help="synthetic vessel mesh with exact truth")

@@ -32,6 +32,8 @@ MIN_LUMEN_RADIUS_M, MAX_LUMEN_RADIUS_M = 0.5e-3, 30e-3   # human vessels (radius
 RIM_PLANARITY = 0.2       # an opening's rim: RMS distance from its best-fit plane / its radius, at most
 LUMEN_FIT = (0.7, 1.4)    # an opening's rim: the lumen just inside it (equal-area radius) / the rim radius
 HOLE_FIT_RESIDUAL = 0.1   # the quadric fitted around a hole: median distance of the wall from it / rim radius, at most
+BLIND_REACH = 2.0         # a closed side end: farther than this x the lumen radius from the paths found so far
+WIDENING_FACTOR = 1.6    # a segment is flagged where the wall lies farther than this x its equal-area radius
 GAP_FACING = 3.0          # two rims facing each other closer than this many (summed) radii: a missing stretch
 
 
@@ -757,6 +759,116 @@ def _limit_curvature(pts: np.ndarray, radius_m: np.ndarray, spacing: float, max_
     return resample_uniform(pts, len(pts))[1], passes
 
 
+def lumen_openings(loaded: LoadedMesh) -> list[Opening]:
+    """The openings that end the lumen: of two concentric rims (a thick-walled phantom's end) the inner one."""
+    ops = loaded.openings
+    drop = set()
+    for i, a in enumerate(ops):
+        for b in ops[i + 1:]:
+            if np.linalg.norm(a.centroid_m - b.centroid_m) < 0.5 * min(a.radius_m, b.radius_m):
+                drop.add(a.index if a.radius_m > b.radius_m else b.index)
+    return [o for o in ops if o.index not in drop]
+
+
+def _length_graph(lumen):
+    """The lumen's 26-connected voxel graph weighted by step length (m)."""
+    vox, ids = lumen.vox, lumen.ids
+    rows, cols, w = [], [], []
+    for off in [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) > (0, 0, 0)]:
+        nb = vox + off
+        ok = np.all((nb >= 0) & (nb < np.array(lumen.shape)), axis=1)
+        a = np.flatnonzero(ok)
+        b = ids[tuple(nb[ok].T)]
+        a, b = a[b >= 0], b[b >= 0]
+        rows.append(a)
+        cols.append(b)
+        w.append(np.full(len(a), math.sqrt(sum(x * x for x in off)) * lumen.pitch))
+    r, c, ww = np.concatenate(rows), np.concatenate(cols), np.concatenate(w)
+    n = len(vox)
+    return coo_matrix((np.concatenate([ww, ww]), (np.concatenate([r, c]), np.concatenate([c, r]))),
+                      shape=(n, n)).tocsr()
+
+
+def closed_ends(lumen, k: int, max_ends: int = 8, reach: float = BLIND_REACH) -> list[Opening]:
+    """The lumen's closed (blind) ends seen from its opening k, farthest first: the voxel farthest from the
+    opening along the lumen, then repeatedly the voxel farthest from the paths found so far while it lies more
+    than ``reach`` x the lumen radius where it leaves them (a stub, not the wall of the tube). As openings
+    (index from len(lumen.openings)), vertex_ids empty, radius the distance-field radius there."""
+    g = _length_graph(lumen)
+    n0 = lumen.opening_node(k)
+    if n0 < 0:
+        return []
+    ends, tree_nodes = [], [n0]
+    for _ in range(max_ends):
+        d, pred, src = dijkstra(g, indices=tree_nodes, min_only=True, return_predecessors=True)
+        d[~np.isfinite(d)] = -1.0
+        far = int(np.argmax(d))
+        attach = float(lumen.dist[tuple(lumen.vox[src[far]])])
+        if d[far] <= 0 or (ends and d[far] <= reach * max(attach, lumen.pitch)):
+            break
+        path = [far]
+        while pred[path[-1]] >= 0:
+            path.append(int(pred[path[-1]]))
+        tree_nodes = sorted(set(tree_nodes) | set(path))
+        # the end of the medial path: the first point back from the far voxel whose inscribed sphere reaches it
+        pc = lumen.voxel_centre(lumen.vox[path])
+        back = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pc, axis=0), axis=1))])
+        dd = lumen.dist[tuple(lumen.vox[path].T)]
+        i = int(np.argmax(back >= dd)) if np.any(back >= dd) else len(path) - 1
+        ends.append(Opening(-1, np.zeros(0, dtype=np.int64), pc[i], max(float(dd[i]), lumen.pitch), 0))
+    return ends
+
+
+def blind_lumen(loaded: LoadedMesh, a: Opening):
+    """(Lumen of the openings that end it with opening a first, its closed ends as openings 1..k after the real
+    ones) for a route from a to a closed end; the lumen's openings are [a, closed ends...]."""
+    from vascsim.geometry.lumen import Lumen
+
+    mesh = loaded.mesh
+    lumen = Lumen(mesh.vertices, mesh.faces, [a])
+    if not lumen.inside.any():
+        return lumen, []
+    if lumen.orient():
+        mesh.invert()
+        loaded.repairs.append("normals pointed inward: flipped them")
+    ends = closed_ends(lumen, 0)
+    for j, o in enumerate(ends):
+        o.index = 1 + j
+        lumen.openings.append(o)
+        lumen.opening_voxels.append(lumen._index(o.centroid_m[None]))
+    return lumen, ends
+
+
+def blind_tree_lines(loaded: LoadedMesh) -> list[str]:
+    """``vessel tree`` where the lumen has one open end (one opening, or the two concentric rims of a thick-walled
+    phantom): the route from it to its closed end, the closed side ends found, and the widenings along it."""
+    model = build_vessel(loaded.path, loaded=loaded)
+    ends = lumen_openings(loaded)
+    a = model.build["from_opening"]
+    out = [f"openings ({len(loaded.openings)}; the lumen's only open end: opening {a}"
+           + (", the inner of two concentric rims)" if len(ends) < len(loaded.openings) else ")")]
+    out += ["  " + o.describe() + ("  inlet" if o.index == a else "") for o in loaded.openings]
+    out.append(f"one branch: opening {a} -> its closed end, length {model.route_length_m * 1e3:.2f} mm "
+               f"({model.build['method']})")
+    ce = [c for c in model.build.get("closed_ends", []) if not c["route_end"]]
+    if ce:
+        out.append(f"closed side ends ({len(ce)}; their lumens are cut off the route's sections)")
+        for k, c in enumerate(ce):
+            x = np.array(c["point_m"]) * 1e3
+            out.append(f"  {k:3d}  centre ({x[0]:9.3f}, {x[1]:9.3f}, {x[2]:9.3f}) mm  radius {c['radius_m'] * 1e3:6.3f} mm")
+    w = model.build.get("widenings", [])
+    if w:
+        out.append(f"widenings or side openings along it, not cut ({len(w)} of {model.segment_count} segments: "
+                   f"wall farther than {WIDENING_FACTOR:g} x the segment's equal-area radius)")
+        for x in w:
+            i = x["segment"]
+            d0 = model.segment_start_m[i] * 1e3
+            out.append(f"  segment {i:3d}  depth {d0:7.1f}-{d0 + model.segment_length_m[i] * 1e3:7.1f} mm  wall up to "
+                       f"{x['max_wall_distance_m'] * 1e3:6.2f} mm from the route ({x['max_wall_distance_over_radius']:.2f} x "
+                       f"radius {x['radius_m'] * 1e3:.2f} mm)")
+    return out
+
+
 def pick_inlet(loaded: LoadedMesh) -> int | None:
     """The inlet: the widest opening; among openings within 2% of the widest, the one farthest from the
     centre of the other openings (the root of the tree rather than one of its leaves)."""
@@ -788,15 +900,25 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
     if len(loaded.openings) >= 2 and loaded.component_count == 1 and start is None and end is None:
         start = inlet          # the default route starts at the inlet
     a, b, _, _, _ = choose_route(loaded, start, end)
+    closed = None
     if b is None:
         r_typ = a.radius_m
-        marched = _march_centreline(mesh, Slicer(mesh.vertices, mesh.faces, mesh.face_normals,
-                                                 mesh.face_adjacency), a, None)
-        if marched is None:
-            raise InputError(f"could not follow the lumen from opening {a.index} to its closed end: "
-                             f"no tube-like part", file=loaded.path)
-        raw = marched
-        method = "marching sections + perpendicular sections"
+        # the lumen from the opening to its farthest closed end; the other closed ends (side branches that end
+        # blind, as in a phantom) are the tree's other leaves, so their lumens are cut off the route's sections
+        lumen, closed = blind_lumen(loaded, a)
+        raw = lumen.path(0, 1) if closed else None
+        if raw is not None and arc_length(raw)[-1] > 4.0 * a.radius_m:
+            tree = lumen.tree(0)
+            method = "distance-field medial path to the closed end + branch-cut perpendicular sections"
+        else:
+            lumen = tree = closed = None
+            marched = _march_centreline(mesh, Slicer(mesh.vertices, mesh.faces, mesh.face_normals,
+                                                     mesh.face_adjacency), a, None)
+            if marched is None:
+                raise InputError(f"could not follow the lumen from opening {a.index} to its closed end: "
+                                 f"no tube-like part", file=loaded.path)
+            raw = marched
+            method = "marching sections + perpendicular sections"
     else:
         from vascsim.geometry.lumen import Lumen
 
@@ -828,7 +950,7 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
 
     spacing = max(r_typ / 2.0, arc_length(raw)[-1] / 400.0)
     pts = _smooth(raw, spacing, 0.1 * r_typ)
-    if lumen is None:
+    if lumen is None or closed is not None:
         fc = mesh.triangles_center
         near = pts[np.argmin(((fc[:, None, :] - pts[None, ::max(1, len(pts) // 200), :]) ** 2).sum(-1), axis=1)
                    * max(1, len(pts) // 200)]
@@ -874,11 +996,13 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
     qp = np.stack([np.interp(q, s, pts[:, j]) for j in range(3)], 1)
     qt = np.stack([np.interp(q, s, t[:, j]) for j in range(3)], 1)
     area = np.full(q.shape, np.nan)
+    wall_max = np.full(q.shape, np.nan)
     clipped = np.zeros(q.shape, dtype=bool)
     for k in range(len(q)):
         sec = bslicer.section(qp[k], qt[k], reach)
         if sec.valid:
             area[k] = sec.area_m2
+            wall_max[k] = sec.max_wall_distance_m
             clipped[k] = sec.clipped > 0
         if progress is not None:
             progress(k + 1, len(q))
@@ -894,15 +1018,22 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
             f"{int((~ok).sum())} of {len(q)} cross-sections were not closed loops around the centreline, at depths "
             + ", ".join(f"{x * 1e3:.1f}-{y * 1e3:.1f} mm" for x, y in unclosed["depth_ranges_m"])
             + ": their areas are interpolated between the closed (branch-cut) sections on either side")
-    _LAST.update(q=q, area=area.copy(), clipped=clipped.copy(), ok=ok.copy(), pts=pts, s=s, lumen=lumen, tree=tree, bslicer=bslicer)
+    _LAST.update(wall_max=wall_max, q=q, area=area.copy(), clipped=clipped.copy(), ok=ok.copy(), pts=pts, s=s, lumen=lumen, tree=tree, bslicer=bslicer)
     mean_area = area.reshape(segment_count, sub).mean(axis=1)
     radius = np.sqrt(mean_area / math.pi)
+    widenings = _widenings(wall_max.reshape(segment_count, sub), radius)
+    if widenings:
+        loaded.repairs.append(
+            "widening or side opening not cut at segment(s) " + ", ".join(str(w["segment"]) for w in widenings)
+            + f": the wall lies more than {WIDENING_FACTOR:g} x the equal-area radius from the route there (max "
+            + ", ".join(f"{w['max_wall_distance_over_radius']:.2f}" for w in widenings)
+            + " x); their radii average over it (build.widenings)")
     build = {"segment_count": segment_count, "segment_length_m": seg_len,
              "from_opening": a.index, "to_opening": None if b is None else b.index,
              "samples_per_segment": sub, "refine_iterations": refine_iterations,
              "repairs": loaded.repairs, "method": method, "unclosed_sections": unclosed,
              "branch_cut_sections": {"count": int(clipped.sum()), "depth_ranges_m": _runs(q, clipped)},
-             "wall_holes": loaded.holes}
+             "wall_holes": loaded.holes, "widenings": widenings}
     route = None
     if lumen is not None:
         wall = lumen.wall_distance(pts)
@@ -914,13 +1045,32 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
                                 "min_curvature_radius_m": float(rc[inner].min()),
                                 "min_curvature_radius_over_lumen_radius": float((rc / rl)[inner].min()),
                                 "curvature_limit_passes": curvature_passes}
-        route = _route_record(loaded, a, b, inlet, tree, pts, s)
+        if closed is None:
+            route = _route_record(loaded, a, b, inlet, tree, pts, s)
+        else:
+            build["closed_ends"] = [{"point_m": [float(x) for x in o.centroid_m], "radius_m": float(o.radius_m),
+                                     "route_end": k == 0} for k, o in enumerate(closed)]
     model = VesselModel(edges[:-1], np.full(segment_count, seg_len), radius, s, pts, t, n, bn, k1, k2,
                         name=name or Path(mesh_path).stem,
                         source={"mesh_sha256": loaded.sha256, "mesh_file": Path(mesh_path).name,
                                 "units": loaded.units},
                         build=build, route=route)
     return model
+
+
+def _widenings(wall_max: np.ndarray, radius: np.ndarray) -> list[dict]:
+    """Segments whose farthest wall point from the route, in the section planes (after any branch cut),
+    exceeds WIDENING_FACTOR x their equal-area radius: a widening, a pouch or a side opening that no branch cut
+    removed. wall_max: (N, sub) per sub-sample (NaN where no closed section)."""
+    out = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        top = np.nanmax(wall_max, axis=1)
+    for i, (w, r) in enumerate(zip(top, radius)):
+        if np.isfinite(w) and w > WIDENING_FACTOR * r:
+            out.append({"segment": i, "max_wall_distance_m": float(w), "radius_m": float(r),
+                        "max_wall_distance_over_radius": float(w / r)})
+    return out
 
 
 def _runs(q: np.ndarray, mask: np.ndarray) -> list[list[float]]:
