@@ -18,12 +18,12 @@ from vascsim.core.hashing import file_sha256
 from vascsim.core.vessel import VesselModel
 from vascsim.geometry.sections import Slicer
 
-_LAST: dict = {}
 MESH_SUFFIXES = (".stl", ".obj", ".ply")
 # a tree point is on a sibling branch once the route's centreline is this many of its lumen radii away (the
 # bifurcation region, where VMTK's branch extractor blanks the centrelines, stays with the route)
-SIBLING_FACTOR = 2.5
-PATH_SMOOTH = 0.0
+SIBLING_FACTOR = 1.5
+ZONE_BRIDGE = True       # branch zones: the route's radius in the owner rule at least bridged across
+RADIUS_WINDOW = 1.0    # robust_radius: median window, in lumen radii of arc length
 MAX_VOXELS_RETRY = 3.2e7   # the finer grid's budget when the first finds no path
 MIN_EXTENT_M, MAX_EXTENT_M = 1.0e-3, 1.0   # plausible vessel mesh sizes
 UNIT_SCALE = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}   # --units choices, metres per unit
@@ -214,7 +214,11 @@ def _rim(mesh, vids: np.ndarray, e: np.ndarray, slicer: Slicer) -> dict:
 def _tell_holes_from_openings(loaded: LoadedMesh) -> None:
     """Openings are planar rims whose size fits the lumen they end; other boundary loops are holes in the wall:
     each is filled (a patch fitted to the wall around it) and said, or the mesh is refused (InputError)."""
-    mesh = loaded.mesh
+    import trimesh
+
+    # a copy to measure on: trimesh 5.2's invert() keeps cached face normals un-negated, so the loaded mesh's
+    # cache must stay as it was (the build may flip the mesh later)
+    mesh = trimesh.Trimesh(loaded.mesh.vertices.copy(), loaded.mesh.faces.copy(), process=False)
     loops = _boundary_loops(mesh)
     if len(loops) < 2:
         return
@@ -266,8 +270,6 @@ def _tell_holes_from_openings(loaded: LoadedMesh) -> None:
                              "reason": why[i], "action": "filled", "triangles": int(len(pf))})
         loaded.repairs.append(f"hole in the wall at {where}: filled with {len(pf)} triangles fitted to the wall "
                               f"around it")
-    import trimesh
-
     loaded.mesh = trimesh.Trimesh(np.concatenate(new_v), np.concatenate(new_f), process=False)
     loaded.openings, loaded.component_count = find_openings(loaded.mesh)
 
@@ -663,15 +665,13 @@ def _other_branches(tree, route_pts: np.ndarray, lumen) -> tuple[np.ndarray, np.
         p = br["points_m"]
         if len(p) < 2:
             continue
-        win = max(5, 2 * int(round(PATH_SMOOTH * float(np.median(lumen.radius_at(p))) / lumen.pitch)) + 1)
-        if len(p) >= win:
-            h = win // 2
-            sm = np.stack([np.convolve(np.pad(p[:, j], h, mode="edge"), np.ones(win) / win, mode="valid")
+        if len(p) >= 5:
+            sm = np.stack([np.convolve(np.pad(p[:, j], 2, mode="edge"), np.ones(5) / 5, mode="valid")
                            for j in range(3)], 1)
             sm[0], sm[-1] = p[0], p[-1]
             p = sm
         d, _ = kd.query(p)
-        rq = np.maximum(lumen.radius_at(p), 0.5 * lumen.pitch)
+        rq = np.maximum(robust_radius(p, lumen), 0.5 * lumen.pitch)
         other = d > np.maximum(2.5 * lumen.pitch, SIBLING_FACTOR * rq)
         ok = other[:-1] & other[1:]
         A.append(p[:-1][ok])
@@ -680,6 +680,23 @@ def _other_branches(tree, route_pts: np.ndarray, lumen) -> tuple[np.ndarray, np.
     if not A:
         return empty
     return np.concatenate(A), np.concatenate(B), np.concatenate(R)
+
+
+def robust_radius(pts: np.ndarray, lumen) -> np.ndarray:
+    """The lumen radius D along a path (K, 3), median-filtered over RADIUS_WINDOW x the path's median D of arc
+    length: D is the distance to the nearest wall voxel, so one vertex poking into the lumen (mesh noise) takes
+    it down at a point; the median keeps the tube's radius (m, (K,))."""
+    r = lumen.radius_at(pts)
+    if len(pts) < 3:
+        return r
+    ds = float(arc_length(pts)[-1]) / (len(pts) - 1)
+    k = int(round(RADIUS_WINDOW * float(np.median(r)) / max(ds, 1e-12)))
+    k = min(k + (k + 1) % 2, len(pts) - (len(pts) + 1) % 2)
+    if k < 3:
+        return r
+    from scipy.ndimage import median_filter
+
+    return median_filter(r, size=k, mode="nearest")
 
 
 class _BranchSlicer:
@@ -701,14 +718,32 @@ class _BranchSlicer:
             self.kd_other = cKDTree(self.other_pts)
             self.set_route(route_pts, lumen)
 
+    def bridge(self, zones, s_route) -> bool:
+        """Raise the route's radius inside each zone [start, end] (depths, m) to at least the straight line between
+        the radii one lumen radius before and after it. False if nothing changed."""
+        if not self.active:
+            return False
+        sd = arc_length(self.dense)
+        r = self.route_r.copy()
+        for z0, z1 in zones:
+            r0 = float(np.interp(z0, sd, self.route_r))
+            a, b = z0 - r0, z1 + float(np.interp(z1, sd, self.route_r))
+            ra, rb = float(np.interp(a, sd, self.route_r)), float(np.interp(b, sd, self.route_r))
+            inside = (sd > a) & (sd < b)
+            r[inside] = np.maximum(r[inside], ra + (rb - ra) * (sd[inside] - a) / max(b - a, 1e-12))
+        changed = not np.array_equal(r, self.route_r)
+        self.route_r = r
+        return changed
+
     def set_route(self, route_pts, lumen):
         from scipy.spatial import cKDTree
 
         if not self.active:
             return
         dense = resample_uniform(route_pts, max(50, int(arc_length(route_pts)[-1] / (0.5 * lumen.pitch))))[1]
-        self.route_r = np.maximum(lumen.radius_at(dense), 0.5 * lumen.pitch)
+        self.route_r = np.maximum(robust_radius(dense, lumen), 0.5 * lumen.pitch)
         self.kd_route = cKDTree(dense)
+        self.dense = dense
 
     def owner(self, x):
         d_own, i = self.kd_route.query(x)
@@ -720,7 +755,7 @@ class _BranchSlicer:
     def section(self, p, t, reach):
         if not self.active:
             return self.slicer.section(p, t, reach)
-        own = float(self.lumen.radius_at(np.asarray(p)[None])[0]) + 0.5 * self.lumen.pitch
+        own = float(self.route_r[self.kd_route.query(np.asarray(p))[1]]) + 0.5 * self.lumen.pitch
         return self.slicer.section(p, t, reach, self.owner, own)
 
 
@@ -998,14 +1033,24 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
     area = np.full(q.shape, np.nan)
     wall_max = np.full(q.shape, np.nan)
     clipped = np.zeros(q.shape, dtype=bool)
-    for k in range(len(q)):
-        sec = bslicer.section(qp[k], qt[k], reach)
-        if sec.valid:
-            area[k] = sec.area_m2
-            wall_max[k] = sec.max_wall_distance_m
-            clipped[k] = sec.clipped > 0
-        if progress is not None:
-            progress(k + 1, len(q))
+    todo = np.arange(len(q))
+    for rnd in range(2):
+        for k in todo:
+            sec = bslicer.section(qp[k], qt[k], reach)
+            area[k], wall_max[k], clipped[k] = np.nan, np.nan, False
+            if sec.valid:
+                area[k] = sec.area_m2
+                wall_max[k] = sec.max_wall_distance_m
+                clipped[k] = sec.clipped > 0
+            if progress is not None and rnd == 0:
+                progress(k + 1, len(q))
+        # branch zones (runs of cut or unclosed sections): the route's own radius in the owner rule is bridged
+        # across each zone from the radius just outside it, where mesh noise barely moves it (the distance field
+        # inside a zone dips wherever the route nears a rough carina); then the zone's sections again
+        zones = _runs(q, clipped | ~np.isfinite(area)) if bslicer.active and ZONE_BRIDGE else []
+        if rnd or not zones or not bslicer.bridge(zones, s):
+            break
+        todo = np.flatnonzero(np.any([(q >= z0 - 2 * r_typ) & (q <= z1 + 2 * r_typ) for z0, z1 in zones], axis=0))
     ok = np.isfinite(area)
     if ok.mean() < 0.5:
         raise InputError(f"only {ok.mean():.0%} of the cross-sections along the route are closed loops around "
@@ -1018,7 +1063,6 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
             f"{int((~ok).sum())} of {len(q)} cross-sections were not closed loops around the centreline, at depths "
             + ", ".join(f"{x * 1e3:.1f}-{y * 1e3:.1f} mm" for x, y in unclosed["depth_ranges_m"])
             + ": their areas are interpolated between the closed (branch-cut) sections on either side")
-    _LAST.update(wall_max=wall_max, q=q, area=area.copy(), clipped=clipped.copy(), ok=ok.copy(), pts=pts, s=s, lumen=lumen, tree=tree, bslicer=bslicer)
     mean_area = area.reshape(segment_count, sub).mean(axis=1)
     radius = np.sqrt(mean_area / math.pi)
     widenings = _widenings(wall_max.reshape(segment_count, sub), radius)
