@@ -1040,7 +1040,7 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
             area[k], wall_max[k], clipped[k] = np.nan, np.nan, False
             if sec.valid:
                 area[k] = sec.area_m2
-                wall_max[k] = sec.max_wall_distance_m
+                wall_max[k] = np.nan if sec.clipped else sec.max_wall_distance_m   # (a cut section is handled)
                 clipped[k] = sec.clipped > 0
             if progress is not None and rnd == 0:
                 progress(k + 1, len(q))
@@ -1103,9 +1103,9 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
 
 
 def _widenings(wall_max: np.ndarray, radius: np.ndarray) -> list[dict]:
-    """Segments whose farthest wall point from the route, in the section planes (after any branch cut),
-    exceeds WIDENING_FACTOR x their equal-area radius: a widening, a pouch or a side opening that no branch cut
-    removed. wall_max: (N, sub) per sub-sample (NaN where no closed section)."""
+    """Segments whose farthest wall point from the route, in the section planes not branch-cut, exceeds
+    WIDENING_FACTOR x their equal-area radius: a widening, a pouch or a side opening that no branch cut removed.
+    wall_max: (N, sub) per sub-sample (NaN where no closed section or a cut one)."""
     out = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
