@@ -22,6 +22,7 @@ MESH_SUFFIXES = (".stl", ".obj", ".ply")
 # a tree point is on a sibling branch once the route's centreline is this many of its lumen radii away (the
 # bifurcation region, where VMTK's branch extractor blanks the centrelines, stays with the route)
 SIBLING_FACTOR = 1.5
+RECENTRE_CUT = False     # re-centre the route on branch-cut sections too (they move with mesh noise)
 ZONE_BRIDGE = True       # branch zones: the route's radius in the owner rule at least bridged across
 RADIUS_WINDOW = 1.0    # robust_radius: median window, in lumen radii of arc length
 MAX_VOXELS_RETRY = 3.2e7   # the finer grid's budget when the first finds no path
@@ -1002,7 +1003,8 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
         for k in range(1, len(pts) - 1):
             sec = bslicer.section(pts[k], t[k], reach)
             # a centroid far off the point is a section through a branch zone: keep the point there
-            if sec.valid and np.linalg.norm(sec.centroid_m - pts[k]) < 0.3 * math.sqrt(sec.area_m2 / math.pi):
+            if sec.valid and (RECENTRE_CUT or not sec.clipped) and \
+                    np.linalg.norm(sec.centroid_m - pts[k]) < 0.3 * math.sqrt(sec.area_m2 / math.pi):
                 new[k] = sec.centroid_m
         pts = _smooth(new, spacing, 0.02 * r_typ)
         bslicer.set_route(pts, lumen)

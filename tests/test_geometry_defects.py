@@ -46,15 +46,12 @@ def _branch_zone(model):
 
 
 def _same_vessel(m, base, centre_m):
-    """A repaired mesh gives the clean mesh's openings, inlet, route (0.5%) and radii (1%; 2% in a branch zone,
-    whose branch cut moves with any change of the voxel field), the hole said."""
+    """A repaired mesh gives the clean mesh's openings, inlet, route (0.5%) and radii (1%), the hole said."""
     assert m.route["opening_count"] == base.route["opening_count"]
     assert (m.route["from_opening"], m.route["to_opening"], m.route["inlet_opening"]) == \
            (base.route["from_opening"], base.route["to_opening"], base.route["inlet_opening"])
     assert m.route_length_m == pytest.approx(base.route_length_m, rel=0.005)
-    z = _branch_zone(base)
-    np.testing.assert_allclose(m.segment_radius_m[~z], base.segment_radius_m[~z], rtol=0.01)
-    np.testing.assert_allclose(m.segment_radius_m[z], base.segment_radius_m[z], rtol=0.02)
+    np.testing.assert_allclose(m.segment_radius_m, base.segment_radius_m, rtol=0.01)
     holes = m.build["wall_holes"]
     assert len(holes) == 1 and holes[0]["action"] == "filled"
     assert np.linalg.norm(np.array(holes[0]["position_m"]) - centre_m) < 3e-3
