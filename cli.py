@@ -114,7 +114,10 @@ def cmd_vessel_tree(a):
         _say(f"note: {r}")
     from vascsim.geometry.build import blind_tree_lines, lumen_openings
 
-    if len(lumen_openings(m)) == 1 and a.inlet is None:   # one open end: the lumen ends blind
+    ends = lumen_openings(m)
+    if len(ends) == 1:   # one open end (one opening, or two concentric rims): the lumen ends blind
+        if a.inlet is not None and a.inlet != ends[0].index:
+            raise InputError(f"the lumen's only open end is opening {ends[0].index}", field="--inlet")
         print("\n".join(blind_tree_lines(m)))
         return 0
     if len(m.openings) < 2:
