@@ -65,7 +65,7 @@ def ref_frames(data: bytes, max_block: int = 63) -> list:
 
 def _same(msg, payload: bytes, ctr_payload: bytes | None = None) -> bool:
     """msg equals the frame this payload describes (NaN-aware)."""
-    from vascsim.hardware.protocol import FRAME_TYPES
+    from vascsim.link.protocol import FRAME_TYPES
 
     if not payload or LENGTHS.get(payload[0]) != len(payload):
         return False
@@ -89,8 +89,8 @@ class Checker:
         from vascsim.core.modelfile import CalibratedModel
         from vascsim.core.params import Params
         from vascsim.core.vessel import VesselModel
-        from vascsim.hardware.profile import ConsoleProfile
-        from vascsim.hardware.protocol import LinkKey, StreamDecoder
+        from vascsim.link.profile import ConsoleProfile
+        from vascsim.link.protocol import LinkKey, StreamDecoder
         from vascsim.runtime.server import Server
         from vascsim.geometry.synth import synth_vessel
 
@@ -99,7 +99,7 @@ class Checker:
         self.SD, self.LK = StreamDecoder, LinkKey
         outer = self
 
-        from vascsim.hardware.protocol import Force, ForceDetail
+        from vascsim.link.protocol import Force, ForceDetail
 
         class Sink:
             last = None
@@ -177,7 +177,7 @@ class Checker:
 
 
 def seeds() -> list[bytes]:
-    from vascsim.hardware.protocol import Error, Force, Heartbeat, Hello, LinkKey, State, encode
+    from vascsim.link.protocol import Error, Force, Heartbeat, Hello, LinkKey, State, encode
 
     msgs = [State(1, 1, 1000, 12345, -7), Force(1, 1, 0.5, 250), Heartbeat(0, 7, 123456), Error(1, 42, 0),
             Hello(2e5, 4096, 0.125, 2.0, 1.5, 2.5, 3000)]
@@ -204,7 +204,7 @@ def random_inputs(n: int, seed: int = 0):
         elif r == 2:      # right type, right length, random body, correct CRC: only the physical checks remain
             t = rng.choice(list(LENGTHS))
             p = bytes([t]) + os.urandom(LENGTHS[t] - 1)
-            from vascsim.hardware.protocol import frame
+            from vascsim.link.protocol import frame
             yield frame(p)
         else:             # random chunks of valid frames and noise
             yield b"".join(rng.choice(base)[rng.randrange(3):] + os.urandom(rng.randrange(3)) for _ in range(3))
@@ -249,7 +249,7 @@ def main():
     import tempfile
 
     with atheris.instrument_imports():
-        import vascsim.hardware.protocol  # noqa: F401
+        import vascsim.link.protocol  # noqa: F401
         import vascsim.runtime.server  # noqa: F401
     ck = Checker()
     corpus = tempfile.mkdtemp(prefix="fuzz_link_")

@@ -15,8 +15,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write  # noqa: E402
 
 from vascsim.hardware.console import Motion, VirtualConsole  # noqa: E402
-from vascsim.hardware.profile import ConsoleProfile  # noqa: E402
-from vascsim.hardware.transport import UdpTransport  # noqa: E402
+from vascsim.link.profile import ConsoleProfile  # noqa: E402
+from vascsim.link.transport import UdpTransport  # noqa: E402
 
 ECHO = ("import sys, time; from vascsim.hardware.echo import EchoHost; h = EchoHost(0.5, ('127.0.0.1', int(sys.argv[1])))"
         ".start(); time.sleep(float(sys.argv[2])); h.stop()")
@@ -78,7 +78,7 @@ def main():
     dead = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     dead.bind(("127.0.0.1", 0))
     evil = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    from vascsim.hardware.protocol import FORCE_ENABLED, Force, encode
+    from vascsim.link.protocol import FORCE_ENABLED, Force, encode
     tr = UdpTransport(("127.0.0.1", 0), dead.getsockname())
     con = VirtualConsole(tr, ConsoleProfile(), Motion("push", 1.0))
 

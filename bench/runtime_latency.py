@@ -31,10 +31,10 @@ from vascsim.core.modelfile import CalibratedModel  # noqa: E402
 from vascsim.core.params import Params  # noqa: E402
 from vascsim.core.vessel import VesselModel  # noqa: E402
 from vascsim.geometry.synth import synth_vessel  # noqa: E402
-from vascsim.hardware.keys import LINK_LABEL, load_key, subkey, write_new_key  # noqa: E402
-from vascsim.hardware.profile import ConsoleProfile  # noqa: E402
-from vascsim.hardware.protocol import CLUTCH, Force, LinkKey, State, StreamDecoder, encode  # noqa: E402
-from vascsim.hardware.transport import UdpTransport  # noqa: E402
+from vascsim.link.keys import LINK_LABEL, load_key, subkey, write_new_key  # noqa: E402
+from vascsim.link.profile import ConsoleProfile  # noqa: E402
+from vascsim.link.protocol import CLUTCH, Force, LinkKey, State, StreamDecoder, encode  # noqa: E402
+from vascsim.link.transport import UdpTransport  # noqa: E402
 from vascsim.runtime.evaluator import Evaluator  # noqa: E402
 from vascsim.runtime.server import Server  # noqa: E402
 

@@ -9,10 +9,10 @@ import numpy as np
 
 from vascsim.core.errors import InputError
 from vascsim.hardware.console import Motion, VirtualConsole
-from vascsim.hardware.keys import LINK_LABEL, load_key, subkey
-from vascsim.hardware.profile import ConsoleProfile
-from vascsim.hardware.protocol import LinkKey
-from vascsim.hardware.transport import SerialTransport, UdpTransport, is_loopback, parse_hostport, resolve
+from vascsim.link.keys import LINK_LABEL, load_key, subkey
+from vascsim.link.profile import ConsoleProfile
+from vascsim.link.protocol import LinkKey
+from vascsim.link.transport import SerialTransport, UdpTransport, is_loopback, parse_hostport, resolve
 
 
 def console_main(a) -> int:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from vascsim.hardware.profile import ConsoleProfile
+from vascsim.link.profile import ConsoleProfile
 
 
 @dataclass

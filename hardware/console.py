@@ -20,8 +20,8 @@ from vascsim.core.motion import PROFILES, motion_profile
 from vascsim.core.session import SessionWriter, read_session
 from vascsim.hardware.coil import Coil
 from vascsim.hardware.encoders import Clutch
-from vascsim.hardware.profile import ConsoleProfile
-from vascsim.hardware.protocol import CLUTCH, Force, ForceDetail, State
+from vascsim.link.profile import ConsoleProfile
+from vascsim.link.protocol import CLUTCH, Force, ForceDetail, State
 
 
 class Motion:

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import threading
 
-from vascsim.hardware.protocol import FORCE_ENABLED, Force, ForceDetail, Hello, State
-from vascsim.hardware.transport import UdpTransport
+from vascsim.link.protocol import FORCE_ENABLED, Force, ForceDetail, Hello, State
+from vascsim.link.transport import UdpTransport
 
 
 class EchoHost:

@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 from vascsim.core.errors import InputError
 from vascsim.core.modelfile import CalibratedModel
 from vascsim.core.session import SessionWriter
-from vascsim.hardware.profile import ConsoleProfile
-from vascsim.hardware.protocol import (CLUTCH, FORCE_CLAMPED, FORCE_ENABLED, FORCE_FAULT, Force, ForceDetail,
+from vascsim.link.profile import ConsoleProfile
+from vascsim.link.protocol import (CLUTCH, FORCE_CLAMPED, FORCE_ENABLED, FORCE_FAULT, Force, ForceDetail,
                                        Heartbeat, Hello, State)
 from vascsim.runtime.evaluator import OUT_OF_VESSEL, Evaluator
 from vascsim.runtime import realtime as rt

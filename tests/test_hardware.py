@@ -9,10 +9,10 @@ from vascsim.hardware.coil import Coil
 from vascsim.hardware.console import Motion, VirtualConsole
 from vascsim.hardware.echo import EchoHost
 from vascsim.hardware.encoders import Clutch, QuadratureDecoder, delta_i32, quadrature_edges, wrap_i32
-from vascsim.hardware.profile import ConsoleProfile
-from vascsim.hardware.protocol import (Error, Force, ForceDetail, Heartbeat, Hello, State, StreamDecoder, cobs_decode,
+from vascsim.link.profile import ConsoleProfile
+from vascsim.link.protocol import (Error, Force, ForceDetail, Heartbeat, Hello, State, StreamDecoder, cobs_decode,
                                        cobs_encode, crc16_ccitt_false, encode)
-from vascsim.hardware.transport import UdpTransport
+from vascsim.link.transport import UdpTransport
 
 # the hex test vectors of docs/protocol.md
 VECTORS = [
@@ -200,7 +200,7 @@ def test_serial_over_pty():
     serial = pytest.importorskip("serial")  # noqa: F841
     import pty
 
-    from vascsim.hardware.transport import SerialTransport
+    from vascsim.link.transport import SerialTransport
 
     master, slave = pty.openpty()
     tr = SerialTransport(os.ttyname(slave))

@@ -9,9 +9,9 @@ import pytest
 from vascsim.core.modelfile import CalibratedModel
 from vascsim.core.params import Params
 from vascsim.hardware.console import Motion, VirtualConsole
-from vascsim.hardware.profile import ConsoleProfile
-from vascsim.hardware.protocol import CLUTCH, FORCE_ENABLED, Force, Hello, State, encode
-from vascsim.hardware.transport import UdpTransport
+from vascsim.link.profile import ConsoleProfile
+from vascsim.link.protocol import CLUTCH, FORCE_ENABLED, Force, Hello, State, encode
+from vascsim.link.transport import UdpTransport
 from vascsim.runtime.server import Server
 
 
@@ -188,7 +188,7 @@ def test_zero_flood_is_dropped_unread_and_the_console_is_still_answered(served):
 def test_decoding_cost_is_bounded_per_byte_whatever_the_content():
     import os as _os
 
-    from vascsim.hardware.protocol import StreamDecoder
+    from vascsim.link.protocol import StreamDecoder
 
     def cost(data, reps=40, trials=9):
         # the least of several trials: a preemption on a busy machine lengthens one trial, not the least
@@ -222,7 +222,7 @@ def test_console_rejects_an_impossible_force_as_corrupt():
 
 def test_no_frame_is_read_out_of_the_tail_of_an_over_long_run():
     """Found by bench/fuzz_link.py: after an overflow the rest of the run, up to the next 0x00, is discarded."""
-    from vascsim.hardware.protocol import StreamDecoder, cobs_encode, crc16_ccitt_false
+    from vascsim.link.protocol import StreamDecoder, cobs_encode, crc16_ccitt_false
 
     good = State(1, 2, 3, 4, 5)
     raw = encode(good)

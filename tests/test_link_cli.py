@@ -11,7 +11,7 @@ import pytest
 from vascsim.core.errors import InputError
 from vascsim.core.modelfile import CalibratedModel
 from vascsim.core.params import Params
-from vascsim.hardware.transport import UdpTransport, parse_hostport
+from vascsim.link.transport import UdpTransport, parse_hostport
 
 
 def _run(*args, timeout=60):
@@ -47,7 +47,7 @@ def test_ipv6_loopback_link_works():
         a = UdpTransport(("::1", 0))
     except InputError:
         pytest.skip("no IPv6 loopback here")
-    from vascsim.hardware.protocol import State
+    from vascsim.link.protocol import State
     b = UdpTransport(("", 0), a.address)
     b.send(State(1, 2, 3, 4, 5))
     got = a.recv(0.5)
@@ -95,7 +95,7 @@ def test_console_exits_non_zero_when_it_lost_its_host():
 def test_served_recording_has_physical_and_rendered_force(paper_vessel, tmp_path):
     from vascsim.core.session import read_session
     from vascsim.hardware.console import Motion, VirtualConsole
-    from vascsim.hardware.profile import ConsoleProfile
+    from vascsim.link.profile import ConsoleProfile
     from vascsim.runtime.evaluator import Evaluator
     from vascsim.runtime.server import Server
 

@@ -35,7 +35,7 @@ def _mutate(base, muts):
 
 
 def test_the_reference_decoder_finds_what_the_protocol_holds():
-    from vascsim.hardware.protocol import State, encode
+    from vascsim.link.protocol import State, encode
 
     raw = encode(State(1, 2, 3, 4, 5))
     assert fuzz.ref_frames(raw) == [State(1, 2, 3, 4, 5).pack()]

@@ -10,10 +10,10 @@ import pytest
 from vascsim.core.modelfile import CalibratedModel
 from vascsim.core.params import Params
 from vascsim.hardware.console import Motion, VirtualConsole
-from vascsim.hardware.keys import LINK_LABEL, subkey
-from vascsim.hardware.profile import ConsoleProfile
-from vascsim.hardware.protocol import CLUTCH, Force, LinkKey, State, StreamDecoder, encode
-from vascsim.hardware.transport import UdpTransport
+from vascsim.link.keys import LINK_LABEL, subkey
+from vascsim.link.profile import ConsoleProfile
+from vascsim.link.protocol import CLUTCH, Force, LinkKey, State, StreamDecoder, encode
+from vascsim.link.transport import UdpTransport
 from vascsim.runtime.server import Server
 
 KEY = bytes(range(32))
@@ -46,7 +46,7 @@ def test_tag_checks_direction_key_and_every_bit():
     assert not other.feed(wire) and other.stats["auth"] == 1
     plain = StreamDecoder(key=LinkKey(KEY, b"H"))
     assert not plain.feed(encode(State(1, 5, 5000, 100, 0))) and plain.stats["auth"] + plain.stats["length"] >= 1
-    from vascsim.hardware.protocol import cobs_decode, crc16_ccitt_false, frame
+    from vascsim.link.protocol import cobs_decode, crc16_ccitt_false, frame
     raw = cobs_decode(wire[:-1])[:-2]
     for i in range(len(raw) * 8):                      # flip any bit, even with a correct CRC: refused
         b = bytearray(raw)

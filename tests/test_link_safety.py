@@ -12,9 +12,9 @@ from vascsim.core.errors import InputError
 from vascsim.core.hashing import HASH_KEY, content_hash
 from vascsim.core.modelfile import CalibratedModel
 from vascsim.core.params import Params
-from vascsim.hardware.keys import load_key, write_new_key
-from vascsim.hardware.profile import ConsoleProfile
-from vascsim.hardware.protocol import CLUTCH, State
+from vascsim.link.keys import load_key, write_new_key
+from vascsim.link.profile import ConsoleProfile
+from vascsim.link.protocol import CLUTCH, State
 from vascsim.runtime.modelload import load_model, sign_model_file
 from vascsim.runtime.server import Server
 

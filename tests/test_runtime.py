@@ -10,9 +10,9 @@ from vascsim.core.errors import InputError
 from vascsim.core.modelfile import CalibratedModel
 from vascsim.core.params import Params
 from vascsim.hardware.console import Motion, VirtualConsole
-from vascsim.hardware.profile import ConsoleProfile
-from vascsim.hardware.protocol import CLUTCH, FORCE_FAULT, Force, State, encode
-from vascsim.hardware.transport import UdpTransport
+from vascsim.link.profile import ConsoleProfile
+from vascsim.link.protocol import CLUTCH, FORCE_FAULT, Force, State, encode
+from vascsim.link.transport import UdpTransport
 from vascsim.runtime.evaluator import Evaluator
 from vascsim.runtime.server import Server
 
