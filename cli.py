@@ -580,11 +580,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run the loop at a real-time priority (Linux SCHED_FIFO): auto tries and falls back to the "
                     "ordinary priority where not permitted, on refuses to start without it")
     sv.add_argument("--rt-priority", type=int, default=40, help="SCHED_FIFO priority of the loop (1-99)")
-    sv.add_argument("--key", help="key file (vascsim keygen): keyed link (HMAC tag per frame) and model signatures")
+    sv.add_argument("--key", help="key file (vascsim keygen) for the link (HMAC tag per frame; default: the user's "
+                    "link key, created on first use, docs/protocol.md) and model signatures")
     sv.add_argument("--model-key", help="key file for model signatures only (default: --key)")
     sv.add_argument("--require-signature", action="store_true", help="refuse models (and hot swaps) not signed "
                     "with the key (vascsim model sign)")
-    sv.add_argument("--insecure", action="store_true", help="allow a non-loopback address without --key")
+    sv.add_argument("--insecure", action="store_true", help="an unkeyed link: anyone who can reach the port or "
+                    "line can set the force (said in the start line)")
     sv.add_argument("--session-timeout-s", type=float, default=1.0,
                     help="a silent peer's session ends after this many seconds; then a new console may bind")
     sv.add_argument("--rebind", action="store_true", help="let a HELLO from a new address take over the session")
@@ -602,8 +604,8 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--console-profile", help="console profile JSON")
     co.add_argument("--record", help="session CSV to record to")
     co.add_argument("--overwrite", action="store_true", help="let --record replace an existing file")
-    co.add_argument("--key", help="key file of the keyed link (the same file as the server's --key)")
-    co.add_argument("--insecure", action="store_true", help="allow a non-loopback host without --key")
+    co.add_argument("--key", help="key file of the link (the server's --key; default: the user's link key)")
+    co.add_argument("--insecure", action="store_true", help="an unkeyed link (the server's --insecure)")
     co.add_argument("--sensor-noise-N", type=float, default=0.0)
     co.add_argument("--sensor-offset-N", type=float, default=0.0)
     co.add_argument("--hand", action="store_true",

@@ -9,21 +9,19 @@ import numpy as np
 
 from vascsim.core.errors import InputError
 from vascsim.hardware.console import Motion, VirtualConsole
-from vascsim.link.keys import LINK_LABEL, load_key, subkey
+from vascsim.link.keys import link_key_for_cli
 from vascsim.link.profile import ConsoleProfile
 from vascsim.link.protocol import LinkKey
-from vascsim.link.transport import SerialTransport, UdpTransport, is_loopback, parse_hostport, resolve
+from vascsim.link.transport import SerialTransport, UdpTransport, parse_hostport, resolve
 
 
 def console_main(a) -> int:
     profile = ConsoleProfile.load(a.console_profile)
-    key = LinkKey(subkey(load_key(a.key), LINK_LABEL), b"C") if a.key else None
+    secret, words = link_key_for_cli(a.key, a.insecure)   # keyed by default (the user's link key)
+    key = LinkKey(secret, b"C") if secret else None
     if a.udp:
         host, port = parse_hostport(a.udp)
         resolve(host, port)  # a clear error for a name that does not resolve
-        if not is_loopback(host) and key is None and not a.insecure:
-            raise InputError(f"{host} is not a loopback address: give --key FILE (keyed link) or --insecure",
-                             field="--udp")
         tr = UdpTransport(("", 0), (host, port), key=key)
     else:
         tr = SerialTransport(a.serial, key=key)
@@ -35,6 +33,7 @@ def console_main(a) -> int:
 
     con = VirtualConsole(tr, profile, motion, hand=HandModel() if a.hand else None, record=a.record,
                          sensor_noise_N=a.sensor_noise_N, sensor_offset_N=a.sensor_offset_N, overwrite=a.overwrite)
+    print(f"console: {a.udp or a.serial}, {words}", file=sys.stderr, flush=True)
     log = con.run(a.duration_s)
     rtt = np.array(log.rtt_s) * 1e6
     msg = "console: " + log.summary()

@@ -7,10 +7,10 @@ import sys
 import threading
 
 from vascsim.core.errors import InputError
-from vascsim.link.keys import LINK_LABEL, load_key, subkey
+from vascsim.link.keys import link_key_for_cli, load_key
 from vascsim.link.profile import ConsoleProfile
 from vascsim.link.protocol import LinkKey
-from vascsim.link.transport import SerialTransport, UdpTransport, is_loopback, parse_hostport, resolve
+from vascsim.link.transport import SerialTransport, UdpTransport, parse_hostport, resolve
 from vascsim.runtime.modelload import load_model
 from vascsim.runtime.server import Server
 
@@ -20,19 +20,17 @@ def serve_main(a) -> int:
         raise InputError("must be 1..99", field="--rt-priority")
     if not a.session_timeout_s > 0:
         raise InputError("must be positive", field="--session-timeout-s")
+    link_secret, link_words = link_key_for_cli(a.key, a.insecure)   # keyed by default (the user's link key)
     key = load_key(a.key) if a.key else None
     model_key = load_key(a.model_key, "--model-key") if a.model_key else key
     if a.require_signature and model_key is None:
         raise InputError("--require-signature needs --key FILE or --model-key FILE", field="--require-signature")
     model = load_model(a.model, model_key, a.require_signature)
     profile = ConsoleProfile.load(a.console_profile)
-    link_key = LinkKey(subkey(key, LINK_LABEL), b"H") if key else None
+    link_key = LinkKey(link_secret, b"H") if link_secret else None
     if a.udp:
         host, port = parse_hostport(a.udp)
         resolve(host, port)  # a clear error for a name that does not resolve
-        if not is_loopback(host) and link_key is None and not a.insecure:
-            raise InputError(f"{host} is not a loopback address: anyone on the network could steer the force; "
-                             "give --key FILE (keyed link) or --insecure", field="--udp")
         tr = UdpTransport((host, port), key=link_key, timestamps=True)
     else:
         tr = SerialTransport(a.serial, key=link_key)
@@ -55,7 +53,7 @@ def serve_main(a) -> int:
         h, p = tr.address[:2]
         where = f"[{h}]:{p}" if ":" in h else f"{h}:{p}"
     print(f"serve: model {a.model} ({model.mode} mode, {model.vessel.segment_count} segments) on {where}"
-          f"{' keyed' if link_key else ''}; limits {srv.hmap.max_force_N:g} N, {srv.hmap.max_slew_N_s:g} N/s",
+          f", {link_words}; limits {srv.hmap.max_force_N:g} N, {srv.hmap.max_slew_N_s:g} N/s",
           file=sys.stderr, flush=True)
     live = None
     if a.view or a.view_save:

@@ -48,3 +48,13 @@ def curved_vessel():
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _link_key_in_a_temp_dir(tmp_path_factory):
+    """serve and console are keyed by default with the user's link key (created on first use): tests, and the
+    processes they start, use one in a temporary folder, never the real ~/.config/vascsim/link.key."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("VASCSIM_LINK_KEY", str(tmp_path_factory.mktemp("config") / "vascsim" / "link.key"))
+    yield
+    mp.undo()

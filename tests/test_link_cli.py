@@ -65,10 +65,10 @@ def test_serve_bad_addresses_one_line_exit_2(model_path):
     busy.close()
     _one_line_exit_2(_run(*common, "--udp", "no-such-host.invalid:5000"), "cannot resolve")
     _one_line_exit_2(_run(*common, "--udp", "192.0.2.1:5000", "--insecure"), "not an address of this machine")
-    _one_line_exit_2(_run(*common, "--udp", "[::]:0"), "--insecure")       # all interfaces: needs a key
     _one_line_exit_2(_run(*common, "--udp", "::1:5000"), "brackets")
-    r = _run(*common, "--udp", "[::]:0", "--insecure")
+    r = _run(*common, "--udp", "[::]:0")                                  # all interfaces: keyed by default
     assert r.returncode in (0, 2) and "Traceback" not in r.stderr        # 2 only where IPv6 is off
+    assert r.returncode == 2 or "keyed (key" in r.stderr
 
 
 def test_record_refuses_to_overwrite(model_path, tmp_path):

@@ -130,12 +130,12 @@ def test_console_refuses_replayed_force_with_the_right_seq():
     assert log.unsolicited >= 150 and log.received == 0 and con.coil.last_valid_s is None
 
 
-def test_non_loopback_bind_needs_key_or_insecure(paper_vessel, tmp_path):
+def test_non_loopback_bind_is_keyed_by_default_and_insecure_says_so(paper_vessel, tmp_path):
     mp = tmp_path / "m.json"
     CalibratedModel(paper_vessel, Params(), "paper").save(mp)
     base = [sys.executable, "-m", "vascsim", "serve", "--model", str(mp), "--duration-s", "0.1",
             "--status-interval-s", "0"]
     r = subprocess.run(base + ["--udp", "0.0.0.0:0"], capture_output=True, text=True)
-    assert r.returncode == 2 and "--insecure" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 0 and "keyed (key" in r.stderr and "UNKEYED" not in r.stderr, r.stderr
     r = subprocess.run(base + ["--udp", "0.0.0.0:0", "--insecure"], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+    assert r.returncode == 0 and "UNKEYED (--insecure)" in r.stderr, r.stderr
