@@ -38,6 +38,7 @@ class Coil:
         self.last_valid_s: float | None = None
         self.watchdog_since_s: float | None = None
         self.watchdog_from_A = 0.0
+        self.host_slew_A_s: float | None = None   # the slew limit the host's last FORCE gave (A/s), if any
 
     def plausible(self, force_N: float, current_mA: float | None = None) -> bool:
         p = self.p
@@ -45,10 +46,13 @@ class Coil:
             return False
         return current_mA is None or abs(current_mA) <= p.max_current_A * 1000.0 * (1.0 + CORRUPT_MARGIN) + 1.0
 
-    def command(self, force_N: float, now_s: float, current_mA: float | None = None) -> bool:
-        """A FORCE frame arrived at now_s with this force (N): True if taken, False if rejected as corrupt."""
+    def command(self, force_N: float, now_s: float, current_mA: float | None = None, slew_N_s: float = 0.0) -> bool:
+        """A FORCE frame arrived at now_s with this force (N): True if taken, False if rejected as corrupt.
+        ``slew_N_s`` > 0: the host's slew limit, which the coil applies too (never above its own): a force that
+        comes back after a gap or a watchdog ramp rises at most at the model's rate, measured at the coil."""
         if not self.plausible(force_N, current_mA):
             return False
+        self.host_slew_A_s = slew_N_s / self.p.coil_N_per_A if slew_N_s > 0.0 and math.isfinite(slew_N_s) else None
         self.target_A = force_N / self.p.coil_N_per_A
         self.last_valid_s = now_s
         self.watchdog_since_s = None
@@ -74,7 +78,8 @@ class Coil:
             self.current_A = self.watchdog_from_A * (1.0 - frac)
             self.target_A = 0.0
             return CoilOutput(self.current_A, self.current_A * p.coil_N_per_A, sat, False, True, vel)
-        max_step = p.max_slew_A_s * dt_s
+        slew = p.max_slew_A_s if self.host_slew_A_s is None else min(p.max_slew_A_s, self.host_slew_A_s)
+        max_step = slew * dt_s
         d = target - self.current_A
         slew = abs(d) > max_step
         self.current_A += max(-max_step, min(max_step, d))

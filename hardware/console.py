@@ -80,6 +80,7 @@ class ConsoleLog:
     foreign: int = 0        # FORCE frames from an address other than the host: dropped
     unsolicited: int = 0    # FORCE answering no recent STATE of ours (or, keyed, with the wrong counter)
     corrupt: int = 0        # FORCE beyond physical limits or not finite: rejected, not clamped
+    stale: int = 0          # FORCE older than max_force_age_s (from our own send time of its STATE): dropped
     host_lost: bool = False  # no valid FORCE during the last HOST_LOST_S of the run (or none at all)
     recording: bool = False
     recorded: int = 0       # rows written (each with the host's physical force for its own STATE)
@@ -90,7 +91,7 @@ class ConsoleLog:
                f"written)") if self.recording else ""
         return (f"sent {self.sent} STATE, got {self.received} FORCE ({self.sent - self.received} missing), "
                 f"{self.out_of_order} out of order, watchdog active {self.watchdog_ticks} ticks; dropped "
-                f"{self.foreign} foreign, {self.unsolicited} unsolicited, {self.corrupt} corrupt" + rec)
+                f"{self.foreign} foreign, {self.unsolicited} unsolicited, {self.corrupt} corrupt, {self.stale} stale" + rec)
 
 
 HOST_LOST_S = 0.25
@@ -102,12 +103,15 @@ ANSWER_WINDOW = 64  # a FORCE must answer one of our last 64 STATE frames
 class VirtualConsole:
     def __init__(self, transport, profile: ConsoleProfile | None = None, motion: Motion | None = None,
                  hand: HandModel | None = None, record: str | None = None, sensor_noise_N: float = 0.0,
-                 sensor_offset_N: float = 0.0, seed: int = 0, overwrite: bool = False):
+                 sensor_offset_N: float = 0.0, seed: int = 0, overwrite: bool = False,
+                 max_force_age_s: float | None = None):
         self.tr = transport
         self.keyed = getattr(transport, "key", None) is not None
         # keyed mode: a u64 frame counter that never repeats, started from the wall clock in microseconds
         self.ctr = time.time_ns() // 1000
         self.p = profile or ConsoleProfile()
+        # a FORCE answering a STATE we sent longer ago than this is stale (a stall's backlog): dropped, counted
+        self.max_force_age_s = self.p.watchdog_timeout_s if max_force_age_s is None else float(max_force_age_s)
         self.motion = motion
         self.hand = hand
         self.coil = Coil(self.p)
@@ -116,7 +120,7 @@ class VirtualConsole:
         self.noise, self.offset = sensor_noise_N, sensor_offset_N
         self.log = ConsoleLog()
         self.seq = 0
-        self.sent_at: dict[int, tuple[float, int]] = {}
+        self.sent_at: dict[int, tuple[float, int]] = {}   # seq -> (our send time, perf_counter s; ctr)
         self.last_answer = -1
         self.writer = None
         # recording: a row per tick waits (in tick order) for the host's FORCE_DETAIL of its own STATE, which
@@ -266,11 +270,15 @@ class VirtualConsole:
             self.log.corrupt += 1
             return
         del self.sent_at[msg.seq]
+        age = time.perf_counter() - sent[0]
+        if age > self.max_force_age_s:   # measured on our own clock: a late answer is never rendered
+            self.log.stale += 1
+            return
         self.log.received += 1
-        self.log.rtt_s.append(time.perf_counter() - sent[0])
+        self.log.rtt_s.append(age)
         if self.last_answer >= 0 and ((msg.seq - self.last_answer) & 0xFFFF) > 0x8000:
             self.log.out_of_order += 1
             return
         self.last_answer = msg.seq
         self.log.answered_seq.append(msg.seq)
-        self.coil.command(msg.force_N if msg.flags & 1 else 0.0, now_rel, msg.current_mA)
+        self.coil.command(msg.force_N if msg.flags & 1 else 0.0, now_rel, msg.current_mA, msg.slew_N_s)

@@ -111,26 +111,41 @@ class State:
         return cls(flags, seq, t, tr, rot, ctr=ctr)
 
 
+SLEW_UNIT_N_S = 0.1   # FORCE's slew field counts tenths of a newton per second
+
+
 @dataclass(frozen=True)
 class Force:
-    """Host -> console, 12 bytes: flags (bit0 enabled, bit1 clamped, bit2 fault), seq answered, force (N), mA."""
+    """Host -> console, 12 bytes: flags (bit0 enabled, bit1 clamped, bit2 fault), seq answered, force (N), mA, and
+    the host's slew limit (N/s; 0: none given), which the console's coil then applies too, so that a force
+    coming back after a gap or a watchdog ramp rises no faster than the model allows (docs/protocol.md)."""
 
     flags: int
     seq: int
     force_N: float
     current_mA: int
+    slew_N_s: float = 0.0   # sent in tenths of a N/s (u16), rounded down (a limit is never raised by rounding)
     ctr: int = field(default=0, compare=False, repr=False, kw_only=True)  # keyed: the answered STATE's ctr
     FMT = struct.Struct("<BBHfhH")
     TYPE = T_FORCE
 
     def pack(self) -> bytes:
         ma = max(-32768, min(32767, int(self.current_mA)))
-        return self.FMT.pack(T_FORCE, self.flags & 0xFF, self.seq & 0xFFFF, self.force_N, ma, 0)
+        return self.FMT.pack(T_FORCE, self.flags & 0xFF, self.seq & 0xFFFF, self.force_N, ma,
+                             slew_field(self.slew_N_s))
 
     @classmethod
     def unpack(cls, p: bytes, ctr: int = 0) -> "Force":
-        _, flags, seq, f, ma, _r = cls.FMT.unpack(p)
-        return cls(flags, seq, f, ma, ctr=ctr)
+        _, flags, seq, f, ma, slew = cls.FMT.unpack(p)
+        return cls(flags, seq, f, ma, slew / 10.0, ctr=ctr)   # tenths of a N/s
+
+
+def slew_field(slew_N_s: float) -> int:
+    """A slew limit (N/s) -> FORCE's u16 field: tenths of a N/s rounded down, at least 1 (0.1 N/s) when a limit
+    is given, at most 65535 (6553.5 N/s: a higher limit is sent lowered); 0 for none."""
+    if not slew_N_s > 0.0:           # 0, negative or NaN: none given
+        return 0
+    return max(1, min(0xFFFF, int(slew_N_s * 10.0))) if slew_N_s < 1e9 else 0xFFFF
 
 
 @dataclass(frozen=True)

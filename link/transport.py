@@ -168,6 +168,37 @@ class UdpTransport:
                 out.append((m, _norm(addr)))
         return out
 
+    def recv_raw(self, timeout_s: float = 0.0) -> list:
+        """[(datagram bytes, address)] of every datagram waiting (waits up to timeout_s for the first), not
+        decoded: the host's session checks the source before any decoding. Datagrams over MAX_WIRE bytes are
+        dropped unread (counted as oversize)."""
+        out = []
+        if timeout_s > 0:
+            try:
+                r, _, _ = select.select([self.sock], [], [], timeout_s)
+            except (OSError, ValueError):
+                return out
+            if not r:
+                return out
+        buf = self._buf
+        while True:
+            try:
+                if self.timestamps:
+                    n, anc, _fl, addr = self.sock.recvmsg_into([buf], 64)
+                    for lvl, typ, data in anc:
+                        if typ == _SO_TIMESTAMPNS and len(data) >= _TS.size:
+                            sec, ns = _TS.unpack_from(data)
+                            self.rx_ns = sec * 1_000_000_000 + ns
+                else:
+                    n, addr = self.sock.recvfrom_into(buf)
+            except OSError:  # nothing waiting (BlockingIOError), ICMP errors, a closed socket
+                break
+            if n > MAX_WIRE:
+                self.decoder.stats["oversize"] += 1
+                continue
+            out.append((self._view[:n].tobytes(), (addr[0], addr[1])))
+        return out
+
     def fileno(self):
         return self.sock.fileno()
 
@@ -191,6 +222,7 @@ class SerialTransport:
         self.decoder = StreamDecoder(key=key)
         self.timestamps = False
         self.rx_ns = 0
+        self.stream = True          # a byte stream: the line is the peer
 
     def send(self, msg, to=None) -> None:
         try:
@@ -209,6 +241,16 @@ class SerialTransport:
         except Exception:
             return []
         return [(m, None) for m in self.decoder.feed(data)] if data else []
+
+    def recv_raw(self, timeout_s: float = 0.0) -> list:
+        """[(bytes, None)]: what the line brought (the host's session decodes the stream)."""
+        if timeout_s > 0:
+            select.select([self.port.fileno()], [], [], timeout_s)
+        try:
+            data = self.port.read(4096)
+        except Exception:
+            return []
+        return [(data, None)] if data else []
 
     def fileno(self):
         return self.port.fileno()

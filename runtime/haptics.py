@@ -91,7 +91,9 @@ class HapticMap:
 
 
 class Safety:
-    """Clamp, slew limit and NaN guard. ``apply`` returns (force_N, clamped, fault)."""
+    """Clamp, slew limit and NaN guard. ``apply(force_N, dt_s)`` returns (force_N, clamped, fault); ``dt_s`` is
+    the time since the last frame on the host's own clock (never the console's stamps, which a forged or odd
+    frame could space out), so the force moves at most ``max_slew_N_s * dt_s`` per frame."""
 
     def __init__(self, hmap: HapticMap):
         if not (hmap.max_force_N > 0 and hmap.max_slew_N_s > 0):  # a programming error, not user input
@@ -112,7 +114,7 @@ class Safety:
             force, clamped = h.max_force_N, True
         elif force < -h.max_force_N:
             force, clamped = -h.max_force_N, True
-        step = h.max_slew_N_s * min(max(dt_s, 1e-4), 0.01)
+        step = h.max_slew_N_s * min(max(dt_s, 0.0), 0.01)
         if force - self.last > step:
             force, clamped = self.last + step, True
         elif self.last - force > step:

@@ -1,7 +1,9 @@
 """The real-time loop: STATE in -> depth, angle -> velocity -> forces -> haptic map -> safety -> FORCE out.
 
-One bound peer per session (the first HELLO, or the first valid STATE); frames from anyone else are dropped,
-counted and logged with their address. Limits come from the console profile; the model can only lower them.
+The link's session logic (binding one peer, rate limits, replay window, STATE checks) is the pure object
+``vascsim.link.session.HostSession``; this module answers its Ticks with forces and runs the loop. Limits come
+from the console profile; the model and the console's HELLO can only lower them; the slew limit steps on the
+host's own clock, and after any gap the force starts again from 0 N.
 Loop: at a real-time priority (``realtime="auto"``, `vascsim serve`'s default, where permitted) spin around each
 expected frame and block between; at the ordinary priority (the class default) poll while frames flow where two
 or more cores are usable (block when idle), else spin around each expected frame; gc frozen and disabled inside
@@ -24,8 +26,8 @@ from vascsim.core.errors import InputError
 from vascsim.core.modelfile import CalibratedModel
 from vascsim.core.session import SessionWriter
 from vascsim.link.profile import ConsoleProfile
-from vascsim.link.protocol import (CLUTCH, FORCE_CLAMPED, FORCE_ENABLED, FORCE_FAULT, Force, ForceDetail,
-                                       Heartbeat, Hello, State)
+from vascsim.link.protocol import CLUTCH, FORCE_CLAMPED, FORCE_ENABLED, FORCE_FAULT, Force, ForceDetail, State
+from vascsim.link.session import HostSession, LinkStats, Tick, fmt_source
 from vascsim.runtime.evaluator import OUT_OF_VESSEL, Evaluator
 from vascsim.runtime import realtime as rt
 from vascsim.runtime.haptics import HapticMap, HardLimits, Safety
@@ -40,7 +42,6 @@ SPIN_LEAD_S = 150e-6
 SPIN_TAIL_S = 300e-6
 BLOCK_TIMEOUT_S = 0.02
 IDLE_S = 0.05           # no frame for this long: the session is idle, the default loop blocks
-MAX_HAND_SPEED_M_S = 2.0   # 4x the console's force cut-off speed: no catheter is pushed faster
 
 
 class Ring:
@@ -72,27 +73,21 @@ def _pct(vals: list, q: float) -> float:
 
 
 @dataclass
-class Stats:
+class Stats(LinkStats):
+    """The session's drop counts (LinkStats) and what the server did with the frames it answered."""
+
     frames: int = 0
-    duplicates: int = 0
-    out_of_order: int = 0
-    stale: int = 0
     faults: int = 0
     clamps: int = 0
     out_of_vessel: int = 0
-    restarts: int = 0
     swaps: int = 0
     swaps_refused: int = 0
-    foreign: int = 0        # frames from an address other than the bound peer
-    replays: int = 0        # keyed mode: a frame counter that did not advance
-    implausible: int = 0    # STATE frames whose depth jumped faster than a hand can move
-    bindings: int = 0
     latency_us: Ring = field(default_factory=Ring)       # user-space receive -> FORCE sent
     server_share_us: Ring = field(default_factory=Ring)  # kernel receive time stamp -> FORCE sent
 
     def bad(self, decoder_stats: dict) -> int:
         st = decoder_stats
-        return (sum(v for k, v in st.items() if k != "frames") + self.foreign + self.replays)
+        return (sum(v for k, v in st.items() if k != "frames") + self.foreign + self.replays + self.future)
 
     def line(self, decoder_stats: dict, elapsed_s: float, bad_rate: float | None = None) -> str:
         lat = self.latency_us.values()
@@ -105,8 +100,8 @@ class Stats:
         return (txt + f"  dup {self.duplicates} ooo {self.out_of_order} stale {self.stale}  bad "
                 f"{self.bad(decoder_stats)}{rate} [crc {decoder_stats.get('crc', 0)} oversize "
                 f"{decoder_stats.get('oversize', 0)} auth {decoder_stats.get('auth', 0)} foreign {self.foreign}"
-                f" replay {self.replays}]  clamps {self.clamps} faults {self.faults} outside {self.out_of_vessel} "
-                f"swaps {self.swaps}")
+                f" (limited {self.limited}) replay {self.replays} future {self.future}]  clamps {self.clamps} "
+                f"faults {self.faults} outside {self.out_of_vessel} swaps {self.swaps}")
 
 
 class Recorder:
@@ -150,7 +145,8 @@ class Recorder:
 class Server:
     """``spin``: None (default) polls while frames flow where the process may use two or more cores (blocks when
     idle), else blocks until just before each expected frame and spins around it; True always spins; False
-    always blocks."""
+    always blocks. The transport gives raw datagrams (``recv_raw``) to ``self.session`` and sends the FORCE
+    frames (``send``, keyed with its own key)."""
 
     def __init__(self, model: CalibratedModel, transport, profile: ConsoleProfile | None = None,
                  gain: float | None = None, record: str | None = None, model_path: str | None = None,
@@ -161,25 +157,24 @@ class Server:
         self.tr = transport
         self.spin = spin
         self.realtime, self.rt_priority = realtime, rt_priority
-        self.detail = False   # the bound console's HELLO asked for FORCE_DETAIL (it records the physical force)
-        self.base_profile = profile or ConsoleProfile()
-        self.profile = self.base_profile
         self.gain = gain
-        self.session_timeout_s = session_timeout_s
-        self.rebind = rebind
         self.model_key = model_key
         self.require_signature = require_signature
-        self.keyed = getattr(transport, "key", None) is not None
+        key = getattr(transport, "key", None)
+        self.keyed = key is not None
         self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
-        self.limits = HardLimits.from_profile(self.profile)
-        self._install(model)
         self.stats = Stats()
+        self.session = HostSession(profile or ConsoleProfile(), key, stream=getattr(transport, "stream", False),
+                                   session_timeout_s=session_timeout_s, rebind=rebind, log=self.log,
+                                   stats=self.stats)
+        if getattr(transport, "decoder", None) is not None:
+            transport.decoder = self.session.decoder   # one set of counts (the transport counts oversize)
+        self._limits_of = self.session.profile
+        self.limits = HardLimits.from_profile(self._limits_of)
+        self._install(model)
         self.model_path = model_path
         self._mtime = _mtime(model_path)
         self.vel = VelocityFilter()
-        self.last_seq: int | None = None
-        self.last_time_us: int | None = None
-        self.time_s = 0.0
         self.recorder = Recorder(record, {"source": "vascsim serve", "model_sha256":
                                           model.to_dict()["content_sha256"][:16],
                                           "force_N": "physical model force at the catheter",
@@ -187,26 +182,14 @@ class Server:
                                  overwrite=overwrite, log=self.log) if record else None
         self._pending = None
         self._swapping = False
-        self._older = 0
-        self._stale_run = 0
-        self._jump_run = 0
-        self._last_depth = None
-        # session binding
-        self.bound = False
-        self.peer = None
-        self.peer_seen = 0.0
-        self.peer_ctr = -1
-        self.ctr_floor = -1            # keyed: the highest counter ever accepted (a new session must exceed it)
-        self._foreign_seen: dict = {}
-        self._foreign_logged_at = -1e9
-        self._last_rx = -1e9
         self.latest = None  # (time_s, depth_m, drag_N, shear_N, contact_N, rendered_N), for a live view
 
-    def _restart(self):
-        self._last_depth = None
-        self.vel.reset()
-        self.safety.last = 0.0
-        self.last_time_us = None
+    # the session's view, for status and tests
+    peer = property(lambda self: self.session.peer)
+    bound = property(lambda self: self.session.bound)
+    profile = property(lambda self: self.session.profile)
+    detail = property(lambda self: self.session.detail)
+    time_s = property(lambda self: self.session.time_s)
 
     def _install(self, model: CalibratedModel):
         self.evaluator = Evaluator(model)
@@ -215,77 +198,28 @@ class Server:
         self.safety = Safety(self.hmap)
 
     def _set_limits(self, profile: ConsoleProfile):
-        self.profile = profile
+        self._limits_of = profile
         self.limits = HardLimits.from_profile(profile)
         self.hmap = self._hmap_model.limited(self.limits)
         self.safety.h = self.hmap
 
-    # ---- session binding -----------------------------------------------------------------------------
-    def _bind(self, addr, msg, now: float, why: str) -> None:
-        old = self.peer if self.bound else None
-        self.bound, self.peer, self.peer_seen = True, addr, now
-        self.peer_ctr = msg.ctr - 1 if self.keyed else -1
-        self.stats.bindings += 1
-        self.last_seq = None
-        self._older = self._stale_run = 0
-        self._restart()
-        if self.profile is not self.base_profile:
-            self._set_limits(self.base_profile)
-        self.detail = False
-        if addr is not None:
-            self.log(f"serve: session bound to {_fmt(addr)} ({why})" + (f"; was {_fmt(old)}" if old else ""))
-
-    def admit(self, msg, addr, now: float) -> bool:
-        """True if ``msg`` from ``addr`` belongs to the session (binding it if none is bound)."""
-        if self.bound and addr == self.peer:
-            if self.keyed:
-                if msg.ctr <= self.peer_ctr:
-                    self.stats.replays += 1
-                    return False
-                self.peer_ctr = msg.ctr
-                if msg.ctr > self.ctr_floor:
-                    self.ctr_floor = msg.ctr
-            self.peer_seen = now
-            return True
-        if not isinstance(msg, (State, Hello)):
-            self._foreign(addr, now)
-            return False
-        if self.keyed and msg.ctr <= self.ctr_floor:
-            self.stats.replays += 1   # an old frame of an earlier session, replayed
-            return False
-        if not self.bound:
-            self._bind(addr, msg, now, "first HELLO" if isinstance(msg, Hello) else "first valid STATE")
-        elif now - self.peer_seen > self.session_timeout_s:
-            self._bind(addr, msg, now, f"the previous peer was silent for more than {self.session_timeout_s:g} s")
-        elif self.rebind and isinstance(msg, Hello):
-            self._bind(addr, msg, now, "HELLO with --rebind")
-        else:
-            self._foreign(addr, now)
-            return False
-        if self.keyed:
-            self.peer_ctr = self.ctr_floor = msg.ctr
-        return True
-
-    def _foreign(self, addr, now: float) -> None:
-        self.stats.foreign += 1
-        seen = self._foreign_seen
-        new = addr not in seen and len(seen) < 256   # past 256 addresses: only the once-a-second line
-        if new or addr in seen:
-            seen[addr] = seen.get(addr, 0) + 1
-        if new or now - self._foreign_logged_at >= 1.0:  # each new address, then at most one line a second
-            self._foreign_logged_at = now
-            bound = _fmt(self.peer) if self.bound else "nobody yet"
-            self.log(f"serve: dropped a frame from {_fmt(addr)} (session bound to {bound}; "
-                     f"{self.stats.foreign} foreign so far)")
+    # ---- input --------------------------------------------------------------------------------------
+    def on_datagram(self, data, addr, t_recv: float, wall_s: float | None = None) -> None:
+        """Bytes from ``addr`` (a datagram, or a chunk of the serial stream) received at host time t_recv."""
+        for tick in self.session.receive(data, addr, t_recv, wall_s):
+            self.answer(tick, t_recv)
+        if self.session.profile is not self._limits_of:       # a HELLO (or a new binding) changed the profile
+            self._set_limits(self.session.profile)
 
     def on_message(self, msg, addr, t_recv: float) -> None:
-        if not self.admit(msg, addr, t_recv):
-            return
-        if isinstance(msg, State):
-            self.handle(msg, addr, t_recv)
-        elif isinstance(msg, Hello):
-            self._set_limits(_profile_from_hello(self.base_profile, msg))
-            self.detail = msg.detail
+        """A decoded frame (tests, in-process benchmarks): the session's checks, then the answer."""
+        tick = self.session.receive_frame(msg, addr, t_recv)
+        if self.session.profile is not self._limits_of:
+            self._set_limits(self.session.profile)
+        if tick is not None:
+            self.answer(tick, t_recv)
+
+    handle = on_message
 
     # ---- model swap ---------------------------------------------------------------------------------
     def request_swap(self, model: CalibratedModel) -> None:
@@ -321,7 +255,8 @@ class Server:
             self._swapping = False
 
     # ---- one frame ----------------------------------------------------------------------------------
-    def handle(self, st: State, addr, t_recv: float) -> None:
+    def answer(self, tick: Tick, t_recv: float) -> None:
+        """The FORCE (and, to a recording console, FORCE_DETAIL) for one accepted STATE."""
         if self._pending is not None:
             self.evaluator, self._hmap_model = self._pending
             self.hmap = self._hmap_model.limited(self.limits)
@@ -329,57 +264,14 @@ class Server:
             self._pending = None
             self.stats.swaps += 1
         s = self.stats
-        if self.last_seq is not None:
-            ds = (st.seq - self.last_seq) & 0xFFFF
-            if ds == 0:
-                s.duplicates += 1
-                return
-            if ds > 0x8000:
-                # an older frame: late (drop it), unless older frames keep coming: the console restarted
-                self._older += 1
-                if self._older < 3:
-                    s.out_of_order += 1
-                    return
-                s.restarts += 1
-                self._restart()
-            elif ds > 1000:
-                s.restarts += 1
-                self._restart()
-        self._older = 0
-        if self.last_time_us is not None:
-            dtu = (st.time_us - self.last_time_us) & 0xFFFFFFFF
-            if dtu > 0x80000000:
-                # behind the last time stamp: stale, unless it keeps happening (the last one was a far jump)
-                self._stale_run += 1
-                if self._stale_run < 3:
-                    s.stale += 1
-                    return
-                s.restarts += 1
-                self._restart()
-                dt, adv = 1e-3, 0.0
-            else:
-                if dtu > 100_000:  # a gap of more than 0.1 s: a stale link came back
-                    dtu = 1000
-                dt = adv = dtu * 1e-6
-        else:
-            dt, adv = 1e-3, 0.0
-        self._stale_run = 0
-        p = self.profile
-        depth = p.depth_m(st.translation_count)
-        # a jump no hand can make (faster than MAX_HAND_SPEED_M_S): a corrupt frame that passed the CRC-16
-        # (1 in 65536 corrupted frames does), dropped unless it persists (then the console re-zeroed: follow it)
-        if self._last_depth is not None and abs(depth - self._last_depth) > max(1e-3, MAX_HAND_SPEED_M_S * dt):
-            self._jump_run += 1
-            if self._jump_run < 3:
-                s.implausible += 1
-                return
-            self._restart()
-        self._jump_run = 0
-        self._last_depth = depth
-        self.time_s += adv
-        self.last_seq, self.last_time_us = st.seq, st.time_us
-        angle = p.angle_rad(st.rotation_count)
-        v = self.vel.update(depth, self.time_s)
+        st = tick.state
+        addr = tick.source
+        if tick.restart:
+            self.vel.reset()
+        if tick.gap:
+            self.safety.last = 0.0   # the console's coil has ramped to zero: the force comes back at the slew limit
+        depth, angle = tick.depth_m, tick.angle_rad
+        v = self.vel.update(depth, tick.time_s)
         drag, shear, contact, phys, seg, fl = self.evaluator.evaluate(depth, v, angle)
         h = self.hmap
         flags = FORCE_ENABLED
@@ -392,7 +284,7 @@ class Server:
         if not st.flags & CLUTCH:
             rendered = 0.0  # the catheter is released: nothing to push against
             flags = 0
-        out, clamped, fault = self.safety.apply(rendered, dt)
+        out, clamped, fault = self.safety.apply(rendered, tick.host_dt_s)
         if clamped:
             s.clamps += 1
             flags |= FORCE_CLAMPED
@@ -403,26 +295,26 @@ class Server:
         ma = out / lim.coil_N_per_A * 1000.0
         ima = lim.max_current_A * 1000.0
         ma = int(round(ima if ma > ima else (-ima if ma < -ima else ma)))
-        self.tr.send(Force(flags, st.seq, out, ma, ctr=st.ctr), addr)
-        if self.detail:
+        self.tr.send(Force(flags, st.seq, out, ma, h.max_slew_N_s, ctr=st.ctr), addr)
+        if self.session.detail:
             self.tr.send(ForceDetail(1 if fl & OUT_OF_VESSEL else 0, st.seq, phys, drag, shear, contact, depth, v,
                                      ctr=st.ctr), addr)
         s.frames += 1
         s.latency_us.add((time.perf_counter() - t_recv) * 1e6)
-        self.latest = (self.time_s, depth, drag, shear, contact, out)  # one tuple store: no locking needed
+        self.latest = (tick.time_s, depth, drag, shear, contact, out)  # one tuple store: no locking needed
         if self.recorder is not None:
-            self.recorder.put((self.time_s, depth, angle, v, phys, out, drag, shear, contact, seg, flags))
+            self.recorder.put((tick.time_s, depth, angle, v, phys, out, drag, shear, contact, seg, flags))
 
     def serve(self, duration_s: float | None = None, status_interval_s: float = 5.0, stop: threading.Event | None = None):
         pc = time.perf_counter
+        wall = time.time
         tr = self.tr
+        dec_stats = self.session.decoder.stats
         stamps = getattr(tr, "timestamps", False)
         t0 = pc()
         next_status = t0 + status_interval_s
         last_status, last_bad = t0, 0
         next_check = t0 + 1.0
-        # default: spin where a core can be spared (a blocked thread's wake-up costs 50-150 us on a loaded
-        # machine, more than the whole frame budget); on one core, block until just before each expected frame
         restore_rt, rt_what = rt.enter(self.realtime, self.rt_priority)
         if self.realtime != "off":
             self.log(f"serve: real-time priority: {rt_what}")
@@ -465,12 +357,13 @@ class Server:
                         timeout = 0.0                      # spin around the expected arrival
                     else:
                         timeout = BLOCK_TIMEOUT_S          # late or idle: block
-                batch = tr.recv(timeout)
+                batch = tr.recv_raw(timeout)
                 if batch:
                     t_recv = pc()
+                    w = wall()
                     n_before = self.stats.frames
-                    for msg, addr in batch:
-                        self.on_message(msg, addr, t_recv)
+                    for data, addr in batch:
+                        self.on_datagram(data, addr, t_recv, w)
                     if self.stats.frames != n_before:      # a STATE of the session was answered
                         gap = t_recv - last_frame
                         if 2e-5 < gap < 0.05:
@@ -479,9 +372,9 @@ class Server:
                         if stamps and len(batch) == 1 and tr.rx_ns:
                             self.stats.server_share_us.add((time.time_ns() - tr.rx_ns) * 1e-3)
                 if status_interval_s > 0 and now >= next_status:
-                    bad = self.stats.bad(tr.decoder.stats)
+                    bad = self.stats.bad(dec_stats)
                     rate = (bad - last_bad) / max(now - last_status, 1e-9)
-                    self.log(self.stats.line(tr.decoder.stats, now - t0, rate))
+                    self.log(self.stats.line(dec_stats, now - t0, rate))
                     last_status, last_bad = now, bad
                     next_status = now + status_interval_s
                 if now >= next_check:
@@ -514,24 +407,4 @@ def _mtime(path):
         return None
 
 
-def _fmt(addr) -> str:
-    if addr is None:
-        return "the serial line"
-    return f"[{addr[0]}]:{addr[1]}" if ":" in str(addr[0]) else f"{addr[0]}:{addr[1]}"
-
-
-def _profile_from_hello(p: ConsoleProfile, h: Hello) -> ConsoleProfile:
-    """The bound console says what it is: adopt its encoder resolutions and directions; its limits can only
-    lower the profile's (a HELLO never raises a force, current or slew limit)."""
-    try:
-        return ConsoleProfile(counts_per_m=h.counts_per_m, counts_per_rev=h.counts_per_rev,
-                              translation_direction=-1 if h.translation_reversed else 1,
-                              rotation_direction=-1 if h.rotation_reversed else 1,
-                              slide_length_m=h.slide_length_m, coil_N_per_A=h.coil_N_per_A,
-                              max_current_A=min(h.max_current_A, p.max_current_A),
-                              max_force_N=min(h.max_force_N, p.max_force_N),
-                              watchdog_timeout_s=max(h.watchdog_timeout_us, 1) * 1e-6,
-                              max_slew_A_s=p.max_slew_A_s, max_velocity_m_s=p.max_velocity_m_s,
-                              watchdog_ramp_s=p.watchdog_ramp_s, frame_rate_hz=p.frame_rate_hz)
-    except InputError:
-        return p
+_fmt = fmt_source

@@ -245,9 +245,9 @@ def test_foreign_frames_are_logged_per_new_address_then_once_a_second(paper_vess
     srv = Server(CalibratedModel(paper_vessel, Params(), "paper"), UdpTransport(("127.0.0.1", 0)), ConsoleProfile(),
                  log=lines.append)
     st = State(CLUTCH, 0, 0, 100, 0)
-    assert srv.admit(st, ("127.0.0.1", 1), 0.0)
+    assert srv.session.receive_frame(st, ("127.0.0.1", 1), 0.0) is not None
     for k in range(1000):                      # 1000 spoofed source ports within half a second
-        assert not srv.admit(st, ("127.0.0.1", 2 + k), 0.5 * k / 1000)
+        assert srv.session.receive_frame(st, ("127.0.0.1", 2 + k), 0.5 * k / 1000) is None
     assert srv.stats.foreign == 1000
     assert sum("dropped a frame from 127.0.0.1:" in x for x in lines) <= 256 + 1
     assert "127.0.0.1:2 " in lines[1] and "session bound to 127.0.0.1:1" in lines[1]

@@ -75,7 +75,9 @@ def test_keyed_session_end_to_end_and_replays_refused(paper_vessel, tmp_path):
         sent_raw.append(data)
         orig(data, to)
     tr.send_raw = capture
-    log = VirtualConsole(tr, ConsoleProfile(), Motion("push", 0.5), record=str(tmp_path / "k.csv")).run(0.5)
+    # a generous answer age: server and console share one interpreter here (its lock, not the link, delays them)
+    log = VirtualConsole(tr, ConsoleProfile(), Motion("push", 0.5), record=str(tmp_path / "k.csv"),
+                         max_force_age_s=0.05).run(0.5)
     assert log.received >= 0.97 * log.sent and not log.host_lost
     assert log.recorded >= 0.97 * log.sent and log.unsolicited == 0   # keyed FORCE_DETAIL frames, one per FORCE
     time.sleep(0.1)
@@ -94,7 +96,9 @@ def test_keyed_session_end_to_end_and_replays_refused(paper_vessel, tmp_path):
         t.close()
 
 
-def test_replayed_old_session_cannot_bind_after_timeout(paper_vessel):
+def test_replayed_old_session_cannot_keep_the_real_console_out(paper_vessel):
+    """A capture replayed to a host whose session ended may bind it (it is answered, to the replayer only), but
+    the real console, counting higher, takes the session at its first frame (issue 21 item 5)."""
     srv, host, stop, th = _keyed_pair(paper_vessel, session_timeout_s=0.1)
     tx = LinkKey(KEY, b"C")
     old = UdpTransport(("127.0.0.1", 0), host.address, key=tx)
@@ -102,12 +106,20 @@ def test_replayed_old_session_cannot_bind_after_timeout(paper_vessel):
         old.send(State(CLUTCH, k, k * 1000, 100, 0, ctr=1000 + k))
     time.sleep(0.3)                            # the session timed out
     evil = UdpTransport(("127.0.0.1", 0), host.address, key=tx)
-    evil.send_raw(encode(State(CLUTCH, 2, 2000, 100, 0, ctr=1002), tx))  # a recorded frame of that session
+    for k in range(5):                         # the recorded frames of that session, replayed from elsewhere
+        evil.send_raw(encode(State(CLUTCH, k, k * 1000, 100, 0, ctr=1000 + k), tx))
     time.sleep(0.1)
-    assert srv.peer == old.address and srv.stats.replays == 1
+    assert srv.peer == evil.address
+    real = UdpTransport(("127.0.0.1", 0), host.address, key=tx)
+
+    def replay_on(c, k, t):                    # the capture goes on being replayed during the real session
+        evil.send_raw(encode(State(CLUTCH, 5 + k, (5 + k) * 1000, 100, 0, ctr=1005 + k), tx))
+    log = VirtualConsole(real, ConsoleProfile(), Motion("push", 0.2), max_force_age_s=0.05).run(0.2, on_tick=replay_on)
+    assert srv.peer == real.address and log.received >= 0.9 * log.sent
+    assert srv.stats.foreign >= 150            # the replayer's frames, once the real console took the session
     stop.set()
     th.join()
-    for t in (old, evil, host):
+    for t in (old, evil, real, host):
         t.close()
 
 

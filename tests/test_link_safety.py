@@ -44,9 +44,10 @@ def model_file(paper_vessel, tmp_path):
 
 
 def _drive(srv, n=3000, count=40000, k0=0):
-    """n frames at 1 kHz at this encoder count (40000: beyond the route's end, the end stop pushes hard)."""
+    """n frames at 1 kHz (console stamps and host clock) at this encoder count (40000: beyond the route's end,
+    the end stop pushes hard)."""
     for k in range(k0, k0 + n):
-        srv.handle(State(CLUTCH, k & 0xFFFF, k * 1000, count, 0), None, time.perf_counter())
+        srv.handle(State(CLUTCH, k & 0xFFFF, k * 1000, count, 0), None, k * 1e-3)
     return [m.force_N for m in srv.tr.sent]
 
 

@@ -52,7 +52,8 @@ def test_served_force_at_gain_1_is_the_physical_force(paper_vessel, tmp_path):
     srv = Server(model, host, ConsoleProfile(), gain=1.0, record=str(tmp_path / "served.csv"))
     th, stop = _serve_in_thread(srv, 5.0)
     tr = UdpTransport(("127.0.0.1", 0), host.address)
-    con = VirtualConsole(tr, ConsoleProfile(), Motion("push", 1.0, speed_m_s=0.02))
+    # a generous answer age: server and console share one interpreter here (its lock, not the link, delays them)
+    con = VirtualConsole(tr, ConsoleProfile(), Motion("push", 1.0, speed_m_s=0.02), max_force_age_s=0.05)
     log = con.run(1.0)
     stop.set()
     th.join()
@@ -128,12 +129,14 @@ def test_model_swap_between_frames(paper_vessel):
             self.sent.append(msg)
     srv.tr = Sink()
     srv.handle(State(CLUTCH, 0, 0, 2000, 0), None, 0.0)
+    srv.handle(State(CLUTCH, 1, 1000, 2000, 0), None, 1e-3)   # the force starts at 0 N, then slews (host clock)
     srv.request_swap(m2)
-    srv.handle(State(CLUTCH, 1, 1000, 2000, 0), None, 0.0)
+    srv.handle(State(CLUTCH, 2, 2000, 2000, 0), None, 2e-3)
     host.close()
     d = ConsoleProfile().depth_m(2000)
-    assert Sink.sent[0].force_N == pytest.approx(Evaluator(m1).evaluate(d, 0.0, 0.0)[3], rel=1e-6)
-    assert Sink.sent[1].force_N == pytest.approx(Evaluator(m2).evaluate(d, 0.0, 0.0)[3], rel=1e-6)
+    assert Sink.sent[0].force_N == 0.0
+    assert Sink.sent[1].force_N == pytest.approx(Evaluator(m1).evaluate(d, 0.0, 0.0)[3], rel=1e-6)
+    assert Sink.sent[2].force_N == pytest.approx(Evaluator(m2).evaluate(d, 0.0, 0.0)[3], rel=1e-6)
     assert srv.stats.swaps == 1
 
 
