@@ -150,7 +150,8 @@ class Checker:
                 pool.pop(hit)
         # (2) one datagram, unkeyed and keyed
         dg = self.SD().decode_datagram(data)
-        dref = ref_frames(data) if data.count(0) == 1 and data.endswith(b"\x00") and len(data) <= 64 else []
+        dd = data[1:] if len(data) > 2 and data[0] == 0 else data     # the leading delimiter is optional
+        dref = ref_frames(dd) if dd.count(0) == 1 and dd.endswith(b"\x00") and len(data) <= 64 else []
         for m in dg:
             if not any(_same(m, p) for p in dref):
                 self._false(data, "datagram", m)

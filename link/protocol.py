@@ -17,7 +17,8 @@ MAX_PAYLOAD = 32            # the largest frame payload (HELLO)
 TAG_BYTES = 16              # keyed mode: HMAC-SHA256 truncated to 128 bits
 CTR_BYTES = 8               # keyed mode: the sender's u64 frame counter
 TRAILER_BYTES = CTR_BYTES + TAG_BYTES
-# The largest frame on the wire: keyed HELLO 32 + 24 trailer + 2 CRC + 1 COBS + 1 delimiter = 60 bytes.
+# The largest frame on the wire: 1 leading delimiter + keyed HELLO 32 + 24 trailer + 2 CRC + 1 COBS + 1 delimiter
+# = 61 bytes.
 # Anything longer is not a frame: a datagram (or a run between delimiters) over MAX_WIRE bytes is dropped
 # before any decoding ("oversize"), so bad input costs at most a length check per byte it brings.
 MAX_WIRE = 64
@@ -83,8 +84,9 @@ def cobs_decode(data: bytes) -> bytes | None:
 
 
 def frame(payload: bytes) -> bytes:
-    """payload -> COBS(payload + crc16 LE) + b'\\x00'."""
-    return cobs_encode(payload + struct.pack("<H", crc16_ccitt_false(payload))) + b"\x00"
+    """payload -> b'\\x00' + COBS(payload + crc16 LE) + b'\\x00'. The leading 0x00 ends whatever came
+    before on a byte stream (garbage, a cut frame), so the frame after it is always read."""
+    return b"\x00" + cobs_encode(payload + struct.pack("<H", crc16_ccitt_false(payload))) + b"\x00"
 
 
 # ---- frame types --------------------------------------------------------------------------------------
@@ -330,6 +332,11 @@ class StreamDecoder:
         self.stats = {"frames": 0, "cobs": 0, "crc": 0, "length": 0, "type": 0, "overflow": 0, "auth": 0,
                       "oversize": 0}
 
+    def reset(self) -> None:
+        """Forget a partial frame (a serial line reopened)."""
+        self.buf.clear()
+        self._skip = False
+
     def bad(self) -> int:
         """Every datagram or block dropped so far."""
         st = self.stats
@@ -410,13 +417,17 @@ class StreamDecoder:
         return msg
 
     def decode_datagram(self, data) -> list:
-        """One UDP datagram holds one whole frame: longer than MAX_WIRE, no 0x00 at its end, or a 0x00 inside is
-        dropped (counted) before decoding; nothing is carried into the next datagram."""
+        """One UDP datagram holds one whole frame, 0x00 + block + 0x00 (or block + 0x00): longer than MAX_WIRE,
+        no 0x00 at its end, or a 0x00 inside is dropped (counted) before decoding; nothing is carried into the
+        next datagram."""
         n = len(data)
         if n > self.max_frame:
             self.stats["oversize"] += 1
             return []
         data = bytes(data)
+        if n > 2 and data[0] == 0:          # the leading delimiter (senders before it lacked it: both read)
+            data = data[1:]
+            n -= 1
         if n < 2 or data[-1] != 0 or data.find(b"\x00", 0, n - 1) >= 0:
             self.stats["length" if n < 2 or data[-1] != 0 else "cobs"] += 1
             return []

@@ -206,57 +206,102 @@ class UdpTransport:
         self.sock.close()
 
 
-class SerialTransport:
-    """pyserial at 921600 baud 8N1 by default; frames delimited by 0x00 in the byte stream."""
+class LinkLost(Exception):
+    """The serial line hung up and did not come back within its reconnect time."""
 
-    def __init__(self, device: str, baud: int = DEFAULT_BAUD, key: LinkKey | None = None):
+
+class SerialTransport:
+    """pyserial at 921600 baud 8N1 by default; frames delimited by 0x00 in the byte stream.
+
+    A hang-up (the device gone, EIO: a USB adapter pulled, the far end closed) is detected on the next read
+    or wait, logged, and the device reopened every 0.1 s for up to ``reconnect_s``; if it does not come back,
+    ``recv``/``recv_raw`` raise LinkLost (``serve`` and ``console`` then exit non-zero). Never a silent spin."""
+
+    def __init__(self, device: str, baud: int = DEFAULT_BAUD, key: LinkKey | None = None, *,
+                 reconnect_s: float = 2.0, log=None):
         try:
             import serial
         except ImportError:
             raise InputError("serial needs pyserial: pip install 'vascsim[serial]'", field="--serial") from None
+        self._errors = (serial.SerialException, OSError, ValueError)
+        self._open = lambda: serial.Serial(device, baud, timeout=0, write_timeout=0)
         try:
-            self.port = serial.Serial(device, baud, timeout=0, write_timeout=0)
-        except (serial.SerialException, OSError, ValueError) as e:
+            self.port = self._open()
+        except self._errors as e:
             raise InputError(f"cannot open serial device: {e}", field="--serial") from None
+        self.device = device
+        self.reconnect_s = float(reconnect_s)
+        self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
         self.key = key
         self.decoder = StreamDecoder(key=key)
         self.timestamps = False
         self.rx_ns = 0
         self.stream = True          # a byte stream: the line is the peer
+        self.hangups = 0
+        self.reconnects = 0
 
     def send(self, msg, to=None) -> None:
         try:
             self.port.write(encode(msg, self.key))
         except Exception:
-            pass
+            pass  # a hung-up line: the next read notices it
 
     def send_raw(self, data: bytes, to=None) -> None:
-        self.port.write(data)
+        try:
+            self.port.write(data)
+        except Exception:
+            pass
+
+    def _read(self, timeout_s: float) -> bytes:
+        try:
+            if timeout_s > 0:
+                select.select([self.port.fileno()], [], [], timeout_s)
+            return self.port.read(4096)
+        except self._errors as e:
+            self._hung_up(e)
+            return b""
+
+    def _hung_up(self, err) -> None:
+        """Log the hang-up, reopen the device for up to reconnect_s (every 0.1 s), else raise LinkLost."""
+        self.hangups += 1
+        why = str(err).split("\n")[0][:160] or type(err).__name__
+        self.log(f"serial: {self.device} hung up ({why}); reopening it for up to {self.reconnect_s:g} s")
+        try:
+            self.port.close()
+        except Exception:  # noqa: BLE001 - closing a dead line
+            pass
+        deadline = time.monotonic() + self.reconnect_s
+        while True:
+            try:
+                self.port = self._open()
+                break
+            except self._errors:
+                pass
+            if time.monotonic() >= deadline:
+                raise LinkLost(f"the serial line {self.device} hung up ({why}) and did not come back within "
+                               f"{self.reconnect_s:g} s")
+            time.sleep(0.1)
+        self.reconnects += 1
+        self.decoder.reset()        # a partial frame from before the hang-up is not glued to the next
+        self.log(f"serial: {self.device} reopened; the link goes on")
 
     def recv(self, timeout_s: float = 0.0) -> list:
-        if timeout_s > 0:
-            select.select([self.port.fileno()], [], [], timeout_s)
-        try:
-            data = self.port.read(4096)
-        except Exception:
-            return []
+        data = self._read(timeout_s)
         return [(m, None) for m in self.decoder.feed(data)] if data else []
 
     def recv_raw(self, timeout_s: float = 0.0) -> list:
         """[(bytes, None)]: what the line brought (the host's session decodes the stream)."""
-        if timeout_s > 0:
-            select.select([self.port.fileno()], [], [], timeout_s)
-        try:
-            data = self.port.read(4096)
-        except Exception:
-            return []
+        data = self._read(timeout_s)
         return [(data, None)] if data else []
 
     def fileno(self):
         return self.port.fileno()
 
     def close(self):
-        self.port.close()
+        try:
+            self.port.close()
+        except Exception:  # noqa: BLE001
+            pass
 
 
 def now_ns() -> int:

@@ -16,15 +16,17 @@ from vascsim.link.transport import UdpTransport
 
 # the hex test vectors of docs/protocol.md
 VECTORS = [
-    (State(0x01, 1, 1000, 12345, -7), "0401010103e803010339300107f9ffffffae9500"),
-    (Force(0x01, 1, 0.5, 250), "04020101010101033ffa010103eeab00"),
-    (Heartbeat(0, 7, 123456), "021202070440e2010391d800"),
-    (Error(1, 42, 0), "0411012a0101010103324000"),
-    (Hello(2e5, 4096, 0.125, 2.0, 1.5, 2.5, 3000), None),
+    (State(0x01, 1, 1000, 12345, -7), "000401010103e803010339300107f9ffffffae9500"),
+    (Force(0x01, 1, 0.5, 250), "0004020101010101033ffa010103eeab00"),
+    (Force(0x01, 1, 0.5, 250, 200.0), "0004020101010101033ffa05d0072ece00"),
+    (Heartbeat(0, 7, 123456), "00021202070440e2010391d800"),
+    (Error(1, 42, 0), "000411012a0101010103324000"),
+    (Hello(2e5, 4096, 0.125, 2.0, 1.5, 2.5, 3000),
+     "00031001010104504348010380450101023e010102400103c03f01052040b80b0103272b00"),
     (ForceDetail(0, 1, 0.375, 0.25, 0.125, 0.0, 0.0625, -0.5),
-     "02130201010103c03e0103803e0101023e01010101010101010103b03f010104bfa2d500"),
+     "0002130201010103c03e0103803e0101023e01010101010101010103b03f010104bfa2d500"),
     (Hello(2e5, 4096, 0.125, 2.0, 1.5, 2.5, 3000, detail=True),
-     "041001040104504348010380450101023e010102400103c03f01052040b80b01035b0f00"),
+     "00041001040104504348010380450101023e010102400103c03f01052040b80b01035b0f00"),
 ]
 
 
@@ -34,9 +36,14 @@ def test_crc_check_value():
 
 @pytest.mark.parametrize("msg,hexstr", VECTORS)
 def test_protocol_vectors(msg, hexstr):
-    hexstr = hexstr or encode(msg).hex()
+    from pathlib import Path
+
     assert encode(msg).hex() == hexstr
     assert StreamDecoder().feed(bytes.fromhex(hexstr)) == [msg]
+    assert StreamDecoder().decode_datagram(bytes.fromhex(hexstr)) == [msg]
+    assert StreamDecoder().decode_datagram(bytes.fromhex(hexstr)[1:]) == [msg]   # without the leading 0x00 too
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "protocol.md").read_text()
+    assert f"`{hexstr}`" in doc
 
 
 def test_all_frames_roundtrip():
@@ -90,7 +97,9 @@ def test_decoder_counts_bad_frames():
     unknown = cobs_encode(body + struct.pack("<H", crc16_ccitt_false(body))) + b"\x00"
     dec.feed(bytes(bad_crc) + unknown + b"\x05\x01\x00" + os.urandom(500).replace(b"\x00", b"\x01"))
     assert dec.stats["crc"] >= 1 and dec.stats["type"] == 1 and dec.stats["overflow"] >= 1
-    assert dec.feed(wrong_type) == []          # glued to the over-long run: discarded up to its 0x00
+    assert dec.feed(wrong_type) == [State(1, 1, 1, 1, 1)]   # its leading 0x00 ends the over-long run
+    dec.feed(os.urandom(500).replace(b"\x00", b"\x01"))
+    assert dec.feed(wrong_type[1:]) == []      # without it, glued to the run: discarded up to its 0x00
     assert dec.feed(wrong_type) == [State(1, 1, 1, 1, 1)]
 
 
@@ -159,7 +168,9 @@ def test_udp_console_against_echo_host(tmp_path):
     try:
         tr = UdpTransport(("127.0.0.1", 0), host.address)
         rec = tmp_path / "rec.csv"
-        con = VirtualConsole(tr, ConsoleProfile(), Motion("strokes", 1.0), record=str(rec), sensor_noise_N=0.001)
+        # a generous answer age: echo host and console share one interpreter here (its lock delays answers)
+        con = VirtualConsole(tr, ConsoleProfile(), Motion("strokes", 1.0), record=str(rec), sensor_noise_N=0.001,
+                             max_force_age_s=0.05)
         log = con.run(1.0)
         tr.close()
     finally:
@@ -226,7 +237,8 @@ def test_hand_model_yields_to_the_rendered_force():
     try:
         tr = UdpTransport(("127.0.0.1", 0), host.address)
         hand = HandModel(stiffness_N_m=300.0)
-        con = VirtualConsole(tr, ConsoleProfile(), Motion("push", 1.5, speed_m_s=0.0), hand=hand)
+        con = VirtualConsole(tr, ConsoleProfile(), Motion("push", 1.5, speed_m_s=0.0), hand=hand,
+                             max_force_age_s=0.05)   # one interpreter for both ends: its lock delays answers
         con.run(1.5)
         tr.close()
     finally:

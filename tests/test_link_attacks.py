@@ -174,7 +174,8 @@ def test_zero_flood_is_dropped_unread_and_the_console_is_still_answered(served):
     th = threading.Thread(target=flood, daemon=True)
     th.start()
     tr = UdpTransport(("127.0.0.1", 0), host.address)
-    log = VirtualConsole(tr, ConsoleProfile(), Motion("push", 1.0)).run(1.0)
+    # (a generous answer age: flood, server and console share one interpreter here; the bench measures 1 ms)
+    log = VirtualConsole(tr, ConsoleProfile(), Motion("push", 1.0), max_force_age_s=0.05).run(1.0)
     stop.set()
     th.join()
     tr.close()
@@ -221,14 +222,23 @@ def test_console_rejects_an_impossible_force_as_corrupt():
 
 
 def test_no_frame_is_read_out_of_the_tail_of_an_over_long_run():
-    """Found by bench/fuzz_link.py: after an overflow the rest of the run, up to the next 0x00, is discarded."""
+    """Found by bench/fuzz_link.py: after an overflow the rest of the run, up to the next 0x00, is discarded; a
+    frame's own leading 0x00 ends the garbage, so the frame after it is read (issue 21 item 6)."""
     from vascsim.link.protocol import StreamDecoder, cobs_encode, crc16_ccitt_false
 
     good = State(1, 2, 3, 4, 5)
     raw = encode(good)
+    assert raw[0] == 0 and raw[-1] == 0
     for chunk in (1, 3, 64, 70, 1000):
+        for junk in (b"\x01" * 100, b"\x13\x37garbage", bytes(range(1, 40))):
+            dec = StreamDecoder()
+            data = junk + raw
+            got = []
+            for i in range(0, len(data), chunk):
+                got += dec.feed(data[i:i + chunk])
+            assert got == [good]                # garbage before a frame no longer takes the frame with it
         dec = StreamDecoder()
-        data = b"\x01" * 100 + raw
+        data = b"\x01" * 100 + raw[1:]          # without its leading delimiter the frame is glued to the run
         got = []
         for i in range(0, len(data), chunk):
             got += dec.feed(data[i:i + chunk])
@@ -289,4 +299,4 @@ def test_default_loop_blocks_when_idle_and_spin_mode_does_not(paper_vessel):
         host.close()
     # spinning takes a core (about 1 s of CPU in 1 s on a quiet machine, 0.4 s with twice as many busy processes
     # as cores); the default, idle, blocks: only its start-up collection
-    assert cpu[None] < 2 * gc_cost + 0.1 and cpu[True] - cpu[None] > 0.25, cpu
+    assert cpu[None] < 2 * gc_cost + 0.1 and cpu[True] - cpu[None] > 0.15, cpu   # (0.25 s at 3x load)

@@ -106,7 +106,8 @@ def test_served_recording_has_physical_and_rendered_force(paper_vessel, tmp_path
     th = threading.Thread(target=srv.serve, kwargs={"duration_s": 5, "status_interval_s": 0, "stop": stop})
     th.start()
     tr = UdpTransport(("127.0.0.1", 0), host.address)
-    con = VirtualConsole(tr, ConsoleProfile(), Motion("push", 0.5, speed_m_s=0.02), record=str(tmp_path / "con.csv"),
+    con = VirtualConsole(tr, ConsoleProfile(), Motion("push", 0.5, speed_m_s=0.02), max_force_age_s=0.05,
+                         record=str(tmp_path / "con.csv"),
                          sensor_noise_N=0.002)
     log = con.run(0.5)
     stop.set()

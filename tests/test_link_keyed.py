@@ -47,7 +47,7 @@ def test_tag_checks_direction_key_and_every_bit():
     plain = StreamDecoder(key=LinkKey(KEY, b"H"))
     assert not plain.feed(encode(State(1, 5, 5000, 100, 0))) and plain.stats["auth"] + plain.stats["length"] >= 1
     from vascsim.link.protocol import cobs_decode, crc16_ccitt_false, frame
-    raw = cobs_decode(wire[:-1])[:-2]
+    raw = cobs_decode(wire[1:-1])[:-2]
     for i in range(len(raw) * 8):                      # flip any bit, even with a correct CRC: refused
         b = bytearray(raw)
         b[i // 8] ^= 1 << (i % 8)
