@@ -590,6 +590,8 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--session-timeout-s", type=float, default=1.0,
                     help="a silent peer's session ends after this many seconds; then a new console may bind")
     sv.add_argument("--rebind", action="store_true", help="let a HELLO from a new address take over the session")
+    sv.add_argument("--serial-reconnect-s", type=float, default=2.0, help="a serial line that hung up is reopened "
+                    "for this long; then serve exits 1")
     sv.add_argument("--view", action="store_true", help="stream to a local rerun viewer at --view-rate-hz")
     sv.add_argument("--view-save", help="stream the live view into this .rrd instead")
     sv.add_argument("--view-rate-hz", type=float, default=30.0)
@@ -606,6 +608,8 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--overwrite", action="store_true", help="let --record replace an existing file")
     co.add_argument("--key", help="key file of the link (the server's --key; default: the user's link key)")
     co.add_argument("--insecure", action="store_true", help="an unkeyed link (the server's --insecure)")
+    co.add_argument("--serial-reconnect-s", type=float, default=2.0, help="a serial line that hung up is reopened "
+                    "for this long; then console exits 1")
     co.add_argument("--sensor-noise-N", type=float, default=0.0)
     co.add_argument("--sensor-offset-N", type=float, default=0.0)
     co.add_argument("--hand", action="store_true",

@@ -24,7 +24,7 @@ def console_main(a) -> int:
         resolve(host, port)  # a clear error for a name that does not resolve
         tr = UdpTransport(("", 0), (host, port), key=key)
     else:
-        tr = SerialTransport(a.serial, key=key)
+        tr = SerialTransport(a.serial, key=key, reconnect_s=getattr(a, "serial_reconnect_s", 2.0))
     if a.motion and Path(a.motion).suffix == ".csv":
         motion = Motion.from_session(a.motion)
     else:
@@ -41,6 +41,9 @@ def console_main(a) -> int:
         msg += f"; round trip p50 {np.percentile(rtt, 50):.0f} us, p99 {np.percentile(rtt, 99):.0f} us, max {rtt.max():.0f} us"
     print(msg, file=sys.stderr)
     tr.close()
+    if log.link_lost:
+        print(f"console: error: {log.link_lost}; the coil was ramped to 0", file=sys.stderr)
+        return 1
     if log.host_lost:
         print("console: error: lost the host (no valid FORCE frame at the end of the run); the coil was ramped to 0",
               file=sys.stderr)

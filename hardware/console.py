@@ -22,6 +22,7 @@ from vascsim.hardware.coil import Coil
 from vascsim.hardware.encoders import Clutch
 from vascsim.link.profile import ConsoleProfile
 from vascsim.link.protocol import CLUTCH, Force, ForceDetail, State
+from vascsim.link.transport import LinkLost
 
 
 class Motion:
@@ -82,6 +83,7 @@ class ConsoleLog:
     corrupt: int = 0        # FORCE beyond physical limits or not finite: rejected, not clamped
     stale: int = 0          # FORCE older than max_force_age_s (from our own send time of its STATE): dropped
     host_lost: bool = False  # no valid FORCE during the last HOST_LOST_S of the run (or none at all)
+    link_lost: str | None = None  # the serial line hung up and did not come back: the run ended there
     recording: bool = False
     recorded: int = 0       # rows written (each with the host's physical force for its own STATE)
     unrecorded: int = 0     # ticks whose FORCE_DETAIL never came (host lost, frame lost): not written
@@ -153,61 +155,69 @@ class VirtualConsole:
         feel = 0.0
         self.ctr += 1
         self.tr.send(replace(self.p.hello(), ctr=self.ctr, detail=self.writer is not None))
-        for k in range(n):
-            target = t0 + k * period
-            # wait for the tick, taking every answer the moment it arrives (select), spinning the last 0.15 ms
-            while True:
+        k = -1
+        try:
+            for k in range(n):
+                target = t0 + k * period
+                # wait for the tick, taking every answer the moment it arrives (select), spinning the last 0.15 ms
+                while True:
+                    now = time.perf_counter()
+                    rem = target - now
+                    if rem <= 0:
+                        break
+                    if rem > 2.5e-4:
+                        for msg, addr in self.tr.recv(rem - 1.5e-4):
+                            self._on_msg(msg, addr, t0)
                 now = time.perf_counter()
-                rem = target - now
-                if rem <= 0:
-                    break
-                if rem > 2.5e-4:
-                    for msg, addr in self.tr.recv(rem - 1.5e-4):
-                        self._on_msg(msg, addr, t0)
-            now = time.perf_counter()
-            t = k * period
-            depth_cmd, angle = self.motion.at(t) if self.motion else (0.0, 0.0)
-            depth = self.hand.step(depth_cmd, feel, period) if self.hand else depth_cmd
-            vel = (depth - prev_depth) / period if k else 0.0
-            prev_depth = depth
-            counts_t = int(round(self.p.translation_direction * depth * self.p.counts_per_m))
-            counts_r = int(round(self.p.rotation_direction * angle * self.p.counts_per_rev / (2 * math.pi)))
-            self.ctr += 1
-            st = State(CLUTCH, self.seq, int(t * 1e6), counts_t, counts_r, ctr=self.ctr)
-            if on_tick is not None:
-                on_tick(self, k, t)
-            if self.writer is not None:   # registered before sending: the host's detail may come back at once
-                item = [st.seq, st.ctr, {"time_s": t, "angle_rad": angle, "hand_depth_m": depth}, False]
-                self._rows.append(item)
-                self._row_of[st.seq] = item
-            self.tr.send(st)
-            self.sent_at[self.seq & 0xFFFF] = (now, self.ctr)
-            self.sent_at.pop((self.seq - ANSWER_WINDOW) & 0xFFFF, None)
-            self.seq = (self.seq + 1) & 0xFFFF
-            self.log.sent += 1
-            # answers that came back since the last tick
-            for msg, addr in self.tr.recv(0.0):
-                self._on_msg(msg, addr, t0)
-            out = self.coil.step(t, period, vel)
-            if out.watchdog:
-                self.log.watchdog_ticks += 1
-            feel = out.force_N
-            sensed = feel + self.offset + (self.rng.normal(0, self.noise) if self.noise > 0 else 0.0)
-            self.trace.append((t, depth, out.current_A, out.watchdog))
-            if self.writer is not None:
-                item[2].update(rendered_force_N=feel, sensor_force_N=sensed, coil_current_A=out.current_A,
-                               watchdog=int(out.watchdog))
-                self._flush_rows()
-            if stop_host_at_s is not None and t >= stop_host_at_s and self.log.zero_after_stop_s is None \
-                    and abs(out.current_A) == 0.0 and self.coil.last_valid_s is not None:
-                # time from the last valid FORCE frame to a zero coil command
-                self.log.zero_after_stop_s = t - self.coil.last_valid_s
+                t = k * period
+                depth_cmd, angle = self.motion.at(t) if self.motion else (0.0, 0.0)
+                depth = self.hand.step(depth_cmd, feel, period) if self.hand else depth_cmd
+                vel = (depth - prev_depth) / period if k else 0.0
+                prev_depth = depth
+                counts_t = int(round(self.p.translation_direction * depth * self.p.counts_per_m))
+                counts_r = int(round(self.p.rotation_direction * angle * self.p.counts_per_rev / (2 * math.pi)))
+                self.ctr += 1
+                st = State(CLUTCH, self.seq, int(t * 1e6), counts_t, counts_r, ctr=self.ctr)
+                if on_tick is not None:
+                    on_tick(self, k, t)
+                if self.writer is not None:   # registered before sending: the host's detail may come back at once
+                    item = [st.seq, st.ctr, {"time_s": t, "angle_rad": angle, "hand_depth_m": depth}, False]
+                    self._rows.append(item)
+                    self._row_of[st.seq] = item
+                self.tr.send(st)
+                self.sent_at[self.seq & 0xFFFF] = (now, self.ctr)
+                self.sent_at.pop((self.seq - ANSWER_WINDOW) & 0xFFFF, None)
+                self.seq = (self.seq + 1) & 0xFFFF
+                self.log.sent += 1
+                # answers that came back since the last tick
+                for msg, addr in self.tr.recv(0.0):
+                    self._on_msg(msg, addr, t0)
+                out = self.coil.step(t, period, vel)
+                if out.watchdog:
+                    self.log.watchdog_ticks += 1
+                feel = out.force_N
+                sensed = feel + self.offset + (self.rng.normal(0, self.noise) if self.noise > 0 else 0.0)
+                self.trace.append((t, depth, out.current_A, out.watchdog))
+                if self.writer is not None:
+                    item[2].update(rendered_force_N=feel, sensor_force_N=sensed, coil_current_A=out.current_A,
+                                   watchdog=int(out.watchdog))
+                    self._flush_rows()
+                if stop_host_at_s is not None and t >= stop_host_at_s and self.log.zero_after_stop_s is None \
+                        and abs(out.current_A) == 0.0 and self.coil.last_valid_s is not None:
+                    # time from the last valid FORCE frame to a zero coil command
+                    self.log.zero_after_stop_s = t - self.coil.last_valid_s
+        except LinkLost as e:  # the serial line hung up and did not come back (the transport logged it)
+            self.log.link_lost = str(e)
+            n = k + 1
         end_t = n * period
         lv = self.coil.last_valid_s
         self.log.host_lost = n > 0 and (lv is None or end_t - lv > max(HOST_LOST_S, 2 * self.p.watchdog_timeout_s))
         # collect stragglers
-        for msg, addr in self.tr.recv(0.01):
-            self._on_msg(msg, addr, t0)
+        try:
+            for msg, addr in self.tr.recv(0.01):
+                self._on_msg(msg, addr, t0)
+        except LinkLost:
+            pass
         if self.writer is not None:
             self._flush_rows(final=True)
             self.writer.close()

@@ -33,7 +33,7 @@ def serve_main(a) -> int:
         resolve(host, port)  # a clear error for a name that does not resolve
         tr = UdpTransport((host, port), key=link_key, timestamps=True)
     else:
-        tr = SerialTransport(a.serial, key=link_key)
+        tr = SerialTransport(a.serial, key=link_key, reconnect_s=getattr(a, "serial_reconnect_s", 2.0))
     if a.realtime == "on":  # refuse before anything is opened or recorded
         from vascsim.runtime import realtime as rt
 
@@ -71,6 +71,9 @@ def serve_main(a) -> int:
         stats = srv.stats
     if live is not None:
         live.close()
-    print(stats.line(tr.decoder.stats, 1.0).replace("frames/s", "frames"), file=sys.stderr)
+    print(stats.line(srv.session.decoder.stats, 1.0).replace("frames/s", "frames"), file=sys.stderr)
     tr.close()
+    if srv.link_lost:
+        print(f"serve: error: {srv.link_lost}", file=sys.stderr)
+        return 1
     return 0

@@ -28,6 +28,7 @@ from vascsim.core.session import SessionWriter
 from vascsim.link.profile import ConsoleProfile
 from vascsim.link.protocol import CLUTCH, FORCE_CLAMPED, FORCE_ENABLED, FORCE_FAULT, Force, ForceDetail, State
 from vascsim.link.session import HostSession, LinkStats, Tick, fmt_source
+from vascsim.link.transport import LinkLost
 from vascsim.runtime.evaluator import OUT_OF_VESSEL, Evaluator
 from vascsim.runtime import realtime as rt
 from vascsim.runtime.haptics import HapticMap, HardLimits, Safety
@@ -183,6 +184,7 @@ class Server:
         self._pending = None
         self._swapping = False
         self.latest = None  # (time_s, depth_m, drag_N, shear_N, contact_N, rendered_N), for a live view
+        self.link_lost: str | None = None   # why the loop ended early (a serial line that did not come back)
 
     # the session's view, for status and tests
     peer = property(lambda self: self.session.peer)
@@ -357,7 +359,11 @@ class Server:
                         timeout = 0.0                      # spin around the expected arrival
                     else:
                         timeout = BLOCK_TIMEOUT_S          # late or idle: block
-                batch = tr.recv_raw(timeout)
+                try:
+                    batch = tr.recv_raw(timeout)
+                except LinkLost as e:      # logged by the transport; the loop ends and serve exits non-zero
+                    self.link_lost = str(e)
+                    break
                 if batch:
                     t_recv = pc()
                     w = wall()

@@ -19,8 +19,15 @@ from vascsim.runtime.server import Server
 
 def test_runtime_and_hardware_import_lean():
     code = ("import sys, vascsim.runtime.server, vascsim.runtime.cli, vascsim.hardware.console, "
-            "vascsim.hardware.cli; heavy = [m for m in ('warp', 'jax', 'torch', 'trimesh', 'rerun', 'scipy') "
+            "vascsim.hardware.cli, vascsim.link.protocol, vascsim.link.transport, vascsim.link.keys, "
+            "vascsim.link.profile, vascsim.link.session; heavy = [m for m in ('warp', 'jax', 'torch', 'trimesh', 'rerun', 'scipy') "
             "if m in sys.modules]; print(heavy)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+    # the link, shared by both ends, sits below them: it imports neither (nor anything heavy)
+    code = ("import sys, vascsim.link.protocol, vascsim.link.transport, vascsim.link.keys, vascsim.link.profile, "
+            "vascsim.link.session; print([m for m in sys.modules if m.split('.')[0] in ('warp', 'jax', 'torch', "
+            "'trimesh', 'rerun', 'scipy') or m.startswith(('vascsim.hardware', 'vascsim.runtime'))])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 
