@@ -109,6 +109,9 @@ def stop_server(proc) -> dict:
         out["server_share_p50_us"], out["server_share_p99_us"] = float(m.group(1)), float(m.group(2))
     if u:
         out["server_user_p50_us"], out["server_user_p99_us"] = float(u.group(1)), float(u.group(2))
+    lines = [x for x in (err or "").splitlines() if "frames " in x]
+    if lines:
+        out["server_summary"] = lines[-1].strip()   # its counts: dup, ooo, stale, bad by kind, clamps
     return out
 
 

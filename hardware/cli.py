@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 
-from vascsim.core.errors import InputError
 from vascsim.hardware.console import Motion, VirtualConsole
 from vascsim.link.keys import link_key_for_cli
 from vascsim.link.profile import ConsoleProfile

@@ -26,7 +26,7 @@ from vascsim.core.errors import InputError
 from vascsim.core.modelfile import CalibratedModel
 from vascsim.core.session import SessionWriter
 from vascsim.link.profile import ConsoleProfile
-from vascsim.link.protocol import CLUTCH, FORCE_CLAMPED, FORCE_ENABLED, FORCE_FAULT, Force, ForceDetail, State
+from vascsim.link.protocol import CLUTCH, FORCE_CLAMPED, FORCE_ENABLED, FORCE_FAULT, Force, ForceDetail
 from vascsim.link.session import HostSession, LinkStats, Tick, fmt_source
 from vascsim.link.transport import LinkLost
 from vascsim.runtime.evaluator import OUT_OF_VESSEL, Evaluator
@@ -270,8 +270,8 @@ class Server:
         addr = tick.source
         if tick.restart:
             self.vel.reset()
-        if tick.gap:
-            self.safety.last = 0.0   # the console's coil has ramped to zero: the force comes back at the slew limit
+        if tick.gap or tick.restart:
+            self.safety.last = 0.0   # the console's coil is at zero: the force comes back at the slew limit
         depth, angle = tick.depth_m, tick.angle_rad
         v = self.vel.update(depth, tick.time_s)
         drag, shear, contact, phys, seg, fl = self.evaluator.evaluate(depth, v, angle)
