@@ -1,3 +1,4 @@
 """The haptic link, shared by both ends: wire protocol (``protocol``), transports (``transport``), key files
 (``keys``), the console profile (``profile``) and the host's session logic as a pure object (``session``).
-numpy-free and standard library only (pyserial for serial lines)."""
+numpy-only like runtime/ and hardware/ (pyserial for serial lines), and below both: importing it imports neither
+(``ConsoleProfile.load`` alone reaches for the strict JSON reader in hardware/safejson.py when it reads a file)."""
