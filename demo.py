@@ -66,7 +66,11 @@ def serve_to_console(model_path, record_path, seconds):
                              f"127.0.0.1:{port}", "--status-interval-s", "0"], stderr=subprocess.DEVNULL)
     try:
         time.sleep(1.0)
-        tr = UdpTransport(("127.0.0.1", 0), ("127.0.0.1", port))
+        from vascsim.link.keys import link_key_for_cli
+        from vascsim.link.protocol import LinkKey
+
+        secret, _ = link_key_for_cli(None, False)   # serve is keyed by default: the same (user's) link key
+        tr = UdpTransport(("127.0.0.1", 0), ("127.0.0.1", port), key=LinkKey(secret, b"C"))
         con = VirtualConsole(tr, ConsoleProfile(), Motion("strokes", seconds, speed_m_s=0.02), record=str(record_path),
                              sensor_noise_N=0.002)
         log = con.run(seconds)
