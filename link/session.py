@@ -111,7 +111,12 @@ class HostSession:
         the list of Ticks to answer (at most one for a datagram)."""
         if not self.stream and not (self.bound and source == self.peer) and not self._may_decode(source, now):
             return []
+        st = self.decoder.stats
+        auth = st["auth"]
         frames = self.decoder.feed(data) if self.stream else self.decoder.decode_datagram(data)
+        if st["auth"] != auth:
+            self._refused("auth", source, now, "its tag does not verify: another key, or an unkeyed sender "
+                          "(--insecure at one end only)" if self.keyed else "")
         out = []
         for msg in frames:
             t = self.receive_frame(msg, source, now, wall_s)

@@ -37,6 +37,10 @@ def test_session_binds_answers_and_checks_without_sockets():
     assert s.receive(state(9, 5009), A, 0.0101, WALL) == [] and s.stats.replays == 1    # a replayed frame
     assert s.receive(state(9, 6000), A, 0.0102, WALL) == [] and s.stats.duplicates == 1  # a duplicate seq
     assert s.receive(b"\x00garbage\x00", A, 0.011, WALL) == [] and s.decoder.bad() >= 1
+    other = LinkKey(bytes(32), b"C")                    # another key: refused, said once with its reason
+    for k in range(5):
+        assert s.receive(encode(State(CLUTCH, 20 + k, 0, 0, 0, ctr=7000 + k), other), B, 0.02 + k * 1e-3, WALL) == []
+    assert sum("(auth: its tag does not verify" in x and "127.0.0.1:1002" in x for x in lines) == 1
 
 
 def test_counter_near_wrap_is_refused_and_cannot_hold_the_session():
