@@ -89,3 +89,16 @@ def test_serve_rejects_a_priority_out_of_range_in_one_line(tmp_path):
                         "127.0.0.1:0", "--rt-priority", "0"], capture_output=True, text=True)
     assert r.returncode == 2 and "--rt-priority" in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_stall_does_not_stretch_the_loops_frame_period():
+    from vascsim.runtime.server import next_period
+
+    p = 1e-3
+    for gap in [1e-3] * 50 + [5e-3, 20e-3, 4e-3]:     # a few stalls of the console
+        p = next_period(p, gap)
+    assert abs(p - 1e-3) < 0.1e-3             # still expects the next frame about 1 ms after the last (was 3.3 ms)
+    p = 1e-3
+    for _ in range(100):                      # a console that really runs at 500 Hz: followed
+        p = next_period(p, 2e-3)
+    assert abs(p - 2e-3) < 0.05e-3
