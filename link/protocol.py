@@ -68,6 +68,21 @@ def cobs_decode(data: bytes) -> bytes | None:
     """Decode one COBS block (without the 0x00 delimiter); None if malformed."""
     if 0 in data:           # one C-speed scan instead of one per block
         return None
+    n = len(data)
+    if n and data[0] != 0xFF:
+        # no block of 254 bytes (every frame): each block but the last ends in a 0x00, so the output is data[1:]
+        # with each later code byte made 0; one step per block, no slicing (a keyed frame's counter holds many
+        # zeros, so many blocks). A code 0xFF falls back to the general loop below.
+        out = bytearray(data)
+        i = data[0]
+        while i < n:
+            c = data[i]
+            if c == 0xFF:
+                break
+            out[i] = 0
+            i += c
+        else:
+            return bytes(out[1:]) if i == n else None
     out = bytearray()
     i = 0
     n = len(data)

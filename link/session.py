@@ -37,6 +37,8 @@ GLOBAL_RATE_HZ = 1000.0    # non-peer datagrams decoded per second, all sources 
 GLOBAL_BURST = 100.0
 MAX_SOURCES = 4096         # per-source buckets kept (past this the table starts again; the global bucket holds)
 LOGGED_MAX = 256           # (reason, source) pairs logged once each; past this one line a second
+_LIMITED = (f"over the rate limit for sources other than the bound console ({PER_SOURCE_RATE_HZ:g}/s each, "
+            f"{GLOBAL_RATE_HZ:g}/s in all): dropped undecoded")
 
 
 @dataclass
@@ -115,8 +117,8 @@ class HostSession:
         auth = st["auth"]
         frames = self.decoder.feed(data) if self.stream else self.decoder.decode_datagram(data)
         if st["auth"] != auth:
-            self._refused("auth", source, now, "its tag does not verify: another key, or an unkeyed sender "
-                          "(--insecure at one end only)" if self.keyed else "")
+            self._refused("auth", source, now, lambda: "its tag does not verify: another key, or an unkeyed "
+                          "sender (--insecure at one end only)" if self.keyed else "not a frame of this link")
         out = []
         for msg in frames:
             t = self.receive_frame(msg, source, now, wall_s)
@@ -128,7 +130,7 @@ class HostSession:
         """A decoded (and, keyed, authenticated) frame -> a Tick, or None."""
         if self.keyed and wall_s is not None and msg.ctr > (wall_s + FUTURE_SLACK_S) * 1e6:
             self.stats.future += 1
-            self._refused("future", source, now, f"its frame counter {msg.ctr} is more than "
+            self._refused("future", source, now, lambda: f"its frame counter {msg.ctr} is more than "
                           f"{FUTURE_SLACK_S / 3600:g} h ahead of this host's clock (a counter near wrap?)")
             return None
         alive = self.bound and now - self.peer_seen <= self.session_timeout_s
@@ -138,8 +140,9 @@ class HostSession:
             if self.keyed:
                 if msg.ctr <= self.peer_ctr:
                     self.stats.replays += 1
-                    self._refused("replay", source, now, f"frame counter {msg.ctr} not above the session's "
-                                  f"{self.peer_ctr} (a replayed frame)")
+                    ctr, last = msg.ctr, self.peer_ctr
+                    self._refused("replay", source, now, lambda: f"frame counter {ctr} not above the session's "
+                                  f"{last} (a replayed frame)")
                     return None
                 self.peer_ctr = msg.ctr
             self.peer_seen = now
@@ -183,8 +186,7 @@ class HostSession:
         if b[0] < 1.0 or g[0] < 1.0:
             self.stats.limited += 1
             self.stats.foreign += 1
-            self._refused("limited", source, now, "over the rate limit for sources other than the bound console "
-                          f"({PER_SOURCE_RATE_HZ:g}/s each, {GLOBAL_RATE_HZ:g}/s in all): dropped undecoded")
+            self._refused("limited", source, now, _LIMITED)
             return False
         b[0] -= 1.0
         g[0] -= 1.0
@@ -211,18 +213,20 @@ class HostSession:
 
     def _foreign(self, source, now: float) -> None:
         self.stats.foreign += 1
-        bound = fmt_source(self.peer) if self.bound else "nobody yet"
-        self._refused("foreign", source, now, f"session bound to {bound}; {self.stats.foreign} foreign so far",
+        self._refused("foreign", source, now, lambda: f"session bound to "
+                      f"{fmt_source(self.peer) if self.bound else 'nobody yet'}; {self.stats.foreign} foreign so far",
                       prefix="dropped a frame from")
 
-    def _refused(self, reason: str, source, now: float, text: str, prefix: str = "refused a frame from") -> None:
+    def _refused(self, reason: str, source, now: float, text, prefix: str = "refused a frame from") -> None:
+        """Log a refusal: each new (reason, source) once, then at most one line a second. ``text``: the reason's
+        words, or a function making them (built only when a line is written: a flood pays no formatting)."""
         k = (reason, source)
         new = k not in self._logged and len(self._logged) < LOGGED_MAX
         if new:
             self._logged.add(k)
         if new or now - self._log_at >= 1.0:   # each new (reason, source) once, then at most a line a second
             self._log_at = now
-            self.log(f"serve: {prefix} {fmt_source(source)} ({reason}: {text})")
+            self.log(f"serve: {prefix} {fmt_source(source)} ({reason}: {text() if callable(text) else text})")
 
     # ---- accepted frames -----------------------------------------------------------------------------
     def _accepted(self, msg, source, now: float):

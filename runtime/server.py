@@ -98,7 +98,8 @@ class Stats(LinkStats):
                f"p99 {_pct(lat, 99):.1f} max {max(lat) if lat else float('nan'):.1f} us")
         if share:
             txt += f" (from kernel receive p50 {_pct(share, 50):.1f} p99 {_pct(share, 99):.1f} us)"
-        return (txt + f"  dup {self.duplicates} ooo {self.out_of_order} stale {self.stale}  bad "
+        return (txt + f"  dup {self.duplicates} ooo {self.out_of_order} stale {self.stale} jump "
+                f"{self.implausible}  bad "
                 f"{self.bad(decoder_stats)}{rate} [crc {decoder_stats.get('crc', 0)} oversize "
                 f"{decoder_stats.get('oversize', 0)} auth {decoder_stats.get('auth', 0)} foreign {self.foreign}"
                 f" (limited {self.limited}) replay {self.replays} future {self.future}]  clamps {self.clamps} "
