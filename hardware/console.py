@@ -93,7 +93,8 @@ class ConsoleLog:
                f"written)") if self.recording else ""
         return (f"sent {self.sent} STATE, got {self.received} FORCE ({self.sent - self.received} missing), "
                 f"{self.out_of_order} out of order, watchdog active {self.watchdog_ticks} ticks; dropped "
-                f"{self.foreign} foreign, {self.unsolicited} unsolicited, {self.corrupt} corrupt, {self.stale} stale" + rec)
+                f"{self.foreign} foreign, {self.unsolicited} unsolicited, {self.corrupt} corrupt, {self.stale} stale"
+                + rec)
 
 
 HOST_LOST_S = 0.25
@@ -155,73 +156,77 @@ class VirtualConsole:
         feel = 0.0
         self.ctr += 1
         self.tr.send(replace(self.p.hello(), ctr=self.ctr, detail=self.writer is not None))
-        k = -1
-        try:
-            for k in range(n):
-                target = t0 + k * period
-                # wait for the tick, taking every answer the moment it arrives (select), spinning the last 0.15 ms
-                while True:
-                    now = time.perf_counter()
-                    rem = target - now
-                    if rem <= 0:
-                        break
-                    if rem > 2.5e-4:
-                        for msg, addr in self.tr.recv(rem - 1.5e-4):
-                            self._on_msg(msg, addr, t0)
+        for k in range(n):
+            target = t0 + k * period
+            # wait for the tick, taking every answer the moment it arrives (select), spinning the last 0.15 ms
+            while True:
                 now = time.perf_counter()
-                t = k * period
-                depth_cmd, angle = self.motion.at(t) if self.motion else (0.0, 0.0)
-                depth = self.hand.step(depth_cmd, feel, period) if self.hand else depth_cmd
-                vel = (depth - prev_depth) / period if k else 0.0
-                prev_depth = depth
-                counts_t = int(round(self.p.translation_direction * depth * self.p.counts_per_m))
-                counts_r = int(round(self.p.rotation_direction * angle * self.p.counts_per_rev / (2 * math.pi)))
-                self.ctr += 1
-                st = State(CLUTCH, self.seq, int(t * 1e6), counts_t, counts_r, ctr=self.ctr)
-                if on_tick is not None:
-                    on_tick(self, k, t)
-                if self.writer is not None:   # registered before sending: the host's detail may come back at once
-                    item = [st.seq, st.ctr, {"time_s": t, "angle_rad": angle, "hand_depth_m": depth}, False]
-                    self._rows.append(item)
-                    self._row_of[st.seq] = item
-                self.tr.send(st)
-                self.sent_at[self.seq & 0xFFFF] = (now, self.ctr)
-                self.sent_at.pop((self.seq - ANSWER_WINDOW) & 0xFFFF, None)
-                self.seq = (self.seq + 1) & 0xFFFF
-                self.log.sent += 1
-                # answers that came back since the last tick
-                for msg, addr in self.tr.recv(0.0):
-                    self._on_msg(msg, addr, t0)
-                out = self.coil.step(t, period, vel)
-                if out.watchdog:
-                    self.log.watchdog_ticks += 1
-                feel = out.force_N
-                sensed = feel + self.offset + (self.rng.normal(0, self.noise) if self.noise > 0 else 0.0)
-                self.trace.append((t, depth, out.current_A, out.watchdog))
-                if self.writer is not None:
-                    item[2].update(rendered_force_N=feel, sensor_force_N=sensed, coil_current_A=out.current_A,
-                                   watchdog=int(out.watchdog))
-                    self._flush_rows()
-                if stop_host_at_s is not None and t >= stop_host_at_s and self.log.zero_after_stop_s is None \
-                        and abs(out.current_A) == 0.0 and self.coil.last_valid_s is not None:
-                    # time from the last valid FORCE frame to a zero coil command
-                    self.log.zero_after_stop_s = t - self.coil.last_valid_s
-        except LinkLost as e:  # the serial line hung up and did not come back (the transport logged it)
-            self.log.link_lost = str(e)
-            n = k + 1
+                rem = target - now
+                if rem <= 0:
+                    break
+                if rem > 2.5e-4:
+                    for msg, addr in self._recv(rem - 1.5e-4):
+                        self._on_msg(msg, addr, t0)
+            now = time.perf_counter()
+            t = k * period
+            depth_cmd, angle = self.motion.at(t) if self.motion else (0.0, 0.0)
+            depth = self.hand.step(depth_cmd, feel, period) if self.hand else depth_cmd
+            vel = (depth - prev_depth) / period if k else 0.0
+            prev_depth = depth
+            counts_t = int(round(self.p.translation_direction * depth * self.p.counts_per_m))
+            counts_r = int(round(self.p.rotation_direction * angle * self.p.counts_per_rev / (2 * math.pi)))
+            self.ctr += 1
+            st = State(CLUTCH, self.seq, int(t * 1e6), counts_t, counts_r, ctr=self.ctr)
+            if on_tick is not None:
+                on_tick(self, k, t)
+            if self.writer is not None:   # registered before sending: the host's detail may come back at once
+                item = [st.seq, st.ctr, {"time_s": t, "angle_rad": angle, "hand_depth_m": depth}, False]
+                self._rows.append(item)
+                self._row_of[st.seq] = item
+            self.tr.send(st)
+            self.sent_at[self.seq & 0xFFFF] = (now, self.ctr)
+            self.sent_at.pop((self.seq - ANSWER_WINDOW) & 0xFFFF, None)
+            self.seq = (self.seq + 1) & 0xFFFF
+            self.log.sent += 1
+            # answers that came back since the last tick
+            for msg, addr in self._recv(0.0):
+                self._on_msg(msg, addr, t0)
+            if self.log.link_lost:   # the serial line hung up and did not come back: the run ends here
+                n = k + 1
+                break
+            out = self.coil.step(t, period, vel)
+            if out.watchdog:
+                self.log.watchdog_ticks += 1
+            feel = out.force_N
+            sensed = feel + self.offset + (self.rng.normal(0, self.noise) if self.noise > 0 else 0.0)
+            self.trace.append((t, depth, out.current_A, out.watchdog))
+            if self.writer is not None:
+                item[2].update(rendered_force_N=feel, sensor_force_N=sensed, coil_current_A=out.current_A,
+                               watchdog=int(out.watchdog))
+                self._flush_rows()
+            if stop_host_at_s is not None and t >= stop_host_at_s and self.log.zero_after_stop_s is None \
+                    and abs(out.current_A) == 0.0 and self.coil.last_valid_s is not None:
+                # time from the last valid FORCE frame to a zero coil command
+                self.log.zero_after_stop_s = t - self.coil.last_valid_s
         end_t = n * period
         lv = self.coil.last_valid_s
         self.log.host_lost = n > 0 and (lv is None or end_t - lv > max(HOST_LOST_S, 2 * self.p.watchdog_timeout_s))
         # collect stragglers
-        try:
-            for msg, addr in self.tr.recv(0.01):
-                self._on_msg(msg, addr, t0)
-        except LinkLost:
-            pass
+        for msg, addr in self._recv(0.01):
+            self._on_msg(msg, addr, t0)
         if self.writer is not None:
             self._flush_rows(final=True)
             self.writer.close()
         return self.log
+
+    def _recv(self, timeout_s: float) -> list:
+        """The transport's frames; a serial line that hung up and did not come back (LinkLost, logged by the
+        transport) gives none and ends the run (``log.link_lost``)."""
+        try:
+            return self.tr.recv(timeout_s)
+        except LinkLost as e:
+            self.log.link_lost = str(e)
+            return []
 
     def _from_host(self, addr) -> bool:
         """A frame from the host's address (else counted as foreign)."""
