@@ -256,6 +256,27 @@ def frame_path(model, key: bytes | None, n=30_000) -> np.ndarray:
     return ts * 1e6
 
 
+def gate_cost(n=20_000) -> dict:
+    """In process, us per datagram the host spends on a wrong-tag frame: from another source (the gate before
+    any decoding), and from the bound console's own address (decoded and tag-checked: a spoofed source)."""
+    from vascsim.link.session import HostSession
+
+    k = bytes(range(32))
+    s = HostSession(ConsoleProfile(), LinkKey(k, b"H"))
+    s.receive(encode(State(CLUTCH, 0, 0, 100, 0, ctr=10), LinkKey(k, b"C")), ("127.0.0.1", 1), 0.0, time.time())
+    junk = encode(State(CLUTCH, 0, 0, 100, 0, ctr=99), LinkKey(bytes(32), b"C"))
+    out = {}
+    for name, src in (("gate_other_source_us", ("127.0.0.1", 2)), ("tag_checked_bound_source_us", ("127.0.0.1", 1))):
+        best = float("inf")
+        for _ in range(5):
+            t0 = time.perf_counter()
+            for i in range(n):
+                s.receive(junk, src, 0.001 + i * 2.5e-5, time.time())
+            best = min(best, (time.perf_counter() - t0) / n)
+        out[name] = best * 1e6
+    return out
+
+
 def _say(name, r):
     print(f"{name}: rtt p50 {r['rtt_p50_us']:.0f} p99 {r['rtt_p99_us']:.0f} p99.9 {r['rtt_p999_us']:.0f} "
           f"max {r['rtt_max_us']:.0f} us, answered {r['answered_share']:.2%} (lost {r['lost']}); server share p50 "
@@ -305,6 +326,10 @@ def main():
         print(f"in process: evaluate p50 {res['evaluate_p50_us']:.1f} us; frame path p50 {pct(plain, 50):.1f} "
               f"p99 {pct(plain, 99):.1f} us; keyed p50 {pct(keyed, 50):.1f} p99 {pct(keyed, 99):.1f} us "
               f"(+{res['keyed_extra_per_frame_us']:.1f} us a frame, both directions' tags)", flush=True)
+        res.update(gate_cost(n_frames // 3))
+        print(f"a wrong-tag datagram costs the host {res['gate_other_source_us']:.1f} us from another source (the "
+              f"gate), {res['tag_checked_bound_source_us']:.1f} us from the bound console's address (tag checked)",
+              flush=True)
         res["start_to_first_frame_s"] = first_frame(mp)
         print(f"start to first served frame: {res['start_to_first_frame_s']:.3f} s", flush=True)
         # 2. 1 kHz against a spinning client, in one run: the bare floor and default serve, quiet and busy.

@@ -20,6 +20,7 @@ def test_runtime_latency_bench_runs_quick(tmp_path):
     assert doc["udp_1khz_zero_flood_2000hz"]["flood_datagrams"] > 500
     if sys.platform.startswith("linux"):
         assert "server_share_p50_us" in doc["udp_1khz_default"]  # kernel receive time stamps reported
+    assert doc["gate_other_source_us"] < doc["tag_checked_bound_source_us"]   # the gate is cheaper than a tag check
     assert doc["keyed_frame_path_p50_us"] > 0 and doc["p99_over_bare_p99"] > 0 and set(doc["targets"]) == {
         "default_answered_ge_99_9pct", "default_busy_answered_ge_99_9pct", "default_p99_le_3x_bare",
         "default_busy_p99_le_3x_bare", "tag_flood_40khz_answered_ge_99pct"}

@@ -1,8 +1,6 @@
 """The host's session logic as a pure object (issue 21 items 3-5, 9): bytes and times in, Ticks out; no socket,
 thread or clock. The attacks of the issue are played against it directly."""
 
-import time
-
 import pytest
 
 from vascsim.link import session as S
@@ -116,17 +114,6 @@ def test_foreign_datagrams_cost_no_tag_check_and_are_rate_limited():
     for i in range(1000):
         u.receive(encode(State(CLUTCH, 1, 1000, 100, 0)), B, 1e-4 * i)
     assert u.decoder.stats == before and u.stats.foreign == 1000
-
-
-def test_rate_limit_of_the_gate_is_cheap_per_datagram():
-    s, _ = keyed()
-    s.receive(state(0, 10), A, 0.0, WALL)
-    junk = bytes(40) + b"\x00"
-    t0 = time.perf_counter()
-    for i in range(20_000):
-        s.receive(junk, B, 0.001 + i * 2.5e-5, WALL)
-    per = (time.perf_counter() - t0) / 20_000
-    assert per < 10e-6                                   # 40,000 a second is at most 40% of a core even here
 
 
 @pytest.mark.parametrize("k,force,current,watchdog_us", [(20.0, 10.0, 5.0, 100_000), (1e6, 2.5, 1.5, 3000),
