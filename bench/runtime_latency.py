@@ -68,6 +68,26 @@ TAG_FLOOD = ("import socket, sys, time\n"
              "        socks[n % 16].sendto(frames[n % 4096], dst); n += 1\n"
              "    time.sleep(0.0005)\n"
              "print(n)\n")
+SPOOF_FLOOD = ("import socket, struct, sys, time\n"    # raw IPv4: the source is the console's own address
+               "sys.path[:0] = sys.argv[5:]\n"
+               "from vascsim.link.protocol import LinkKey, State, encode\n"
+               "dport, rate, secs, sport = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])\n"
+               "s = socket.socket(socket.AF_INET, socket.SOCK_RAW, socket.IPPROTO_RAW)\n"
+               "lo = socket.inet_aton('127.0.0.1')\n"
+               "wrong = LinkKey(bytes(range(100, 132)), b'C')\n"
+               "def pkt(p):\n"
+               "    udp = struct.pack('!HHHH', sport, dport, 8 + len(p), 0) + p\n"
+               "    return struct.pack('!BBHHHBBH4s4s', 0x45, 0, 20 + len(udp), 0, 0, 64, 17, 0, lo, lo) + udp\n"
+               "frames = [pkt(encode(State(1, k, k * 1000, 4000, 0, ctr=10**15 + k), wrong)) for k in range(4096)]\n"
+               "n = 0; t0 = time.perf_counter()\n"
+               "while True:\n"
+               "    now = time.perf_counter() - t0\n"
+               "    if now >= secs: break\n"
+               "    due = int(now * rate)\n"
+               "    while n < due:\n"
+               "        s.sendto(frames[n % 4096], ('127.0.0.1', 0)); n += 1\n"
+               "    time.sleep(0.0005)\n"
+               "print(n)\n")
 BARE_ECHO = ("import os, socket, sys\n"
              "if sys.argv[2] == 'rt':   # the scheduling serve's loop gets by default, where permitted\n"
              "    try: os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(40))\n"
@@ -115,10 +135,10 @@ def stop_server(proc) -> dict:
     return out
 
 
-def spin_client(port, rate_hz, seconds, key: LinkKey | None = None) -> dict:
+def spin_client(port, rate_hz, seconds, key: LinkKey | None = None, tr=None) -> dict:
     """A client that spins (never sleeps): STATE at rate_hz, then polls for its FORCE (or, against the bare
-    echo, its own STATE back) for 0.9 of a period."""
-    tr = UdpTransport(("127.0.0.1", 0), ("127.0.0.1", port), key=key)
+    echo, its own STATE back) for 0.9 of a period. ``tr``: its transport, made beforehand (else here)."""
+    tr = tr or UdpTransport(("127.0.0.1", 0), ("127.0.0.1", port), key=key)
     ctr = time.time_ns() // 1000
     ctr += 1
     from dataclasses import replace
@@ -175,14 +195,21 @@ def served_run(model_path, rate_hz, seconds, extra=(), flood_hz=0.0, burners=0, 
         time.sleep(WARMUP_S)
         key = None if "--insecure" in extra else LinkKey(subkey(load_key(os.environ[KEY_ENV]), LINK_LABEL), b"C")
     fl = []
+    tr = UdpTransport(("127.0.0.1", 0), ("127.0.0.1", port), key=key)
     if flood_hz:   # the wrong-tag flood from two processes (one Python sender does not reach 40,000/s here)
-        code, nproc = (TAG_FLOOD, 2) if flood == "tag" else (FLOOD, 1)
+        code, nproc = {"tag": (TAG_FLOOD, 2), "spoof": (SPOOF_FLOOD, 2)}.get(flood, (FLOOD, 1))
+        spoof = [str(tr.address[1])] if flood == "spoof" else []
+        if spoof:   # bind first: a spoofed flood begun before the console binds shares its source's bucket
+            from dataclasses import replace
+
+            tr.send(replace(ConsoleProfile().hello(), ctr=time.time_ns() // 1000))
+            time.sleep(0.1)
         fl = [subprocess.Popen([sys.executable, "-c", code, str(port), str(flood_hz / nproc), str(seconds + 0.5),
-                                *sys.path[:3]], stdout=subprocess.PIPE, text=True) for _ in range(nproc)]
+                                *spoof, *sys.path[:3]], stdout=subprocess.PIPE, text=True) for _ in range(nproc)]
         time.sleep(0.3)
     burn = [subprocess.Popen([sys.executable, "-c", BURN, str(seconds + 1.0)]) for _ in range(burners)]
     try:
-        r = spin_client(port, rate_hz, seconds, key)
+        r = spin_client(port, rate_hz, seconds, key, tr)
     finally:
         for p in burn:
             p.wait()
@@ -343,6 +370,7 @@ def main():
                 ("bare_pingpong_busy_machine", dict(bare="rt", burners=nb)),
                 ("udp_1khz_default_busy_machine", dict(burners=nb)),
                 ("udp_1khz_wrong_tag_flood_40khz", dict(flood_hz=40_000.0, flood="tag")),
+                ("udp_1khz_wrong_tag_flood_40khz_spoofed_source", dict(flood_hz=40_000.0, flood="spoof")),
                 ("udp_1khz_zero_flood_2000hz", dict(flood_hz=2000.0)),
                 ("udp_1khz_insecure", dict(extra=("--insecure",))))
         for name, kw in runs:

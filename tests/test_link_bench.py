@@ -13,7 +13,8 @@ def test_runtime_latency_bench_runs_quick(tmp_path):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     doc = json.loads(out.read_text())
     for k in ("bare_pingpong", "udp_1khz_default", "bare_pingpong_ordinary_priority", "bare_pingpong_busy_machine", "udp_1khz_default_busy_machine",
-              "udp_1khz_wrong_tag_flood_40khz", "udp_1khz_zero_flood_2000hz", "udp_1khz_insecure"):
+              "udp_1khz_wrong_tag_flood_40khz", "udp_1khz_wrong_tag_flood_40khz_spoofed_source",
+              "udp_1khz_zero_flood_2000hz", "udp_1khz_insecure"):
         assert doc[k]["sent"] == 500 and doc[k]["answered"] > 0, k
     assert doc["udp_1khz_default"]["server_flags"] == "(default: keyed)"
     assert doc["udp_1khz_wrong_tag_flood_40khz"]["flood_datagrams"] > 5000
