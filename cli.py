@@ -363,14 +363,14 @@ def cmd_console(a):
 
 
 def cmd_keygen(a):
-    from vascsim.hardware.keys import write_new_key
+    from vascsim.link.keys import write_new_key
 
     write_new_key(a.file, overwrite=a.overwrite)
     _say(f"wrote {a.file} (keep it private; give the same file to serve and console)")
 
 
 def cmd_model_sign(a):
-    from vascsim.hardware.keys import load_key
+    from vascsim.link.keys import load_key
     from vascsim.runtime.modelload import key_id, sign_model_file
 
     key = load_key(a.key)

@@ -52,8 +52,8 @@ def serve_to_console(model_path, record_path, seconds):
 
     from vascsim.core.session import read_session
     from vascsim.hardware.console import Motion, VirtualConsole
-    from vascsim.hardware.profile import ConsoleProfile
-    from vascsim.hardware.transport import UdpTransport
+    from vascsim.link.profile import ConsoleProfile
+    from vascsim.link.transport import UdpTransport
 
     for p in (Path(record_path), Path(str(record_path) + ".json")):
         if p.exists():

@@ -248,3 +248,19 @@ def test_hand_model_yields_to_the_rendered_force():
     pos = [x[1] for x in con.trace[-300:] if not x[3]]
     assert len(pos) >= 200
     assert sum(pos) / len(pos) == pytest.approx(-1.0 / 300.0, rel=0.08)
+
+
+def test_the_old_hardware_import_paths_still_work():
+    """protocol, transport, keys and profile moved to vascsim.link; hardware/ keeps thin re-exports."""
+    import vascsim.hardware.keys as hk
+    import vascsim.hardware.profile as hp
+    import vascsim.hardware.protocol as hpr
+    import vascsim.hardware.transport as ht
+    import vascsim.link.keys as lk
+    import vascsim.link.profile as lp
+    import vascsim.link.protocol as lpr
+    import vascsim.link.transport as lt
+
+    assert hpr.encode is lpr.encode and hpr.State is lpr.State and hpr._CTR is lpr._CTR
+    assert hk.load_key is lk.load_key and hk.MODEL_LABEL == lk.MODEL_LABEL and hp.ConsoleProfile is lp.ConsoleProfile
+    assert ht.UdpTransport is lt.UdpTransport and ht.SerialTransport is lt.SerialTransport
