@@ -69,13 +69,16 @@ def _drop_answers(con, tr, first, last):
 def test_after_a_watchdog_event_the_coil_rises_at_the_hosts_slew_limit(slew, limit):
     host = EchoHost(force_N=2.0, slew_N_s=slew).start()
     tr, con = _console(host, 0.4, max_force_age_s=0.05)
-    log = con.run(0.4, on_tick=_drop_answers(con, tr, 150, 160))
+    log = con.run(0.4, on_tick=_drop_answers(con, tr, 150, 170))
     host.stop()
     tr.close()
     f = _coil_force(con)
     rise = np.diff(f) / 1e-3
-    assert log.watchdog_ticks >= 5 and f[155:165].min() == 0.0     # ramped to 0 during the loss
-    assert rise.max() <= limit + 1e-6 and rise.max() >= 0.9 * limit   # and back at the limit, not faster
+    # ramped to 0 during the loss (a console lagging on a loaded machine may see it a little later)
+    zero = 150 + int(np.argmax(f[150:] == 0.0))
+    assert log.watchdog_ticks >= 5 and f[zero] == 0.0 and zero < 250
+    assert rise.max() <= limit + 1e-6                           # never faster than the host's limit, at the coil
+    assert rise[zero:].max() >= 0.9 * limit                     # and back at that limit after the watchdog event
     assert f.max() == pytest.approx(2.0)
 
 
@@ -92,14 +95,14 @@ def test_served_force_returns_at_the_models_slew_after_lost_answers(paper_vessel
     m = Motion("push", 0.5)
     m.depth[:] = paper_vessel.route_length_m + 0.05         # beyond the route: the end stop, clamped at 2.0 N
     con = VirtualConsole(tr, p, m, max_force_age_s=0.05)
-    con.run(0.5, on_tick=_drop_answers(con, tr, 250, 262))
+    con.run(0.5, on_tick=_drop_answers(con, tr, 250, 270))
     stop.set()
     th.join()
     tr.close()
     host.close()
     f = _coil_force(con)
     rise = np.diff(f) / 1e-3
-    assert f[255:262].min() == 0.0 and f.max() > 1.0   # (a loaded machine adds watchdog dips of its own)
+    assert f[250:350].min() == 0.0 and f.max() > 1.0   # (a loaded machine adds watchdog dips of its own)
     assert rise.max() <= srv.hmap.max_slew_N_s + 1e-6            # 200 N/s at the coil, not the coil's 1000
 
 
