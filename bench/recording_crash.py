@@ -82,8 +82,8 @@ def kill_serve(tmp: Path, i: int, rng) -> dict:
     from vascsim.core.params import Params
     from vascsim.core.vessel import VesselModel
     from vascsim.hardware.console import Motion, VirtualConsole
-    from vascsim.hardware.profile import ConsoleProfile
-    from vascsim.hardware.transport import UdpTransport
+    from vascsim.link.profile import ConsoleProfile
+    from vascsim.link.transport import UdpTransport
 
     mp = tmp / "m.json"
     if not mp.exists():

@@ -8,26 +8,23 @@ from pathlib import Path
 
 import numpy as np
 
-from vascsim.core.errors import InputError
 from vascsim.hardware.console import Motion, VirtualConsole
-from vascsim.hardware.keys import LINK_LABEL, load_key, subkey
-from vascsim.hardware.profile import ConsoleProfile
-from vascsim.hardware.protocol import LinkKey
-from vascsim.hardware.transport import SerialTransport, UdpTransport, is_loopback, parse_hostport, resolve
+from vascsim.link.keys import link_key_for_cli
+from vascsim.link.profile import ConsoleProfile
+from vascsim.link.protocol import LinkKey
+from vascsim.link.transport import SerialTransport, UdpTransport, parse_hostport, resolve
 
 
 def console_main(a) -> int:
     profile = ConsoleProfile.load(a.console_profile)
-    key = LinkKey(subkey(load_key(a.key), LINK_LABEL), b"C") if a.key else None
+    secret, words = link_key_for_cli(a.key, a.insecure)   # keyed by default (the user's link key)
+    key = LinkKey(secret, b"C") if secret else None
     if a.udp:
         host, port = parse_hostport(a.udp)
         resolve(host, port)  # a clear error for a name that does not resolve
-        if not is_loopback(host) and key is None and not a.insecure:
-            raise InputError(f"{host} is not a loopback address: give --key FILE (keyed link) or --insecure",
-                             field="--udp")
         tr = UdpTransport(("", 0), (host, port), key=key)
     else:
-        tr = SerialTransport(a.serial, key=key)
+        tr = SerialTransport(a.serial, key=key, reconnect_s=getattr(a, "serial_reconnect_s", 2.0))
     if a.motion and Path(a.motion).suffix == ".csv":
         motion = Motion.from_session(a.motion)
     else:
@@ -36,6 +33,7 @@ def console_main(a) -> int:
 
     con = VirtualConsole(tr, profile, motion, hand=HandModel() if a.hand else None, record=a.record,
                          sensor_noise_N=a.sensor_noise_N, sensor_offset_N=a.sensor_offset_N, overwrite=a.overwrite)
+    print(f"console: {a.udp or a.serial}, {words}", file=sys.stderr, flush=True)
     log = con.run(a.duration_s)
     rtt = np.array(log.rtt_s) * 1e6
     msg = "console: " + log.summary()
@@ -43,6 +41,9 @@ def console_main(a) -> int:
         msg += f"; round trip p50 {np.percentile(rtt, 50):.0f} us, p99 {np.percentile(rtt, 99):.0f} us, max {rtt.max():.0f} us"
     print(msg, file=sys.stderr)
     tr.close()
+    if log.link_lost:
+        print(f"console: error: {log.link_lost}; the coil was ramped to 0", file=sys.stderr)
+        return 1
     if log.host_lost:
         print("console: error: lost the host (no valid FORCE frame at the end of the run); the coil was ramped to 0",
               file=sys.stderr)

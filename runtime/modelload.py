@@ -8,7 +8,7 @@ given (required with ``require_signature``), then builds the CalibratedModel; an
 
 Signatures: ``signature`` = {"alg": "hmac-sha256", "key_id": ..., "value": hex} over the canonical JSON
 (core/hashing.py: sorted keys, no spaces) of the document without ``signature`` and ``content_sha256``, keyed
-with the model sub-key of the local key file (hardware/keys.py). ``content_sha256`` stays a checksum against
+with the model sub-key of the local key file (link/keys.py). ``content_sha256`` stays a checksum against
 accidents: anyone can recompute it, so it proves nothing about who wrote the file.
 """
 
@@ -22,7 +22,7 @@ from vascsim.core.errors import InputError
 from vascsim.core.hashing import HASH_KEY, canonical_json
 from vascsim.core.jsonio import read_json_sha256, seal, write_json
 from vascsim.core.modelfile import CalibratedModel
-from vascsim.hardware.keys import MODEL_LABEL, subkey
+from vascsim.link.keys import MODEL_LABEL, subkey
 from vascsim.runtime.haptics import validate_haptic
 
 SIG_KEY = "signature"

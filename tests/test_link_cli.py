@@ -11,7 +11,7 @@ import pytest
 from vascsim.core.errors import InputError
 from vascsim.core.modelfile import CalibratedModel
 from vascsim.core.params import Params
-from vascsim.hardware.transport import UdpTransport, parse_hostport
+from vascsim.link.transport import UdpTransport, parse_hostport
 
 
 def _run(*args, timeout=60):
@@ -47,7 +47,7 @@ def test_ipv6_loopback_link_works():
         a = UdpTransport(("::1", 0))
     except InputError:
         pytest.skip("no IPv6 loopback here")
-    from vascsim.hardware.protocol import State
+    from vascsim.link.protocol import State
     b = UdpTransport(("", 0), a.address)
     b.send(State(1, 2, 3, 4, 5))
     got = a.recv(0.5)
@@ -65,10 +65,10 @@ def test_serve_bad_addresses_one_line_exit_2(model_path):
     busy.close()
     _one_line_exit_2(_run(*common, "--udp", "no-such-host.invalid:5000"), "cannot resolve")
     _one_line_exit_2(_run(*common, "--udp", "192.0.2.1:5000", "--insecure"), "not an address of this machine")
-    _one_line_exit_2(_run(*common, "--udp", "[::]:0"), "--insecure")       # all interfaces: needs a key
     _one_line_exit_2(_run(*common, "--udp", "::1:5000"), "brackets")
-    r = _run(*common, "--udp", "[::]:0", "--insecure")
+    r = _run(*common, "--udp", "[::]:0")                                  # all interfaces: keyed by default
     assert r.returncode in (0, 2) and "Traceback" not in r.stderr        # 2 only where IPv6 is off
+    assert r.returncode == 2 or "keyed (key" in r.stderr
 
 
 def test_record_refuses_to_overwrite(model_path, tmp_path):
@@ -95,7 +95,7 @@ def test_console_exits_non_zero_when_it_lost_its_host():
 def test_served_recording_has_physical_and_rendered_force(paper_vessel, tmp_path):
     from vascsim.core.session import read_session
     from vascsim.hardware.console import Motion, VirtualConsole
-    from vascsim.hardware.profile import ConsoleProfile
+    from vascsim.link.profile import ConsoleProfile
     from vascsim.runtime.evaluator import Evaluator
     from vascsim.runtime.server import Server
 
@@ -106,7 +106,8 @@ def test_served_recording_has_physical_and_rendered_force(paper_vessel, tmp_path
     th = threading.Thread(target=srv.serve, kwargs={"duration_s": 5, "status_interval_s": 0, "stop": stop})
     th.start()
     tr = UdpTransport(("127.0.0.1", 0), host.address)
-    con = VirtualConsole(tr, ConsoleProfile(), Motion("push", 0.5, speed_m_s=0.02), record=str(tmp_path / "con.csv"),
+    con = VirtualConsole(tr, ConsoleProfile(), Motion("push", 0.5, speed_m_s=0.02), max_force_age_s=0.05,
+                         record=str(tmp_path / "con.csv"),
                          sensor_noise_N=0.002)
     log = con.run(0.5)
     stop.set()

@@ -12,9 +12,9 @@ from vascsim.core.errors import InputError
 from vascsim.core.hashing import HASH_KEY, content_hash
 from vascsim.core.modelfile import CalibratedModel
 from vascsim.core.params import Params
-from vascsim.hardware.keys import load_key, write_new_key
-from vascsim.hardware.profile import ConsoleProfile
-from vascsim.hardware.protocol import CLUTCH, State
+from vascsim.link.keys import load_key, write_new_key
+from vascsim.link.profile import ConsoleProfile
+from vascsim.link.protocol import CLUTCH, State
 from vascsim.runtime.modelload import load_model, sign_model_file
 from vascsim.runtime.server import Server
 
@@ -44,9 +44,10 @@ def model_file(paper_vessel, tmp_path):
 
 
 def _drive(srv, n=3000, count=40000, k0=0):
-    """n frames at 1 kHz at this encoder count (40000: beyond the route's end, the end stop pushes hard)."""
+    """n frames at 1 kHz (console stamps and host clock) at this encoder count (40000: beyond the route's end,
+    the end stop pushes hard)."""
     for k in range(k0, k0 + n):
-        srv.handle(State(CLUTCH, k & 0xFFFF, k * 1000, count, 0), None, time.perf_counter())
+        srv.handle(State(CLUTCH, k & 0xFFFF, k * 1000, count, 0), None, k * 1e-3)
     return [m.force_N for m in srv.tr.sent]
 
 

@@ -201,8 +201,8 @@ class _Sink:
 
 
 def test_serve_recording_model_hash_swaps_and_faults(paper_vessel, tmp_path):
-    from vascsim.hardware.profile import ConsoleProfile
-    from vascsim.hardware.protocol import CLUTCH, State
+    from vascsim.link.profile import ConsoleProfile
+    from vascsim.link.protocol import CLUTCH, State
     from vascsim.runtime.modelload import load_model
     from vascsim.runtime.server import Server
 
@@ -260,8 +260,8 @@ _SERVE_FULL_DISK = textwrap.dedent("""
 
 def test_serve_exit_code_says_the_recording_failed(paper_vessel, tmp_path):
     from vascsim.hardware.console import Motion, VirtualConsole
-    from vascsim.hardware.profile import ConsoleProfile
-    from vascsim.hardware.transport import UdpTransport
+    from vascsim.link.profile import ConsoleProfile
+    from vascsim.link.transport import UdpTransport
 
     mp = tmp_path / "m.json"
     CalibratedModel(paper_vessel, Params(), "paper").save(mp)
@@ -290,8 +290,8 @@ def test_serve_exit_code_says_the_recording_failed(paper_vessel, tmp_path):
 def test_console_recording_failure_keeps_the_run_and_is_reported(paper_vessel, tmp_path, monkeypatch):
     import vascsim.core.session as sess
     from vascsim.hardware.console import Motion, VirtualConsole
-    from vascsim.hardware.profile import ConsoleProfile
-    from vascsim.hardware.transport import UdpTransport
+    from vascsim.link.profile import ConsoleProfile
+    from vascsim.link.transport import UdpTransport
     from vascsim.runtime.server import Server
 
     host = UdpTransport(("127.0.0.1", 0))

@@ -10,17 +10,24 @@ from vascsim.core.errors import InputError
 from vascsim.core.modelfile import CalibratedModel
 from vascsim.core.params import Params
 from vascsim.hardware.console import Motion, VirtualConsole
-from vascsim.hardware.profile import ConsoleProfile
-from vascsim.hardware.protocol import CLUTCH, FORCE_FAULT, Force, State, encode
-from vascsim.hardware.transport import UdpTransport
+from vascsim.link.profile import ConsoleProfile
+from vascsim.link.protocol import CLUTCH, FORCE_FAULT, Force, State, encode
+from vascsim.link.transport import UdpTransport
 from vascsim.runtime.evaluator import Evaluator
 from vascsim.runtime.server import Server
 
 
 def test_runtime_and_hardware_import_lean():
     code = ("import sys, vascsim.runtime.server, vascsim.runtime.cli, vascsim.hardware.console, "
-            "vascsim.hardware.cli; heavy = [m for m in ('warp', 'jax', 'torch', 'trimesh', 'rerun', 'scipy') "
+            "vascsim.hardware.cli, vascsim.link.protocol, vascsim.link.transport, vascsim.link.keys, "
+            "vascsim.link.profile, vascsim.link.session; heavy = [m for m in ('warp', 'jax', 'torch', 'trimesh', 'rerun', 'scipy') "
             "if m in sys.modules]; print(heavy)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+    # the link, shared by both ends, sits below them: it imports neither (nor anything heavy)
+    code = ("import sys, vascsim.link.protocol, vascsim.link.transport, vascsim.link.keys, vascsim.link.profile, "
+            "vascsim.link.session; print([m for m in sys.modules if m.split('.')[0] in ('warp', 'jax', 'torch', "
+            "'trimesh', 'rerun', 'scipy') or m.startswith(('vascsim.hardware', 'vascsim.runtime'))])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 
@@ -52,7 +59,8 @@ def test_served_force_at_gain_1_is_the_physical_force(paper_vessel, tmp_path):
     srv = Server(model, host, ConsoleProfile(), gain=1.0, record=str(tmp_path / "served.csv"))
     th, stop = _serve_in_thread(srv, 5.0)
     tr = UdpTransport(("127.0.0.1", 0), host.address)
-    con = VirtualConsole(tr, ConsoleProfile(), Motion("push", 1.0, speed_m_s=0.02))
+    # a generous answer age: server and console share one interpreter here (its lock, not the link, delays them)
+    con = VirtualConsole(tr, ConsoleProfile(), Motion("push", 1.0, speed_m_s=0.02), max_force_age_s=0.05)
     log = con.run(1.0)
     stop.set()
     th.join()
@@ -128,12 +136,14 @@ def test_model_swap_between_frames(paper_vessel):
             self.sent.append(msg)
     srv.tr = Sink()
     srv.handle(State(CLUTCH, 0, 0, 2000, 0), None, 0.0)
+    srv.handle(State(CLUTCH, 1, 1000, 2000, 0), None, 1e-3)   # the force starts at 0 N, then slews (host clock)
     srv.request_swap(m2)
-    srv.handle(State(CLUTCH, 1, 1000, 2000, 0), None, 0.0)
+    srv.handle(State(CLUTCH, 2, 2000, 2000, 0), None, 2e-3)
     host.close()
     d = ConsoleProfile().depth_m(2000)
-    assert Sink.sent[0].force_N == pytest.approx(Evaluator(m1).evaluate(d, 0.0, 0.0)[3], rel=1e-6)
-    assert Sink.sent[1].force_N == pytest.approx(Evaluator(m2).evaluate(d, 0.0, 0.0)[3], rel=1e-6)
+    assert Sink.sent[0].force_N == 0.0
+    assert Sink.sent[1].force_N == pytest.approx(Evaluator(m1).evaluate(d, 0.0, 0.0)[3], rel=1e-6)
+    assert Sink.sent[2].force_N == pytest.approx(Evaluator(m2).evaluate(d, 0.0, 0.0)[3], rel=1e-6)
     assert srv.stats.swaps == 1
 
 

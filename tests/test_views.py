@@ -63,8 +63,8 @@ def test_live_view_streams_from_outside_the_loop(tmp_path, paper_vessel):
 
     from vascsim.core.modelfile import CalibratedModel
     from vascsim.core.params import Params
-    from vascsim.hardware.profile import ConsoleProfile
-    from vascsim.hardware.protocol import CLUTCH, State
+    from vascsim.link.profile import ConsoleProfile
+    from vascsim.link.protocol import CLUTCH, State
     from vascsim.runtime.server import Server
     from vascsim.views.rerun_views import LiveView
 
