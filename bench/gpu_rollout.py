@@ -578,6 +578,40 @@ def main():
         res["gauss_newton"] = gn
     else:
         res["skipped"].append("gauss-newton: this checkout has no fused Gauss-Newton kernel")
+    # 3b) the product's fit on this device against the CPU
+    if cuda or a.quick:
+        dm = part("device match", 60 if cuda else 1, lambda: device_match(device, *((10, 2000) if cuda and not a.quick else (2, 200))))
+        if dm:
+            res["device_match"] = dm
+            print(f"calibrate on {device} vs cpu: estimates within {dm['estimate_rel_diff_max']:.1e} relative "
+                  f"({dm['wall_s_cpu']:.1f} s cpu, {dm[f'wall_s_{device}']:.1f} s {device})", flush=True)
+    # 3) independent calibrations
+    Kc, ci = (1024, 10) if cuda and not a.quick else (4, 2)
+    cal = part("calibrations", 90 if cuda else 1, lambda: calibrations(device, Kc, ci, max(T, 1024)))
+    if cal:
+        res["calibrations"] = cal
+        print(f"{Kc} calibrations of {ci} insertions ({cal['parameters_each']} parameters each): "
+              f"{cal['wall_s']:.1f} s, {cal['converged']} converged", flush=True)
+    # 4) the PyTorch peer (paper mode, the largest size of the grid that torch fits; compile last)
+    if torch is not None:
+        peer = []
+        Bt = 131072 if cuda and not a.quick else 256
+        for n_seg in (30, 300):
+            r = part(f"torch peer N={n_seg}", 45 if cuda else 1,
+                     lambda: torch_peer(device, n_seg, Bt, T, cuda and not a.no_compile, res["rows"], corr_row))
+            if r:
+                peer.append(r)
+                print("torch peer", json.dumps({k: (round(x, 6) if isinstance(x, float) else x)
+                                                 for k, x in r.items()}), flush=True)
+        res["torch_peer"] = peer
+    # 2) K parameter sets at once against one set over the same steps
+    Kp, ins = (1024, 10) if cuda and not a.quick else (16, 10)
+    ms = part("K parameter sets", 20 if cuda else 1, lambda: multi_sets(device, Kp, ins, T, corr_row))
+    if ms:
+        res["multi_sets"] = ms
+        print(f"K={Kp} parameter sets x {ins} insertions: gradient {ms['all_sets_gradient_s'] * 1e3:.2f} ms, "
+              f"one set over the same steps {ms['one_set_same_steps_gradient_s'] * 1e3:.2f} ms "
+              f"({ms['ratio']:.2f}x)", flush=True)
     # 1b) steps per thread (chunk), 30 segments, paper mode, at the first size: informs default_chunk
     def chunk_sweep():
         B = sizes[0]
@@ -603,40 +637,6 @@ def main():
         res["chunk_sweep"] = cs
         print("steps per thread:", ", ".join(f"{r['chunk']}: {r['forward_kernel_s'] * 1e3:.3f} / {r['loss_grad_s'] * 1e3:.3f} ms"
                                             for r in cs["rows"]), flush=True)
-    # 2) K parameter sets at once against one set over the same steps
-    Kp, ins = (1024, 10) if cuda and not a.quick else (16, 10)
-    ms = part("K parameter sets", 20 if cuda else 1, lambda: multi_sets(device, Kp, ins, T, corr_row))
-    if ms:
-        res["multi_sets"] = ms
-        print(f"K={Kp} parameter sets x {ins} insertions: gradient {ms['all_sets_gradient_s'] * 1e3:.2f} ms, "
-              f"one set over the same steps {ms['one_set_same_steps_gradient_s'] * 1e3:.2f} ms "
-              f"({ms['ratio']:.2f}x)", flush=True)
-    # 3) independent calibrations
-    Kc, ci = (1024, 10) if cuda and not a.quick else (4, 2)
-    cal = part("calibrations", 90 if cuda else 1, lambda: calibrations(device, Kc, ci, max(T, 1024)))
-    if cal:
-        res["calibrations"] = cal
-        print(f"{Kc} calibrations of {ci} insertions ({cal['parameters_each']} parameters each): "
-              f"{cal['wall_s']:.1f} s, {cal['converged']} converged", flush=True)
-    # 3b) the product's fit on this device against the CPU
-    if cuda or a.quick:
-        dm = part("device match", 60 if cuda else 1, lambda: device_match(device, *((10, 2000) if cuda and not a.quick else (2, 200))))
-        if dm:
-            res["device_match"] = dm
-            print(f"calibrate on {device} vs cpu: estimates within {dm['estimate_rel_diff_max']:.1e} relative "
-                  f"({dm['wall_s_cpu']:.1f} s cpu, {dm[f'wall_s_{device}']:.1f} s {device})", flush=True)
-    # 4) the PyTorch peer (paper mode, the largest size of the grid that torch fits; compile last)
-    if torch is not None:
-        peer = []
-        Bt = 131072 if cuda and not a.quick else 256
-        for n_seg in (30, 300):
-            r = part(f"torch peer N={n_seg}", 150 if cuda else 1,
-                     lambda: torch_peer(device, n_seg, Bt, T, cuda and not a.no_compile, res["rows"], corr_row))
-            if r:
-                peer.append(r)
-                print("torch peer", json.dumps({k: (round(x, 6) if isinstance(x, float) else x)
-                                                 for k, x in r.items()}), flush=True)
-        res["torch_peer"] = peer
     # float32 against float64 (the smoke test's figure): the largest error seen by the grid checks
     f_err = [r["check_forward_f32_vs_f64"] for r in res["rows"]]
     res["float32_vs_float64"] = {"max_abs_error_over_max": max(f_err) if f_err else None}
