@@ -414,6 +414,31 @@ def _curvature(pts: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.gradient(t, s, axis=0), axis=1)
 
 
+CURVATURE_SCALE = 0.5   # the curvature's smoothing width, in lumen radii (docs/geometry.md, "Curvature")
+
+
+def _route_frames(pts: np.ndarray, s: np.ndarray, bslicer, reach: float, r_typ: float):
+    """Bishop frames and curvatures (1/m) of the route ``pts`` (M, 3).
+
+    The route is a smoothing spline, which may wander from the true centreline by up to its tolerance in
+    waves a few radii long (100 um over 17 mm on a 3 mm tube: 14 1/m of false curvature); the centroids of
+    its (branch-cut) cross-sections lie on the centreline to a few um. So the curvature is that of the
+    centroids (where a section is not a clean loop around the point, e.g. in a branch zone, the centroid's
+    offset from the route is interpolated from the nearest clean ones), after a Gaussian of CURVATURE_SCALE
+    lumen radii in arc length (``core.frames.bishop_frames`` with ``smooth_m``)."""
+    t = _tangents(pts)
+    off = np.full(pts.shape, np.nan)
+    off[0] = off[-1] = 0.0
+    for k in range(1, len(pts) - 1):
+        sec = bslicer.section(pts[k], t[k], reach)
+        if sec.valid and np.linalg.norm(sec.centroid_m - pts[k]) < 0.3 * math.sqrt(sec.area_m2 / math.pi):
+            off[k] = sec.centroid_m - pts[k]
+    ok = np.isfinite(off[:, 0])
+    for j in range(3):
+        off[~ok, j] = np.interp(s[~ok], s[ok], off[ok, j])
+    return bishop_frames(pts, s, smooth_m=CURVATURE_SCALE * r_typ, curve_m=pts + off)
+
+
 def _limit_curvature(pts: np.ndarray, radius_m: np.ndarray, spacing: float, max_ratio: float = 1.0,
                      iterations: int = 300) -> tuple[np.ndarray, int]:
     """Smooth locally (Laplacian, ends fixed) where curvature * lumen radius exceeds ``max_ratio``.
@@ -541,7 +566,7 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
         segment_count = max(2, int(round(length / segment_length_m)))
     if segment_count is None or segment_count < 2:
         raise InputError(f"need at least 2 segments, got {segment_count}", field="--segments")
-    t, n, bn, k1, k2 = bishop_frames(pts, s)
+    t, n, bn, k1, k2 = _route_frames(pts, s, bslicer, reach, r_typ)
     # cross-sections at sub-samples of each segment (midpoint rule for the mean area)
     edges = np.linspace(0.0, length, segment_count + 1)
     seg_len = length / segment_count

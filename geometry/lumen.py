@@ -254,32 +254,98 @@ class Lumen:
         return tree
 
     # ---- exact distances ----------------------------------------------------------------------------
-    def wall_distance(self, pts: np.ndarray, k: int = 8) -> np.ndarray:
-        """Distance (m) from each point to the mesh triangles, positive inside the lumen."""
+    def unsigned_wall_distance(self, pts: np.ndarray) -> np.ndarray:
+        """Exact distance (m) from each point (n, 3) to the nearest mesh triangle (the caps not counted).
+
+        An upper bound U comes from the triangles of the nearest surface samples; every triangle whose
+        bounding sphere comes within U of the point is then measured exactly, so the minimum is exact."""
         pts = np.atleast_2d(np.asarray(pts, dtype=np.float64))
-        _, nn = self._tri_tree.query(pts, k=k)
-        cand = self._tri_of_sample[nn]                           # (n, k)
-        best = np.full(len(pts), np.inf)
-        sign = np.ones(len(pts))
-        fn = _face_normals(self.v, self.f)
-        for j in range(cand.shape[1]):
-            t = self.f[cand[:, j]]
-            c = closest_on_triangles(pts, self.v[t[:, 0]], self.v[t[:, 1]], self.v[t[:, 2]])
-            d = np.linalg.norm(pts - c, axis=1)
-            s = np.where(((pts - c) * fn[cand[:, j]]).sum(1) <= 0, 1.0, -1.0)
-            better = d < best - 1e-15
-            best = np.where(better, d, best)
-            sign = np.where(better, s, sign)
-        return best * sign * self.orientation
+        if not hasattr(self, "_tri_centre"):
+            tri = self.v[self.f]
+            self._tri_centre = tri.mean(axis=1)
+            self._tri_extent = np.linalg.norm(tri - self._tri_centre[:, None, :], axis=2).max(axis=1) * (1 + 1e-9)
+            self._centre_tree = cKDTree(self._tri_centre)
+        _, nn = self._tri_tree.query(pts, k=min(8, len(self._tri_of_sample)))
+        nn = np.atleast_2d(nn)
+        upper = np.full(len(pts), np.inf)
+        for j in range(nn.shape[1]):
+            upper = np.minimum(upper, self._tri_distance(pts, self._tri_of_sample[nn[:, j]]))
+        e_max = float(self._tri_extent.max())
+        best = upper.copy()
+        for i, cand in enumerate(self._centre_tree.query_ball_point(pts, upper + e_max)):
+            cand = np.asarray(cand, dtype=np.int64)
+            if len(cand) == 0:
+                continue
+            lb = np.linalg.norm(self._tri_centre[cand] - pts[i], axis=1) - self._tri_extent[cand]
+            cand = cand[lb <= upper[i]]
+            if len(cand):
+                best[i] = min(best[i], float(self._tri_distance(np.repeat(pts[i:i + 1], len(cand), 0), cand).min()))
+        return best
+
+    def _tri_distance(self, pts: np.ndarray, tri_ids: np.ndarray) -> np.ndarray:
+        t = self.f[tri_ids]
+        c = closest_on_triangles(pts, self.v[t[:, 0]], self.v[t[:, 1]], self.v[t[:, 2]])
+        return np.linalg.norm(pts - c, axis=1)
+
+    def winding_number(self, pts: np.ndarray, chunk: int = 64) -> np.ndarray:
+        """Generalized winding number (n,) of the surface closed by a fan over each opening (Jacobson et al.
+        2013: the sum of the triangles' signed solid angles / 4 pi, Van Oosterom-Strackee): about +1 inside
+        an outward-wound surface, -1 inside an inward-wound one, 0 outside. A folded or noisy triangle changes
+        it only by its own solid angle, so far from the wall it stays near an integer."""
+        pts = np.atleast_2d(np.asarray(pts, dtype=np.float64))
+        if not hasattr(self, "_closed_tris"):
+            self._closed_tris = self._closed_surface()
+        tri = self._closed_tris
+        out = np.empty(len(pts))
+        for i in range(0, len(pts), chunk):
+            p = pts[i:i + chunk]
+            a, b, c = (tri[None, :, j, :] - p[:, None, :] for j in range(3))
+            la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
+            num = np.einsum("pfi,pfi->pf", a, np.cross(b, c))
+            den = la * lb * lc + np.einsum("pfi,pfi->pf", a, b) * lc + np.einsum("pfi,pfi->pf", b, c) * la \
+                + np.einsum("pfi,pfi->pf", c, a) * lb
+            out[i:i + chunk] = 2.0 * np.arctan2(num, den).sum(axis=1) / (4.0 * math.pi)
+        return out
+
+    def _closed_surface(self) -> np.ndarray:
+        """Triangles (F', 3, 3) of the mesh plus a fan over each boundary loop, wound like the mesh (each
+        boundary edge a -> b of a face gets the cap triangle b -> a -> the loop's centroid)."""
+        f = self.f
+        directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+        key = np.sort(directed, axis=1)
+        _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        bnd = directed[cnt[inv.ravel()] == 1]
+        tris = [self.v[f]]
+        if len(bnd):
+            from scipy.sparse.csgraph import connected_components
+
+            n = len(self.v)
+            g = coo_matrix((np.ones(len(bnd)), (bnd[:, 0], bnd[:, 1])), shape=(n, n))
+            _, lab = connected_components(g, directed=False)
+            for comp in np.unique(lab[bnd[:, 0]]):
+                e = bnd[lab[bnd[:, 0]] == comp]
+                c = self.v[np.unique(e)].mean(axis=0)
+                tris.append(np.stack([self.v[e[:, 1]], self.v[e[:, 0]], np.broadcast_to(c, (len(e), 3))], axis=1))
+        return np.concatenate(tris)
+
+    def wall_distance(self, pts: np.ndarray, k: int = 8) -> np.ndarray:
+        """Distance (m) from each point to the mesh triangles, positive inside the lumen.
+
+        The distance is exact (``unsigned_wall_distance``); the side comes from the winding number of the
+        capped surface (inside where |w| > 1/2), not from the nearest triangle's normal, which a folded or
+        noisy triangle turns the wrong way. ``k`` is kept for compatibility."""
+        pts = np.atleast_2d(np.asarray(pts, dtype=np.float64))
+        d = self.unsigned_wall_distance(pts)
+        inside = np.abs(self.winding_number(pts)) > 0.5
+        return np.where(inside, d, -d)
 
     orientation = 1.0   # -1 when the mesh normals point inward (set by ``orient``)
 
     def orient(self) -> bool:
-        """Check the normals' direction against the deepest voxels; True if they point inward."""
+        """Check the normals' direction at the deepest voxels (the sign of the winding number there); True if
+        they point inward."""
         deep = self.vox[np.argsort(self.dist[tuple(self.vox.T)])[-20:]]
-        self.orientation = 1.0
-        d = self.wall_distance(self.voxel_centre(deep))
-        inward = bool(np.mean(d < 0) > 0.5)
+        inward = bool(np.mean(self.winding_number(self.voxel_centre(deep))) < 0)
         self.orientation = -1.0 if inward else 1.0
         return inward
 
