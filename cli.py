@@ -56,13 +56,19 @@ def cmd_vessel_build(a):
 
     n = a.segments if a.segment_length_m is None else None
     if is_vmtk_centreline(a.mesh) if Path(a.mesh).is_file() else False:
-        model = vessel_from_centreline(a.mesh, units=a.units, segment_count=n, segment_length_m=a.segment_length_m)
+        model = vessel_from_centreline(a.mesh, units=a.units, segment_count=n, segment_length_m=a.segment_length_m,
+                                       start=a.from_, end=a.to, surface=getattr(a, "surface", None))
+    elif getattr(a, "surface", None):
+        raise InputError("--surface goes with a centreline file (.vtp/.vtk with MaximumInscribedSphereRadius); "
+                         "this input is itself a surface", file=a.mesh, field="--surface")
     else:
         model = build_vessel(a.mesh, units=a.units, segment_count=n, segment_length_m=a.segment_length_m,
                              start=a.from_, end=a.to)
     model.save(a.output)
     for r in model.build.get("repairs", []):
         _say(f"note: {r}")
+    if model.build.get("radius_convention"):
+        _say(f"radius convention: {model.build['radius_convention']}")
     chk = model.build.get("lumen_check")
     if chk:
         _say(f"centreline at least {chk['min_wall_distance_m'] * 1e3:.2f} mm inside the wall; radius of curvature "
@@ -466,6 +472,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--segment-length-m", type=float, default=None, help="segment length in metres instead")
     b.add_argument("--from", dest="from_", type=int, help="start opening index (see `vessel openings`)")
     b.add_argument("--to", type=int, help="end opening index")
+    b.add_argument("--surface", help="for a centreline file: the vessel's surface mesh (default: a mesh beside it "
+                                     "with the same stem); the vessel is then built from the surface")
     b.add_argument("-o", "--output", required=True, help="vessel.json to write")
     b.set_defaults(func=cmd_vessel_build, _segments_default=30)
     i = vs.add_parser("info", help="segment table of a vessel.json")

@@ -414,7 +414,8 @@ def _curvature(pts: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.gradient(t, s, axis=0), axis=1)
 
 
-CURVATURE_SCALE = 0.5   # the curvature's smoothing width, in lumen radii (docs/geometry.md, "Curvature")
+CURVATURE_SCALE = 1.0   # the curvature's smoothing width, in lumen radii (docs/geometry.md, "Curvature")
+CENTROID_OFFSET = 0.1   # a section centroid corrects the route's curvature only within this many radii of it
 
 
 def _route_frames(pts: np.ndarray, s: np.ndarray, bslicer, reach: float, r_typ: float):
@@ -423,15 +424,18 @@ def _route_frames(pts: np.ndarray, s: np.ndarray, bslicer, reach: float, r_typ: 
     The route is a smoothing spline, which may wander from the true centreline by up to its tolerance in
     waves a few radii long (100 um over 17 mm on a 3 mm tube: 14 1/m of false curvature); the centroids of
     its (branch-cut) cross-sections lie on the centreline to a few um. So the curvature is that of the
-    centroids (where a section is not a clean loop around the point, e.g. in a branch zone, the centroid's
-    offset from the route is interpolated from the nearest clean ones), after a Gaussian of CURVATURE_SCALE
-    lumen radii in arc length (``core.frames.bishop_frames`` with ``smooth_m``)."""
+    centroids, after a Gaussian of CURVATURE_SCALE lumen radii in arc length (``core.frames.bishop_frames``
+    with ``smooth_m``). Where a section is not a clean loop around the point (a branch zone) or its centroid
+    is more than CENTROID_OFFSET radii off the route (a tight bend the curvature limit has eased on purpose:
+    there the curvature must be the route's own), the offset is interpolated from the nearest clean ones."""
     t = _tangents(pts)
     off = np.full(pts.shape, np.nan)
     off[0] = off[-1] = 0.0
-    for k in range(1, len(pts) - 1):
+    # the offsets vary over radii, not samples: a section every half radius is enough (sigma is one radius)
+    every = max(1, int(0.5 * r_typ / max(float(s[-1]) / max(len(pts) - 1, 1), 1e-12)))
+    for k in range(1, len(pts) - 1, every):
         sec = bslicer.section(pts[k], t[k], reach)
-        if sec.valid and np.linalg.norm(sec.centroid_m - pts[k]) < 0.3 * math.sqrt(sec.area_m2 / math.pi):
+        if sec.valid and np.linalg.norm(sec.centroid_m - pts[k]) < CENTROID_OFFSET * math.sqrt(sec.area_m2 / math.pi):
             off[k] = sec.centroid_m - pts[k]
     ok = np.isfinite(off[:, 0])
     for j in range(3):
@@ -603,6 +607,7 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
              "from_opening": a.index, "to_opening": None if b is None else b.index,
              "samples_per_segment": sub, "refine_iterations": refine_iterations,
              "repairs": loaded.repairs, "method": method, "unclosed_sections": unclosed,
+             "radius_convention": "branch_cut_section_area", "curvature_smoothing_m": CURVATURE_SCALE * r_typ,
              "branch_cut_sections": {"count": int(clipped.sum()), "depth_ranges_m": _runs(q, clipped)}}
     route = None
     if lumen is not None:

@@ -125,6 +125,7 @@ class Lumen:
             cap_sets.append(ix)
         filled = ndimage.binary_fill_holes(grid_wall | cap_mask)
         self.inside = filled & ~grid_wall & ~cap_mask
+        self.outside = ~filled
         # distance to the wall; the caps are not wall (voxels beyond them count as open). This is the Euclidean
         # distance transform of (inside | caps), computed only where needed: the nearest background voxel of
         # an inside voxel is one next to the foreground (a k-d tree over those is faster on sparse grids)
@@ -331,12 +332,22 @@ class Lumen:
     def wall_distance(self, pts: np.ndarray, k: int = 8) -> np.ndarray:
         """Distance (m) from each point to the mesh triangles, positive inside the lumen.
 
-        The distance is exact (``unsigned_wall_distance``); the side comes from the winding number of the
-        capped surface (inside where |w| > 1/2), not from the nearest triangle's normal, which a folded or
-        noisy triangle turns the wrong way. ``k`` is kept for compatibility."""
+        The distance is exact (``unsigned_wall_distance``); the side comes from the filled voxel grid for
+        points more than 1.8 voxels from the wall and from the winding number of the capped surface (inside
+        where |w| > 1/2) for the others, never from the nearest triangle's normal, which a folded or noisy
+        triangle turns the wrong way. ``k`` is kept for compatibility."""
         pts = np.atleast_2d(np.asarray(pts, dtype=np.float64))
         d = self.unsigned_wall_distance(pts)
-        inside = np.abs(self.winding_number(pts)) > 0.5
+        # a point farther than a voxel diagonal from the wall lies in a voxel that holds no wall sample, so the
+        # filled grid decides (inside, or outside the filled region); the rest, near the wall or the caps,
+        # get the winding number
+        ix = self._index(pts)
+        in_box = np.all((pts >= self.origin) & (pts < self.origin + np.array(self.shape) * self.pitch), axis=1)
+        vin, vout = self.inside[tuple(ix.T)] & in_box, self.outside[tuple(ix.T)] | ~in_box
+        inside = vin.copy()
+        unsure = (d <= 1.8 * self.pitch) | ~(vin | vout)
+        if unsure.any():
+            inside[unsure] = np.abs(self.winding_number(pts[unsure])) > 0.5
         return np.where(inside, d, -d)
 
     orientation = 1.0   # -1 when the mesh normals point inward (set by ``orient``)
