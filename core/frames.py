@@ -6,7 +6,7 @@ curvature vector T' = k1 N + k2 B, and |T'| = sqrt(k1^2 + k2^2).
 
 Curvature is a second derivative: on a centreline traced from a mesh, differences between neighbouring
 samples read the tracing's wiggles (tens of um over a few mm already give tens of 1/m). With ``smooth_m``
-the tangent and the curvature vector come from derivative-of-Gaussian filters of width ``smooth_m`` in arc
+the curvature vector comes from derivative-of-Gaussian filters of width ``smooth_m`` in arc
 length (``smoothed_derivatives``), whose error on a circle of radius R is a factor exp(sigma^2 / 2R^2) and
 which blur a sudden change of curvature over about 2 sigma either side.
 """
@@ -83,15 +83,14 @@ def bishop_frames(points_m: np.ndarray, s_m: np.ndarray, smooth_m: float | None 
                   curve_m: np.ndarray | None = None):
     """Tangent, normal, binormal (M, 3 each) and Bishop curvatures k1, k2 (M,) in 1/m.
 
-    Without ``smooth_m``: central differences (exact for a finely sampled smooth curve). With ``smooth_m``
-    (m): the tangent and the curvature vector from the derivative-of-Gaussian filters of that width; the
-    curvature vector of ``curve_m`` (M, 3) instead when given (a better-located trace of the same centreline,
-    sample for sample, e.g. the centroids of its cross-sections), made perpendicular to the tangent."""
+    The tangent is the polyline's own (central differences), so cross-sections cut perpendicular to it are
+    those of the points. The curvature: without ``smooth_m``, central differences of the tangent (exact for a
+    finely sampled smooth curve); with ``smooth_m`` (m), the curvature vector of the derivative-of-Gaussian
+    filters of that width (``curvature_vectors``), of ``curve_m`` (M, 3) when given (a better-located trace of
+    the same centreline, sample for sample, e.g. the centroids of its cross-sections), made perpendicular to
+    the tangent and resolved on N and B."""
     p = np.asarray(points_m, dtype=np.float64)
-    if smooth_m is not None and len(p) > 3:
-        d = smoothed_derivatives(p, smooth_m)[0]
-    else:
-        d = np.gradient(p, s_m, axis=0, edge_order=2) if len(p) > 2 else np.gradient(p, s_m, axis=0)
+    d = np.gradient(p, s_m, axis=0, edge_order=2) if len(p) > 2 else np.gradient(p, s_m, axis=0)
     t = d / np.linalg.norm(d, axis=1, keepdims=True)
     m = len(t)
     n = np.zeros_like(t)

@@ -75,7 +75,9 @@ def load_mesh(path: str | Path, units: str | None = None) -> LoadedMesh:
         if units is not None and units != vol_units:
             pre.append(f"--units {units} ignored: the volume's spacing is in {vol_units}")
         units = vol_units
-        pre.append("surface of the label volume by marching cubes (Gaussian smoothing of 1 voxel)")
+        pre.append("surface of the label volume by marching cubes (Gaussian of 1 voxel, its curvature shift undone; "
+                   f"level {getattr(label_volume_surface, 'last_level', 0.5):.3f}, where it encloses the labelled "
+                   "voxels' volume)")
         mesh = trimesh.Trimesh(v, f, process=False)
     elif suf in VTK_SUFFIXES:
         v, f = vtk_surface(path)

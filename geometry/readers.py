@@ -130,8 +130,9 @@ def label_volume_surface(path, label: int | None = None, smooth_voxels: float = 
     NRRD unless they say otherwise), triangles (F, 3), and the unit.
 
     Voxels with value ``label`` (default: any non-zero) are the lumen. The mask is smoothed by a Gaussian of
-    ``smooth_voxels`` voxels and its 0.5 level surface taken by marching cubes; the vessel's ends are where
-    it meets the volume's faces (left open: the openings)."""
+    ``smooth_voxels`` voxels with its curvature shift undone (``subvoxel_field``), and the level surface that
+    encloses the labelled voxels' volume (``volume_level``, near 0.5) taken by marching cubes; the vessel's
+    ends are where it meets the volume's faces (left open: the openings)."""
     from scipy import ndimage
 
     fname = str(path)
@@ -169,17 +170,64 @@ def label_volume_surface(path, label: int | None = None, smooth_voxels: float = 
     mask = (data == label) if label is not None else (data != 0)
     if mask.sum() < 8:
         raise InputError("the label volume holds no vessel (fewer than 8 labelled voxels)", file=fname)
-    from skimage.measure import marching_cubes  # noqa: F401 (checked early for a clear message)
+    _need("skimage", "scikit-image", fname)
+    from skimage.measure import marching_cubes
 
-    f = ndimage.gaussian_filter(mask.astype(np.float64), smooth_voxels, mode="nearest") if smooth_voxels > 0 \
-        else mask.astype(np.float64)
-    verts, faces, _, _ = marching_cubes(f, 0.5)
+    f = subvoxel_field(mask, smooth_voxels)
+    level = volume_level(f, int(mask.sum())) if smooth_voxels > 0 else 0.5
+    verts, faces, _, _ = marching_cubes(f, level)
     v = verts @ affine[:3, :3].T + affine[:3, 3]
     if np.linalg.det(affine[:3, :3]) < 0:
         faces = faces[:, ::-1]
     if unit == "micron":
         v, unit = v * 1e-3, "mm"
+    label_volume_surface.last_level = level
     return v, faces.astype(np.int64), unit
+
+
+def subvoxel_field(mask: np.ndarray, sigma_voxels: float = 1.0) -> np.ndarray:
+    """A smooth field (same shape) whose 0.5 level is a sub-voxel estimate of a binary mask's boundary.
+
+    A Gaussian of ``sigma_voxels`` removes the voxel staircase but moves the 0.5 level of a curved boundary
+    inwards by about sigma^2 / 2R (3.6% of the radius for a 3 mm vessel in 0.8 mm voxels): the first-order
+    deconvolution g - (sigma^2 / 2) lap g (lap: the discrete Laplacian, in voxel units) undoes that shift
+    while the high spatial frequencies (the staircase, single flipped voxels) stay filtered."""
+    from scipy import ndimage
+
+    m = mask.astype(np.float64)
+    if sigma_voxels <= 0:
+        return m
+    g = ndimage.gaussian_filter(m, sigma_voxels, mode="nearest")
+    lap = sum(ndimage.correlate1d(g, [1.0, -2.0, 1.0], axis=a, mode="nearest") for a in range(g.ndim))
+    return g - 0.5 * sigma_voxels ** 2 * lap
+
+
+def volume_level(f: np.ndarray, voxels: int, lo: float = 0.3, hi: float = 0.7) -> float:
+    """The level c (within [lo, hi]) at which the region f > c holds ``voxels`` voxels of volume, counted with
+    sub-voxel partial volumes clip(1/2 + (f - c) / |grad f|, 0, 1): the labelled voxels' count is an unbiased
+    estimate of the lumen's volume, so the surface is placed where it encloses that volume (marching cubes
+    of a binary or smoothed mask at 0.5 encloses 1-6% less at 2-4 voxels of radius)."""
+    band = (f > 0.02) & (f < 0.98)
+    above = float(np.count_nonzero(f >= 0.98))
+    fb = f[band]
+    gr = np.linalg.norm(np.stack([x[band] for x in np.gradient(f)]), axis=0)
+    gr = np.maximum(gr, 1e-6)
+
+    def vol(c):
+        return above + float(np.clip(0.5 + (fb - c) / gr, 0.0, 1.0).sum())
+
+    if vol(lo) < voxels:
+        return lo
+    if vol(hi) > voxels:
+        return hi
+    a, b = lo, hi
+    for _ in range(40):
+        c = 0.5 * (a + b)
+        if vol(c) > voxels:
+            a = c
+        else:
+            b = c
+    return 0.5 * (a + b)
 
 
 CENTRELINE_SUFFIXES = ("_centerlines", "_centerline", "_centrelines", "_centreline", "_cl", "-centerlines",
