@@ -1,10 +1,16 @@
-"""Label volume (CTA segmentation) -> vessel: radius error against the exact truth as a function of voxel size.
+"""Label volume (CTA segmentation) -> vessel: radius error against the exact truth as a function of voxel size,
+and the stability of the branch-zone segments under flipped boundary voxels.
 
 Synthetic label volumes (voxel centres inside the exact surface are labelled) of a straight tube (radius
 3 mm) and of a Y bifurcation (parent 3 mm, daughters 2.4 and 1.8 mm at 30 and 40 degrees), saved as NIfTI
-and built through `vessel build` (marching cubes after a 1-voxel Gaussian, then the mesh pipeline). Errors
-are over the segments outside the end segments and, for the Y, outside one parent diameter of the carina.
-Writes bench/results/cta_voxel_size.json.
+and built through `vessel build` (readers.label_volume_surface: a 1-voxel Gaussian with its curvature shift
+undone, marching cubes at the level that encloses the labelled volume; then the mesh pipeline). Each case is
+voxelised on GRID_OFFSETS grids shifted by random sub-voxel amounts (where the grid falls on the rim changes
+a digitised radius by 1-2% at 0.8 mm: the bias is the mean over grids, the spread is reported). Errors are
+over the segments outside the end segments and, for the Y, outside one parent diameter of the carina.
+Flips: on the Y at FLIP_VOXELS_MM, FLIP_COUNTS random boundary voxels (labelled voxels with an unlabelled
+6-neighbour and vice versa) change label; the change of each carina-zone segment's radius from the unflipped
+build is reported (max over FLIP_SEEDS seeds). Writes bench/results/cta_voxel_size.json (about 2 minutes).
 """
 
 from __future__ import annotations
@@ -24,6 +30,10 @@ from vascsim.geometry.build import build_vessel, load_mesh  # noqa: E402
 from vascsim.geometry.synth import bifurcation_sdf, synth_bifurcation  # noqa: E402
 
 VOXELS_MM = (0.2, 0.3, 0.4, 0.6, 0.8)
+GRID_OFFSETS = 3
+FLIP_VOXELS_MM = (0.4, 0.8)
+FLIP_COUNTS = (200, 1000, 2000)
+FLIP_SEEDS = 2
 
 
 def _grid(lo, hi, h):
@@ -32,11 +42,11 @@ def _grid(lo, hi, h):
     return n, np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
 
 
-def tube_case(h_mm, d: Path):
+def tube_case(h_mm, d: Path, offset=(0.0, 0.0, 0.0)):
     import nibabel as nib
 
     h = h_mm * 1e-3
-    lo, hi = np.array([0.0, -6e-3, -6e-3]), np.array([40e-3, 6e-3, 6e-3])
+    lo, hi = np.array([0.0, -6e-3, -6e-3]) + np.asarray(offset) * h, np.array([40e-3, 6e-3, 6e-3])
     n, x = _grid(lo, hi, h)
     vol = ((x[:, 1] ** 2 + x[:, 2] ** 2) <= (3e-3) ** 2).reshape(tuple(n)).astype(np.uint8)
     aff = np.diag([h_mm, h_mm, h_mm, 1.0])
@@ -51,8 +61,10 @@ def tube_case(h_mm, d: Path):
             "route_length_truth_m": 40e-3}
 
 
-def y_case(h_mm, d: Path):
-    """A Y whose three branches run out through the volume's z faces (those faces are the openings)."""
+def y_volume(h_mm, d: Path, offset=(0.0, 0.0), flips: int = 0, seed: int = 0):
+    """The Y's label volume as NIfTI (path, SynthVessel): its three branches run out through the volume's z faces
+    (those faces are the openings); the x-y grid shifted by ``offset`` voxels; ``flips`` boundary voxels
+    flipped."""
     import nibabel as nib
 
     h = h_mm * 1e-3
@@ -62,15 +74,44 @@ def y_case(h_mm, d: Path):
     k = int(round((l0 + zt) / h))
     z = -l0 + np.arange(k + 1) * (l0 + zt) / k               # voxel centres on both end planes exactly
     xy_lo, xy_hi = -zt * np.tan(t2) - 4e-3, zt * np.tan(t1) + 4e-3
-    xs = np.arange(xy_lo, xy_hi, h)
-    ys = np.arange(-4e-3, 4e-3 + h / 2, h)
+    xs = np.arange(xy_lo, xy_hi, h) + offset[0] * h
+    ys = np.arange(-4e-3, 4e-3 + h / 2, h) + offset[1] * h
     X = np.stack(np.meshgrid(xs, ys, z, indexing="ij"), -1).reshape(-1, 3)
     f = bifurcation_sdf(X, 3e-3, (2.4e-3, 1.8e-3), (30.0, 40.0), (2 * l0, 2 * zt / np.cos(t1), 2 * zt / np.cos(t2)))
     vol = (f <= 0).reshape(len(xs), len(ys), len(z)).astype(np.uint8)
+    if flips:
+        vol = flip_boundary_voxels(vol, flips, seed)
     aff = np.diag([h_mm, h_mm, (l0 + zt) / k * 1e3, 1.0])
     aff[:3, 3] = np.array([xs[0], ys[0], z[0]]) * 1e3
-    p = d / f"y_{h_mm}.nii.gz"
+    p = d / f"y_{h_mm}_{flips}_{seed}.nii.gz"
     nib.save(nib.Nifti1Image(vol, aff), p)
+    return p, sv
+
+
+def boundary_voxels(vol: np.ndarray) -> np.ndarray:
+    """The label boundary: voxels with a 6-neighbour of the other label, off the volume's faces (bool mask)."""
+    from scipy import ndimage
+
+    m = vol > 0
+    st = ndimage.generate_binary_structure(3, 1)
+    edge = (m & ~ndimage.binary_erosion(m, st)) | (~m & ndimage.binary_dilation(m, st))
+    edge[[0, -1]] = edge[:, [0, -1]] = edge[:, :, [0, -1]] = False
+    return edge
+
+
+def flip_boundary_voxels(vol: np.ndarray, count: int, seed: int) -> np.ndarray:
+    """``count`` random voxels of the label boundary (a 6-neighbour of the other label; not on the volume's
+    faces, which hold the openings) change label."""
+    idx = np.argwhere(boundary_voxels(vol))
+    pick = idx[np.random.default_rng(seed).choice(len(idx), size=min(count, len(idx)), replace=False)]
+    out = vol.copy()
+    out[tuple(pick.T)] = 1 - out[tuple(pick.T)]
+    return out
+
+
+def y_case(h_mm, d: Path, offset=(0.0, 0.0), flips: int = 0, seed: int = 0):
+    """The Y built parent -> daughter 1: errors outside and inside the carina zone, and the radii."""
+    p, sv = y_volume(h_mm, d, offset, flips, seed)
     loaded = load_mesh(p)
     ids = {k: int(np.argmin([np.linalg.norm(o.centroid_m - c) for o in loaded.openings]))
            for k, c in sv.openings_m.items()}
@@ -84,24 +125,61 @@ def y_case(h_mm, d: Path):
             "max_abs_rel_err_outside_zone": float(np.abs(err[out]).max()),
             "max_abs_rel_err_inside_zone": float(np.abs(err[~out]).max()),
             "route_length_m": m.route_length_m, "route_length_truth_m": sv.route_length_m,
-            "min_wall_distance_m": m.build["lumen_check"]["min_wall_distance_m"]}
+            "min_wall_distance_m": m.build["lumen_check"]["min_wall_distance_m"],
+            "radius_m": m.segment_radius_m.tolist(), "zone": (~sv.outside_zone(30)).tolist()}
+
+
+def _summary(rows, key):
+    v = np.array([r[key] for r in rows])
+    return {"mean": float(v.mean()), "min": float(v.min()), "max": float(v.max())}
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out")
     a = ap.parse_args()
-    res = {"tube": [], "bifurcation": []}
+    res = {"grid_offsets": GRID_OFFSETS, "tube": [], "bifurcation": [], "flips": []}
+    rng = np.random.default_rng(1)
     with tempfile.TemporaryDirectory() as d:
         for h in VOXELS_MM:
-            t = tube_case(h, Path(d))
+            offs = [np.zeros(3)] + [rng.uniform(0, 1, 3) for _ in range(GRID_OFFSETS - 1)]
+            ts = [tube_case(h, Path(d), o) for o in offs]
+            ys = [y_case(h, Path(d), o[:2]) for o in offs]
+            t = {"voxel_mm": h, "grids": ts, "mean_rel_err": _summary(ts, "mean_rel_err"),
+                 "max_abs_rel_err": max(x["max_abs_rel_err"] for x in ts)}
+            y = {"voxel_mm": h, "grids": ys, "mean_rel_err_outside_zone": _summary(ys, "mean_rel_err_outside_zone"),
+                 "max_abs_rel_err_outside_zone": max(x["max_abs_rel_err_outside_zone"] for x in ys),
+                 "max_abs_rel_err_inside_zone": max(x["max_abs_rel_err_inside_zone"] for x in ys)}
             res["tube"].append(t)
-            print(f"tube  voxel {h:.1f} mm: radius {t['mean_rel_err']:+.2%} (max {t['max_abs_rel_err']:.2%}), "
-                  f"length {t['route_length_m'] * 1e3:.2f} / 40 mm")
-            y = y_case(h, Path(d))
             res["bifurcation"].append(y)
-            print(f"Y     voxel {h:.1f} mm: radius outside zone {y['mean_rel_err_outside_zone']:+.2%} "
-                  f"(max {y['max_abs_rel_err_outside_zone']:.2%}), inside max {y['max_abs_rel_err_inside_zone']:.1%}")
+            tm, ym = t["mean_rel_err"], y["mean_rel_err_outside_zone"]
+            print(f"tube  voxel {h:.1f} mm: radius {tm['mean']:+.2%} over {GRID_OFFSETS} grids "
+                  f"({tm['min']:+.2%} .. {tm['max']:+.2%}; max segment {t['max_abs_rel_err']:.2%})", flush=True)
+            print(f"Y     voxel {h:.1f} mm: radius outside zone {ym['mean']:+.2%} ({ym['min']:+.2%} .. {ym['max']:+.2%}; "
+                  f"max segment {y['max_abs_rel_err_outside_zone']:.2%}), inside max "
+                  f"{y['max_abs_rel_err_inside_zone']:.1%}", flush=True)
+        import nibabel as nib
+
+        for h in FLIP_VOXELS_MM:
+            nb = int(boundary_voxels(np.asarray(nib.load(y_volume(h, Path(d))[0]).dataobj)).sum())
+            base = y_case(h, Path(d))
+            r0, zone = np.array(base["radius_m"]), np.array(base["zone"])
+            for n in FLIP_COUNTS:
+                moves = []
+                for seed in range(FLIP_SEEDS):
+                    f = y_case(h, Path(d), flips=n, seed=seed)
+                    rel = np.array(f["radius_m"]) / r0 - 1
+                    moves.append({"seed": seed, "max_abs_zone_move": float(np.abs(rel[zone]).max()),
+                                  "max_abs_move_outside_zone": float(np.abs(rel[~zone][1:-1]).max()),
+                                  "zone_moves": rel[zone].tolist()})
+                row = {"voxel_mm": h, "flipped": n, "boundary_voxels": nb, "flipped_fraction": n / nb, "seeds": moves,
+                       "max_abs_zone_move": max(m["max_abs_zone_move"] for m in moves),
+                       "max_abs_move_outside_zone": max(m["max_abs_move_outside_zone"] for m in moves),
+                       "zone_segments": int(zone.sum())}
+                res["flips"].append(row)
+                print(f"Y     voxel {h:.1f} mm, {n} flipped boundary voxels ({n / nb:.0%} of {nb}): carina-zone segments move up to "
+                      f"{row['max_abs_zone_move']:.1%} ({row['zone_segments']} segments, {FLIP_SEEDS} seeds), others "
+                      f"{row['max_abs_move_outside_zone']:.1%}", flush=True)
     write("cta_voxel_size", res, a.out)
 
 
