@@ -117,6 +117,75 @@ def lengths(vsim, vmtk, vmtk_smoothed, exact_m=None) -> dict:
     return out
 
 
+WALL_DIRECTIONS = 72        # rays per section for the median wall distance
+WALL_SAMPLES = 8            # sections per segment
+WALL_JUDGE = 0.10           # a segment radius more than this far from the median wall distance is flagged
+
+
+def wall_distances_in_plane(mesh, origin, normal, directions: int = WALL_DIRECTIONS, reach=None) -> np.ndarray:
+    """Distance (m) from ``origin`` to the first wall crossing along each of ``directions`` rays in the plane
+    through it perpendicular to ``normal`` (inf where a ray meets no wall within ``reach``): the wall a tip at
+    that point of the route would meet, direction by direction."""
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    nrm = normal / np.linalg.norm(normal)
+    tri = v[f]
+    if reach is not None:
+        near = np.linalg.norm(tri.mean(axis=1) - origin, axis=1) < reach
+        tri = tri[near]
+    h = (tri - origin) @ nrm                               # (F, 3) signed heights
+    if np.any(np.abs(h) < 1e-12):                          # a vertex on the plane: move the plane a hair
+        h = h - 1e-9
+    cross = (h.min(axis=1) < 0) & (h.max(axis=1) > 0)
+    tri, h = tri[cross], h[cross]
+    pts = []
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        hi, hj = h[:, i], h[:, j]
+        ok = (hi < 0) != (hj < 0)
+        t = np.where(ok, hi / np.where(ok, hi - hj, 1.0), np.nan)
+        pts.append(tri[:, i] + t[:, None] * (tri[:, j] - tri[:, i]))
+    pts = np.stack(pts, 1)                                   # (k, 3 edges, 3): two finite per triangle
+    good = np.isfinite(pts[..., 0])
+    seg = np.stack([p[g][:2] for p, g in zip(pts, good) if g.sum() >= 2]) if len(pts) else np.zeros((0, 2, 3))
+    u = np.cross(nrm, [1.0, 0.0, 0.0] if abs(nrm[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(nrm, u)
+    th = np.linspace(0, 2 * math.pi, directions, endpoint=False)
+    out = np.full(directions, np.inf)
+    if len(seg) == 0:
+        return out
+    a = np.stack([(seg[:, 0] - origin) @ u, (seg[:, 0] - origin) @ w], 1)
+    b = np.stack([(seg[:, 1] - origin) @ u, (seg[:, 1] - origin) @ w], 1)
+    e = np.stack([np.cos(th), np.sin(th)], 1)                # (D, 2)
+    ab = b - a
+    # a + t ab = lam e  ->  solve per (direction, segment)
+    den = ab[None, :, 0] * e[:, None, 1] - ab[None, :, 1] * e[:, None, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (a[None, :, 1] * e[:, None, 0] - a[None, :, 0] * e[:, None, 1]) / den
+        lam = (a[None, :, 1] * ab[None, :, 0] - a[None, :, 0] * ab[None, :, 1]) / den
+    hit = (t >= 0) & (t <= 1) & (lam > 0) & np.isfinite(lam)
+    return np.where(hit, lam, np.inf).min(axis=1)
+
+
+def median_wall_distance(mesh, centreline, segments: int, reach: float) -> np.ndarray:
+    """Per segment (equal fractions of ``centreline``'s length): the median over WALL_SAMPLES sections and
+    WALL_DIRECTIONS rays of the distance from the route to the wall in the section plane (m)."""
+    s = arc_length(centreline)
+    tg = np.gradient(centreline, s, axis=0)
+    out = np.full(segments, np.nan)
+    for i in range(segments):
+        q = (i + (np.arange(WALL_SAMPLES) + 0.5) / WALL_SAMPLES) * s[-1] / segments
+        d = []
+        for x in q:
+            o = np.array([np.interp(x, s, centreline[:, j]) for j in range(3)])
+            t = np.array([np.interp(x, s, tg[:, j]) for j in range(3)])
+            r = wall_distances_in_plane(mesh, o, t, reach=reach)
+            d.append(r[np.isfinite(r)])
+        d = np.concatenate(d)
+        if len(d):
+            out[i] = float(np.median(d))
+    return out
+
+
 def _project(p, line):
     """Arc length along ``line`` of the nearest point to each of p, and the distance to it (m)."""
     s = arc_length(line)
@@ -237,6 +306,11 @@ def run_case(name, start, end, vmtk_python, work: Path):
     in_zone = np.array([any(a < z[1] and b > z[0] for z in zones) for a, b in zip(e[:-1], e[1:])])
     rel = r_vsim / r_vmtk - 1.0
     ok = np.isfinite(rel)
+    # the wall seen from the route: median distance in the section plane, per segment (item 8 of issue 22)
+    mwd = median_wall_distance(loaded.mesh, model.centreline_m, SEGMENTS,
+                               reach=8.0 * max(o.radius_m for o in ops))
+    vs_wall = r_vsim / mwd - 1.0
+    vm_wall = r_vmtk / mwd - 1.0
     wall_vsim = lumen.wall_distance(model.centreline_m)[1:-1]
     wall_vmtk = lumen.wall_distance(vp)[1:-1]
     dev = _polyline_distance(model.centreline_m[::2], vp)
@@ -249,7 +323,12 @@ def run_case(name, start, end, vmtk_python, work: Path):
         "segments": [{"index": i, "vascsim_radius_m": float(r_vsim[i]),
                       "vmtk_radius_m": None if not np.isfinite(r_vmtk[i]) else float(r_vmtk[i]),
                       "vmtk_whole_surface_radius_m": None if not np.isfinite(r_whole[i]) else float(r_whole[i]),
-                      "rel_diff": None if not ok[i] else float(rel[i]), "bifurcation_zone": bool(in_zone[i])}
+                      "rel_diff": None if not ok[i] else float(rel[i]), "bifurcation_zone": bool(in_zone[i]),
+                      "median_wall_distance_m": None if not np.isfinite(mwd[i]) else float(mwd[i]),
+                      "vascsim_vs_wall": None if not np.isfinite(vs_wall[i]) else float(vs_wall[i]),
+                      "vmtk_vs_wall": None if not np.isfinite(vm_wall[i]) else float(vm_wall[i]),
+                      "vascsim_off_wall": bool(np.isfinite(vs_wall[i]) and abs(vs_wall[i]) > WALL_JUDGE),
+                      "vmtk_off_wall": bool(np.isfinite(vm_wall[i]) and abs(vm_wall[i]) > WALL_JUDGE)}
                      for i in range(SEGMENTS)],
         "bifurcation_zones_fraction": zones,
         "vmtk_reference": reference + " (clipped: the route's branch groups, bifurcations included; a clipped "
@@ -260,6 +339,7 @@ def run_case(name, start, end, vmtk_python, work: Path):
         "max_abs_rel_diff_inside_zones": float(np.nanmax(np.abs(rel[in_zone & ok]))) if (in_zone & ok).any() else None,
         "mean_radius_rel_diff": float(np.mean(r_vsim[ok]) / np.mean(r_vmtk[ok]) - 1.0),
         "segments_without_vmtk_section": int((~ok).sum()),
+        "wall_judgement": _judge_against_wall(vs_wall, vm_wall, in_zone),
         "vascsim_min_wall_distance_m": float(wall_vsim.min()),
         "vmtk_min_wall_distance_m": float(wall_vmtk.min()),
         "max_centreline_deviation_m": float(dev.max()),
@@ -280,6 +360,26 @@ def run_case(name, start, end, vmtk_python, work: Path):
         "build_under_5s": build_s < 5.0,
     }
     return res
+
+
+def _judge_against_wall(vs_wall, vm_wall, in_zone) -> dict:
+    """Both tools' radii against the median wall distance from the route, in and outside the branch zones:
+    the largest relative differences, which tool is nearer the wall segment by segment in the zones, and the
+    segments off the wall by more than WALL_JUDGE (a widening or a branch opening neither tool's radius
+    describes)."""
+    def mx(a, m):
+        a = a[m & np.isfinite(a)]
+        return float(np.abs(a).max()) if len(a) else None
+
+    z = in_zone & np.isfinite(vs_wall) & np.isfinite(vm_wall)
+    return {"criterion": f"|radius / median wall distance - 1| <= {WALL_JUDGE:g}",
+            "vascsim_max_abs_in_zones": mx(vs_wall, in_zone), "vmtk_max_abs_in_zones": mx(vm_wall, in_zone),
+            "vascsim_max_abs_outside_zones": mx(vs_wall, ~in_zone), "vmtk_max_abs_outside_zones": mx(vm_wall, ~in_zone),
+            "zone_segments_vascsim_nearer_the_wall": int((np.abs(vs_wall[z]) < np.abs(vm_wall[z])).sum()),
+            "zone_segments_compared": int(z.sum()),
+            "vascsim_off_wall_segments": [int(i) for i in np.flatnonzero(np.abs(np.nan_to_num(vs_wall)) > WALL_JUDGE)],
+            "vmtk_off_wall_segments": [int(i) for i in np.flatnonzero(np.abs(np.nan_to_num(vm_wall)) > WALL_JUDGE)],
+            "vascsim_within_in_zones": mx(vs_wall, in_zone) is not None and mx(vs_wall, in_zone) <= WALL_JUDGE}
 
 
 def synth_meshes():
@@ -407,6 +507,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--vmtk-python", default="/tmp/vmtkenv/bin/python")
     ap.add_argument("--out")
+    ap.add_argument("--quick", action="store_true",
+                    help="the bundled meshes only (no smoothed-surface or synthetic length runs)")
     a = ap.parse_args()
     if not Path(a.vmtk_python).exists():
         sys.exit(f"VMTK's Python not found at {a.vmtk_python}: make the side environment (see this script's docstring)")
@@ -418,7 +520,7 @@ def main():
             r = run_case(name, s, e, a.vmtk_python, Path(d))
             res[f"{name} {s}->{e}"] = r
             r["smoothed_surface"] = []
-            for n in SMOOTHED_SURFACE_PASSES:
+            for n in (() if a.quick else SMOOTHED_SURFACE_PASSES):
                 q = run_smoothed_surface(name, s, e, n, a.vmtk_python, Path(d))
                 r["smoothed_surface"].append(q)
                 L = q["route_length_m"]
@@ -442,17 +544,28 @@ def main():
                 print(f"   {sg['index']:3d} vascsim {sg['vascsim_radius_m'] * 1e3:6.3f} mm  vmtk "
                       f"{(sg['vmtk_radius_m'] or float('nan')) * 1e3:6.3f} mm (whole surface "
                       f"{(sg['vmtk_whole_surface_radius_m'] or float('nan')) * 1e3:6.3f})  "
-                      f"{(sg['rel_diff'] if sg['rel_diff'] is not None else float('nan')):+7.2%}"
-                      f"{'  zone' if sg['bifurcation_zone'] else ''}")
+                      f"{(sg['rel_diff'] if sg['rel_diff'] is not None else float('nan')):+7.2%}  wall "
+                      f"{(sg['median_wall_distance_m'] or float('nan')) * 1e3:6.3f} mm (vascsim "
+                      f"{(sg['vascsim_vs_wall'] if sg['vascsim_vs_wall'] is not None else float('nan')):+6.1%}, VMTK "
+                      f"{(sg['vmtk_vs_wall'] if sg['vmtk_vs_wall'] is not None else float('nan')):+6.1%})"
+                      f"{'  zone' if sg['bifurcation_zone'] else ''}"
+                      f"{'  OFF-WALL' if sg['vascsim_off_wall'] else ''}")
+            wj = r["wall_judgement"]
+            print(f"   against the median wall distance: in zones vascsim max {wj['vascsim_max_abs_in_zones'] or 0:.1%}, "
+                  f"VMTK {wj['vmtk_max_abs_in_zones'] or 0:.1%} (vascsim nearer in "
+                  f"{wj['zone_segments_vascsim_nearer_the_wall']}/{wj['zone_segments_compared']}); outside vascsim "
+                  f"{wj['vascsim_max_abs_outside_zones'] or 0:.1%}, VMTK {wj['vmtk_max_abs_outside_zones'] or 0:.1%}; "
+                  f"off the wall by > {WALL_JUDGE:.0%}: vascsim {wj['vascsim_off_wall_segments']}, VMTK "
+                  f"{wj['vmtk_off_wall_segments']}")
         synth = []
-        for k, (label, sv, route) in enumerate(synth_meshes()):
+        for k, (label, sv, route) in enumerate([] if a.quick else synth_meshes()):
             r = run_synth(label, sv, route, a.vmtk_python, Path(d), k)
             synth.append(r)
             L = r["route_length_m"]
             print(f"{label}: exact {L['exact'] * 1e3:.2f} mm; vascsim {L['vascsim_vs_exact']:+.2%}, VMTK raw "
                   f"{L['vmtk_vs_exact']:+.2%}, VMTK smoothed {L['vmtk_smoothed_vs_exact']:+.2%}; 1 mm low-pass: "
                   f"vascsim {L['by_scale'][1]['vascsim_vs_exact']:+.2%}, VMTK {L['by_scale'][1]['vmtk_vs_exact']:+.2%}")
-    write("vmtk_compare", {"vmtk_version": ver, "segments": SEGMENTS, "cases": res, "synthetic_exact_length": synth},
+    write("vmtk_compare_quick" if a.quick else "vmtk_compare", {"vmtk_version": ver, "segments": SEGMENTS, "cases": res, "synthetic_exact_length": synth},
           a.out)
 
 
