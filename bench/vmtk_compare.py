@@ -312,7 +312,15 @@ def run_case(name, start, end, vmtk_python, work: Path):
     vs_wall = r_vsim / mwd - 1.0
     vm_wall = r_vmtk / mwd - 1.0
     wall_vsim = lumen.wall_distance(model.centreline_m)[1:-1]
-    wall_vmtk = lumen.wall_distance(vp)[1:-1]
+    # VMTK's path starts and ends on its own caps, which may lie a little beyond vascsim's (a fan over each rim):
+    # judge both centrelines between the openings, i.e. without the points within an opening radius of the
+    # route's end openings that are outside the capped lumen
+    wv = lumen.wall_distance(vp)
+    beyond = np.zeros(len(vp), dtype=bool)
+    for o in (ops[start], ops[end]):
+        beyond |= (np.linalg.norm(vp - o.centroid_m, axis=1) < o.radius_m) & (wv < 0)
+    beyond[[0, -1]] = True
+    wall_vmtk = wv[~beyond]
     dev = _polyline_distance(model.centreline_m[::2], vp)
     res = {
         "route": [start, end], "build_s": build_s, "vmtk_s": vmtk_s,
@@ -342,6 +350,7 @@ def run_case(name, start, end, vmtk_python, work: Path):
         "wall_judgement": _judge_against_wall(vs_wall, vm_wall, in_zone),
         "vascsim_min_wall_distance_m": float(wall_vsim.min()),
         "vmtk_min_wall_distance_m": float(wall_vmtk.min()),
+        "vmtk_points_beyond_the_openings": int(beyond.sum()) - 2,
         "max_centreline_deviation_m": float(dev.max()),
         "vascsim_unclosed_sections": model.build["unclosed_sections"]["count"],
         "vascsim_branch_cut_sections": model.build["branch_cut_sections"]["count"],
