@@ -79,13 +79,18 @@ def y_volume(h_mm, d: Path, offset=(0.0, 0.0), flips: int = 0, seed: int = 0):
     X = np.stack(np.meshgrid(xs, ys, z, indexing="ij"), -1).reshape(-1, 3)
     f = bifurcation_sdf(X, 3e-3, (2.4e-3, 1.8e-3), (30.0, 40.0), (2 * l0, 2 * zt / np.cos(t1), 2 * zt / np.cos(t2)))
     vol = (f <= 0).reshape(len(xs), len(ys), len(z)).astype(np.uint8)
+    changed = (np.zeros((0, 3)), np.zeros(0))
     if flips:
-        vol = flip_boundary_voxels(vol, flips, seed)
+        new = flip_boundary_voxels(vol, flips, seed)
+        ix = np.argwhere(new != vol)
+        changed = (np.stack([xs[ix[:, 0]], ys[ix[:, 1]], z[ix[:, 2]]], 1),
+                   new[tuple(ix.T)].astype(np.float64) - vol[tuple(ix.T)])
+        vol = new
     aff = np.diag([h_mm, h_mm, (l0 + zt) / k * 1e3, 1.0])
     aff[:3, 3] = np.array([xs[0], ys[0], z[0]]) * 1e3
     p = d / f"y_{h_mm}_{flips}_{seed}.nii.gz"
     nib.save(nib.Nifti1Image(vol, aff), p)
-    return p, sv
+    return p, sv, changed
 
 
 def boundary_voxels(vol: np.ndarray) -> np.ndarray:
@@ -110,8 +115,10 @@ def flip_boundary_voxels(vol: np.ndarray, count: int, seed: int) -> np.ndarray:
 
 
 def y_case(h_mm, d: Path, offset=(0.0, 0.0), flips: int = 0, seed: int = 0):
-    """The Y built parent -> daughter 1: errors outside and inside the carina zone, and the radii."""
-    p, sv = y_volume(h_mm, d, offset, flips, seed)
+    """The Y built parent -> daughter 1: errors outside and inside the carina zone, and the radii; with flips,
+    ``label_move``: the relative radius change per segment that the flipped labels themselves imply (their
+    net voxel count in the segment's stretch of the route, as a volume change of its equal-volume cylinder)."""
+    p, sv, (fp, fs) = y_volume(h_mm, d, offset, flips, seed)
     loaded = load_mesh(p)
     ids = {k: int(np.argmin([np.linalg.norm(o.centroid_m - c) for o in loaded.openings]))
            for k, c in sv.openings_m.items()}
@@ -126,7 +133,22 @@ def y_case(h_mm, d: Path, offset=(0.0, 0.0), flips: int = 0, seed: int = 0):
             "max_abs_rel_err_inside_zone": float(np.abs(err[~out]).max()),
             "route_length_m": m.route_length_m, "route_length_truth_m": sv.route_length_m,
             "min_wall_distance_m": m.build["lumen_check"]["min_wall_distance_m"],
-            "radius_m": m.segment_radius_m.tolist(), "zone": (~sv.outside_zone(30)).tolist()}
+            "radius_m": m.segment_radius_m.tolist(), "zone": (~sv.outside_zone(30)).tolist(),
+            "label_move": _label_move(m, fp, fs, h_mm * 1e-3).tolist()}
+
+
+def _label_move(m, pts, sign, h):
+    """(N,) relative radius change implied by voxels added (+1) or removed (-1) at pts: each counted in the
+    segment of the nearest centreline sample; dR/R = dV / (2 pi R^2 L)."""
+    n = m.segment_count
+    if len(pts) == 0:
+        return np.zeros(n)
+    from scipy.spatial import cKDTree
+
+    _, i = cKDTree(m.centreline_m).query(pts)
+    seg = m.segment_index(m.centreline_s_m[i])
+    dv = np.bincount(seg[seg >= 0], weights=sign[seg >= 0], minlength=n) * h ** 3
+    return dv / (2 * np.pi * m.segment_radius_m ** 2 * m.segment_length_m)
 
 
 def _summary(rows, key):
@@ -137,11 +159,12 @@ def _summary(rows, key):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out")
+    ap.add_argument("--flips-only", action="store_true", help="only the flipped-voxel runs (to cta_voxel_size_flips)")
     a = ap.parse_args()
     res = {"grid_offsets": GRID_OFFSETS, "tube": [], "bifurcation": [], "flips": []}
     rng = np.random.default_rng(1)
     with tempfile.TemporaryDirectory() as d:
-        for h in VOXELS_MM:
+        for h in (() if a.flips_only else VOXELS_MM):
             offs = [np.zeros(3)] + [rng.uniform(0, 1, 3) for _ in range(GRID_OFFSETS - 1)]
             ts = [tube_case(h, Path(d), o) for o in offs]
             ys = [y_case(h, Path(d), o[:2]) for o in offs]
@@ -169,18 +192,26 @@ def main():
                 for seed in range(FLIP_SEEDS):
                     f = y_case(h, Path(d), flips=n, seed=seed)
                     rel = np.array(f["radius_m"]) / r0 - 1
+                    lab = np.array(f["label_move"])
                     moves.append({"seed": seed, "max_abs_zone_move": float(np.abs(rel[zone]).max()),
+                                  "max_abs_zone_label_move": float(np.abs(lab[zone]).max()),
+                                  "max_abs_zone_move_beyond_labels": float(np.abs(rel - lab)[zone].max()),
+                                  "zone_label_moves": lab[zone].tolist(),
                                   "max_abs_move_outside_zone": float(np.abs(rel[~zone][1:-1]).max()),
                                   "zone_moves": rel[zone].tolist()})
                 row = {"voxel_mm": h, "flipped": n, "boundary_voxels": nb, "flipped_fraction": n / nb, "seeds": moves,
                        "max_abs_zone_move": max(m["max_abs_zone_move"] for m in moves),
                        "max_abs_move_outside_zone": max(m["max_abs_move_outside_zone"] for m in moves),
+                       "max_abs_zone_label_move": max(m["max_abs_zone_label_move"] for m in moves),
+                       "max_abs_zone_move_beyond_labels": max(m["max_abs_zone_move_beyond_labels"] for m in moves),
                        "zone_segments": int(zone.sum())}
                 res["flips"].append(row)
                 print(f"Y     voxel {h:.1f} mm, {n} flipped boundary voxels ({n / nb:.0%} of {nb}): carina-zone segments move up to "
                       f"{row['max_abs_zone_move']:.1%} ({row['zone_segments']} segments, {FLIP_SEEDS} seeds), others "
-                      f"{row['max_abs_move_outside_zone']:.1%}", flush=True)
-    write("cta_voxel_size", res, a.out)
+                      f"{row['max_abs_move_outside_zone']:.1%}; the flipped labels themselves move the zone segments "
+                      f"up to {row['max_abs_zone_label_move']:.1%} (build minus labels: "
+                      f"{row['max_abs_zone_move_beyond_labels']:.1%})", flush=True)
+    write("cta_voxel_size_flips" if a.flips_only else "cta_voxel_size", res, a.out)
 
 
 if __name__ == "__main__":

@@ -10,13 +10,18 @@ clipped to the route's branch groups (vmtkbranchextractor + vmtkbranchclipper on
 from the route's start to every other opening; a clipped section is taken no wider than the whole one). Both routes are cut into the same 30 equal fractions of their
 own length; a segment's radius is sqrt(mean closed section area / pi) (equal volume). A segment is in a
 bifurcation zone when it overlaps the stretch of the route within 1 mm of a VMTK bifurcation group (blanked).
+Beside both tools' radii each segment gets the median wall distance seen from vascsim's route in the section
+plane (WALL_SAMPLES sections x WALL_DIRECTIONS rays: the first wall crossing in each direction, the wall a tip
+there would meet), and both radii are judged against it (``wall_judgement``: largest differences in and outside
+the zones, which tool is nearer in each zone segment, the segments more than WALL_JUDGE off the wall).
 Route lengths are compared with VMTK's raw centreline, with it after vmtkcenterlinesmoothing at its defaults,
 and with both centrelines after the same Gaussian low-pass (ends fixed) at 0.5-3 mm; the difference is traced
 along the route (``length_along_route``). Which tool's length is right is checked on synthetic meshes of exact
 centreline length through the same path (``synthetic_exact_length``: faceted, rough and tightly bent tubes, Y
 bifurcations) and on the bundled meshes after a Taubin smoothing of the surface with the openings fixed
 (``smoothed_surface``: how much of each length is facet-scale roughness). Writes
-bench/results/vmtk_compare.json (about 4 minutes on 2 cores). VMTK's Delaunay step stalls on tubes with many
+bench/results/vmtk_compare.json (about 4 minutes on 2 cores; ``--quick``: the bundled meshes only, to
+bench/results/vmtk_compare_quick.json). VMTK's Delaunay step stalls on tubes with many
 co-circular vertices per ring (64), so the synthetic tubes have 10 (as coarse as the carotid's facets).
 """
 
