@@ -116,8 +116,9 @@ def flip_boundary_voxels(vol: np.ndarray, count: int, seed: int) -> np.ndarray:
 
 def y_case(h_mm, d: Path, offset=(0.0, 0.0), flips: int = 0, seed: int = 0):
     """The Y built parent -> daughter 1: errors outside and inside the carina zone, and the radii; with flips,
-    ``label_move``: the relative radius change per segment that the flipped labels themselves imply (their
-    net voxel count in the segment's stretch of the route, as a volume change of its equal-volume cylinder)."""
+    ``label_move``: the relative radius change per segment that the flipped labels imply (their net voxel count
+    around the segment's stretch of the route, each voxel given to the nearest centreline sample, so in the
+    carina zone the sibling's flips count too; as a volume change of the segment's equal-volume cylinder)."""
     p, sv, (fp, fs) = y_volume(h_mm, d, offset, flips, seed)
     loaded = load_mesh(p)
     ids = {k: int(np.argmin([np.linalg.norm(o.centroid_m - c) for o in loaded.openings]))
@@ -208,9 +209,8 @@ def main():
                 res["flips"].append(row)
                 print(f"Y     voxel {h:.1f} mm, {n} flipped boundary voxels ({n / nb:.0%} of {nb}): carina-zone segments move up to "
                       f"{row['max_abs_zone_move']:.1%} ({row['zone_segments']} segments, {FLIP_SEEDS} seeds), others "
-                      f"{row['max_abs_move_outside_zone']:.1%}; the flipped labels themselves move the zone segments "
-                      f"up to {row['max_abs_zone_label_move']:.1%} (build minus labels: "
-                      f"{row['max_abs_zone_move_beyond_labels']:.1%})", flush=True)
+                      f"{row['max_abs_move_outside_zone']:.1%}; the flipped voxels' net volume around the zone "
+                      f"segments is up to {row['max_abs_zone_label_move']:.1%} of radius", flush=True)
     write("cta_voxel_size_flips" if a.flips_only else "cta_voxel_size", res, a.out)
 
 
