@@ -273,14 +273,16 @@ class Lumen:
             upper = np.minimum(upper, self._tri_distance(pts, self._tri_of_sample[nn[:, j]]))
         e_max = float(self._tri_extent.max())
         best = upper.copy()
-        for i, cand in enumerate(self._centre_tree.query_ball_point(pts, upper + e_max)):
-            cand = np.asarray(cand, dtype=np.int64)
-            if len(cand) == 0:
-                continue
-            lb = np.linalg.norm(self._tri_centre[cand] - pts[i], axis=1) - self._tri_extent[cand]
-            cand = cand[lb <= upper[i]]
-            if len(cand):
-                best[i] = min(best[i], float(self._tri_distance(np.repeat(pts[i:i + 1], len(cand), 0), cand).min()))
+        lists = self._centre_tree.query_ball_point(pts, upper + e_max)
+        cnt = np.array([len(c) for c in lists])
+        if cnt.sum() == 0:
+            return best
+        pi = np.repeat(np.arange(len(pts)), cnt)
+        ti = np.fromiter((t for c in lists for t in c), dtype=np.int64, count=int(cnt.sum()))
+        lb = np.linalg.norm(self._tri_centre[ti] - pts[pi], axis=1) - self._tri_extent[ti]
+        keep = lb <= upper[pi]
+        pi, ti = pi[keep], ti[keep]
+        np.minimum.at(best, pi, self._tri_distance(pts[pi], ti))
         return best
 
     def _tri_distance(self, pts: np.ndarray, tri_ids: np.ndarray) -> np.ndarray:
