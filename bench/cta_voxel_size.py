@@ -10,7 +10,11 @@ a digitised radius by 1-2% at 0.8 mm: the bias is the mean over grids, the sprea
 over the segments outside the end segments and, for the Y, outside one parent diameter of the carina.
 Flips: on the Y at FLIP_VOXELS_MM, FLIP_COUNTS random boundary voxels (labelled voxels with an unlabelled
 6-neighbour and vice versa) change label; the change of each carina-zone segment's radius from the unflipped
-build is reported (max over FLIP_SEEDS seeds). Writes bench/results/cta_voxel_size.json (about 2 minutes).
+build is reported (max over FLIP_SEEDS seeds). The bundled carotid, voxelised (centres inside its capped
+surface, by ray parity) and cropped so that its vessels run out through the volume's faces, is built from the
+common to the internal carotid and compared with its own mesh build, with and without flipped voxels (carina
+zone: the segments within one common-carotid diameter of the junction). Writes
+bench/results/cta_voxel_size.json (about 5 minutes).
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write  # noqa: E402
 
+from vascsim.data import MESH_DIR  # noqa: E402
 from vascsim.geometry.build import build_vessel, load_mesh  # noqa: E402
 from vascsim.geometry.synth import bifurcation_sdf, synth_bifurcation  # noqa: E402
 
@@ -152,6 +157,85 @@ def _label_move(m, pts, sign, h):
     return dv / (2 * np.pi * m.segment_radius_m ** 2 * m.segment_length_m)
 
 
+CAROTID = "carotids_beamadapter.stl"
+CAROTID_VOXELS_MM = (0.4, 0.8)
+
+
+def inside_by_scanlines(tris: np.ndarray, xs: np.ndarray, ys: np.ndarray, zs: np.ndarray) -> np.ndarray:
+    """Voxel centres (len(xs), len(ys), len(zs)) inside a closed triangle surface (T, 3, 3): for each (x, y)
+    column, the z of its crossings with the triangles, inside between odd and even crossings (ray parity)."""
+    out = np.zeros((len(xs), len(ys), len(zs)), dtype=bool)
+    a, b, c = tris[:, 0], tris[:, 1], tris[:, 2]
+    lo, hi = tris[:, :, :2].min(axis=1), tris[:, :, :2].max(axis=1)
+    for i, x in enumerate(xs):
+        sel = (lo[:, 0] <= x) & (hi[:, 0] >= x)
+        if not sel.any():
+            continue
+        A, B, C, ylo, yhi = a[sel], b[sel], c[sel], lo[sel, 1], hi[sel, 1]
+        for j, y in enumerate(ys):
+            t = (ylo <= y) & (yhi >= y)
+            if not t.any():
+                continue
+            p, q, r = A[t], B[t], C[t]
+            # barycentric coordinates of (x, y) in the projected triangle
+            d = (q[:, 1] - r[:, 1]) * (p[:, 0] - r[:, 0]) + (r[:, 0] - q[:, 0]) * (p[:, 1] - r[:, 1])
+            ok = np.abs(d) > 1e-30
+            with np.errstate(divide="ignore", invalid="ignore"):
+                l1 = ((q[:, 1] - r[:, 1]) * (x - r[:, 0]) + (r[:, 0] - q[:, 0]) * (y - r[:, 1])) / d
+                l2 = ((r[:, 1] - p[:, 1]) * (x - r[:, 0]) + (p[:, 0] - r[:, 0]) * (y - r[:, 1])) / d
+            l3 = 1 - l1 - l2
+            hit = ok & (l1 >= 0) & (l2 >= 0) & (l3 >= 0)
+            z = np.sort(l1[hit] * p[hit, 2] + l2[hit] * q[hit, 2] + l3[hit] * r[hit, 2])
+            out[i, j] = (np.searchsorted(z, zs) % 2) == 1
+    return out
+
+
+def carotid_volume(h_mm, d: Path, offset, flips: int = 0, seed: int = 0):
+    """The bundled carotid voxelised (voxel centres inside its capped surface), cropped so that its three
+    vessels run out through the volume's faces: the common carotid (opening 0) and the internal (opening 2) at
+    their own y planes, the external through a z plane 1.5 mm below its rim. Returns the NIfTI path."""
+    import nibabel as nib
+
+    from vascsim.geometry.lumen import Lumen
+
+    loaded = load_mesh(MESH_DIR / CAROTID, units="mm")
+    lumen = Lumen(loaded.mesh.vertices, loaded.mesh.faces, loaded.openings)
+    tris = lumen._closed_surface()
+    ops = loaded.openings
+    h = h_mm * 1e-3
+    lo, hi = loaded.mesh.bounds
+    y0, y1 = ops[2].centroid_m[1] + 0.3e-3, ops[0].centroid_m[1] - 0.3e-3
+    z1 = ops[1].centroid_m[2] - 1.5e-3
+    xs = np.arange(lo[0] - h, hi[0] + h, h) + offset[0] * h
+    ys = np.arange(y0, y1, h) + offset[1] * h
+    ys = ys[ys < y1]
+    zs = np.arange(lo[2] - h, z1, h) + offset[2] * h
+    zs = zs[zs < z1]
+    vol = inside_by_scanlines(tris, xs, ys, zs).astype(np.uint8)
+    if flips:
+        vol = flip_boundary_voxels(vol, flips, seed)
+    aff = np.diag([h_mm, h_mm, h_mm, 1.0])
+    aff[:3, 3] = np.array([xs[0], ys[0], zs[0]]) * 1e3
+    p = d / f"carotid_{h_mm}_{flips}_{seed}.nii.gz"
+    nib.save(nib.Nifti1Image(vol, aff), p)
+    return p, int(boundary_voxels(vol).sum())
+
+
+def carotid_case(h_mm, d: Path, offset=(0.0, 0.0, 0.0), flips: int = 0, seed: int = 0, reference=None):
+    """The carotid's label volume built from the common carotid to the internal (openings matched by centre)
+    against the mesh build of the same route (``reference``): per-segment radii and errors."""
+    p, nb = carotid_volume(h_mm, d, offset, flips, seed)
+    first = load_mesh(MESH_DIR / CAROTID, units="mm").openings
+    loaded = load_mesh(p)
+    a, b = (int(np.argmin([np.linalg.norm(o.centroid_m - first[k].centroid_m) for o in loaded.openings]))
+            for k in (0, 2))
+    m = build_vessel(p, segment_count=30, start=a, end=b)
+    out = {"voxel_mm": h_mm, "flipped": flips, "boundary_voxels": nb, "radius_m": m.segment_radius_m.tolist()}
+    if reference is not None:
+        out["rel_err"] = (m.segment_radius_m / reference.segment_radius_m - 1).tolist()
+    return out
+
+
 def _summary(rows, key):
     v = np.array([r[key] for r in rows])
     return {"mean": float(v.mean()), "min": float(v.min()), "max": float(v.max())}
@@ -211,6 +295,46 @@ def main():
                       f"{row['max_abs_zone_move']:.1%} ({row['zone_segments']} segments, {FLIP_SEEDS} seeds), others "
                       f"{row['max_abs_move_outside_zone']:.1%}; the flipped voxels' net volume around the zone "
                       f"segments is up to {row['max_abs_zone_label_move']:.1%} of radius", flush=True)
+        # the bundled carotid voxelised, against its own mesh build (common -> internal carotid)
+        ref = build_vessel(MESH_DIR / CAROTID, units="mm", start=0, end=2, segment_count=30)
+        jd = ref.route["junctions"][0]["depth_m"]
+        reach = 2.0 * load_mesh(MESH_DIR / CAROTID, units="mm").openings[0].radius_m   # one CCA diameter
+        e = ref.segment_edges_m
+        zone = (e[1:] > jd - reach) & (e[:-1] < jd + reach)
+        res["carotid"] = {"zone_segments": np.flatnonzero(zone).tolist(), "junction_depth_m": jd, "bias": [],
+                          "flips": []}
+        for h in CAROTID_VOXELS_MM:
+            offs = [np.zeros(3)] + [rng.uniform(0, 1, 3) for _ in range(GRID_OFFSETS - 1)]
+            rows = [carotid_case(h, Path(d), o, reference=ref) for o in offs]
+            err = np.array([r["rel_err"] for r in rows])
+            inner = np.zeros(30, dtype=bool)
+            inner[1:-1] = True
+            row = {"voxel_mm": h, "grids": rows,
+                   "mean_rel_err_outside_zone": float(err[:, inner & ~zone].mean()),
+                   "max_abs_rel_err_outside_zone": float(np.abs(err[:, inner & ~zone]).max()),
+                   "mean_rel_err_inside_zone": float(err[:, zone].mean()),
+                   "max_abs_rel_err_inside_zone": float(np.abs(err[:, zone]).max())}
+            res["carotid"]["bias"].append(row)
+            print(f"carotid voxel {h:.1f} mm against its mesh build: radius outside the carina zone "
+                  f"{row['mean_rel_err_outside_zone']:+.2%} (max {row['max_abs_rel_err_outside_zone']:.1%}), inside "
+                  f"{row['mean_rel_err_inside_zone']:+.2%} (max {row['max_abs_rel_err_inside_zone']:.1%}), "
+                  f"{GRID_OFFSETS} grids", flush=True)
+            r0 = np.array(rows[0]["radius_m"])
+            for n in FLIP_COUNTS:
+                mv = []
+                for seed in range(FLIP_SEEDS):
+                    f = carotid_case(h, Path(d), offs[0], flips=n, seed=seed)
+                    mv.append(np.array(f["radius_m"]) / r0 - 1)
+                mv = np.array(mv)
+                fr = {"voxel_mm": h, "flipped": n, "boundary_voxels": rows[0]["boundary_voxels"],
+                      "flipped_fraction": n / rows[0]["boundary_voxels"], "moves": mv.tolist(),
+                      "max_abs_zone_move": float(np.abs(mv[:, zone]).max()),
+                      "max_abs_move_outside_zone": float(np.abs(mv[:, inner & ~zone]).max())}
+                res["carotid"]["flips"].append(fr)
+                print(f"carotid voxel {h:.1f} mm, {n} flipped boundary voxels ({fr['flipped_fraction']:.0%} of "
+                      f"{fr['boundary_voxels']}): carina-zone segments move up to {fr['max_abs_zone_move']:.1%} "
+                      f"({int(zone.sum())} segments, {FLIP_SEEDS} seeds), others {fr['max_abs_move_outside_zone']:.1%}",
+                      flush=True)
     write("cta_voxel_size_flips" if a.flips_only else "cta_voxel_size", res, a.out)
 
 

@@ -339,7 +339,11 @@ def _centreline_alone(path, *, units, segment_count, segment_length_m, name):
             notes.append(f"only {int(good.sum())} of {len(good)} sections are closed and non-empty: the section "
                          f"areas are not used")
             a = None
-    reversed_ = bool(_wider_end_first(r, s, 2.0 * float(np.median(r))))
+    wider = _wider_end_first(r, s, 2.0 * float(np.median(r)))
+    reversed_ = bool(wider)
+    if wider is None:
+        notes.append("the file's two ends are equally wide (within 5%): its direction is kept (depth 0 at its "
+                     "first point)")
     if reversed_:
         p, r = p[::-1].copy(), r[::-1].copy()
         a = a[::-1].copy() if a is not None else None
