@@ -239,13 +239,13 @@ CONVENTIONS = {
                                "own cross-sections, a sibling branch's lumen cut off at bifurcations (the mesh "
                                "path; docs/geometry.md)",
     "whole_surface_section_area": "the file's CenterlineSectionArea: equal-area radius of the WHOLE plane section "
-                                  "(at a bifurcation it holds the sibling's lumen too: up to +48% at the carotid "
+                                  "(at a bifurcation it holds the sibling's lumen too: up to +47% at the carotid "
                                   "carina against the branch-cut convention); give the surface (--surface) for "
                                   "the branch-cut convention",
     "inscribed_sphere": "the file's MaximumInscribedSphereRadius (sqrt(mean r^2)): the largest ball inside the "
-                        "lumen, below the equal-area radius wherever a section is not a circle (15-48% below "
-                        "the mesh build on the carotid); give the surface (--surface) for the branch-cut "
-                        "convention",
+                        "lumen, below the equal-area radius wherever a section is not a circle (up to 19% "
+                        "below the mesh build on the carotid); give the surface (--surface) for the "
+                        "branch-cut convention",
 }
 
 
