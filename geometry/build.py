@@ -88,7 +88,9 @@ def load_mesh(path: str | Path, units: str | None = None) -> LoadedMesh:
         if units is not None and units != vol_units:
             pre.append(f"--units {units} ignored: the volume's spacing is in {vol_units}")
         units = vol_units
-        pre.append("surface of the label volume by marching cubes (Gaussian smoothing of 1 voxel)")
+        pre.append("surface of the label volume by marching cubes (Gaussian of 1 voxel, its curvature shift undone; "
+                   f"level {getattr(label_volume_surface, 'last_level', 0.5):.3f}, where it encloses the labelled "
+                   "voxels' volume)")
         mesh = trimesh.Trimesh(v, f, process=False)
     elif suf in VTK_SUFFIXES:
         v, f = vtk_surface(path)
@@ -774,6 +776,35 @@ def _curvature(pts: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.gradient(t, s, axis=0), axis=1)
 
 
+CURVATURE_SCALE = 1.0   # the curvature's smoothing width, in lumen radii (docs/geometry.md, "Curvature")
+CENTROID_OFFSET = 0.1   # a section centroid corrects the route's curvature only within this many radii of it
+
+
+def _route_frames(pts: np.ndarray, s: np.ndarray, bslicer, reach: float, r_typ: float):
+    """Bishop frames and curvatures (1/m) of the route ``pts`` (M, 3).
+
+    The route is a smoothing spline, which may wander from the true centreline by up to its tolerance in
+    waves a few radii long (100 um over 17 mm on a 3 mm tube: 14 1/m of false curvature); the centroids of
+    its (branch-cut) cross-sections lie on the centreline to a few um. So the curvature is that of the
+    centroids, after a Gaussian of CURVATURE_SCALE lumen radii in arc length (``core.frames.bishop_frames``
+    with ``smooth_m``). Where a section is not a clean loop around the point (a branch zone) or its centroid
+    is more than CENTROID_OFFSET radii off the route (a tight bend the curvature limit has eased on purpose:
+    there the curvature must be the route's own), the offset is interpolated from the nearest clean ones."""
+    t = _tangents(pts)
+    off = np.full(pts.shape, np.nan)
+    off[0] = off[-1] = 0.0
+    # the offsets vary over radii, not samples: a section every half radius is enough (sigma is one radius)
+    every = max(1, int(0.5 * r_typ / max(float(s[-1]) / max(len(pts) - 1, 1), 1e-12)))
+    for k in range(1, len(pts) - 1, every):
+        sec = bslicer.section(pts[k], t[k], reach)
+        if sec.valid and np.linalg.norm(sec.centroid_m - pts[k]) < CENTROID_OFFSET * math.sqrt(sec.area_m2 / math.pi):
+            off[k] = sec.centroid_m - pts[k]
+    ok = np.isfinite(off[:, 0])
+    for j in range(3):
+        off[~ok, j] = np.interp(s[~ok], s[ok], off[ok, j])
+    return bishop_frames(pts, s, smooth_m=CURVATURE_SCALE * r_typ, curve_m=pts + off)
+
+
 def _limit_curvature(pts: np.ndarray, radius_m: np.ndarray, spacing: float, max_ratio: float = 1.0,
                      iterations: int = 300) -> tuple[np.ndarray, int]:
     """Smooth locally (Laplacian, ends fixed) where curvature * lumen radius exceeds ``max_ratio``.
@@ -1022,7 +1053,7 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
         segment_count = max(2, int(round(length / segment_length_m)))
     if segment_count is None or segment_count < 2:
         raise InputError(f"need at least 2 segments, got {segment_count}", field="--segments")
-    t, n, bn, k1, k2 = bishop_frames(pts, s)
+    t, n, bn, k1, k2 = _route_frames(pts, s, bslicer, reach, r_typ)
     # cross-sections at sub-samples of each segment (midpoint rule for the mean area)
     edges = np.linspace(0.0, length, segment_count + 1)
     seg_len = length / segment_count
@@ -1078,6 +1109,7 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
              "from_opening": a.index, "to_opening": None if b is None else b.index,
              "samples_per_segment": sub, "refine_iterations": refine_iterations,
              "repairs": loaded.repairs, "method": method, "unclosed_sections": unclosed,
+             "radius_convention": "branch_cut_section_area", "curvature_smoothing_m": CURVATURE_SCALE * r_typ,
              "branch_cut_sections": {"count": int(clipped.sum()), "depth_ranges_m": _runs(q, clipped)},
              "wall_holes": loaded.holes, "widenings": widenings}
     route = None
