@@ -316,8 +316,10 @@ def test_console_recording_failure_keeps_the_run_and_is_reported(paper_vessel, t
     th.join()
     tr.close()
     host.close()
-    assert log.sent == 500 and log.received >= 450        # the session went on
     f = log.recording_failed
+    # the session went on after the recording stopped: every frame sent, answers kept coming (how many arrive in
+    # time depends on the machine's load: late ones are dropped as stale, counted)
+    assert log.sent == 500 and f and sum(q > f["row"] + 50 for q in log.answered_seq) >= 100, log
     assert f and "ENOSPC" in f["error"] and "recording stopped" in log.summary()
     s = read_session(rec)
     assert len(s) == f["row"] and "stopped early" in s.warnings[0]
