@@ -16,7 +16,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import warp as wp
 
 from vascsim.calib.data import Dataset
 from vascsim.core.errors import InputError
@@ -160,8 +159,7 @@ class Problem:
 
     def batch_losses(self, thetas: np.ndarray) -> np.ndarray:
         """Sum of (``self.weight``-weighted: robust fits) squared residuals (N^2) of P parameter vectors (P, n),
-        all in ONE kernel launch: insertion j
-        of set k sits at batch index j P + k, which uses parameter row k."""
+        all in ONE kernel launch (set k on the k-th copy of the insertions)."""
         th = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
         P = th.shape[0]
         with np.errstate(over="ignore", invalid="ignore"):
@@ -175,11 +173,12 @@ class Problem:
                 return np.full(P, np.inf)
             rows[bad], corrs[bad] = rows[ok[0]], corrs[ok[0]]
         d = self.data
-        f = self.sim.rollout(np.repeat(d.depth_m, P, 0), np.repeat(d.velocity_m_s, P, 0),
-                             np.repeat(d.angle_rad, P, 0), params=rows, radius_correction=corrs).force_N
+        # P copies of the data, set k on the k-th block of insertions: one walking launch
+        st = self.fit_steps(P)
+        f = self.sim.force_of(self.sim.records(rows, corrs), st).numpy().T.reshape(P, self.B, self.T)
         w = self.weight if getattr(self, "weight", None) is not None else d.mask
-        err = ((f - np.repeat(d.force_N, P, 0)) ** 2 * np.repeat(w * d.mask, P, 0)).sum(axis=1)
-        loss = err.reshape(self.B, P).sum(axis=0)
+        err = np.where(d.mask[None], (f - np.where(d.mask, d.force_N, 0.0)[None]) ** 2 * w[None], 0.0)
+        loss = err.reshape(P, -1).sum(axis=1)
         sm = np.array([float(np.sum(self.smooth_rows(t) ** 2)) for t in th])
         return np.where(np.isfinite(loss) & ~bad, loss + sm, np.inf)
 
@@ -269,46 +268,53 @@ class Problem:
 
     # ---- the Warp force function -----------------------------------------------------------------
     def forces_np(self, rows: np.ndarray, corr: np.ndarray) -> np.ndarray:
-        """Forces (B, T) for P parameter rows; P == B*T gives one row per step."""
-        d, v, a = self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad
-        per_step = rows.shape[0] == self.B * self.T and self.B * self.T > 1
-        if per_step and _all_equal(rows, corr):
-            rows, corr, per_step = rows[:1], corr[:1], False  # one set copied per step: one row does
-        if per_step:
-            tape, pw, cw, out = self.sim.tape_rollout(d, v, a, params=rows, radius_correction=corr,
-                                                      param_per_step=True)
-            return out["force_N"].numpy()
-        f = self.sim.rollout(d, v, a, params=rows, radius_correction=corr)
-        return f.force_N
+        """Model forces (B, T) for P parameter rows (insertion b uses row b % P); one row: the fused force
+        kernel on the cached data (0 outside the mask)."""
+        if rows.shape[0] == 1 and corr.shape[0] == 1:
+            return self.sim.force_of(self.sim.records(rows, corr), self.fit_steps(1)).numpy().T.copy()
+        d = self.data
+        return self.sim.rollout(d.depth_m, d.velocity_m_s, d.angle_rad, params=rows, radius_correction=corr).force_N
 
     def step_jacobian_np(self, theta) -> np.ndarray:
-        """Exact Jacobian d F_s / d theta (B*T, n) of every step at one parameter vector: the kernels' two small
-        reverse passes (Simulator.step_jacobian) chained with the closed-form d rows / d theta."""
+        """Exact per-sample Jacobian d F_s / d theta (B*T, n) at one parameter vector (zero rows outside the
+        mask): the steps' local gradients (kernels/walk.py) chained with d rows / d theta."""
         row, corr = self.rows_np(theta)
-        if self._geometry is None:
-            self._geometry = self.sim.step_geometry(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad)
-        jp, jc = self.sim.step_jacobian(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad, row, corr,
-                                        geometry=self._geometry)
-        return np.concatenate([jp, jc], axis=1) @ self.rows_jacobian(theta)
+        J = self.sim.jacobian_of(row[None, :], corr[None, :], self.fit_steps(1))
+        return J.reshape(self.B * self.T, -1) @ self.rows_jacobian(theta)
 
-    def vjp_np(self, rows: np.ndarray, corr: np.ndarray, g: np.ndarray):
-        """(d<g, F>/d rows, d<g, F>/d corr) through the Warp tape; rows may be one per step."""
-        per_step = rows.shape[0] == self.B * self.T
-        if per_step and _all_equal(rows, corr):
-            # every step has the same copy (the Jacobian's case): exact per-step rows from the two small
-            # reverse passes of Simulator.step_jacobian, O(S + N^2) instead of O(S N)
-            if self._geometry is None:
-                self._geometry = self.sim.step_geometry(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad)
-            jp, jc = self.sim.step_jacobian(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad, rows[0],
-                                            corr[0], geometry=self._geometry)
-            gg = np.asarray(g, dtype=np.float64).reshape(-1, 1)
-            return jp * gg, jc * gg
-        tape, pw, cw, out = self.sim.tape_rollout(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad,
-                                                  params=rows, radius_correction=corr, param_per_step=per_step)
-        # a fresh tape and fresh arrays each call: their gradients start at zero (no tape.zero() needed)
-        tape.backward(grads={out["force_N"]: wp.array(np.ascontiguousarray(g, dtype=np.float64),
-                                                      dtype=wp.float64, device=self.sim.device)})
-        return pw.grad.numpy().copy(), cw.grad.numpy().copy()
+    # ---- the data on the device, for the walking kernels (time-major [T, B]) --------------------------
+    def _host_steps(self):
+        if self._geometry is None or self._geometry[0] is not self.data:
+            d, m = self.data, self.data.mask
+            z = lambda x, fill: np.ascontiguousarray(np.where(m, x, fill).T)  # noqa: E731
+            # a sample outside the mask sits outside the route (force 0) with weight 0
+            self._geometry = (d, z(d.depth_m, -1.0), z(d.velocity_m_s, 0.0), z(d.angle_rad, 0.0), z(d.force_N, 0.0))
+        return self._geometry[1:]
+
+    def weight_tb(self, w=None) -> np.ndarray:
+        """Per-sample weights (samples,) in the mask's order (None: self.weight) -> [T, B], 0 off the mask."""
+        full = np.zeros(self.data.mask.shape)
+        if w is None:
+            full[self.data.mask] = self.weight[self.data.mask]
+        else:
+            full[self.data.mask] = w
+        return np.ascontiguousarray(full.T)
+
+    def fit_steps(self, copies: int = 1, weights=None):
+        """kernels.types.Steps of ``copies`` copies of the data (copy k on the k-th block of B insertions),
+        with per-copy weights [T, B] (None: the mask)."""
+        d, v, a, f = self._host_steps()
+        sim = self.sim
+        key = (id(self.data), copies)
+        cache = self.__dict__.setdefault("_steps_cache", {})
+        if key not in cache:
+            tile = lambda x: sim.array(np.tile(x, (1, copies)))  # noqa: E731
+            for k in [k for k in cache if k != (id(self.data), 1)]:
+                del cache[k]     # keep the single copy and the latest other
+            cache[key] = (tile(d), tile(v), tile(a), tile(f), tile(self.data.mask.T.astype(np.float64)))
+        dw, vw, aw, fw, mw = cache[key]
+        ww = mw if weights is None else sim.array(np.concatenate(list(weights), axis=1))
+        return sim.steps(dw, vw, aw, fw, ww, per_set=self.B)
 
     def smooth_rows(self, theta) -> np.ndarray:
         """Smoothness penalty residuals sqrt(lambda) (theta_{i+1} - theta_i) between adjacent fitted segments."""
@@ -328,6 +334,3 @@ class Problem:
             J[j, k0 + j], J[j, k0 + j + 1] = -1.0, 1.0
         return math.sqrt(self.smoothness) * J
 
-
-def _all_equal(rows: np.ndarray, corr: np.ndarray) -> bool:
-    return bool(np.all(rows == rows[:1]) and np.all(corr == corr[:1]))

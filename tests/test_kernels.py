@@ -119,26 +119,35 @@ def test_bad_inputs():
         sim.rollout(np.zeros((1, 5)), np.zeros((1, 5)), radius_correction=np.full(10, -1.5))
 
 
+def _params_of(row):
+    return Params(**{c: float(row[j]) for j, c in enumerate(FM.PARAM_COLUMNS)})
+
+
+def _reference_forces(vessel, row, corr, d, vel, ang, mode):
+    """The float64 NumPy model (core/forcemodel.py) at a packed row and radius corrections."""
+    return FM.forces(vessel, _params_of(row), d, vel, ang, mode=mode, radius_correction=corr)["force_N"]
+
+
 @pytest.mark.parametrize("mode", ["paper", "physical"])
-def test_gradients_match_central_differences(device, paper_vessel, mode):
+def test_gradients_match_central_differences_of_the_numpy_model(device, paper_vessel, mode):
     d, ang = motion_batch("strokes", 2, 200, 5e-3, paper_vessel, seed=3)
     vel = np.gradient(d, 5e-3, axis=1)
     p = Params(contact_damping_N_s_m=0.1)
     sim = Simulator(paper_vessel, p, mode, device=device, dtype=np.float64)
     meas = sim.rollout(d, vel, ang).force_N * 0.9 + 1e-4
-    corr = np.linspace(-0.02, 0.02, 30)[None, :]
-    loss, gp, gc = sim.loss_and_grad(d, meas, vel, ang, radius_correction=corr)
+    corr = np.linspace(-0.02, 0.02, 30)
+    loss, gp, gc = sim.fused_loss_and_grad(d, meas, vel, ang, radius_correction=corr)
+    row = FM.pack_params(p)
 
     def L(row, c):
-        f = sim.rollout(d, vel, ang, params=row, radius_correction=c).force_N
-        return float(((f - meas) ** 2).sum())
+        return float(((_reference_forces(paper_vessel, row, c, d, vel, ang, mode) - meas) ** 2).sum())
 
-    row = FM.pack_params(p)
+    assert loss == pytest.approx(L(row, corr), rel=1e-12)
     cols = ["viscosity_Pa_s", "contact_stiffness_N_m", "contact_damping_N_s_m", "friction_coefficient",
             "segment_pressure_drop_Pa" if mode == "paper" else "flow_m3_s"]
     for name in cols:
         j = FM.COL[name]
-        h = 1e-6 * row[j]
+        h = 1e-5 * row[j]
         rp, rm = row.copy(), row.copy()
         rp[j] += h
         rm[j] -= h
@@ -146,8 +155,8 @@ def test_gradients_match_central_differences(device, paper_vessel, mode):
         assert gp[0, j] == pytest.approx(fd, rel=1e-5, abs=1e-12 * abs(loss) / h), name
     for i in (0, 14, 20, 27):
         cp, cm = corr.copy(), corr.copy()
-        cp[0, i] += 1e-7
-        cm[0, i] -= 1e-7
+        cp[i] += 1e-7
+        cm[i] -= 1e-7
         fd = (L(row, cp) - L(row, cm)) / 2e-7
         assert gc[0, i] == pytest.approx(fd, rel=1e-5, abs=1e-14), i
 
@@ -156,16 +165,16 @@ def test_warp_gradcheck(device):
     import warp as wp
     import warp.autograd  # noqa: F401
 
-    from vascsim.kernels import forces as K
+    from vascsim.kernels.tables import TABLE_NAMES, segment_tables_kernel
 
     v = straight(n=5)
     sim = Simulator(v, P_CLEAR, "paper", device=device, dtype=np.float64)
     pw = sim.array(sim.pack(), requires_grad=True)
     cw = sim.array(np.full((1, 5), 0.01), requires_grad=True)
     tabs = {k: wp.zeros((1, 6 if k.startswith("cum") else 5), dtype=wp.float64, device=sim.device, requires_grad=True)
-            for k in ("radius", "eta", "rh", "u", "alpha", "beta", "cum_rh", "cum_rh0", "cum_alpha", "cum_beta")}
-    ok = wp.autograd.gradcheck(K.segment_tables_kernel, dim=1,
-                               inputs=[sim.seg_length, sim.radius0, 0, 0, pw, cw],
+            for k in TABLE_NAMES}
+    ok = wp.autograd.gradcheck(segment_tables_kernel, dim=1,
+                               inputs=[sim.model.seg_length, sim.model.radius0, 0, 0, pw, cw],
                                outputs=list(tabs.values()), eps=1e-7, atol=1e-4, rtol=1e-4,
                                raise_exception=False, show_summary=False, device=sim.device)
     assert ok
@@ -182,32 +191,54 @@ def test_parameter_batch_broadcasts(device, paper_vessel):
     np.testing.assert_allclose(f.force_N[1], f1.force_N[0])
 
 
-def test_table_replicas_give_the_same_gradients(device, paper_vessel):
-    d, ang = motion_batch("strokes", 6, 150, 5e-3, paper_vessel, seed=6)
-    sim = Simulator(paper_vessel, Params(), "paper", device=device, dtype=np.float64)
-    meas = np.zeros_like(d)
-    rows = [Params(viscosity_Pa_s=3e-3), Params(viscosity_Pa_s=4e-3)]
-    l1, gp1, gc1 = sim.loss_and_grad(d, meas, None, ang, dt_s=5e-3, params=rows, replicas=1)
-    l8, gp8, gc8 = sim.loss_and_grad(d, meas, None, ang, dt_s=5e-3, params=rows, replicas=6)
-    assert l1 == pytest.approx(l8, rel=1e-12)
-    np.testing.assert_allclose(gp8, gp1, rtol=1e-10, atol=1e-30)
-    np.testing.assert_allclose(gc8, gc1, rtol=1e-10, atol=1e-30)
-
-
 @pytest.mark.parametrize("mode", ["paper", "physical"])
-def test_step_jacobian_matches_per_step_tape(device, paper_vessel, mode):
-    import warp as wp
-
-    d, ang = motion_batch("strokes", 2, 300, 5e-3, paper_vessel, seed=7)
+def test_gauss_newton_pieces_match_the_jacobian_and_central_differences(device, curved_vessel, mode):
+    """The per-sample Jacobian against central differences of the NumPy model (every parameter column a fit
+    can free, and radius corrections), and the fused J^T W J, J^T W r against that Jacobian: weights, two
+    parameter sets on consecutive blocks of insertions, steps beyond the route (zero rows)."""
+    vessel = curved_vessel.with_radii(curved_vessel.segment_radius_m * 0.45)   # the tip touches the wall often
+    d, ang = motion_batch("strokes", 4, 150, 5e-3, vessel, seed=7)
     vel = np.gradient(d, 5e-3, axis=1)
-    d[0, -5:] = 1.0  # a few steps beyond the route: zero rows
-    sim = Simulator(paper_vessel, Params(), mode, device=device, dtype=np.float64)
-    row, corr = FM.pack_params(Params()), np.linspace(-0.03, 0.03, 30)
-    jp, jc = sim.step_jacobian(d, vel, ang, row, corr)
-    S = d.size
-    tape, pw, cw, out = sim.tape_rollout(d, vel, ang, params=np.repeat(row[None], S, 0),
-                                         radius_correction=np.repeat(corr[None], S, 0), param_per_step=True)
-    tape.backward(grads={out["force_N"]: wp.array(np.ones(d.shape), dtype=wp.float64, device=sim.device)})
-    np.testing.assert_allclose(jp, pw.grad.numpy(), rtol=1e-9, atol=1e-12 * np.abs(jp).max())
-    np.testing.assert_allclose(jc, cw.grad.numpy(), rtol=1e-9, atol=1e-12 * np.abs(jc).max())
-    assert np.all(jp.reshape(2, 300, -1)[0, -5:] == 0)
+    d[0, -5:] = 1.0
+    p = Params(contact_damping_N_s_m=0.1)
+    sim = Simulator(vessel, p, mode, device=device, dtype=np.float64)
+    rows = np.stack([FM.pack_params(p), FM.pack_params(p.replace(viscosity_Pa_s=3e-3, friction_coefficient=0.2))])
+    corr = np.stack([np.linspace(-0.03, 0.03, 30), np.linspace(0.02, -0.02, 30)])
+    J = sim.jacobian(d[:2], vel[:2], ang[:2], params=rows[0], radius_correction=corr[0])
+    assert np.all(J[0, -5:] == 0)
+    K = len(FM.PARAM_COLUMNS)
+    cols = ["viscosity_Pa_s", "contact_stiffness_N_m", "friction_coefficient", "shear_coefficient", "force_offset_N",
+            "tip_bend_rad", "catheter_radius_m", "segment_pressure_drop_Pa" if mode == "paper" else "flow_m3_s"]
+    fmax = np.abs(_reference_forces(vessel, rows[0], corr[0], d[:2], vel[:2], ang[:2], mode)).max()
+    for name in cols:
+        j = FM.COL[name]
+        h = 1e-5 * (abs(rows[0, j]) or 1e-3)
+        rp, rm = rows[0].copy(), rows[0].copy()
+        rp[j] += h
+        rm[j] -= h
+        fd = (_reference_forces(vessel, rp, corr[0], d[:2], vel[:2], ang[:2], mode)
+              - _reference_forces(vessel, rm, corr[0], d[:2], vel[:2], ang[:2], mode)) / (2 * h)
+        # atol: the differences' round-off (eps |F| / h)
+        np.testing.assert_allclose(J[..., j], fd, rtol=1e-5, atol=1e-7 * np.abs(fd).max() + 1e-15 * fmax / h,
+                                   err_msg=name)
+    assert np.abs(J[..., FM.COL["contact_stiffness_N_m"]]).max() > 0
+    for i in (0, 13, 29):
+        cp, cm = corr[0].copy(), corr[0].copy()
+        cp[i] += 1e-7
+        cm[i] -= 1e-7
+        fd = (_reference_forces(vessel, rows[0], cp, d[:2], vel[:2], ang[:2], mode)
+              - _reference_forces(vessel, rows[0], cm, d[:2], vel[:2], ang[:2], mode)) / 2e-7
+        np.testing.assert_allclose(J[..., K + i], fd, rtol=1e-5, atol=1e-7 * np.abs(fd).max() + 1e-15 * fmax / 1e-7,
+                                   err_msg=i)
+    meas = _reference_forces(vessel, rows[0], corr[0], d, vel, ang, mode) * 0.9 + 1e-4
+    w = np.random.default_rng(2).uniform(0.5, 2.0, d.shape)
+    loss, jtj, jtr = sim.gauss_newton(d, meas, vel, ang, weight=w, params=rows, radius_correction=corr)
+    for k in range(2):
+        sl = slice(2 * k, 2 * k + 2)
+        Jk = sim.jacobian(d[sl], vel[sl], ang[sl], params=rows[k], radius_correction=corr[k]).reshape(-1, K + 30)
+        r = (sim.fused_forces(d[sl], vel[sl], ang[sl], params=rows[k], radius_correction=corr[k]) - meas[sl]).ravel()
+        wk = w[sl].ravel()
+        assert loss[k] == pytest.approx(float(wk @ (r * r)), rel=1e-12)
+        ref = Jk.T @ (Jk * wk[:, None])
+        np.testing.assert_allclose(jtj[k], ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
+        np.testing.assert_allclose(jtr[k], Jk.T @ (wk * r), rtol=1e-10, atol=1e-12 * np.abs(Jk.T @ (wk * r)).max())

@@ -1,4 +1,4 @@
-"""The walking kernels (kernels/walk.py) against the tape implementation and finite differences."""
+"""The walking kernels (kernels/walk.py): chunks, parameter sets, buffer rows, weights, finite differences."""
 
 import numpy as np
 import pytest
@@ -49,29 +49,34 @@ def test_walking_forces_equal_rollout(device, narrow_vessel, paper_vessel, mode)
 
 
 @pytest.mark.parametrize("mode", ["paper", "physical"])
-def test_fused_gradient_equals_tape(device, narrow_vessel, mode):
+def test_fused_gradient_of_several_sets_equals_each_set_alone(device, narrow_vessel, mode):
+    """P parameter sets on consecutive blocks of insertions, any chunk and buffer rows, per-step weights: each
+    set's loss and gradient equal its own launch and 2 J^T W r of the Gauss-Newton pass."""
     d, vel, ang = _data(narrow_vessel, B=6)
     vel = np.nan_to_num(vel)
     rows = [Params(contact_damping_N_s_m=0.1, viscosity_Pa_s=3e-3), Params(contact_damping_N_s_m=0.05),
             Params(friction_coefficient=0.3, tip_bend_rad=0.5)]
     corr = np.stack([np.linspace(-0.02, 0.02, 30), np.zeros(30), np.linspace(0.03, -0.01, 30)])
     sim = Simulator(narrow_vessel, Params(), mode, device=device, dtype=np.float64)
-    ref = sim.rollout(d, vel, ang, params=rows[0]).force_N
-    meas = ref * 0.9 + 1e-4
+    meas = sim.rollout(d, vel, ang, params=rows[0]).force_N * 0.9 + 1e-4
     w = np.random.default_rng(1).uniform(0.5, 2.0, d.shape)
-    # the tape API pairs insertion b with row b % P; the walking one with row b // (B / P): reorder the rows
-    order = np.arange(6).reshape(3, 2).T.ravel()  # tape insertion b (row b % 3) = walking insertion order[b]
-    l0, gp0, gc0 = sim.loss_and_grad(d[order], meas[order], vel[order], ang[order], weight=w[order], params=rows,
-                                     radius_correction=corr)
+    alone = [sim.fused_loss_and_grad(d[2 * k:2 * k + 2], meas[2 * k:2 * k + 2], vel[2 * k:2 * k + 2],
+                                     ang[2 * k:2 * k + 2], weight=w[2 * k:2 * k + 2], params=rows[k],
+                                     radius_correction=corr[k]) for k in range(3)]
+    l0 = np.array([a[0] for a in alone])
+    gp0 = np.concatenate([a[1] for a in alone])
+    gc0 = np.concatenate([a[2] for a in alone])
     for chunk, groups in ((None, None), (50, 2)):
         pk = sim.pack(rows)
         pw, cw = sim.array(pk, requires_grad=True), sim.array(corr, requires_grad=True)
         tm = sim.time_major
         loss, gp, gc = sim.walk_loss_grad(pw, cw, tm(d), tm(vel), tm(ang), tm(meas), tm(w), chunk=chunk,
                                           groups=groups)
-        assert loss.numpy().sum() == pytest.approx(l0, rel=1e-13)
+        np.testing.assert_allclose(loss.numpy(), l0, rtol=1e-13)
         np.testing.assert_allclose(gp.numpy(), gp0, rtol=1e-11, atol=1e-13 * np.abs(gp0).max())
         np.testing.assert_allclose(gc.numpy(), gc0, rtol=1e-11, atol=1e-13 * np.abs(gc0).max())
+    _, _, jtr = sim.gauss_newton(d, meas, vel, ang, weight=w, params=rows, radius_correction=corr)
+    np.testing.assert_allclose(2 * jtr[:, :len(FM.PARAM_COLUMNS)], gp0, rtol=1e-10, atol=1e-12 * np.abs(gp0).max())
     assert np.count_nonzero(gp0[:, FM.COL["contact_stiffness_N_m"]]) == 3
 
 

@@ -1,0 +1,89 @@
+"""The chain from a step's local gradient (kernels/forcelaw.py) to the packed parameters and radius
+corrections: D[p, i] = d (LOCAL values of segment i) / d (row p (K), correction p (N)), shape (LOCAL, K + N).
+
+The record values are table entries; their derivatives come from ONE reverse pass of the (tiny) table kernel
+with one copy of each parameter set per seeded entry (7 tables x N segments). The direct values are
+parameter columns (the tip bend through its sine). Then, per parameter set,
+
+  J^T W J = sum_i D_i^T (sum over the steps s in segment i of w_s g_s g_s^T) D_i,
+  J^T W r = sum_i D_i^T (sum_s w_s r_s g_s),
+
+so a fit never needs a per-step Jacobian; ``per_sample`` builds one where a caller does (sensor filters).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from vascsim.core.forcemodel import COL, PARAM_COLUMNS
+from vascsim.kernels.tables import TABLE_NAMES, launch_tables
+from vascsim.kernels.types import LOCAL, LOCAL_DIRECT, LOCAL_RECORD
+
+# the tables the record values are entries of (LOCAL_RECORD order; the radii at i-1, i, i+1 from "radius")
+REC_TABLES = ("eta", "u", "alpha", "beta", "cum_alpha", "cum_beta", "radius")
+
+
+def local_jacobian(sim, rows: np.ndarray, corr: np.ndarray) -> np.ndarray:
+    """D (P, N, LOCAL, K + N) at P parameter rows (P, K) and corrections (P or 1, N)."""
+    P, K = rows.shape
+    n = sim.vessel.segment_count
+    corr = np.broadcast_to(corr, (P, n))
+    E = len(REC_TABLES) * n
+    prow = sim.array(np.repeat(rows, E, 0), requires_grad=True)
+    pcor = sim.array(np.repeat(corr, E, 0), requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        tabs = launch_tables(sim.model, prow, pcor, requires_grad=True)
+    seeds = {}
+    base = np.arange(P)[:, None] * E
+    for name in TABLE_NAMES:
+        if name not in REC_TABLES:
+            continue
+        k = REC_TABLES.index(name)
+        sd = np.zeros(tabs[name].shape)
+        sd[(base + k * n + np.arange(n)).ravel(), np.tile(np.arange(n), P)] = 1.0
+        seeds[tabs[name]] = sim.array(sd)
+    tape.backward(grads=seeds)
+    g = np.concatenate([prow.grad.numpy(), pcor.grad.numpy()], axis=1).reshape(P, len(REC_TABLES), n, K + n)
+    D = np.zeros((P, n, LOCAL, K + n))
+    i = np.arange(n)
+    for slot, name in enumerate(LOCAL_RECORD[:6]):
+        D[:, :, slot] = g[:, slot]
+    rad = g[:, REC_TABLES.index("radius")]
+    D[:, :, LOCAL_RECORD.index("radius_prev_m")] = rad[:, np.maximum(i - 1, 0)]
+    D[:, :, LOCAL_RECORD.index("radius_m")] = rad
+    D[:, :, LOCAL_RECORD.index("radius_next_m")] = rad[:, np.minimum(i + 1, n - 1)]
+    for j, name in enumerate(LOCAL_DIRECT):
+        slot = len(LOCAL_RECORD) + j
+        if name == "sin_tip_bend":
+            D[:, :, slot, COL["tip_bend_rad"]] = np.cos(rows[:, COL["tip_bend_rad"]])[:, None]
+        else:
+            D[:, :, slot, COL[name]] = 1.0
+    return D
+
+
+def chain_normal(D: np.ndarray, A: np.ndarray, h: np.ndarray):
+    """(J^T W J (P, M, M), J^T W r (P, M)) from D (P, N, LOCAL, M) and the per-segment sums A (P, N, LOCAL,
+    LOCAL), h (P, N, LOCAL)."""
+    X = np.einsum("pilm,pimb->pilb", A, D)
+    return np.einsum("pila,pilb->pab", D, X), np.einsum("pila,pil->pa", D, h)
+
+
+def chain_vector(D: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """sum_i D_i^T h_i: (P, M)."""
+    return np.einsum("pila,pil->pa", D, h)
+
+
+def per_sample(D: np.ndarray, g: np.ndarray, seg: np.ndarray, sets: np.ndarray) -> np.ndarray:
+    """Per-sample Jacobian (S, M) from local gradients g (S, LOCAL), segments seg (S,) (-1: outside, a zero
+    row) and parameter sets (S,)."""
+    J = np.zeros((g.shape[0], D.shape[-1]))
+    for p in np.unique(sets):
+        for i in np.unique(seg[(sets == p) & (seg >= 0)]):
+            s = (sets == p) & (seg == i)
+            J[s] = g[s] @ D[p, i]
+    return J
+
+
+PARAM_WIDTH = len(PARAM_COLUMNS)
