@@ -15,10 +15,9 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import least_squares
 from scipy.stats import chi2 as chi2_dist
 
-from vascsim.calib.backends import make_backend
+from vascsim.calib.backends import make_backend, single_threaded_blas
 from vascsim.calib.problem import Problem
 from vascsim.core.errors import InputError
 
@@ -107,6 +106,7 @@ def _progress(enabled):
     return show
 
 
+@single_threaded_blas
 def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", starts: int = 8, seed: int = 0,
               max_iterations: int = 200, progress: bool = False, shear_uncertainty: float = 0.0,
               robust: str = "auto", huber_c: float = HUBER_C,
@@ -188,7 +188,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         raise InputError("nothing to fit", field="--fit")
     show = _progress(progress)
     trace: list[dict] = []
-    cache, jcache = {}, {}
+    cache, jcache, ncache = {}, {}, {}
 
     def guarded(fn, th):
         if not np.all(np.isfinite(th)):
@@ -236,6 +236,32 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         J[:m] *= sw[:, None]
         return J
 
+    def full_normal(th):
+        """Gauss-Newton pieces of the (robust-)weighted residuals, smoothness rows included, from one fused
+        pass: (J^T W J (n, n), J^T W r (n,), the data rows' J^T W J (n, n))."""
+        key = th.tobytes()
+        if key not in ncache:
+            ncache.clear()
+            r = raw_res(th)
+            _, A, g = guarded(lambda t: be.normal(t, sw ** 2), th)
+            if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
+                bad = np.flatnonzero(~np.isfinite(A).all(axis=0))
+                raise FitError("the Jacobian is not finite at the current parameters (" +
+                               ", ".join(f"{problem.names[j]}={th[j]:.4g}" for j in bad[:4]) + "); try --fix for "
+                               "the contact parameters or fewer parameters")
+            S = problem.smooth_jac()
+            ncache[key] = (A + S.T @ S, g + S.T @ r[m:], A)
+        return ncache[key]
+
+    def sqrt_jac(th):
+        """R (n, n) with R^T R = J^T W J (smoothness rows included): in place of the weighted Jacobian wherever
+        only products of its columns are used (column norms, singular values, J_a^T J_b)."""
+        return gram_root(full_normal(th)[0])
+
+    def data_norms(th):
+        """Column norms of the weighted Jacobian's data rows."""
+        return np.sqrt(np.maximum(np.diag(full_normal(th)[2]), 0.0))
+
     def set_weights(r_raw, bins=True):
         """Huber weights at the raw residuals: per sample min(1, c sigma / |r|), times per depth bin (quarter
         segment x direction, >= 10 samples) min(1, c / |z_b|), z_b = sum r / (sigma sqrt(n_b)) the bin's
@@ -251,6 +277,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             wb[(cnt >= 10) & (np.abs(zb) > BIN_REJECT_Z)] = 0.0
             w = w * wb[bin_key]
         sw[:] = np.sqrt(w)
+        ncache.clear()
         problem.weight[problem.data.mask] = w
         return float(np.mean(np.abs(w - w_old) > IRLS_TOL)) if m else 0.0
 
@@ -308,8 +335,8 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
     not_id = dict(problem.not_identifiable)
     held: list[str] = []
     free = np.ones(n, dtype=bool)
-    J0 = full_jac(x0)
-    cn0 = np.linalg.norm(J0[:m], axis=0)
+    J0 = sqrt_jac(x0)
+    cn0 = data_norms(x0)
     for j, name in enumerate(problem.names):
         rel_c = _rel_se(problem, name, x0[j], sig / cn0[j] if cn0[j] > 0 else math.inf)
         if not rel_c <= _limit(name, problem):
@@ -346,7 +373,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
                                              for j in np.flatnonzero(free)[:8]}
     polish = []
     for c in candidates:
-        polish.append(_local(full_res, full_jac, c, free, method, max_iterations, be, show))
+        polish.append(_local(full_res, full_normal, c, free, method, max_iterations, be, show))
     polish.sort(key=lambda p: p[4])
     theta, converged, msg, nit, best_loss = polish[0]
     irls_total = [0]
@@ -361,7 +388,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             # a parameter whose data the weights took away (e.g. a segment whose every bin is left out) is held;
             # so is a radius most of whose segment's samples are below half weight (what is left of it is a
             # subset the fit can match by moving the radius far: the contact samples it turns into "inliers")
-            cn_w = np.linalg.norm(full_jac(theta)[:m], axis=0)
+            cn_w = data_norms(theta)
             seg_s = bin_key // 8
             low = np.bincount(seg_s, weights=(sw ** 2 < 0.5).astype(float)) / np.maximum(np.bincount(seg_s), 1)
             for j in np.flatnonzero(free):
@@ -387,7 +414,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             if not free.any():
                 raise FitError("the robust fit down-weighted the data of every parameter: the model does not "
                                "describe these recordings; check the tip geometry and the mode, or use --robust off")
-            theta, c2, msg_, nit2, _ = _local(full_res, full_jac, theta, free, method, max_iterations, be, show,
+            theta, c2, msg_, nit2, _ = _local(full_res, full_normal, theta, free, method, max_iterations, be, show,
                                               tol=1e-8)
             converged, nit = converged and c2, nit + nit2
         return theta, converged, nit
@@ -398,7 +425,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
     exempt: set[int] = set()     # held once, but the data reject the prior: profiled instead
     for _ in range(MAX_ROUNDS):
         r = full_res(theta)
-        J = full_jac(theta)
+        J = sqrt_jac(theta)
         nonlinear = True
         weak = _edge_pinned(problem, theta, prior, free & ~_mask(n, exempt))
         if not weak:
@@ -418,7 +445,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         if not trial_free.any():
             break
         # a short trial refit decides a hold for non-linearity; an accepted hold is then polished in full
-        t2, c2, msg2, nit2, loss2 = _local(full_res, full_jac, trial, trial_free, method,
+        t2, c2, msg2, nit2, loss2 = _local(full_res, full_normal, trial, trial_free, method,
                                            min(25, max_iterations) if nonlinear else max_iterations, be, show, tol=1e-8)
         nit += nit2
         # a hold for non-linearity stands only if the data do not reject the prior value
@@ -426,7 +453,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             exempt |= set(weak)
             continue
         if nonlinear and not c2:
-            t2, c2, msg2, nit3, loss2 = _local(full_res, full_jac, t2, trial_free, method, max_iterations, be, show,
+            t2, c2, msg2, nit3, loss2 = _local(full_res, full_normal, t2, trial_free, method, max_iterations, be, show,
                                                tol=1e-8)
             nit += nit3
         free, theta = trial_free, t2
@@ -441,7 +468,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
     for _pass in range(3):
         # ---- uncertainty of what is kept -----------------------------------------------------------------
         r = full_res(theta)
-        J = full_jac(theta)
+        J = sqrt_jac(theta)
         kept = np.flatnonzero(free)
         dof = max(1, m - len(kept))
         loss = float(r @ r)
@@ -480,7 +507,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             # model constants the fit does not free, with a stated uncertainty (--shear-uncertainty): propagated
             # the same way
             for col, rel_sd in _nuisance_columns(problem, theta, m):
-                a_ = -Pinv @ (Jk[:m].T @ (col * sw))
+                a_ = -Pinv @ (full_jac(theta)[:m][:, kept].T @ (col * sw))
                 extra += rel_sd ** 2 * np.outer(a_, a_)
             cov_k = cov_k + extra
             cov[np.ix_(kept, kept)] = cov_k
@@ -545,7 +572,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             held.append(problem.names[j])
         if not free.any():
             break
-        theta, c2, msg2, nit2, _ = _local(full_res, full_jac, theta, free, method, max_iterations, be, show, tol=1e-8)
+        theta, c2, msg2, nit2, _ = _local(full_res, full_normal, theta, free, method, max_iterations, be, show, tol=1e-8)
         converged, msg, nit = converged and c2, msg2, nit + nit2
         if robust:
             theta, converged, nit = reweight(theta, free, converged, nit)
@@ -585,7 +612,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         res.weights = sw ** 2
     from vascsim.calib.diagnostics import diagnose, robust_summary
 
-    res.diagnostics = diagnose(problem, res, J)
+    res.diagnostics = diagnose(problem, res, full_jac(theta))
     res.diagnostics["radius_accuracy"] = getattr(problem, "radius_accuracy", RADIUS_REL_SE_MAX)
     if robust:
         res.diagnostics["robust"] = robust_summary(problem, res.weights, huber_c, sig, irls_total[0])
@@ -624,20 +651,20 @@ def sandwich_covariance(J, w, s2, clip, m=None, psi2=None) -> np.ndarray:
     return cov_s / np.outer(scale, scale)
 
 
-def _local(full_res, full_jac, x0, free, method, max_iterations, be, show, tol=1e-10):
+def _local(full_res, full_normal, x0, free, method, max_iterations, be, show, tol=1e-10):
     """Polish the free parameters from x0; returns (theta, converged, message, evaluations, loss)."""
     if _DEBUG:
         import traceback
         _t = time.perf_counter()
         _e, _j = be.evaluations, be.jacobians
-        out = _local_(full_res, full_jac, x0, free, method, max_iterations, be, show, tol)
+        out = _local_(full_res, full_normal, x0, free, method, max_iterations, be, show, tol)
         sys.stderr.write(f"[local from line {traceback.extract_stack()[-2].lineno}: {be.evaluations - _e} evals "
                          f"{be.jacobians - _j} jacs {time.perf_counter() - _t:.2f} s free {int(free.sum())}]\n")
         return out
-    return _local_(full_res, full_jac, x0, free, method, max_iterations, be, show, tol)
+    return _local_(full_res, full_normal, x0, free, method, max_iterations, be, show, tol)
 
 
-def _local_(full_res, full_jac, x0, free, method, max_iterations, be, show, tol):
+def _local_(full_res, full_normal, x0, free, method, max_iterations, be, show, tol):
     x0 = np.asarray(x0, dtype=np.float64)
     idx = np.flatnonzero(free)
 
@@ -647,20 +674,80 @@ def _local_(full_res, full_jac, x0, free, method, max_iterations, be, show, tol)
         return th
 
     fun = lambda x: full_res(expand(x))  # noqa: E731
-    jac = lambda x: full_jac(expand(x))[:, idx]  # noqa: E731
+
+    def normal(x):
+        A, g, _ = full_normal(expand(x))
+        return A[np.ix_(idx, idx)], g[idx]
+
     if method == "lm":
-        # scale each parameter by its Jacobian column (as x_scale="jac" does), with a floor so that a
-        # parameter the data cannot see (a zero column) does not get an infinite scale
-        cn = np.linalg.norm(jac(x0[idx]), axis=0)
-        cn = np.maximum(cn, 1e-9 * max(cn.max(), 1e-300))
-        res = least_squares(fun, x0[idx], jac=jac, method="lm", x_scale=1.0 / cn,
-                            max_nfev=max_iterations, xtol=tol, ftol=tol, gtol=tol)
-        x, conv, msg, nit = res.x, res.status > 0, res.message, int(res.nfev)
+        x, conv, msg, nit = levenberg_marquardt(fun, normal, x0[idx], max_iterations, tol)
     else:
-        x, conv, msg, nit = _adam(lambda x: (fun(x), jac(x)), x0[idx], max_iterations * 20, show)
+        x, conv, msg, nit = _adam(lambda x: (fun(x), normal(x)[1]), x0[idx], max_iterations * 20, show)
     th = expand(x)
     r = full_res(th)
     return th, bool(conv), str(msg), nit, float(r @ r)
+
+
+def levenberg_marquardt(fun, normal, x, max_nfev, tol):
+    """Minimise |fun(x)|^2 by Levenberg-Marquardt on the Gauss-Newton pieces ``normal(x)`` -> (J^T J, J^T r)
+    (from the fused kernels: no Jacobian is formed). Each parameter is scaled by its Jacobian column norm at
+    the start (floored at 1e-9 of the largest), as MINPACK with x_scale="jac"; the damping follows Nielsen
+    (1999). Stops when the actual and predicted relative reductions of the cost are both below ``tol``, the
+    scaled step is below ``tol`` of the scaled parameters, or the scaled gradient is below ``tol``; each
+    residual evaluation counts towards ``max_nfev``. Returns (x, converged, message, evaluations)."""
+    r = fun(x)
+    cost = float(r @ r)
+    nfev = 1
+    A, g = normal(x)
+    d = np.sqrt(np.maximum(np.diag(A), 0.0))
+    d = np.maximum(d, 1e-9 * max(float(d.max()) if d.size else 0.0, 1e-300))
+    lam, nu = 1e-3, 2.0
+    while True:
+        cn = np.sqrt(np.maximum(np.diag(A), 0.0))
+        if cost == 0.0 or np.max(np.abs(g) / np.maximum(cn * math.sqrt(cost), 1e-300), initial=0.0) <= tol:
+            return x, True, "the gradient is orthogonal to the residuals (gtol)", nfev
+        if nfev >= max_nfev:
+            return x, False, f"the maximum number of residual evaluations ({max_nfev}) is exceeded", nfev
+        try:
+            dx = -np.linalg.solve(A + lam * np.diag(d * d), g)
+        except np.linalg.LinAlgError:
+            lam, nu = lam * nu, nu * 2.0
+            continue
+        xt = x + dx
+        try:
+            with np.errstate(over="ignore", invalid="ignore"):
+                rt = fun(xt)
+            ct = float(rt @ rt)
+        except FitError:          # the step left the valid region: a shorter one
+            ct = math.inf
+        nfev += 1
+        pred = -(2.0 * float(g @ dx) + float(dx @ (A @ dx)))
+        actual = cost - ct
+        small_step = np.linalg.norm(d * dx) <= tol * (np.linalg.norm(d * x) + tol)
+        if pred > 0 and actual > 1e-4 * pred:
+            rho = actual / pred
+            lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            nu = 2.0
+            converged_f = actual <= tol * cost and pred <= tol * cost
+            x, cost = xt, ct
+            A, g = normal(x)
+            if converged_f:
+                return x, True, "both actual and predicted relative reductions in the cost are below tol (ftol)", nfev
+            if small_step:
+                return x, True, "the relative step is below tol (xtol)", nfev
+        else:
+            if small_step or (pred <= 0 and np.isfinite(ct)):
+                return x, True, "no step reduces the cost further (at round-off)", nfev
+            lam, nu = lam * nu, nu * 2.0
+
+
+def gram_root(G: np.ndarray) -> np.ndarray:
+    """R (n, n) with R^T R = G (symmetric positive semi-definite), accurate per column however differently the
+    columns are scaled (the eigenvectors of the unit-diagonal scaled G)."""
+    s = np.sqrt(np.maximum(np.diag(G), 0.0))
+    s1 = np.where(s > 0, s, 1.0)
+    w, V = np.linalg.eigh(G / np.outer(s1, s1))
+    return (np.sqrt(np.maximum(w, 0.0))[:, None] * V.T) * s[None, :]
 
 
 def _noise_level(problem, estimated) -> float:
@@ -858,8 +945,11 @@ def _profile(full_res, full_jac, theta, free, j, cov, se_j, s2, method, be, show
     others[j] = False
     step = np.nan_to_num(cov[:, j]) / max(se_j, 1e-300)
     oi = np.flatnonzero(others)
-    Jo = full_jac(theta)[:, oi]
-    Q, Rm = np.linalg.qr(Jo) if oi.size else (None, None)
+    Jo = np.ascontiguousarray(full_jac(theta)[:, oi].T)
+    if oi.size:   # the chord steps' normal equations, factored once (as a QR of Jo, at a fraction of its cost)
+        from scipy.linalg import cho_factor, cho_solve
+
+        Gf = cho_factor(Jo @ Jo.T)
 
     def dchi(sign, t):
         """chi^2 rise at theta_j = theta_j + sign t se_j, the others re-optimised by three Gauss-Newton chord
@@ -873,7 +963,7 @@ def _profile(full_res, full_jac, theta, free, j, cov, se_j, s2, method, be, show
         loss = float(r @ r)
         for _ in range(3 if oi.size else 0):
             y = x.copy()
-            y[oi] -= np.linalg.solve(Rm, Q.T @ r)
+            y[oi] -= cho_solve(Gf, Jo @ r)
             try:
                 ry = full_res(y)
             except FitError:  # a chord step out of the valid region: keep the last valid point
@@ -1049,13 +1139,13 @@ def _cross(t, d):
     return None
 
 
-def _adam(fun_jac, theta, iters, show, lr=0.01):
+def _adam(fun_grad, theta, iters, show, lr=0.01):
     m = np.zeros_like(theta)
     v = np.zeros_like(theta)
     prev = math.inf
     for k in range(1, iters + 1):
-        r, J = fun_jac(theta)
-        g = 2 * J.T @ r
+        r, jtr = fun_grad(theta)
+        g = 2 * jtr
         m = 0.9 * m + 0.1 * g
         v = 0.999 * v + 0.001 * g * g
         theta = theta - lr * (m / (1 - 0.9 ** k)) / (np.sqrt(v / (1 - 0.999 ** k)) + 1e-12)

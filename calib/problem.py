@@ -177,8 +177,9 @@ class Problem:
         st = self.fit_steps(P)
         f = self.sim.force_of(self.sim.records(rows, corrs), st).numpy().T.reshape(P, self.B, self.T)
         w = self.weight if getattr(self, "weight", None) is not None else d.mask
-        err = np.where(d.mask[None], (f - np.where(d.mask, d.force_N, 0.0)[None]) ** 2 * w[None], 0.0)
-        loss = err.reshape(P, -1).sum(axis=1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            err = np.where(d.mask[None], (f - np.where(d.mask, d.force_N, 0.0)[None]) ** 2 * w[None], 0.0)
+            loss = err.reshape(P, -1).sum(axis=1)
         sm = np.array([float(np.sum(self.smooth_rows(t) ** 2)) for t in th])
         return np.where(np.isfinite(loss) & ~bad, loss + sm, np.inf)
 
@@ -284,12 +285,15 @@ class Problem:
 
     # ---- the data on the device, for the walking kernels (time-major [T, B]) --------------------------
     def _host_steps(self):
+        """(data, host arrays [T, B], device cache) of the data in hand; ``_geometry`` is reset with the data."""
         if self._geometry is None or self._geometry[0] is not self.data:
             d, m = self.data, self.data.mask
             z = lambda x, fill: np.ascontiguousarray(np.where(m, x, fill).T)  # noqa: E731
             # a sample outside the mask sits outside the route (force 0) with weight 0
-            self._geometry = (d, z(d.depth_m, -1.0), z(d.velocity_m_s, 0.0), z(d.angle_rad, 0.0), z(d.force_N, 0.0))
-        return self._geometry[1:]
+            host = (z(d.depth_m, -1.0), z(d.velocity_m_s, 0.0), z(d.angle_rad, 0.0), z(d.force_N, 0.0),
+                    np.ascontiguousarray(m.T.astype(np.float64)))
+            self._geometry = (d, host, {})
+        return self._geometry
 
     def weight_tb(self, w=None) -> np.ndarray:
         """Per-sample weights (samples,) in the mask's order (None: self.weight) -> [T, B], 0 off the mask."""
@@ -303,16 +307,13 @@ class Problem:
     def fit_steps(self, copies: int = 1, weights=None):
         """kernels.types.Steps of ``copies`` copies of the data (copy k on the k-th block of B insertions),
         with per-copy weights [T, B] (None: the mask)."""
-        d, v, a, f = self._host_steps()
+        _, host, cache = self._host_steps()
         sim = self.sim
-        key = (id(self.data), copies)
-        cache = self.__dict__.setdefault("_steps_cache", {})
-        if key not in cache:
-            tile = lambda x: sim.array(np.tile(x, (1, copies)))  # noqa: E731
-            for k in [k for k in cache if k != (id(self.data), 1)]:
+        if copies not in cache:
+            for k in [k for k in cache if k != 1]:
                 del cache[k]     # keep the single copy and the latest other
-            cache[key] = (tile(d), tile(v), tile(a), tile(f), tile(self.data.mask.T.astype(np.float64)))
-        dw, vw, aw, fw, mw = cache[key]
+            cache[copies] = [sim.array(np.tile(x, (1, copies))) for x in host]
+        dw, vw, aw, fw, mw = cache[copies]
         ww = mw if weights is None else sim.array(np.concatenate(list(weights), axis=1))
         return sim.steps(dw, vw, aw, fw, ww, per_set=self.B)
 

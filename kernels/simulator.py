@@ -175,6 +175,7 @@ class Simulator:
         s.depth_m, s.velocity_m_s, s.angle_rad = depth_tb, velocity_tb, angle_tb
         s.force_N = measured_tb if measured_tb is not None else wp.empty((0, B), dtype=self.wp_dtype, device=self.device)
         s.weight = weight_tb if weight_tb is not None else wp.empty((0, B), dtype=self.wp_dtype, device=self.device)
+        s.active = wp.empty(0, dtype=wp.int32, device=self.device)
         s.per_set = int(per_set)
         s.chunk = int(chunk or W.default_chunk(T, self.device))
         return s

@@ -54,6 +54,12 @@ def set_of(steps: Any, b: int, sets: int):
 
 
 @wp.func
+def idle(steps: Any, p: int):
+    """Set p is left out of this launch."""
+    return steps.active.shape[0] > 0 and steps.active[p] == 0
+
+
+@wp.func
 def buffer_row(steps: Any, b: int, p: int, groups: int):
     """Row of the per-segment buffers that insertion b of set p adds into."""
     return p * groups + (b % steps.per_set) % groups
@@ -129,6 +135,8 @@ def walk_force_kernel(
     c, b = wp.tid()
     n = rec_in.shape[1]
     p = set_of(steps, b, ps_in.shape[0])
+    if idle(steps, p):
+        return
     ps = ps_in[p]
     length = m.seg_edges[n]
     i = int(-1)
@@ -193,6 +201,9 @@ def walk_gauss_newton_kernel(
     ps = ps_in[p]
     length = m.seg_edges[n]
     zero = type(length)(0.0)
+    if idle(steps, p):
+        loss_out[c, b] = zero
+        return
     i = int(-1)
     cur = int(-1)
     g_cur = int(-1)
