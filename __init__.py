@@ -45,6 +45,7 @@ _API = {
     "load_sessions": ("vascsim.api", "load_sessions"),
     # calibration
     "calibrate": ("vascsim.api", "calibrate"),
+    "calibrate_many": ("vascsim.api", "calibrate_many"),
     "Calibration": ("vascsim.api", "Calibration"),
     "write_plots": ("vascsim.calib.plots", "write_plots"),
     # views and errors

@@ -142,6 +142,42 @@ def calibrate(vessel, sessions, params=None, *, fit="auto", fix=(), mode="paper"
     return Calibration(pb, res, calibrated_model(pb, res))
 
 
+def calibrate_many(datasets, vessel, params=None, *, fit="auto", fix=(), mode="paper", backend="torch", method="lm",
+                   starts=8, smoothness=0.0, robust="auto", radius_accuracy=0.05, shear_uncertainty=0.0,
+                   max_evaluations=200, device="cpu", progress=False) -> list:
+    """Many independent calibrations at once, each as :func:`calibrate` would give it alone (its own starts,
+    damping, convergence, holds and report), their kernel work in one launch per iteration for all of them.
+
+    ``datasets``: a list whose items are each a Dataset or session file paths/globs (one calibration each);
+    ``vessel``: the one vessel they share (a batch shares the kernels' model: group datasets by vessel);
+    ``params``: one starting parameter set for all, or a list with one per dataset; the other options as in
+    :func:`calibrate`, for every fit. Returns a list of :class:`Calibration` in order; a fit that cannot
+    proceed gives its ``FitError`` (or ``InputError``) in its place.
+    """
+    from vascsim.calib.batched import calibrate_many as _many
+    from vascsim.calib.data import Dataset
+    from vascsim.calib.problem import Problem, parse_groups
+    from vascsim.calib.report import calibrated_model
+
+    v = _vessel(vessel)
+    items = list(datasets)
+    plist = list(params) if isinstance(params, (list, tuple)) else [params] * len(items)
+    if len(plist) != len(items):
+        from vascsim.core.errors import InputError
+
+        raise InputError(f"{len(plist)} parameter sets for {len(items)} datasets", field="params")
+    problems = []
+    for ds, p in zip(items, plist):
+        data = ds if isinstance(ds, Dataset) else load_sessions(ds)
+        problems.append(Problem(v, _params(p), data, mode=mode, fit=parse_groups(fit), fix=parse_groups(fix),
+                                smoothness=smoothness, device=device))
+    results = _many(problems, backend=backend, method=method, starts=starts, max_iterations=max_evaluations,
+                    progress=progress, shear_uncertainty=shear_uncertainty, robust=robust,
+                    radius_accuracy=radius_accuracy)
+    return [r if isinstance(r, BaseException) else Calibration(pb, r, calibrated_model(pb, r))
+            for pb, r in zip(problems, results)]
+
+
 def view(path, *, vessel=None, save=None, web=False, overwrite=False):
     """Open any vascsim file (or a .rrd) in a local rerun viewer with analytics off, or ``save`` a .rrd.
     Returns the saved path or None."""

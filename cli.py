@@ -252,6 +252,57 @@ def cmd_synth(a):
     _say(f"wrote {len(truth['files'])} sessions and truth.json to {a.out}")
 
 
+def _calibrate_batch(a):
+    """`calibrate --batch manifest`: every calibration of the manifest at once (calib.batched.calibrate_many),
+    each written to <--out>/<name>/model.json (and <--report>/<name>/); a summary in <--out>/batch.json."""
+    from vascsim.calib.batched import calibrate_many, load_batch_manifest
+    from vascsim.calib.data import load_sessions
+    from vascsim.calib.problem import Problem, parse_groups
+    from vascsim.calib.report import calibrated_model, write_report
+    from vascsim.core.jsonio import write_json
+    from vascsim.core.params import Params
+
+    entries = load_batch_manifest(a.batch)
+    vessel, params = _load_vp(a)
+    out = Path(a.out)
+    if out.suffix == ".json":
+        raise InputError("with --batch, --out is a folder (one <name>/model.json per calibration)", field="--out")
+    problems = []
+    for e in entries:
+        data = load_sessions(e.files)
+        problems.append(Problem(vessel, Params.load(e.params) if e.params else params, data, mode=a.mode,
+                                fit=parse_groups(a.fit), fix=parse_groups(a.fix), smoothness=a.smoothness,
+                                device=a.device))
+    _say(f"calibrating {len(entries)} data sets at once ({sum(p.data.sample_count for p in problems)} samples)")
+    results = calibrate_many(problems, backend=a.backend, method=a.method, starts=a.starts,
+                             max_iterations=a.max_evaluations, shear_uncertainty=a.shear_uncertainty,
+                             robust=a.robust, radius_accuracy=a.radius_accuracy)
+    summary, failed = [], 0
+    for e, pb, res in zip(entries, problems, results):
+        row = {"name": e.name, "files": e.files}
+        if isinstance(res, Exception):
+            failed += 1
+            row.update(status="failed", error=str(res))
+            _say(f"{e.name}: fit failed: {res}")
+        else:
+            model = calibrated_model(pb, res)
+            (out / e.name).mkdir(parents=True, exist_ok=True)
+            model.save(out / e.name / "model.json")
+            if a.report:
+                write_report(pb, res, model, Path(a.report) / e.name, None, model_path=out / e.name / "model.json",
+                             vessel_path=a.vessel, params_path=e.params or a.params)
+            row.update(status="ok" if res.converged else "not_converged", model=str(out / e.name / "model.json"),
+                       estimates={k: st["estimate"] for k, st in res.estimates.items()})
+            vis = res.estimates.get("viscosity_Pa_s", {})
+            _say(f"{e.name}: {row['status']}, {len(res.held)} held" +
+                 (f", viscosity {vis['estimate']:.5g} Pa s" if vis.get("identifiable") else ""))
+        summary.append(row)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "batch.json", {"calibrations": summary})
+    _say(f"wrote {len(entries) - failed} models under {out} (summary: {out / 'batch.json'})")
+    return 3 if failed else 0
+
+
 def cmd_model_build(a):
     from vascsim.core.modelfile import CalibratedModel
 
@@ -269,6 +320,10 @@ def cmd_calibrate(a):
     from vascsim.calib.problem import Problem, parse_groups
     from vascsim.calib.report import baseline_errors, calibrated_model, write_report
 
+    if a.batch:
+        return _calibrate_batch(a)
+    if not a.data:
+        raise InputError("give --data (session files) or --batch (a manifest of calibrations)", field="--data")
     vessel, params = _load_vp(a)
     files = []
     for pat in a.data:
@@ -520,7 +575,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     ca = sub.add_parser("calibrate", help="fit viscosity and radius corrections to recorded forces")
     vp(ca)
-    ca.add_argument("--data", nargs="+", required=True, help="session CSV files (globs allowed)")
+    ca.add_argument("--data", nargs="+", help="session CSV files (globs allowed)")
+    ca.add_argument("--batch", help="a manifest (YAML/JSON) of many calibrations fitted at once: --out is then a folder "
+                                    "(<out>/<name>/model.json each; calib/batched.py load_batch_manifest)")
     ca.add_argument("--backend", choices=["torch", "jax"], default="torch")
     ca.add_argument("--fit", default="auto",
                     help="comma list of auto,viscosity,radius,offset,contact,stiffness,friction,shear,flow (default "
@@ -545,7 +602,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="residual evaluations of each local polish (default 200)")
     ca.add_argument("--smoothness", type=float, default=0.0, help="weight of the radius smoothness penalty")
     ca.add_argument("--device", default="cpu", help="Warp device of the force kernels: cpu or cuda (same estimates)")
-    ca.add_argument("--out", required=True, help="model.json to write")
+    ca.add_argument("--out", required=True, help="model.json to write (with --batch: a folder)")
     ca.add_argument("--report", help="folder for report.md, report.json and plots")
     ca.set_defaults(func=cmd_calibrate)
 

@@ -1,228 +1,336 @@
-"""Many independent calibrations at once: every dataset's rows in one launch of the fused loss+gradient kernel.
+"""Many independent calibrations at once: each fit runs the whole of calib.fit.calibrate (its own starts,
+damping, convergence, holds, intervals and diagnostics), and their kernel work is served together.
 
-``calibrate_batched(problems)`` minimises, for each Problem k separately, the objective of ``calib.fit``
-(sum over its samples of (F - F_measured)^2 plus its smoothness rows, in its theta parameterisation) by a
-BFGS iteration batched over k: each iteration evaluates the K losses and exact gradients in one
-``Simulator.walk_loss_grad`` launch (K parameter sets, one per dataset, each applied to its own insertions).
-The datasets must share one vessel and mode (a sweep's model files differ in their parameters); their
-parameters, fitted names, insertion counts and lengths may differ (padded with zero-weight samples).
+``calibrate_many(problems, ...)`` runs each fit in a thread of its own. A fit's residual and Gauss-Newton
+requests (calib/backends.py) go to a ``Batcher``, which waits until every running fit has asked, then serves
+all residual requests in ONE walking launch and all Gauss-Newton requests in ONE launch (K parameter sets,
+each on its own dataset's insertions; sets with no request are left out). Every fit sees exactly the numbers
+it would see alone, so each result equals its fit alone. Requests that are rare (multi-start losses, the
+per-sample Jacobian of the diagnostics) run on the fit's own problem.
 
-numpy + warp only (no SciPy): runs where the GPU benchmark runs.
+The datasets must share one vessel and mode (the kernels' static model); their parameters, fitted groups,
+insertion counts and lengths may differ (shorter ones are padded with samples outside the route, weight 0).
+``calibrate_batched`` is the plain least-squares form (no holds or intervals: every parameter free).
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from vascsim.core.errors import InputError
-from vascsim.core.forcemodel import PARAM_COLUMNS
+from vascsim.kernels.jacobian import chain_normal
 
 
+def check_batch(problems) -> None:
+    """One vessel and mode for all (the kernels' static model); a clear error naming the first that differs."""
+    if not problems:
+        raise InputError("no problems to calibrate", field="problems")
+    p0 = problems[0]
+    for k, pb in enumerate(problems):
+        if pb.mode != p0.mode:
+            raise InputError(f"problem {k}: mode {pb.mode!r} differs from {p0.mode!r}; batch one mode", field="mode")
+        same = (pb.vessel is p0.vessel or (
+            np.array_equal(pb.vessel.segment_edges_m, p0.vessel.segment_edges_m)
+            and np.array_equal(pb.vessel.segment_radius_m, p0.vessel.segment_radius_m)
+            and np.array_equal(pb.vessel.kappa_normal_1_m, p0.vessel.kappa_normal_1_m)
+            and np.array_equal(pb.vessel.kappa_binormal_1_m, p0.vessel.kappa_binormal_1_m)))
+        if not same:
+            raise InputError(f"problem {k}: its vessel differs from problem 0's; one batch shares one vessel "
+                             "(group the datasets by vessel)", field="vessel")
+        if pb.params.viscosity_model != p0.params.viscosity_model:
+            raise InputError(f"problem {k}: the problems mix viscosity models; batch one", field="viscosity_model")
+
+
+class Batcher:
+    """Serves the residual and Gauss-Newton requests of K fits running in K threads, one launch per kind.
+
+    The data of all K problems sit on the device once, padded to the longest: [T, K * B] time-major."""
+
+    def __init__(self, problems):
+        check_batch(problems)
+        self.problems = problems
+        self.index = {id(pb): k for k, pb in enumerate(problems)}
+        self.sim = problems[0].sim
+        K = len(problems)
+        self.Bm = max(pb.B for pb in problems)
+        self.Tm = max(pb.T for pb in problems)
+        host = [np.full((self.Tm, K * self.Bm), fill) for fill in (-1.0, 0.0, 0.0, 0.0)]
+        for k, pb in enumerate(problems):
+            _, arrays, _ = pb._host_steps()
+            for h, a in zip(host, arrays[:4]):
+                h[:pb.T, k * self.Bm:k * self.Bm + pb.B] = a
+        self.host_weight = np.zeros((self.Tm, K * self.Bm))
+        self.d, self.v, self.a, self.f = (self.sim.array(h) for h in host)
+        self.cv = threading.Condition()
+        self.running: set[int] = set()
+        self.pending: dict[int, tuple] = {}
+        self.results: dict[int, object] = {}
+        self.launches = {"forces": 0, "normal": 0}
+
+    # ---- what the fits ask (backends.Backend with problem._batcher set) --------------------------------
+    def forces(self, pb, theta):
+        return self._ask(pb, ("forces", theta))
+
+    def normal(self, pb, theta, weight):
+        return self._ask(pb, ("normal", theta, weight))
+
+    # ---- the lockstep -------------------------------------------------------------------------------
+    def start(self, k):
+        with self.cv:
+            self.running.add(k)
+
+    def finish(self, k):
+        with self.cv:
+            self.running.discard(k)
+            self.cv.notify_all()
+
+    def _ask(self, pb, request):
+        k = self.index[id(pb)]
+        with self.cv:
+            self.pending[k] = request
+            self.cv.notify_all()
+            while k not in self.results:
+                if self.pending and set(self.pending) >= self.running:
+                    self._serve()        # every running fit waits: this thread launches for all of them
+                    self.cv.notify_all()
+                else:
+                    self.cv.wait()
+            out = self.results.pop(k)
+        if isinstance(out, BaseException):
+            raise out
+        return out
+
+    def _serve(self):
+        """One launch per kind of request (called with the lock held)."""
+        todo, self.pending = self.pending, {}
+        for kind in ("forces", "normal"):
+            ks = sorted(k for k, r in todo.items() if r[0] == kind)
+            if not ks:
+                continue
+            try:
+                out = self._forces(ks, todo) if kind == "forces" else self._normal(ks, todo)
+                self.launches[kind] += 1
+            except BaseException as e:   # noqa: BLE001 - given to the fits that asked
+                out = {k: e for k in ks}
+            self.results.update(out)
+
+    def _rows(self, ks, todo):
+        """Parameter rows and corrections of all K sets (the asking ones at their theta) and the active mask."""
+        K = len(self.problems)
+        rows, corrs, bad = [], [], {}
+        for k, pb in enumerate(self.problems):
+            th = todo[k][1] if k in ks else pb.theta0()
+            with np.errstate(over="ignore", invalid="ignore"):
+                r, c = pb.rows_np(th)
+            if not (np.isfinite(r).all() and np.isfinite(c).all() and (c > -1).all()):
+                bad[k] = InputError("radius corrections must be finite and > -1 (a positive radius)",
+                                    field="radius_correction")
+                r, c = self.problems[k].rows_np(self.problems[k].theta0())
+            rows.append(r)
+            corrs.append(c)
+        active = np.zeros(K, np.int32)
+        active[ks] = 1
+        for k in bad:
+            active[k] = 0
+        return np.stack(rows), np.stack(corrs), active, bad
+
+    def _steps(self, active, weight=None):
+        st = self.sim.steps(self.d, self.v, self.a, self.f, weight, per_set=self.Bm)
+        st.active = self.sim.array(active, dtype=np.int32)
+        return st
+
+    def _block(self, x, k, pb):
+        """Problem k's (B, T) block of a [T, K * B] array."""
+        return x[:pb.T, k * self.Bm:k * self.Bm + pb.B].T
+
+    def _forces(self, ks, todo):
+        rows, corrs, active, bad = self._rows(ks, todo)
+        f = self.sim.force_of(self.sim.records(rows, corrs), self._steps(active)).numpy()
+        out = dict(bad)
+        for k in ks:
+            if k not in bad:
+                out[k] = np.ascontiguousarray(self._block(f, k, self.problems[k]))
+        return out
+
+    def _normal(self, ks, todo):
+        rows, corrs, active, bad = self._rows(ks, todo)
+        w = self.host_weight
+        w[:] = 0.0
+        for k in ks:
+            pb = self.problems[k]
+            w[:pb.T, k * self.Bm:k * self.Bm + pb.B] = pb.weight_tb(todo[k][2])
+        st = self._steps(active, self.sim.array(w))
+        sel = [k for k in ks if k not in bad]
+        groups = min(self.Bm, 1024) if self.sim.device.is_cuda else 1
+        loss, A, h, D = self.sim.normal_of(rows, corrs, st, groups)
+        jtj, jtr = chain_normal(D[sel], A[sel], h[sel])
+        out = dict(bad)
+        for a, k in enumerate(sel):
+            M = self.problems[k].rows_jacobian(todo[k][1])
+            out[k] = (float(loss[k]), M.T @ jtj[a] @ M, M.T @ jtr[a])
+        return out
+
+
+def run_all(problems, fn, threads=True):
+    """fn(k, problem) for every problem, in lockstep threads sharing one Batcher; returns the results (an
+    exception raised by fn is returned in its place)."""
+    batcher = Batcher(problems)
+    _warm_up(problems[0])
+    results: list = [None] * len(problems)
+
+    def work(k):
+        try:
+            results[k] = fn(k, problems[k])
+        except BaseException as e:   # noqa: BLE001 - one fit's failure is its result, not the batch's
+            results[k] = e
+        finally:
+            batcher.finish(k)
+
+    for k, pb in enumerate(problems):
+        pb._batcher = batcher
+        batcher.start(k)
+    try:
+        ts = [threading.Thread(target=work, args=(k,), daemon=True) for k in range(len(problems))]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join()
+    finally:
+        for pb in problems:
+            pb._batcher = None
+    return results, batcher
+
+
+def _warm_up(pb):
+    """Load every kernel module a fit launches (float64) before the threads start."""
+    th = pb.theta0()
+    row, corr = pb.rows_np(th)
+    pb.forces_np(row[None, :], corr[None, :])
+    pb.sim.normal_of(row[None, :], corr[None, :], pb.fit_steps(1))
+    pb.sim.jacobian_of(row[None, :], corr[None, :], pb.fit_steps(1))
+    pb.sim.rollout(pb.data.depth_m[:1, :2], np.zeros((1, 2)))
+
+
+def calibrate_many(problems, **kwargs) -> list:
+    """calib.fit.calibrate(problem, **kwargs) of every problem, all at once (see the module docstring).
+    Returns the FitResults in order; a fit that failed gives its exception (FitError, InputError) in its place."""
+    from vascsim.calib.backends import single_threaded_blas
+    from vascsim.calib.fit import calibrate
+
+    fit = single_threaded_blas(lambda: run_all(problems, lambda k, pb: calibrate(pb, **kwargs))[0])
+    return fit()
+
+
+# ---- the plain least-squares form --------------------------------------------------------------------------
 @dataclass
 class BatchedResult:
     theta: list[np.ndarray]            # per problem, in its names' order
     estimates: list[dict[str, float]]  # per problem: Problem.physical(theta)
     loss: np.ndarray                   # (K,) final objective
-    iterations: np.ndarray             # (K,) BFGS iterations until converged
+    iterations: np.ndarray             # (K,) residual evaluations of each fit
     converged: np.ndarray              # (K,) bool
-    evaluations: int                   # batched loss+gradient launches
+    evaluations: int                   # batched launches (residuals and Gauss-Newton)
     wall_s: float
     notes: list[str] = field(default_factory=list)
 
 
-class BatchedObjective:
-    """K problems' objectives and gradients, (K, n_max) theta -> ((K,) loss, (K, n_max) gradient), one launch."""
-
-    def __init__(self, problems, device=None, dtype=np.float64):
-        from vascsim.kernels.simulator import Simulator
-
-        if not problems:
-            raise InputError("no problems to calibrate", field="problems")
-        p0 = problems[0]
-        for k, pb in enumerate(problems):
-            if pb.mode != p0.mode:
-                raise InputError(f"problem {k}: mode {pb.mode!r} differs from {p0.mode!r}; batch one mode",
-                                 field="mode")
-            same = (pb.vessel is p0.vessel or (
-                np.array_equal(pb.vessel.segment_edges_m, p0.vessel.segment_edges_m)
-                and np.array_equal(pb.vessel.segment_radius_m, p0.vessel.segment_radius_m)
-                and np.array_equal(pb.vessel.kappa_normal_1_m, p0.vessel.kappa_normal_1_m)
-                and np.array_equal(pb.vessel.kappa_binormal_1_m, p0.vessel.kappa_binormal_1_m)))
-            if not same:
-                raise InputError(f"problem {k}: its vessel differs from problem 0's; one batch shares one vessel "
-                                 "(group the datasets by vessel)", field="vessel")
-            if len(pb.names) == 0:
-                raise InputError(f"problem {k}: nothing to fit", field="fit")
-        self.problems = problems
-        self.K = K = len(problems)
-        self.n = n = max(len(pb.names) for pb in problems)
-        Kc, N = len(PARAM_COLUMNS), p0.vessel.segment_count
-        carreau = {pb.params.viscosity_model for pb in problems}
-        if len(carreau) > 1:
-            raise InputError("the problems mix viscosity models; batch one", field="viscosity_model")
-        self.sim = Simulator(p0.vessel, p0.params, p0.mode, device=device, dtype=dtype)
-        # padded layouts (zero where a problem has fewer parameters)
-        self.place = np.zeros((K, Kc, n))
-        self.is_log = np.zeros((K, n), bool)
-        self.keep = np.zeros((K, Kc))
-        self.seg = np.zeros((K, N, n))
-        self.is_radius = np.zeros((K, n), bool)
-        self.r0 = np.ones((K, n))
-        self.base = np.zeros((K, Kc))
-        self.a = np.zeros(K)
-        self.used = np.zeros((K, n), bool)
-        smooth = []
-        for k, pb in enumerate(problems):
-            place, is_log, keep, seg, is_radius, r0 = pb._layout()
-            m = len(pb.names)
-            self.place[k, :, :m], self.is_log[k, :m], self.keep[k] = place, is_log, keep
-            self.seg[k, :, :m], self.is_radius[k, :m], self.r0[k, :m] = seg, is_radius, r0
-            self.base[k], self.a[k], self.used[k, :m] = pb.base_row, pb.a, True
-            S = pb.smooth_jac()
-            smooth.append(S)
-        s_max = max(S.shape[0] for S in smooth)
-        self.S = np.zeros((K, s_max, n))
-        for k, S in enumerate(smooth):
-            self.S[k, :S.shape[0], :S.shape[1]] = S
-        self.StS = np.einsum("ksi,ksj->kij", self.S, self.S)
-        # data, padded to Bm insertions x Tm steps each, time-major [Tm, K * Bm]
-        Bm = max(pb.data.depth_m.shape[0] for pb in problems)
-        Tm = max(pb.data.depth_m.shape[1] for pb in problems)
-        d = np.full((K, Bm, Tm), -1.0)
-        v = np.zeros((K, Bm, Tm))
-        ang = np.zeros((K, Bm, Tm))
-        f = np.zeros((K, Bm, Tm))
-        w = np.zeros((K, Bm, Tm))
-        for k, pb in enumerate(problems):
-            ds = pb.data
-            B, T = ds.depth_m.shape
-            m = ds.mask
-            d[k, :B, :T] = np.where(m, ds.depth_m, -1.0)
-            v[k, :B, :T] = np.where(m, ds.velocity_m_s, 0.0)
-            ang[k, :B, :T] = np.where(m, ds.angle_rad, 0.0)
-            f[k, :B, :T] = np.where(m, ds.force_N, 0.0)
-            w[k, :B, :T] = m
-        self.shape = (Bm, Tm)
-        self.steps = K * Bm * Tm
-        flat = lambda x: self.sim.array(np.ascontiguousarray(x.reshape(K * Bm, Tm).T))  # noqa: E731
-        self.d, self.v, self.ang, self.f, self.w = (flat(x) for x in (d, v, ang, f, w))
-        self.evaluations = 0
-
-    def theta0(self) -> np.ndarray:
-        th = np.zeros((self.K, self.n))
-        for k, pb in enumerate(self.problems):
-            th[k, :len(pb.names)] = pb.theta0()
-        return th
-
-    def rows(self, theta):
-        """theta (K, n) -> (packed rows (K, K_cols), radius corrections (K, N)), as Problem.rows for each k."""
-        e = np.exp(np.where(self.used, theta, 0.0))
-        scal = np.where(self.is_log, e, theta)
-        scal = np.where(self.is_radius | ~self.used, 0.0, scal)
-        row = self.base * self.keep + np.einsum("kcn,kn->kc", self.place, scal)
-        rel = (self.a[:, None] + (self.r0 - self.a[:, None]) * e) / self.r0 - 1.0
-        corr = np.einsum("kNn,kn->kN", self.seg, np.where(self.is_radius, rel, 0.0))
-        return row, corr
-
-    def __call__(self, theta):
-        """((K,) objectives, (K, n) gradients) at theta (K, n)."""
-        theta = np.asarray(theta, dtype=np.float64)
-        row, corr = self.rows(theta)
-        sim = self.sim
-        pw = sim.array(row, requires_grad=True)
-        cw = sim.array(corr, requires_grad=True)
-        loss, gp, gc = sim.walk_loss_grad(pw, cw, self.d, self.v, self.ang, self.f, self.w)
-        self.evaluations += 1
-        loss, gp, gc = loss.numpy().astype(np.float64), gp.numpy().astype(np.float64), gc.numpy().astype(np.float64)
-        e = np.exp(np.where(self.used, theta, 0.0))
-        g_scal = np.einsum("kcn,kc->kn", self.place, gp) * np.where(self.is_log, e, 1.0)
-        g_rad = np.einsum("kNn,kN->kn", self.seg, gc) * (self.r0 - self.a[:, None]) * e / self.r0
-        g = np.where(self.is_radius, g_rad, g_scal) * self.used
-        St = np.einsum("kij,kj->ki", self.StS, theta)
-        loss = loss + np.einsum("ki,ki->k", theta, St)
-        return loss, g + 2.0 * St
-
-
 def calibrate_batched(problems, device=None, max_iterations: int = 500, dtype=np.float64,
-                      rtol: float = 1e-14) -> BatchedResult:
-    """Fit each problem separately (same objective and parameterisation as calib.fit), all at once.
+                      rtol: float = 1e-12) -> BatchedResult:
+    """Least squares of every problem with all its parameters free (the objective of calib.fit: squared
+    residuals plus smoothness rows), by the Levenberg-Marquardt of calib.fit, all at once. ``device``: the
+    problems' own; ``dtype`` float64 (the problems' simulators)."""
+    from vascsim.calib.backends import make_backend, single_threaded_blas
+    from vascsim.calib.fit import levenberg_marquardt
 
-    Converged: the BFGS step's predicted decrease g'Hg is below ``rtol`` times the objective (or the
-    objective cannot decrease further at float64 resolution with a step that small)."""
     t0 = time.perf_counter()
-    obj = BatchedObjective(problems, device=device, dtype=dtype)
-    theta = obj.theta0()
-    res = bfgs_batched(obj, theta, max_iterations=max_iterations, rtol=rtol)
-    theta, loss, its, conv = res
-    thetas = [theta[k, :len(pb.names)].copy() for k, pb in enumerate(problems)]
-    notes = []
-    if not conv.all():
-        notes.append(f"{int((~conv).sum())} of {len(problems)} fits did not converge in {max_iterations} iterations")
-    return BatchedResult(thetas, [pb.physical(th) for pb, th in zip(problems, thetas)], loss, its, conv,
-                         obj.evaluations, time.perf_counter() - t0, notes)
+
+    def one(k, pb):
+        be = make_backend("torch", pb)
+        S = pb.smooth_jac()
+        pb.weight = pb.data.mask.astype(np.float64)
+
+        def normal(x):
+            _, A, g = be.normal(x)
+            return A + S.T @ S, g + S.T @ pb.smooth_rows(x)
+
+        x, conv, msg, nit = levenberg_marquardt(be.residuals, normal, pb.theta0(), max_iterations, rtol)
+        r = be.residuals(x)
+        return x, bool(conv), nit, float(r @ r)
+
+    out, batcher = single_threaded_blas(lambda: run_all(problems, one))()
+    for o in out:
+        if isinstance(o, BaseException):
+            raise o
+    thetas = [o[0] for o in out]
+    conv = np.array([o[1] for o in out])
+    notes = [] if conv.all() else [f"{int((~conv).sum())} of {len(problems)} fits did not converge in "
+                                   f"{max_iterations} evaluations"]
+    return BatchedResult(thetas, [pb.physical(th) for pb, th in zip(problems, thetas)], np.array([o[3] for o in out]),
+                         np.array([o[2] for o in out]), conv, sum(batcher.launches.values()),
+                         time.perf_counter() - t0, notes)
 
 
-def bfgs_batched(obj, theta, max_iterations=500, rtol=1e-14):
-    """Minimise K independent smooth objectives at once. obj(theta (K, n)) -> ((K,), (K, n)).
-    Returns (theta, objective, iterations, converged). Armijo backtracking per problem; every trial point of
-    every problem is evaluated in the same batched call."""
-    K, n = theta.shape
-    f, g = obj(theta)
-    H = np.broadcast_to(np.eye(n), (K, n, n)).copy()
-    first = np.ones(K, bool)
-    done = np.zeros(K, bool)
-    its = np.zeros(K, int)
-    for _ in range(max_iterations):
-        act = ~done
-        if not act.any():
-            break
-        p = -np.einsum("kij,kj->ki", H, g)
-        slope = np.einsum("ki,ki->k", g, p)
-        bad = slope >= 0
-        if bad.any():                      # not a descent direction: restart from the gradient
-            H[bad] = np.eye(n)
-            p[bad] = -g[bad]
-            slope[bad] = -np.einsum("ki,ki->k", g[bad], g[bad])
-        done |= act & (-slope <= rtol * np.maximum(np.abs(f), 1e-300))
-        act = ~done
-        if not act.any():
-            break
-        step = np.ones(K)
-        big = np.abs(p).max(axis=1)
-        step[first] = np.minimum(1.0, 0.1 / np.maximum(big[first], 1e-300))
-        pending = act.copy()
-        th_new, f_new, g_new = theta.copy(), f.copy(), g.copy()
-        for _ls in range(60):
-            trial = theta + step[:, None] * p
-            trial[~pending] = th_new[~pending]
-            ft, gt = obj(trial)
-            ok = pending & np.isfinite(ft) & (ft <= f + 1e-4 * step * slope)
-            th_new[ok], f_new[ok], g_new[ok] = trial[ok], ft[ok], gt[ok]
-            pending &= ~ok
-            if not pending.any():
-                break
-            step[pending] *= 0.5
-        # a problem whose line search failed sits at its minimum to float64 resolution
-        done |= pending
-        moved = act & ~pending
-        s = th_new - theta
-        y = g_new - g
-        sy = np.einsum("ki,ki->k", s, y)
-        upd = moved & (sy > 1e-300)
-        sc = upd & first
-        if sc.any():
-            yy = np.einsum("ki,ki->k", y[sc], y[sc])
-            H[sc] = (sy[sc] / yy)[:, None, None] * np.eye(n)
-        if upd.any():
-            rho = 1.0 / sy[upd]
-            I = np.eye(n)
-            V = I - rho[:, None, None] * np.einsum("ki,kj->kij", s[upd], y[upd])
-            H[upd] = V @ H[upd] @ np.swapaxes(V, 1, 2) + rho[:, None, None] * np.einsum(
-                "ki,kj->kij", s[upd], s[upd])
-        first &= ~upd
-        theta, f, g = th_new, f_new, g_new
-        its += moved
-    return theta, f, its, done
+# ---- `vascsim calibrate --batch manifest.yaml` ---------------------------------------------------------------
+@dataclass
+class BatchEntry:
+    name: str
+    files: list[str]
+    params: str | None
+
+
+def load_batch_manifest(path) -> list[BatchEntry]:
+    """Calibrations of a batch manifest (YAML or JSON; paths relative to it)::
+
+        calibrations:
+          - name: p01                 # output folder name (default: the entry's index)
+            data: ["rec/p01/*.csv"]   # session files or globs
+            params: p01.json          # optional: this fit's starting parameters (default: --params)
+    """
+    import glob
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("batch manifest not found", file=str(path))
+    text = path.read_text()
+    try:
+        if path.suffix in (".yaml", ".yml"):
+            import yaml
+
+            doc = yaml.safe_load(text)
+        else:
+            doc = json.loads(text)
+    except Exception as e:  # noqa: BLE001 - any parse error is the user's file
+        raise InputError(f"cannot parse the batch manifest: {str(e).splitlines()[0]}", file=str(path)) from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("calibrations"), list) or not doc["calibrations"]:
+        raise InputError("a batch manifest is a mapping with a non-empty list 'calibrations'", file=str(path),
+                         field="calibrations")
+    unknown = set(doc) - {"calibrations"}
+    if unknown:
+        raise InputError(f"unknown key(s) {sorted(unknown)}", file=str(path))
+    base = path.parent
+    out, names = [], set()
+    for k, c in enumerate(doc["calibrations"]):
+        where = f"calibrations[{k}]"
+        if not isinstance(c, dict) or "data" not in c:
+            raise InputError("each calibration needs 'data' (session files or globs)", file=str(path), field=where)
+        bad = set(c) - {"name", "data", "params"}
+        if bad:
+            raise InputError(f"unknown key(s) {sorted(bad)}", file=str(path), field=where)
+        pats = [c["data"]] if isinstance(c["data"], str) else list(c["data"])
+        files = []
+        for p in pats:
+            p = str(p) if Path(str(p)).is_absolute() else str(base / str(p))
+            files += sorted(glob.glob(p)) or [p]
+        name = str(c.get("name", k))
+        if not name or "/" in name or "\\" in name or name in (".", "..") or name in names:
+            raise InputError(f"name {name!r} must be unique and a plain folder name", file=str(path), field=where)
+        names.add(name)
+        prm = c.get("params")
+        out.append(BatchEntry(name, files, None if prm is None else str(base / str(prm))))
+    return out

@@ -188,7 +188,6 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         raise InputError("nothing to fit", field="--fit")
     show = _progress(progress)
     trace: list[dict] = []
-    cache, jcache, ncache = {}, {}, {}
 
     def guarded(fn, th):
         if not np.all(np.isfinite(th)):
@@ -204,54 +203,34 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
     m = problem.data.sample_count
     sw = np.ones(m)       # sqrt of the robust weights of the data rows (the smoothness rows keep weight 1)
 
+    @_last_point
     def raw_res(th):
-        key = th.tobytes()
-        if key not in cache:
-            cache.clear()
-            r = guarded(be.residuals, th)
-            if not np.all(np.isfinite(r)):
-                raise FitError("the model gave non-finite forces during the fit (a radius or parameter ran "
-                               "out of range); try --fix for the contact parameters or fewer parameters")
-            cache[key] = r
-            rw = r.copy()
-            rw[:m] *= sw
-            cost = float(rw @ rw)
-            trace.append({"evaluation": len(trace) + 1, "cost": cost})
-            show(be.evaluations, cost)
-        return cache[key]
-
-    def full_res(th):
-        r = raw_res(th)
-        if not robust:
-            return r
-        r = r.copy()
-        r[:m] *= sw
+        r = guarded(be.residuals, th)
+        if not np.all(np.isfinite(r)):
+            raise FitError("the model gave non-finite forces during the fit (a radius or parameter ran "
+                           "out of range); try --fix for the contact parameters or fewer parameters")
+        rw = r.copy()
+        rw[:m] *= sw
+        cost = float(rw @ rw)
+        trace.append({"evaluation": len(trace) + 1, "cost": cost})
+        show(be.evaluations, cost)
         return r
 
-    def full_jac(th):
-        J = raw_jac(th)
-        if not robust:
-            return J
-        J = J.copy()
-        J[:m] *= sw[:, None]
-        return J
+    def full_res(th):
+        return _data_rows_scaled(raw_res(th), sw) if robust else raw_res(th)
 
+    def full_jac(th):
+        return _data_rows_scaled(raw_jac(th), sw) if robust else raw_jac(th)
+
+    @_last_point
     def full_normal(th):
         """Gauss-Newton pieces of the (robust-)weighted residuals, smoothness rows included, from one fused
         pass: (J^T W J (n, n), J^T W r (n,), the data rows' J^T W J (n, n))."""
-        key = th.tobytes()
-        if key not in ncache:
-            ncache.clear()
-            r = raw_res(th)
-            _, A, g = guarded(lambda t: be.normal(t, sw ** 2), th)
-            if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
-                bad = np.flatnonzero(~np.isfinite(A).all(axis=0))
-                raise FitError("the Jacobian is not finite at the current parameters (" +
-                               ", ".join(f"{problem.names[j]}={th[j]:.4g}" for j in bad[:4]) + "); try --fix for "
-                               "the contact parameters or fewer parameters")
-            S = problem.smooth_jac()
-            ncache[key] = (A + S.T @ S, g + S.T @ r[m:], A)
-        return ncache[key]
+        r = raw_res(th)
+        _, A, g = guarded(lambda t: be.normal(t, sw ** 2), th)
+        _finite_jacobian(problem, th, np.concatenate([A, g[None, :]]))
+        S = problem.smooth_jac()
+        return A + S.T @ S, g + S.T @ r[m:], A
 
     def sqrt_jac(th):
         """R (n, n) with R^T R = J^T W J (smoothness rows included): in place of the weighted Jacobian wherever
@@ -277,7 +256,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             wb[(cnt >= 10) & (np.abs(zb) > BIN_REJECT_Z)] = 0.0
             w = w * wb[bin_key]
         sw[:] = np.sqrt(w)
-        ncache.clear()
+        full_normal.forget()
         problem.weight[problem.data.mask] = w
         return float(np.mean(np.abs(w - w_old) > IRLS_TOL)) if m else 0.0
 
@@ -292,18 +271,11 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         s2i = float(rr @ rr) / max(1, int(inl.sum()) - p)
         return s2i if truncated else s2i / huber_tau(huber_c)
 
+    @_last_point
     def raw_jac(th):
-        key = th.tobytes()
-        if key not in jcache:
-            jcache.clear()
-            J = guarded(be.jacobian, th)
-            if not np.all(np.isfinite(J)):
-                bad = np.flatnonzero(~np.isfinite(J).all(axis=0))
-                raise FitError("the Jacobian is not finite at the current parameters (" +
-                               ", ".join(f"{problem.names[j]}={th[j]:.4g}" for j in bad[:4]) + "); try --fix for "
-                               "the contact parameters or fewer parameters")
-            jcache[key] = J
-        return jcache[key]
+        J = guarded(be.jacobian, th)
+        _finite_jacobian(problem, th, J)
+        return J
 
     # ---- starting point: the prior, with the offset started at the median misfit of the prior --------
     r0 = be.residuals(prior)
@@ -618,6 +590,37 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         res.diagnostics["robust"] = robust_summary(problem, res.weights, huber_c, sig, irls_total[0])
     res.seconds = time.perf_counter() - t0
     return res
+
+
+def _last_point(fn):
+    """fn(theta), kept for the last theta asked (the solver and the checks ask for one point several times);
+    ``.forget()`` drops it (the weights changed)."""
+    memo = {}
+
+    def get(th):
+        key = th.tobytes()
+        if key not in memo:
+            memo.clear()
+            memo[key] = fn(th)
+        return memo[key]
+
+    get.forget = memo.clear
+    return get
+
+
+def _data_rows_scaled(x, sw):
+    """A copy of residuals (rows,) or a Jacobian (rows, n) with its first len(sw) (data) rows times sw."""
+    y = x.copy()
+    y[:sw.size] *= sw.reshape((-1,) + (1,) * (x.ndim - 1))
+    return y
+
+
+def _finite_jacobian(problem, th, J):
+    if not np.all(np.isfinite(J)):
+        bad = np.flatnonzero(~np.isfinite(J).all(axis=0))
+        raise FitError("the Jacobian is not finite at the current parameters (" +
+                       ", ".join(f"{problem.names[j]}={th[j]:.4g}" for j in bad[:4]) + "); try --fix for "
+                       "the contact parameters or fewer parameters")
 
 
 def huber_tau(c: float) -> float:

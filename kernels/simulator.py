@@ -187,7 +187,7 @@ class Simulator:
     def force_of(self, records: Records, steps, out=None):
         """Total force [T, B] (device array) of the steps."""
         f = out if out is not None else wp.empty(steps.depth_m.shape, dtype=self.wp_dtype, device=self.device)
-        W.launch_walk_force(self.model, records.params, records.segments, steps, f, self.threads(steps))
+        W.launch_walk_force(self.model, records.params, records.segments, steps, f, self.threads(steps), self.types)
         return f
 
     def normal_of(self, rows: np.ndarray, corr: np.ndarray, steps, groups: int = 1):
@@ -263,7 +263,7 @@ class Simulator:
         rec = self.records(rows, corr)
         grad, loss = W.launch_walk_loss_grad(self.model, rec.params, rec.segments, st, self.threads(st), groups,
                                              self.types)
-        h = grad.numpy().astype(np.float64).reshape(P, groups, n, LOCAL).sum(axis=1)
+        h = 2.0 * grad.numpy().astype(np.float64).reshape(P, groups, n, LOCAL).sum(axis=1)
         gr = JC.chain_vector(JC.local_jacobian(self, rows, np.broadcast_to(corr, (P, n))), h)
         gc = gr[:, JC.PARAM_WIDTH:]
         if corr.shape[0] == 1:

@@ -5,13 +5,12 @@ addresses. A thread keeps its segment's SegmentRecord and its curvature cell in 
 segment index from the previous step (depth is continuous), reloading only at a crossing: a step reads
 12 bytes (depth, velocity, angle) and, in a forward pass, writes 4 (the force).
 
-Kernels (each with its launcher below it), all through forcelaw.force_law / force_law_grad:
-  walk_forces_kernel        every force component per step (views, simulate, diagnostics)
-  walk_force_kernel         the total force alone (calibration residuals, benchmarks)
-  walk_gauss_newton_kernel  per segment: sum w g g^T and sum w r g of the steps' local gradients g, and the
-                            loss sum w r^2 per thread (J^T J and J^T r of a fit, chained outside: jacobian.py)
-  walk_loss_grad_kernel     per segment: sum 2 w r g (the loss gradient), and the loss per thread
-  walk_local_grad_kernel    each step's local gradient and segment (a per-sample Jacobian where one is needed)
+Two kernels, each with its launchers below it:
+  walk_forces_kernel  through forcelaw.force_law: the total force per step, or every component (views, simulate)
+  walk_fit_kernel     through forcelaw.force_law_grad, with r = F - F_measured and the step's local gradient g:
+                      per segment sum w r g (J^T W r; the loss gradient is twice it) and, when asked, sum w g g^T
+                      (J^T W J; both chained to the parameters outside: jacobian.py), the loss sum w r^2 per
+                      thread, and, when asked, g and the segment of every step (a per-sample Jacobian)
 Per-segment sums go to row ``p * groups + (b % per_set) % groups`` of a buffer (atomic adds only at segment
 crossings; ``groups`` rows spread the threads of a warp over distinct addresses on a GPU).
 """
@@ -31,20 +30,29 @@ wp.set_module_options({"enable_backward": False})
 
 
 @wp.func
-def curvature(m: Any, d: Any, g_cur: int, cell: Any):
-    """(cell index, cell, k1, k2) at depth d: the cell is reloaded only when d left the cached one."""
-    g, wg = curvature_cell(d, m.inv_ds, m.cells.shape[0])
-    c = cell
-    if g != g_cur:
-        c = m.cells[g]
-    return g, c, c.k1_lo + wg * (c.k1_hi - c.k1_lo), c.k2_lo + wg * (c.k2_hi - c.k2_lo)
+def thread_start(m: Any, ps_in: wp.array(dtype=Any), rec_in: wp.array2d(dtype=Any), steps: Any, p: int, c: int):
+    """A thread's start: (ParamSet, record, curvature cell, segment -1 and cell -1 (none loaded yet), segment
+    count, route length, first and end step of chunk c)."""
+    n = rec_in.shape[1]
+    t0 = c * steps.chunk
+    return (ps_in[p], rec_in[p, 0], m.cells[0], int(-1), int(-1), n, m.seg_edges[n], t0,
+            wp.min(t0 + steps.chunk, steps.depth_m.shape[0]))
 
 
 @wp.func
-def chunk_of(steps: Any, c: int):
-    """First and end step of chunk c."""
-    t0 = c * steps.chunk
-    return t0, wp.min(t0 + steps.chunk, steps.depth_m.shape[0])
+def advance(m: Any, rec_in: wp.array2d(dtype=Any), p: int, d: Any, n: int, seg: int, rec: Any, g_cur: int,
+            cell: Any):
+    """Walk to depth d: (segment, its record, curvature cell index, cell, k1, k2); the record and the cell are
+    reloaded only when d left the cached ones."""
+    i = walk_segment(d, m.seg_edges, n, seg)
+    r = rec
+    if i != seg:
+        r = rec_in[p, i]
+    g, wg = curvature_cell(d, m.inv_ds, m.cells.shape[0])
+    cl = cell
+    if g != g_cur:
+        cl = m.cells[g]
+    return i, r, g, cl, cl.k1_lo + wg * (cl.k1_hi - cl.k1_lo), cl.k2_lo + wg * (cl.k2_hi - cl.k2_lo)
 
 
 @wp.func
@@ -59,12 +67,6 @@ def idle(steps: Any, p: int):
     return steps.active.shape[0] > 0 and steps.active[p] == 0
 
 
-@wp.func
-def buffer_row(steps: Any, b: int, p: int, groups: int):
-    """Row of the per-segment buffers that insertion b of set p adds into."""
-    return p * groups + (b % steps.per_set) % groups
-
-
 @wp.kernel
 def walk_forces_kernel(
     # Model:
@@ -76,109 +78,60 @@ def walk_forces_kernel(
     # Data out:
     out: Any,
 ):
-    """Every output of steps t of chunk c of insertion b (thread (c, b))."""
+    """Outputs of steps t of chunk c of insertion b (thread (c, b)): out.force_N[t, b] always, every other
+    component when out.segment has rows (a full rollout). Outside the route: 0, flagged."""
     c, b = wp.tid()
-    n = rec_in.shape[1]
-    p = set_of(steps, b, ps_in.shape[0])
-    ps = ps_in[p]
-    length = m.seg_edges[n]
-    i = int(-1)
-    cur = int(-1)
-    g_cur = int(-1)
-    rec = rec_in[p, 0]
-    cell = m.cells[0]
-    t0, t1 = chunk_of(steps, c)
-    for t in range(t0, t1):
-        d = steps.depth_m[t, b]
-        v = steps.velocity_m_s[t, b]
-        ang = steps.angle_rad[t, b]
-        if in_route(d, v, ang, length):
-            i = walk_segment(d, m.seg_edges, n, i)
-            if i != cur:
-                cur = i
-                rec = rec_in[p, i]
-            g_cur, cell, k1, k2 = curvature(m, d, g_cur, cell)
-            f, drag, shear, contact, fn, vrel, flags, g = force_law(m.mode, ps, rec, i, n, d, v, ang, k1, k2)
-            out.segment[t, b] = i
-            out.flags[t, b] = flags
-            out.resistance_Pa_s_m3[t, b] = rec.resistance_Pa_s_m3
-            out.total_resistance_Pa_s_m3[t, b] = rec.total_resistance_Pa_s_m3
-            out.blood_velocity_m_s[t, b] = rec.blood_velocity_m_s
-            out.relative_velocity_m_s[t, b] = vrel
-            out.drag_N[t, b] = drag
-            out.shear_N[t, b] = shear
-            out.contact_N[t, b] = contact
-            out.contact_normal_N[t, b] = fn
-            out.force_N[t, b] = f
-        else:   # outside the route or NaN input: zeros (the output arrays start zeroed), flagged
-            out.segment[t, b] = -1
-            out.flags[t, b] = FLAG_OUT_OF_VESSEL
-
-
-def launch_walk_forces(m, ps, rec, steps, out, threads):
-    """Run walk_forces_kernel over ``threads`` = (chunks, B)."""
-    wp.launch(walk_forces_kernel, dim=threads, inputs=[m, ps, rec, steps], outputs=[out], device=ps.device)
-
-
-@wp.kernel
-def walk_force_kernel(
-    # Model:
-    m: Any,
-    # Data in:
-    ps_in: wp.array(dtype=Any),
-    rec_in: wp.array2d(dtype=Any),
-    steps: Any,
-    # Data out:
-    force_out: wp.array2d(dtype=Any),
-):
-    """force_out[t, b], the total force, for steps t of chunk c of insertion b (16 bytes a step)."""
-    c, b = wp.tid()
-    n = rec_in.shape[1]
     p = set_of(steps, b, ps_in.shape[0])
     if idle(steps, p):
         return
-    ps = ps_in[p]
-    length = m.seg_edges[n]
-    i = int(-1)
-    cur = int(-1)
-    g_cur = int(-1)
-    rec = rec_in[p, 0]
-    cell = m.cells[0]
-    t0, t1 = chunk_of(steps, c)
+    full = out.segment.shape[0] > 0
+    ps, rec, cell, seg, g_cur, n, length, t0, t1 = thread_start(m, ps_in, rec_in, steps, p, c)
     for t in range(t0, t1):
         d = steps.depth_m[t, b]
         v = steps.velocity_m_s[t, b]
         ang = steps.angle_rad[t, b]
-        f = type(length)(0.0)
-        if in_route(d, v, ang, length):
-            i = walk_segment(d, m.seg_edges, n, i)
-            if i != cur:
-                cur = i
-                rec = rec_in[p, i]
-            g_cur, cell, k1, k2 = curvature(m, d, g_cur, cell)
-            f, drag, shear, contact, fn, vrel, flags, g = force_law(m.mode, ps, rec, i, n, d, v, ang, k1, k2)
-        force_out[t, b] = f
+        if not in_route(d, v, ang, length):
+            out.force_N[t, b] = type(length)(0.0)
+            if full:
+                out.segment[t, b] = -1
+                out.flags[t, b] = FLAG_OUT_OF_VESSEL
+        else:
+            seg, rec, g_cur, cell, k1, k2 = advance(m, rec_in, p, d, n, seg, rec, g_cur, cell)
+            f, drag, shear, contact, fn, vrel, flags, g = force_law(m.mode, ps, rec, seg, n, d, v, ang, k1, k2)
+            out.force_N[t, b] = f
+            if full:
+                out.segment[t, b] = seg
+                out.flags[t, b] = flags
+                out.resistance_Pa_s_m3[t, b] = rec.resistance_Pa_s_m3
+                out.total_resistance_Pa_s_m3[t, b] = rec.total_resistance_Pa_s_m3
+                out.blood_velocity_m_s[t, b] = rec.blood_velocity_m_s
+                out.relative_velocity_m_s[t, b] = vrel
+                out.drag_N[t, b] = drag
+                out.shear_N[t, b] = shear
+                out.contact_N[t, b] = contact
+                out.contact_normal_N[t, b] = fn
 
 
-def launch_walk_force(m, ps, rec, steps, force, threads):
-    """Run walk_force_kernel over ``threads`` = (chunks, B)."""
-    wp.launch(walk_force_kernel, dim=threads, inputs=[m, ps, rec, steps], outputs=[force], device=ps.device)
+def launch_walk_forces(m, ps, rec, steps, out, threads):
+    """Every output into the StepOutputs ``out`` (arrays [T, B], zeroed) over ``threads`` = (chunks, B)."""
+    wp.launch(walk_forces_kernel, dim=threads, inputs=[m, ps, rec, steps], outputs=[out], device=ps.device)
 
 
-@wp.func
-def fit_step(m: Any, steps: Any, t: int, b: int, length: Any):
-    """(depth, velocity, angle, measured force, weight, in route) of step t of insertion b."""
-    d = steps.depth_m[t, b]
-    v = steps.velocity_m_s[t, b]
-    ang = steps.angle_rad[t, b]
-    wt = type(length)(1.0)
-    if steps.weight.shape[0] > 0:
-        wt = steps.weight[t, b]
-    return d, v, ang, steps.force_N[t, b], wt, in_route(d, v, ang, length)
+def launch_walk_force(m, ps, rec, steps, force, threads, types):
+    """The total force alone into ``force`` [T, B] (16 bytes a step)."""
+    out = types.StepOutputs()
+    B = force.shape[1]
+    for name in ("segment", "flags"):
+        setattr(out, name, wp.empty((0, B), dtype=wp.int32, device=force.device))
+    for name in ("resistance_Pa_s_m3", "total_resistance_Pa_s_m3", "blood_velocity_m_s", "relative_velocity_m_s",
+                 "drag_N", "shear_N", "contact_N", "contact_normal_N"):
+        setattr(out, name, wp.empty((0, B), dtype=types.scalar, device=force.device))
+    out.force_N = force
+    launch_walk_forces(m, ps, rec, steps, out, threads)
 
 
 @wp.kernel
-def walk_gauss_newton_kernel(
+def walk_fit_kernel(
     # Model:
     m: Any,
     groups: int,
@@ -190,178 +143,94 @@ def walk_gauss_newton_kernel(
     jtj_out: wp.array2d(dtype=Any),
     jtr_out: wp.array2d(dtype=Any),
     loss_out: wp.array2d(dtype=Any),
-):
-    """Gauss-Newton pieces of chunk c of insertion b, r = F - F_measured: jtj_out[row, i] += sum w g g^T and
-    jtr_out[row, i] += sum w r g over its steps in segment i (g the local gradient), loss_out[c, b] = sum w r^2
-    (a step outside the route has F = 0 and g = 0)."""
-    c, b = wp.tid()
-    n = rec_in.shape[1]
-    p = b // steps.per_set
-    row = buffer_row(steps, b, p, groups)
-    ps = ps_in[p]
-    length = m.seg_edges[n]
-    zero = type(length)(0.0)
-    if idle(steps, p):
-        loss_out[c, b] = zero
-        return
-    i = int(-1)
-    cur = int(-1)
-    g_cur = int(-1)
-    rec = rec_in[p, 0]
-    cell = m.cells[0]
-    A = wp.matrix(shape=(wp.static(LOCAL), wp.static(LOCAL)), dtype=type(length))
-    h = wp.vector(length=wp.static(LOCAL), dtype=type(length))
-    loss = zero
-    t0, t1 = chunk_of(steps, c)
-    for t in range(t0, t1):
-        d, v, ang, fm, wt, ok = fit_step(m, steps, t, b, length)
-        if not ok:
-            loss = loss + wt * fm * fm
-        else:
-            i = walk_segment(d, m.seg_edges, n, i)
-            if i != cur:
-                if cur >= 0:
-                    wp.atomic_add(jtj_out, row, cur, A)
-                    wp.atomic_add(jtr_out, row, cur, h)
-                cur = i
-                rec = rec_in[p, i]
-                A = wp.matrix(shape=(wp.static(LOCAL), wp.static(LOCAL)), dtype=type(length))
-                h = wp.vector(length=wp.static(LOCAL), dtype=type(length))
-            g_cur, cell, k1, k2 = curvature(m, d, g_cur, cell)
-            f, drag, shear, contact, fn, vrel, flags, g = force_law_grad(m.mode, ps, rec, i, n, d, v, ang, k1, k2)
-            r = f - fm
-            loss = loss + wt * r * r
-            A = A + wt * wp.outer(g, g)
-            h = h + (wt * r) * g
-    if cur >= 0:
-        wp.atomic_add(jtj_out, row, cur, A)
-        wp.atomic_add(jtr_out, row, cur, h)
-    loss_out[c, b] = loss
-
-
-def launch_walk_gauss_newton(m, ps, rec, steps, threads, groups, types):
-    """(jtj (P * groups, N) local matrices, jtr (P * groups, N) local vectors, loss (chunks, B))."""
-    P, n = rec.shape
-    dev = ps.device
-    jtj = wp.zeros((P * groups, n), dtype=types.local_mat, device=dev)
-    jtr = wp.zeros((P * groups, n), dtype=types.local_vec, device=dev)
-    loss = wp.empty(threads, dtype=types.scalar, device=dev)
-    wp.launch(walk_gauss_newton_kernel, dim=threads, inputs=[m, groups, ps, rec, steps], outputs=[jtj, jtr, loss],
-              device=dev)
-    return jtj, jtr, loss
-
-
-@wp.kernel
-def walk_loss_grad_kernel(
-    # Model:
-    m: Any,
-    groups: int,
-    # Data in:
-    ps_in: wp.array(dtype=Any),
-    rec_in: wp.array2d(dtype=Any),
-    steps: Any,
-    # Data out:
-    grad_out: wp.array2d(dtype=Any),
-    loss_out: wp.array2d(dtype=Any),
-):
-    """Loss sum w (F - F_measured)^2 of chunk c of insertion b (loss_out[c, b]) and its gradient with respect
-    to the local values, grad_out[row, i] += sum 2 w r g over its steps in segment i."""
-    c, b = wp.tid()
-    n = rec_in.shape[1]
-    p = b // steps.per_set
-    row = buffer_row(steps, b, p, groups)
-    ps = ps_in[p]
-    length = m.seg_edges[n]
-    zero = type(length)(0.0)
-    two = type(length)(2.0)
-    i = int(-1)
-    cur = int(-1)
-    g_cur = int(-1)
-    rec = rec_in[p, 0]
-    cell = m.cells[0]
-    h = wp.vector(length=wp.static(LOCAL), dtype=type(length))
-    loss = zero
-    t0, t1 = chunk_of(steps, c)
-    for t in range(t0, t1):
-        d, v, ang, fm, wt, ok = fit_step(m, steps, t, b, length)
-        if not ok:
-            loss = loss + wt * fm * fm
-        else:
-            i = walk_segment(d, m.seg_edges, n, i)
-            if i != cur:
-                if cur >= 0:
-                    wp.atomic_add(grad_out, row, cur, h)
-                cur = i
-                rec = rec_in[p, i]
-                h = wp.vector(length=wp.static(LOCAL), dtype=type(length))
-            g_cur, cell, k1, k2 = curvature(m, d, g_cur, cell)
-            f, drag, shear, contact, fn, vrel, flags, g = force_law_grad(m.mode, ps, rec, i, n, d, v, ang, k1, k2)
-            r = f - fm
-            loss = loss + wt * r * r
-            h = h + (two * wt * r) * g
-    if cur >= 0:
-        wp.atomic_add(grad_out, row, cur, h)
-    loss_out[c, b] = loss
-
-
-def launch_walk_loss_grad(m, ps, rec, steps, threads, groups, types):
-    """(grad (P * groups, N) local vectors, loss (chunks, B))."""
-    P, n = rec.shape
-    dev = ps.device
-    grad = wp.zeros((P * groups, n), dtype=types.local_vec, device=dev)
-    loss = wp.empty(threads, dtype=types.scalar, device=dev)
-    wp.launch(walk_loss_grad_kernel, dim=threads, inputs=[m, groups, ps, rec, steps], outputs=[grad, loss], device=dev)
-    return grad, loss
-
-
-@wp.kernel
-def walk_local_grad_kernel(
-    # Model:
-    m: Any,
-    # Data in:
-    ps_in: wp.array(dtype=Any),
-    rec_in: wp.array2d(dtype=Any),
-    steps: Any,
-    # Data out:
     grad_out: wp.array2d(dtype=Any),
     segment_out: wp.array2d(dtype=wp.int32),
 ):
-    """Each step's local gradient grad_out[t, b] and segment segment_out[t, b] (-1 outside the route)."""
+    """The fit's pieces of chunk c of insertion b, r = F - F_measured (0 without a measured force), g the step's
+    local gradient: jtr_out[row, i] += sum w r g and, if jtj_out has rows, jtj_out[row, i] += sum w g g^T over
+    its steps in segment i; loss_out[c, b] = sum w r^2; if grad_out has rows, grad_out[t, b] = g and
+    segment_out[t, b] = i (-1 outside the route, where F = 0 and g = 0)."""
     c, b = wp.tid()
-    n = rec_in.shape[1]
-    p = set_of(steps, b, ps_in.shape[0])
-    ps = ps_in[p]
-    length = m.seg_edges[n]
-    i = int(-1)
-    cur = int(-1)
-    g_cur = int(-1)
-    rec = rec_in[p, 0]
-    cell = m.cells[0]
-    t0, t1 = chunk_of(steps, c)
+    p = b // steps.per_set
+    row = p * groups + (b % steps.per_set) % groups
+    ps, rec, cell, seg, g_cur, n, length, t0, t1 = thread_start(m, ps_in, rec_in, steps, p, c)
+    zero = type(length)(0.0)
+    A = wp.matrix(shape=(wp.static(LOCAL), wp.static(LOCAL)), dtype=type(length))
+    h = wp.vector(length=wp.static(LOCAL), dtype=type(length))
+    loss = zero
+    normal = jtj_out.shape[0] > 0
+    per_step = grad_out.shape[0] > 0
+    measured = steps.force_N.shape[0] > 0
+    weighted = steps.weight.shape[0] > 0
+    if idle(steps, p):
+        t1 = t0
     for t in range(t0, t1):
         d = steps.depth_m[t, b]
         v = steps.velocity_m_s[t, b]
         ang = steps.angle_rad[t, b]
-        segment_out[t, b] = -1
-        if in_route(d, v, ang, length):
-            i = walk_segment(d, m.seg_edges, n, i)
-            if i != cur:
-                cur = i
-                rec = rec_in[p, i]
-            g_cur, cell, k1, k2 = curvature(m, d, g_cur, cell)
-            f, drag, shear, contact, fn, vrel, flags, g = force_law_grad(m.mode, ps, rec, i, n, d, v, ang, k1, k2)
-            grad_out[t, b] = g
-            segment_out[t, b] = i
+        fm = zero
+        if measured:
+            fm = steps.force_N[t, b]
+        wt = type(length)(1.0)
+        if weighted:
+            wt = steps.weight[t, b]
+        if not in_route(d, v, ang, length):
+            loss = loss + wt * fm * fm
+            if per_step:
+                segment_out[t, b] = -1
+        else:
+            prev = seg
+            seg, rec, g_cur, cell, k1, k2 = advance(m, rec_in, p, d, n, seg, rec, g_cur, cell)
+            if seg != prev and prev >= 0:
+                wp.atomic_add(jtr_out, row, prev, h)
+                h = wp.vector(length=wp.static(LOCAL), dtype=type(length))
+                if normal:
+                    wp.atomic_add(jtj_out, row, prev, A)
+                    A = wp.matrix(shape=(wp.static(LOCAL), wp.static(LOCAL)), dtype=type(length))
+            f, drag, shear, contact, fn, vrel, flags, g = force_law_grad(m.mode, ps, rec, seg, n, d, v, ang, k1, k2)
+            r = f - fm
+            loss = loss + wt * r * r
+            h = h + (wt * r) * g
+            if normal:
+                A = A + wt * wp.outer(g, g)
+            if per_step:
+                grad_out[t, b] = g
+                segment_out[t, b] = seg
+    if seg >= 0:
+        wp.atomic_add(jtr_out, row, seg, h)
+        if normal:
+            wp.atomic_add(jtj_out, row, seg, A)
+    loss_out[c, b] = loss
+
+
+def _fit_launch(m, ps, rec, steps, threads, groups, types, normal, per_step):
+    P, n = rec.shape
+    dev = ps.device
+    T, B = steps.depth_m.shape
+    jtj = wp.zeros((P * groups, n) if normal else (0, n), dtype=types.local_mat, device=dev)
+    jtr = wp.zeros((P * groups, n), dtype=types.local_vec, device=dev)
+    loss = wp.empty(threads, dtype=types.scalar, device=dev)
+    g = wp.zeros((T, B) if per_step else (0, B), dtype=types.local_vec, device=dev)
+    seg = wp.empty((T, B) if per_step else (0, B), dtype=wp.int32, device=dev)
+    wp.launch(walk_fit_kernel, dim=threads, inputs=[m, groups, ps, rec, steps], outputs=[jtj, jtr, loss, g, seg],
+              device=dev)
+    return jtj, jtr, loss, g, seg
+
+
+def launch_walk_gauss_newton(m, ps, rec, steps, threads, groups, types):
+    """(J^T W J sums (P * groups, N) local matrices, J^T W r sums (P * groups, N) local vectors, loss (chunks, B))."""
+    return _fit_launch(m, ps, rec, steps, threads, groups, types, True, False)[:3]
+
+
+def launch_walk_loss_grad(m, ps, rec, steps, threads, groups, types):
+    """(loss gradient sums 2 sum w r g (P * groups, N) local vectors, loss (chunks, B))."""
+    _, jtr, loss, _, _ = _fit_launch(m, ps, rec, steps, threads, groups, types, False, False)
+    return jtr, loss
 
 
 def launch_walk_local_grad(m, ps, rec, steps, threads, types):
     """(local gradients [T, B] (zero outside the route), segments [T, B])."""
-    T, B = steps.depth_m.shape
-    dev = ps.device
-    g = wp.zeros((T, B), dtype=types.local_vec, device=dev)
-    seg = wp.empty((T, B), dtype=wp.int32, device=dev)
-    wp.launch(walk_local_grad_kernel, dim=threads, inputs=[m, ps, rec, steps], outputs=[g, seg], device=dev)
-    return g, seg
+    return _fit_launch(m, ps, rec, steps, threads, 1, types, False, True)[3:]
 
 
 def default_chunk(T: int, device) -> int:
@@ -373,6 +242,3 @@ def default_chunk(T: int, device) -> int:
 def threads(T: int, B: int, chunk: int) -> tuple[int, int]:
     return -(-T // chunk), B
 
-
-def empty_weights(B: int, types, device):
-    return wp.empty((0, B), dtype=types.scalar, device=device)

@@ -44,11 +44,15 @@ def run_job(kind: str, spec: dict, out_dir: str) -> dict:
     return row
 
 
-def _calibration(spec: dict, out: Path) -> dict:
+def batch_key(spec: dict) -> tuple:
+    """Calibration jobs with the same key run in one calibrate_many batch (one vessel, mode and fit options)."""
+    st = spec.get("settings", {})
+    return (spec["vessel"], st.get("mode", "paper"), st.get("backend", "torch"), st.get("method", "lm"))
+
+
+def _problem(spec: dict):
     from vascsim.calib.data import load_sessions
-    from vascsim.calib.fit import calibrate
     from vascsim.calib.problem import Problem
-    from vascsim.calib.report import calibrated_model, write_report
     from vascsim.core.params import Params
     from vascsim.core.vessel import VesselModel
 
@@ -59,8 +63,13 @@ def _calibration(spec: dict, out: Path) -> dict:
         params = params.replace(**st["start"])
     data = load_sessions(spec["sessions"])
     fit = st.get("fit", ["viscosity", "radius"])
-    pb = Problem(vessel, params, data, mode=st.get("mode", "paper"), fit=tuple(fit))
-    res = calibrate(pb, backend=st.get("backend", "torch"), method=st.get("method", "lm"))
+    return Problem(vessel, params, data, mode=st.get("mode", "paper"), fit=tuple(fit))
+
+
+def _calibration_row(spec: dict, out: Path, pb, res) -> dict:
+    from vascsim.calib.report import calibrated_model, write_report
+
+    st = spec.get("settings", {})
     model = calibrated_model(pb, res)
     model.save(out / "model.json")
     if st.get("report", True):
@@ -73,6 +82,55 @@ def _calibration(spec: dict, out: Path) -> dict:
         row["viscosity_Pa_s"] = vis["estimate"]
         row["viscosity_ci95_lo"], row["viscosity_ci95_hi"] = (vis["ci95"] or [None, None])
     return row
+
+
+def _calibration(spec: dict, out: Path) -> dict:
+    from vascsim.calib.fit import calibrate
+
+    st = spec.get("settings", {})
+    pb = _problem(spec)
+    res = calibrate(pb, backend=st.get("backend", "torch"), method=st.get("method", "lm"))
+    return _calibration_row(spec, out, pb, res)
+
+
+def run_calibrations(specs: list[dict], out_dirs: list[str]) -> list[dict]:
+    """Result rows of calibration jobs sharing one batch_key, fitted at once (calib.batched.calibrate_many:
+    each fit equals its fit alone); never raises (a job's error is recorded in its row)."""
+    from vascsim.calib.batched import calibrate_many
+
+    t0 = time.perf_counter()
+    rows, problems, where = [], [], []
+    for k, spec in enumerate(specs):
+        row = {"kind": "calibration", "status": "ok", "error": None}
+        try:
+            row["inputs_sha256"] = inputs_sha256(spec)
+            Path(out_dirs[k]).mkdir(parents=True, exist_ok=True)
+            problems.append(_problem(spec))
+            where.append(k)
+        except BaseException as e:  # noqa: BLE001 - a job's failure is data
+            row.update(status="failed", error=f"{type(e).__name__}: {e}", traceback=traceback.format_exc(limit=5))
+        rows.append(row)
+    if problems:
+        st = specs[where[0]].get("settings", {})
+        try:
+            results = calibrate_many(problems, backend=st.get("backend", "torch"), method=st.get("method", "lm"))
+        except BaseException as e:  # noqa: BLE001 - the whole batch failed (e.g. a kernel error): each job says so
+            results = [e] * len(problems)
+        for k, pb, res in zip(where, problems, results):
+            row = rows[k]
+            try:
+                if isinstance(res, BaseException):
+                    raise res
+                row.update(_calibration_row(specs[k], Path(out_dirs[k]), pb, res))
+                if not row.get("converged"):
+                    row["status"] = "not_converged"
+                    row["error"] = f"the fit did not converge: {row.get('message')}"
+            except BaseException as e:  # noqa: BLE001
+                row.update(status="failed", error=f"{type(e).__name__}: {e}")
+    for row in rows:
+        row["seconds"] = (time.perf_counter() - t0) / len(rows)   # the batch's time, shared
+        row["batch_size"] = len(rows)
+    return rows
 
 
 def _simulation(spec: dict, out: Path) -> dict:

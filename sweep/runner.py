@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from vascsim.core.errors import InputError
-from vascsim.sweep.jobs import run_job
+from vascsim.sweep.jobs import batch_key, run_calibrations, run_job
 from vascsim.sweep.manifest import load_manifest
 
 from vascsim._env import apply_telemetry_env  # noqa: E402
@@ -84,7 +84,30 @@ def _plain_text(v: str) -> str:
     return " ".join(str(v).split()).replace(",", ";").replace('"', "'")
 
 
-def run_sweep(manifest, out_dir, address=None, num_cpus=None, max_jobs=None, progress=True) -> list[dict]:
+def _run_group(kinds, specs, out_dirs):
+    """One Ray task: a simulation job, or calibration jobs of one batch_key fitted at once (calibrate_many)."""
+    if kinds[0] == "simulation":
+        return [run_job(kinds[0], specs[0], out_dirs[0])]
+    return run_calibrations(specs, out_dirs)
+
+
+def _groups(jobs, workers: int, batch: int):
+    """Simulations one per task; calibrations of one batch_key together, in at most ``batch`` per task and
+    spread over the workers (each task is one calibrate_many)."""
+    groups, by_key = [], {}
+    for j in jobs:
+        if j.kind == "calibration":
+            by_key.setdefault(batch_key(j.spec), []).append(j)
+        else:
+            groups.append([j])
+    for js in by_key.values():
+        size = max(1, min(batch, -(-len(js) // max(workers, 1))))
+        groups += [js[i:i + size] for i in range(0, len(js), size)]
+    return groups
+
+
+def run_sweep(manifest, out_dir, address=None, num_cpus=None, max_jobs=None, progress=True,
+              batch: int = 64) -> list[dict]:
     import ray
 
     meta, jobs = load_manifest(manifest)
@@ -111,39 +134,45 @@ def run_sweep(manifest, out_dir, address=None, num_cpus=None, max_jobs=None, pro
                  include_dashboard=False)
     try:
         gpus = ray.cluster_resources().get("GPU", 0)
-        task = ray.remote(num_gpus=1 if gpus else 0, num_cpus=0 if gpus else 1)(run_job)
+        task = ray.remote(num_gpus=1 if gpus else 0, num_cpus=0 if gpus else 1)(_run_group)
+        workers = int(gpus or ray.cluster_resources().get("CPU", 1))
         attempts = {j.job_id: 0 for j in todo}
         by_ref = {}
 
-        def submit(j):
-            attempts[j.job_id] += 1
-            by_ref[task.remote(j.kind, j.spec, str(out / "jobs" / j.job_id))] = j
+        def submit(group):
+            for j in group:
+                attempts[j.job_id] += 1
+            by_ref[task.remote([j.kind for j in group], [j.spec for j in group],
+                               [str(out / "jobs" / j.job_id) for j in group])] = group
 
-        for j in todo:
-            submit(j)
+        for group in _groups(todo, workers, batch):
+            submit(group)
         finished = 0
         t0 = time.perf_counter()
-        while by_ref:
+        stop = False
+        while by_ref and not stop:
             ready, _ = ray.wait(list(by_ref), num_returns=1)
-            j = by_ref.pop(ready[0])
+            group = by_ref.pop(ready[0])
             try:
-                row = ray.get(ready[0])
+                got = ray.get(ready[0])
             except Exception as e:  # the worker itself died
-                row = {"kind": j.kind, "status": "failed", "error": f"worker lost: {e}"}
-            row.update({"job_id": j.job_id, "spec": j.spec, "attempts": attempts[j.job_id]})
-            if row["status"] not in FINISHED and attempts[j.job_id] <= meta["retries"]:
-                submit(j)
-                continue
-            (out / "jobs" / j.job_id).mkdir(parents=True, exist_ok=True)
-            (out / "jobs" / j.job_id / "result.json").write_text(json.dumps(row, indent=1, default=str))
-            rows.append(row)
-            finished += 1
-            if progress:
-                print(f"  [{finished}/{len(todo)}] {j.job_id} {j.kind:11s} {row['status']:6s} "
-                      f"{row.get('seconds', 0):6.1f} s  {row.get('error') or ''}  ({time.perf_counter() - t0:.0f} s)",
-                      file=sys.stderr)
-            if max_jobs is not None and finished >= max_jobs:
-                break  # an interruption on purpose (tests): the rest runs on resume
+                got = [{"kind": j.kind, "status": "failed", "error": f"worker lost: {e}"} for j in group]
+            for j, row in zip(group, got):
+                row.update({"job_id": j.job_id, "spec": j.spec, "attempts": attempts[j.job_id]})
+                if row["status"] not in FINISHED and attempts[j.job_id] <= meta["retries"]:
+                    submit([j])     # a retry runs alone
+                    continue
+                (out / "jobs" / j.job_id).mkdir(parents=True, exist_ok=True)
+                (out / "jobs" / j.job_id / "result.json").write_text(json.dumps(row, indent=1, default=str))
+                rows.append(row)
+                finished += 1
+                if progress:
+                    print(f"  [{finished}/{len(todo)}] {j.job_id} {j.kind:11s} {row['status']:6s} "
+                          f"{row.get('seconds', 0):6.1f} s  {row.get('error') or ''}  ({time.perf_counter() - t0:.0f} s)",
+                          file=sys.stderr)
+                if max_jobs is not None and finished >= max_jobs:
+                    stop = True     # an interruption on purpose (tests): the rest runs on resume
+                    break
     except KeyboardInterrupt:
         print("sweep interrupted: finished jobs are kept; run the same command again to resume", file=sys.stderr)
         raise

@@ -1,12 +1,13 @@
-"""Batched calibration (calib/batched.py): K fits in one launch give each fit's own estimates."""
+"""Many calibrations at once (calib/batched.py): each fit in the batch equals its fit alone."""
 
 import glob
 
 import numpy as np
 import pytest
 
-from vascsim.calib.batched import BatchedObjective, calibrate_batched
+from vascsim.calib.batched import calibrate_batched, calibrate_many
 from vascsim.calib.data import load_sessions
+from vascsim.calib.fit import calibrate
 from vascsim.calib.problem import Problem
 from vascsim.calib.synth import synth_sessions
 from vascsim.core.errors import InputError
@@ -14,60 +15,91 @@ from vascsim.core.params import Params
 from vascsim.core.vessel import VesselModel
 
 CLEAR = Params(tip_bend_rad=0.0, tip_radius_m=0.5e-3)
+VESSEL = VesselModel.straight(np.linspace(3e-3, 2.2e-3, 8), 12e-3)
 
 
 @pytest.fixture(scope="module")
-def problems(tmp_path_factory):
-    v = VesselModel.straight(np.linspace(3e-3, 2.2e-3, 8), 12e-3)
+def datasets(tmp_path_factory):
     out = []
-    for k, (eta, ins) in enumerate(((3.5e-3, 2), (2.8e-3, 3), (4.2e-3, 1))):
+    for k, (eta, ins, off) in enumerate(((3.5e-3, 2, 0.0), (2.8e-3, 3, 2e-5), (4.2e-3, 1, 0.0))):
         d = tmp_path_factory.mktemp(f"sessions{k}")
-        synth_sessions(v, CLEAR.replace(viscosity_Pa_s=eta), d, insertions=ins, sample_rate_hz=100.0,
-                       noise_fraction=0.02, seed=11 + k)
-        data = load_sessions(sorted(glob.glob(str(d / "session_*.csv"))))
-        out.append(Problem(v, CLEAR.replace(viscosity_Pa_s=4.0e-3), data, smoothness=1e-6 * k))
+        synth_sessions(VESSEL, CLEAR.replace(viscosity_Pa_s=eta), d, insertions=ins, sample_rate_hz=100.0,
+                       noise_fraction=0.02, seed=11 + k, offset_N=off)
+        out.append(load_sessions(sorted(glob.glob(str(d / "session_*.csv")))))
     return out
 
 
-def test_batched_objective_equals_each_problems_objective(problems):
-    obj = BatchedObjective(problems)
-    rng = np.random.default_rng(0)
-    th = obj.theta0() + 0.02 * rng.standard_normal((obj.K, obj.n))
-    loss, grad = obj(th)
-    for k, pb in enumerate(problems):
-        m = len(pb.names)
-        row, corr = pb.rows_np(th[k, :m])
-        f = pb.sim.rollout(pb.data.depth_m, pb.data.velocity_m_s, pb.data.angle_rad, params=row,
-                           radius_correction=corr).force_N
-        r = np.concatenate([f[pb.data.mask] - pb.measured, pb.smooth_rows(th[k, :m])])
-        assert loss[k] == pytest.approx(float(r @ r), rel=1e-12)
-        for j in (0, m // 2, m - 1):       # central differences of the objective in theta
-            h = 1e-6
-            tp, tm = th.copy(), th.copy()
-            tp[k, j] += h
-            tm[k, j] -= h
-            fd = (obj(tp)[0][k] - obj(tm)[0][k]) / (2 * h)
-            assert grad[k, j] == pytest.approx(fd, rel=1e-5, abs=1e-9 * loss[k]), (k, j)
+def _problems(datasets, device):
+    return [Problem(VESSEL, CLEAR.replace(viscosity_Pa_s=4.0e-3), ds, smoothness=1e-6 * k, device=device)
+            for k, ds in enumerate(datasets)]
 
 
-def test_batched_estimates_equal_separate_fits(problems):
-    together = calibrate_batched(problems)
+def test_calibrate_many_equals_each_fit_alone(datasets, device):
+    together = calibrate_many(_problems(datasets, device))
+    alone = [calibrate(pb) for pb in _problems(datasets, device)]
+    for a, t in zip(alone, together):
+        assert t.converged == a.converged and t.held == a.held
+        for name, st in a.estimates.items():
+            assert t.estimates[name]["estimate"] == pytest.approx(st["estimate"], rel=1e-9, abs=1e-15), name
+            if st["ci95"] is not None:
+                np.testing.assert_allclose(t.estimates[name]["ci95"], st["ci95"], rtol=1e-8)
+        assert t.diagnostics["misfit"] == a.diagnostics["misfit"]
+    assert abs(together[1].estimates["viscosity_Pa_s"]["estimate"] / 2.8e-3 - 1) < 0.05
+
+
+def test_batched_least_squares_equals_separate_fits(datasets, device):
+    together = calibrate_batched(_problems(datasets, device))
     assert together.converged.all() and together.evaluations > 0
-    for k, pb in enumerate(problems):
+    for k, pb in enumerate(_problems(datasets, device)):
         alone = calibrate_batched([pb])
-        np.testing.assert_allclose(together.theta[k], alone.theta[0], rtol=1e-5, atol=1e-8)
-        for name, value in alone.estimates[0].items():
-            assert together.estimates[k][name] == pytest.approx(value, rel=1e-5), name
-    # and the least-squares fit of calib.fit (Levenberg-Marquardt) finds the same minimum
-    from vascsim.calib.fit import calibrate
-
-    lm = calibrate(problems[1], backend="torch", robust="off")   # least squares (its smoothness penalty leaves
-    # structure that --robust auto would reweight)
-    np.testing.assert_allclose(together.theta[1], lm.theta, rtol=1e-5, atol=1e-7)
-    assert abs(together.estimates[1]["viscosity_Pa_s"] / 2.8e-3 - 1) < 0.05
+        np.testing.assert_allclose(together.theta[k], alone.theta[0], rtol=1e-9, atol=1e-12)
+    # and the full fit (least squares, nothing held) finds the same minimum
+    pb = _problems(datasets, device)[1]
+    lm = calibrate(pb, robust="off")
+    if not lm.held:
+        np.testing.assert_allclose(together.theta[1], lm.theta, rtol=1e-6, atol=1e-9)
 
 
-def test_batch_needs_one_vessel(problems):
-    other = Problem(VesselModel.straight(np.full(8, 3e-3), 12e-3), CLEAR, problems[0].data)
+def test_a_failing_fit_does_not_stop_the_others(datasets):
+    pbs = _problems(datasets, "cpu")
+    pbs[0].measured = pbs[0].measured * np.nan   # the model cannot meet NaN forces: that fit fails alone
+    out = calibrate_many(pbs)
+    assert isinstance(out[0], Exception) and "Traceback" not in str(out[0])
+    assert out[1].converged and out[2].converged
+
+
+def test_batch_needs_one_vessel(datasets):
+    other = Problem(VesselModel.straight(np.full(8, 3e-3), 12e-3), CLEAR, datasets[0])
     with pytest.raises(InputError, match="vessel differs"):
-        BatchedObjective([problems[0], other])
+        calibrate_many([Problem(VESSEL, CLEAR, datasets[0]), other])
+
+
+def test_cli_batch_writes_each_model_and_equals_the_api(datasets, tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    import vascsim
+
+    VESSEL.save(tmp_path / "vessel.json")
+    CLEAR.save(tmp_path / "params.json")
+    entries = []
+    for k, ds in enumerate(datasets[:2]):
+        entries.append({"name": f"set{k}", "data": ds.files})
+    (tmp_path / "batch.json").write_text(json.dumps({"calibrations": entries}))
+    cmd = [sys.executable, "-m", "vascsim", "calibrate", "--vessel", str(tmp_path / "vessel.json"), "--params",
+           str(tmp_path / "params.json"), "--batch", str(tmp_path / "batch.json"), "--out", str(tmp_path / "out"),
+           "--starts", "2"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads((tmp_path / "out" / "batch.json").read_text())["calibrations"]
+    cals = vascsim.calibrate_many([ds.files for ds in datasets[:2]], VESSEL, CLEAR, starts=2)
+    for row, cal in zip(summary, cals):
+        assert (tmp_path / "out" / row["name"] / "model.json").is_file()
+        for k, st in cal.estimates.items():
+            assert row["estimates"][k] == pytest.approx(st["estimate"], rel=1e-9, abs=1e-15), k
+    (tmp_path / "bad.json").write_text(json.dumps({"calibrations": [{"name": "x"}]}))
+    r = subprocess.run(cmd[:-5] + [str(tmp_path / "bad.json"), "--out", str(tmp_path / "o2")], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "bad.json" in r.stderr and "calibrations[0]" in r.stderr and "data" in r.stderr
