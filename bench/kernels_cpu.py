@@ -1,6 +1,6 @@
-"""Insertion-steps per second of the Warp rollout (all outputs) and its taped gradient, of the walking kernels
-(force only, fused loss+gradient), and of a vectorised NumPy implementation of the same paper-mode model, in
-one run (B=1024, T=2048, 30 segments by default)."""
+"""Insertion-steps per second of the walking kernels (kernels/walk.py): the rollout with every output, the
+force alone, the fused loss+gradient and the Gauss-Newton pass (J^T J, J^T r), against a vectorised NumPy
+implementation of the same paper-mode model, in one run (B=1024, T=2048, 30 segments by default)."""
 
 from __future__ import annotations
 
@@ -21,7 +21,6 @@ from vascsim.core import forcemodel as FM  # noqa: E402
 from vascsim.core.params import Params  # noqa: E402
 from vascsim.core.vessel import VesselModel  # noqa: E402
 from vascsim.geometry.synth import synth_vessel  # noqa: E402
-from vascsim.kernels import forces as K  # noqa: E402
 from vascsim.kernels.simulator import Simulator, motion_batch  # noqa: E402
 
 
@@ -51,55 +50,35 @@ def main():
     for dtype in (np.float32,):
         sim = Simulator(v, p, "paper", device=a.device, dtype=dtype)
         pw, cw = sim.array(sim.pack()), sim.array(np.zeros((1, 30)))
-        dw, vw, aw = sim.array(d), sim.array(vel), sim.array(ang)
-        tabs = sim.launch_tables(pw, cw)
-        out = sim.launch_rollout(tabs, pw, dw, vw, aw)
-
-        def fwd():
-            tb = sim.launch_tables(pw, cw)
-            sim.launch_rollout(tb, pw, dw, vw, aw)
-
-        def fwd_bwd():
-            sim.loss_and_grad(d, meas, vel, ang)
-
-        t_f = timeit(fwd, a.repeats)
-        t_fb = timeit(fwd_bwd, a.repeats)
-        res["warp_forward_steps_per_s"] = B * T / t_f
-        res["warp_forward_backward_steps_per_s"] = B * T / t_fb
-        res["warp_forward_s"], res["warp_forward_backward_s"] = t_f, t_fb
-        # the walking kernels (kernels/walk.py), same inputs, time-major arrays uploaded once
         dt_, vt_, at_, mt_ = (sim.time_major(x) for x in (d, vel, ang, meas))
         fw = wp.empty((T, B), dtype=sim.wp_dtype, device=sim.device)
+        st = sim.steps(dt_, vt_, at_, mt_, per_set=B)
+
+        def rollout():
+            sim.rollout(d, vel, ang)
 
         def walk_fwd():
             _, rec = sim.launch_records(pw, cw)
             sim.launch_walk_force(rec, pw, dt_, vt_, at_, out=fw)
 
-        pg = sim.array(sim.pack(), requires_grad=True)
-        cg = sim.array(np.zeros((1, 30)), requires_grad=True)
-
         def walk_fwd_bwd():
-            pg.grad.zero_()
-            cg.grad.zero_()
-            sim.walk_loss_grad(pg, cg, dt_, vt_, at_, mt_)
+            sim.walk_loss_grad(pw, cw, dt_, vt_, at_, mt_)
 
-        t_wf = timeit(walk_fwd, a.repeats)
-        t_wfb = timeit(walk_fwd_bwd, a.repeats)
-        res["walk_forward_steps_per_s"] = B * T / t_wf
-        res["walk_forward_backward_steps_per_s"] = B * T / t_wfb
-        res["walk_forward_s"], res["walk_forward_backward_s"] = t_wf, t_wfb
-        res["walk_forward_speedup"] = t_f / t_wf
-        res["walk_forward_backward_speedup"] = t_fb / t_wfb
-        lo, gpo, gco = sim.loss_and_grad(d, meas, vel, ang)
-        lw, gpw, gcw = sim.fused_loss_and_grad(d, meas, vel, ang)
-        res["walk_gradient_rel_diff_vs_tape"] = float(max(np.abs(gpw - gpo).max() / np.abs(gpo).max(),
-                                                          np.abs(gcw - gco).max() / np.abs(gco).max()))
+        def gauss_newton():
+            sim.normal_of(sim.pack(), np.zeros((1, 30)), st)
+
+        for key, fn in (("rollout_all_outputs", rollout), ("walk_forward", walk_fwd),
+                        ("walk_forward_backward", walk_fwd_bwd), ("gauss_newton", gauss_newton)):
+            t = timeit(fn, a.repeats)
+            res[f"{key}_s"], res[f"{key}_steps_per_s"] = t, B * T / t
+        res["warp_forward_s"] = res["walk_forward_s"]
+        res["backward_over_forward"] = res["walk_forward_backward_s"] / res["walk_forward_s"]
+        res["gauss_newton_over_forward"] = res["gauss_newton_s"] / res["walk_forward_s"]
     # the NumPy peer: the same paper-mode model, vectorised (searchsorted + gathers), forward only
     t_np = timeit(lambda: FM.forces(v, p, d, vel, ang, mode="paper"), a.repeats)
     res["numpy_forward_steps_per_s"] = B * T / t_np
     res["numpy_forward_s"] = t_np
     res["warp_over_numpy_forward"] = t_np / res["warp_forward_s"]
-    res["backward_over_forward"] = res["warp_forward_backward_s"] / res["warp_forward_s"]
     for k, val in res.items():
         print(f"{k:36s} {val:.4g}" if isinstance(val, float) else f"{k:36s} {val}")
     write("kernels_cpu" if a.device == "cpu" else f"kernels_{a.device.replace(':', '')}", res, a.out)

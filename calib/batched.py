@@ -63,8 +63,10 @@ class Batcher:
             _, arrays, _ = pb._host_steps()
             for h, a in zip(host, arrays[:4]):
                 h[:pb.T, k * self.Bm:k * self.Bm + pb.B] = a
-        self.host_weight = np.zeros((self.Tm, K * self.Bm))
         self.d, self.v, self.a, self.f = (self.sim.array(h) for h in host)
+        self.weight = self.sim.array(np.zeros((self.Tm, K * self.Bm)))
+        # on a CPU the device array's numpy view is its memory: weights are written in place
+        self.host_weight = self.weight.numpy() if not self.sim.device.is_cuda else np.zeros(self.weight.shape)
         self.cv = threading.Condition()
         self.running: set[int] = set()
         self.pending: dict[int, tuple] = {}
@@ -159,19 +161,20 @@ class Batcher:
     def _normal(self, ks, todo):
         rows, corrs, active, bad = self._rows(ks, todo)
         w = self.host_weight
-        w[:] = 0.0
-        for k in ks:
+        for k in ks:   # the weights of the sets in this launch (the others are left out: theirs do not matter)
             pb = self.problems[k]
             w[:pb.T, k * self.Bm:k * self.Bm + pb.B] = pb.weight_tb(todo[k][2])
-        st = self._steps(active, self.sim.array(w))
+        if self.sim.device.is_cuda:
+            self.weight.assign(w)
+        st = self._steps(active, self.weight)
         sel = [k for k in ks if k not in bad]
         groups = min(self.Bm, 1024) if self.sim.device.is_cuda else 1
-        loss, A, h, D = self.sim.normal_of(rows, corrs, st, groups)
-        jtj, jtr = chain_normal(D[sel], A[sel], h[sel])
+        loss, A, h, D = self.sim.normal_of(rows, corrs, st, groups, sets=sel)
+        jtj, jtr = chain_normal(D, A, h)
         out = dict(bad)
         for a, k in enumerate(sel):
             M = self.problems[k].rows_jacobian(todo[k][1])
-            out[k] = (float(loss[k]), M.T @ jtj[a] @ M, M.T @ jtr[a])
+            out[k] = (float(loss[a]), M.T @ jtj[a] @ M, M.T @ jtr[a])
         return out
 
 

@@ -1,7 +1,7 @@
 """The chain from a step's local gradient (kernels/forcelaw.py) to the packed parameters and radius
 corrections: D[p, i] = d (LOCAL values of segment i) / d (row p (K), correction p (N)), shape (LOCAL, K + N).
 
-The record values are table entries; their derivatives come from ONE reverse pass of the (tiny) table kernel
+The record values are table entries; their derivatives come from ONE adjoint launch of the (tiny) table kernel
 with one copy of each parameter set per seeded entry (7 tables x N segments). The direct values are
 parameter columns (the tip bend through its sine). Then, per parameter set,
 
@@ -17,7 +17,7 @@ import numpy as np
 import warp as wp
 
 from vascsim.core.forcemodel import COL, PARAM_COLUMNS
-from vascsim.kernels.tables import TABLE_NAMES, launch_tables
+from vascsim.kernels.tables import TABLE_NAMES, launch_tables, segment_tables_kernel
 from vascsim.kernels.types import LOCAL, LOCAL_DIRECT, LOCAL_RECORD
 
 # the tables the record values are entries of (LOCAL_RECORD order; the radii at i-1, i, i+1 from "radius")
@@ -30,22 +30,24 @@ def local_jacobian(sim, rows: np.ndarray, corr: np.ndarray) -> np.ndarray:
     n = sim.vessel.segment_count
     corr = np.broadcast_to(corr, (P, n))
     E = len(REC_TABLES) * n
-    prow = sim.array(np.repeat(rows, E, 0), requires_grad=True)
-    pcor = sim.array(np.repeat(corr, E, 0), requires_grad=True)
-    tape = wp.Tape()
-    with tape:
-        tabs = launch_tables(sim.model, prow, pcor, requires_grad=True)
-    seeds = {}
+    prow = sim.array(np.repeat(rows, E, 0))
+    pcor = sim.array(np.repeat(corr, E, 0))
+    tabs = launch_tables(sim.model, prow, pcor)
+    seeds = []
     base = np.arange(P)[:, None] * E
     for name in TABLE_NAMES:
-        if name not in REC_TABLES:
-            continue
-        k = REC_TABLES.index(name)
         sd = np.zeros(tabs[name].shape)
-        sd[(base + k * n + np.arange(n)).ravel(), np.tile(np.arange(n), P)] = 1.0
-        seeds[tabs[name]] = sim.array(sd)
-    tape.backward(grads=seeds)
-    g = np.concatenate([prow.grad.numpy(), pcor.grad.numpy()], axis=1).reshape(P, len(REC_TABLES), n, K + n)
+        if name in REC_TABLES:
+            k = REC_TABLES.index(name)
+            sd[(base + k * n + np.arange(n)).ravel(), np.tile(np.arange(n), P)] = 1.0
+        seeds.append(sim.array(sd))
+    # the adjoint launch itself (no wp.Tape: a tape would record launches of other threads, calib/batched.py)
+    gp, gc = sim.array(np.zeros(prow.shape)), sim.array(np.zeros(pcor.shape))
+    m = sim.model
+    wp.launch(segment_tables_kernel, dim=prow.shape[0],
+              inputs=[m.seg_length, m.radius0, m.mode, m.carreau, prow, pcor], outputs=[tabs[k] for k in TABLE_NAMES],
+              adj_inputs=[None, None, 0, 0, gp, gc], adj_outputs=seeds, adjoint=True, device=prow.device)
+    g = np.concatenate([gp.numpy(), gc.numpy()], axis=1).reshape(P, len(REC_TABLES), n, K + n)
     D = np.zeros((P, n, LOCAL, K + n))
     i = np.arange(n)
     for slot, name in enumerate(LOCAL_RECORD[:6]):

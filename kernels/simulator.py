@@ -190,19 +190,21 @@ class Simulator:
         W.launch_walk_force(self.model, records.params, records.segments, steps, f, self.threads(steps), self.types)
         return f
 
-    def normal_of(self, rows: np.ndarray, corr: np.ndarray, steps, groups: int = 1):
-        """Per-segment Gauss-Newton sums at P parameter sets on consecutive blocks of insertions:
-        (loss (P,), A (P, N, LOCAL, LOCAL), h (P, N, LOCAL), D (P, N, LOCAL, K + N)); chain with
-        jacobian.chain_normal."""
+    def normal_of(self, rows: np.ndarray, corr: np.ndarray, steps, groups: int = 1, sets=None):
+        """Per-segment Gauss-Newton sums at P parameter sets on consecutive blocks of insertions, of the sets
+        ``sets`` (default all): (loss, A (., N, LOCAL, LOCAL), h (., N, LOCAL), D (., N, LOCAL, K + N)); chain
+        with jacobian.chain_normal."""
         P = rows.shape[0]
+        sel = np.arange(P) if sets is None else np.asarray(sets)
         rec = self.records(rows, corr)
         jtj, jtr, loss = W.launch_walk_gauss_newton(self.model, rec.params, rec.segments, steps,
                                                     self.threads(steps), groups, self.types)
         n = self.vessel.segment_count
-        A = jtj.numpy().astype(np.float64).reshape(P, groups, n, LOCAL, LOCAL).sum(axis=1)
-        h = jtr.numpy().astype(np.float64).reshape(P, groups, n, LOCAL).sum(axis=1)
-        ls = loss.numpy().astype(np.float64).sum(axis=0).reshape(P, -1).sum(axis=1)
-        return ls, A, h, JC.local_jacobian(self, rows, corr)
+        A = jtj.numpy().reshape(P, groups, n, LOCAL, LOCAL)[sel].astype(np.float64).sum(axis=1)
+        h = jtr.numpy().reshape(P, groups, n, LOCAL)[sel].astype(np.float64).sum(axis=1)
+        ls = loss.numpy().astype(np.float64).sum(axis=0).reshape(P, -1).sum(axis=1)[sel]
+        corr = np.broadcast_to(corr, (P, n))
+        return ls, A, h, JC.local_jacobian(self, rows[sel], corr[sel])
 
     def _per_set(self, B: int, P: int) -> int:
         if B % P:
@@ -338,3 +340,24 @@ def motion_batch(kind: str, batch: int, steps: int, dt_s: float, vessel: VesselM
         depth[b], angle[b] = motion_profile(kind, steps, dt_s, vessel.route_length_m, speed_m_s=sp,
                                             seed=seed * 100003 + b)
     return depth, angle
+
+
+def declare_overloads():
+    """Instantiate every kernel for float32 and float64 before its module first loads, so that each module
+    compiles once (each new overload would otherwise recompile it: seconds on a GPU)."""
+    from vascsim.kernels import tables as TB
+
+    for ty in TYPES.values():
+        s = ty.scalar
+        a1, a2 = wp.array(dtype=s), wp.array2d(dtype=s)
+        wp.overload(TB.segment_tables_kernel, [a1, a1, int, int, a2, a2] + [a2] * len(TB.TABLE_NAMES))
+        wp.overload(TB.pack_records_kernel, [a1, a1] + [a2] * len(TB.TABLE_NAMES) + [wp.array2d(dtype=ty.SegmentRecord)])
+        wp.overload(TB.pack_params_kernel, [a2, wp.array(dtype=ty.ParamSet)])
+        common = [ty.Model, wp.array(dtype=ty.ParamSet), wp.array2d(dtype=ty.SegmentRecord), ty.Steps]
+        wp.overload(W.walk_forces_kernel, common + [ty.StepOutputs])
+        wp.overload(W.walk_fit_kernel, common[:1] + [int] + common[1:] + [
+            wp.array2d(dtype=ty.local_mat), wp.array2d(dtype=ty.local_vec), a2, wp.array2d(dtype=ty.local_vec),
+            wp.array2d(dtype=wp.int32)])
+
+
+declare_overloads()
