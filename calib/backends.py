@@ -8,7 +8,8 @@
   batch_losses(thetas)      the weighted losses of many parameter vectors in one launch (multi-start, paths)
 
 With sensor dynamics (``problem.sensor_is_identity`` False) the model force and every Jacobian column pass
-through ``problem.sensor_filter``, and ``normal`` is built from the filtered per-sample Jacobian.
+through ``problem.sensor_filter`` (samples in the mask's order: (samples,) or (samples, k)), and ``normal`` is
+built from the filtered per-sample Jacobian (the interface agreed with calib/problem.py's sensor model).
 
 The backend names ("torch", "jax") choose the autodiff bridge ``forces_function()`` offers for user code: a
 differentiable function theta -> forces of that framework whose backward pass is J^T g from the same kernels
@@ -43,7 +44,7 @@ class Backend:
         self.evaluations += 1
         th = np.asarray(theta, dtype=np.float64)
         f = self.batcher.forces(self.pb, th) if self.batcher else forces_at(self.pb, th)
-        r = f[self.pb.data.mask] - self.pb.measured
+        r = _sensor(self.pb, f[self.pb.data.mask]) - self.pb.measured
         return np.concatenate([r, self.pb.smooth_rows(th)])
 
     def normal(self, theta, weight=None):
@@ -97,17 +98,17 @@ def identity_sensor(problem) -> bool:
 
 
 def _sensor(problem, x):
-    """The sensor filter over each insertion's samples (identity without sensor dynamics)."""
+    """The sensor filter over each insertion's samples, x (samples,) or (samples, k) in the mask's order
+    (identity without sensor dynamics)."""
     if identity_sensor(problem):
         return x
     return problem.sensor_filter(x)
 
 
 def forces_at(problem, theta) -> np.ndarray:
-    """Model force (B, T) at theta through the sensor (zero outside the mask)."""
+    """Model force (B, T) at theta (zero outside the mask)."""
     row, corr = problem.rows_np(theta)
-    f = problem.forces_np(row[None, :], corr[None, :])
-    return _sensor(problem, f)
+    return problem.forces_np(row[None, :], corr[None, :])
 
 
 def normal_at(problem, thetas, weights):
@@ -138,13 +139,7 @@ def row_jacobian(problem, row, corr) -> np.ndarray:
 def sample_jacobian(problem, theta) -> np.ndarray:
     """Per-sample d residual / d theta (samples, n), through the sensor filter when there is one."""
     row, corr = problem.rows_np(theta)
-    J = row_jacobian(problem, row, corr) @ problem.rows_jacobian(theta)
-    if identity_sensor(problem):
-        return J
-    full = np.zeros(problem.data.mask.shape + (J.shape[1],))
-    full[problem.data.mask] = J
-    cols = [_sensor(problem, full[..., k]) for k in range(J.shape[1])]
-    return np.stack([c[problem.data.mask] for c in cols], axis=1)
+    return _sensor(problem, row_jacobian(problem, row, corr) @ problem.rows_jacobian(theta))
 
 
 # ----------------------------------------------------------------------------------------------------

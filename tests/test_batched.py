@@ -103,3 +103,42 @@ def test_cli_batch_writes_each_model_and_equals_the_api(datasets, tmp_path):
                        text=True, timeout=300)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "bad.json" in r.stderr and "calibrations[0]" in r.stderr and "data" in r.stderr
+
+
+def test_sensor_dynamics_fall_back_to_the_filtered_per_sample_jacobian(datasets):
+    """A Problem with sensor dynamics (sensor_is_identity False, the interface of calib/problem.py): the
+    Gauss-Newton pieces come from the filtered per-sample Jacobian, which matches central differences of the
+    filtered residuals."""
+    from vascsim.calib.backends import make_backend
+
+    pb = _problems(datasets, "cpu")[1]
+    rows = np.flatnonzero(pb.data.mask.ravel())
+    ins = np.broadcast_to(np.arange(pb.B)[:, None], pb.data.mask.shape).ravel()[rows]
+
+    def lag(x, a=0.3):   # a first-order lag over each insertion's samples
+        y = np.array(x, dtype=np.float64, copy=True)
+        for k in range(1, y.shape[0]):
+            same = ins[k] == ins[k - 1]
+            y[k] = np.where(same, a * y[k - 1] + (1 - a) * y[k], y[k])
+        return y
+
+    base = type(pb)
+    # a subclass (whatever calib/problem.py defines for these, the subclass's win)
+    pb.__class__ = type("Lagged", (base,), {"sensor_is_identity": False, "sensor_filter": lambda self, x: lag(x)})
+    be = make_backend("torch", pb)
+    th = pb.theta0() + 0.01
+    J = be.jacobian(th)[:pb.data.sample_count]
+    for k in (0, 2, len(th) - 1):
+        e = np.zeros_like(th)
+        e[k] = 1e-6
+        fd = (be.residuals(th + e) - be.residuals(th - e))[:J.shape[0]] / 2e-6
+        np.testing.assert_allclose(J[:, k], fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
+    w = np.linspace(0.5, 1.5, J.shape[0])
+    loss, A, g = be.normal(th, w)
+    r = be.residuals(th)[:J.shape[0]]
+    np.testing.assert_allclose(A, J.T @ (J * w[:, None]), rtol=1e-12)
+    np.testing.assert_allclose(g, J.T @ (w * r), rtol=1e-12)
+    assert loss == pytest.approx(float(w @ (r * r)), rel=1e-12)
+    pb.__class__ = type("Plain", (base,), {"sensor_is_identity": True})   # the fused pieces, unfiltered
+    J0 = be.jacobian(th)[:J.shape[0]]
+    np.testing.assert_allclose(be.normal(th, w)[1], J0.T @ (J0 * w[:, None]), rtol=1e-10)
