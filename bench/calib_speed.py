@@ -4,10 +4,12 @@ Scenarios (paper vessel of 30 segments, default `calibrate` settings: --fit auto
   synth     `vascsim synth` defaults (10 insertions at 200 Hz, seed 0, noise 5% of the RMS force)
   long      10 sessions x 4,000 samples at 1 kHz (random-depth insertions, noise 5% of the RMS force)
   many      64 `synth` data sets (seeds 1..64) through vascsim.calibrate_many, against one of them alone
+            (--sequential: and against the same fits one after the other, with the largest difference)
 
 Wall times are the best of --repeats runs (the machine is shared); ratios come from the same run.
-``--record FILE`` writes each scenario's estimates (the fixture tests/test_calib_speed... compare against);
-``--check FILE`` compares this code's estimates with a recorded fixture (relative difference).
+``--record FILE`` writes the estimates of synth and long (bench/results/calib_estimates_main.json: main's code
+before the fused path); ``--check FILE`` compares this code's with them (relative difference; the offset's,
+whose true value is 0, relative to its standard error).
 """
 
 from __future__ import annotations
@@ -91,6 +93,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--scenarios", nargs="+", default=["synth", "long", "many"])
     ap.add_argument("--many", type=int, default=64)
+    ap.add_argument("--sequential", action="store_true", help="also fit the --many data sets one after the other")
     ap.add_argument("--record", help="write the estimates of synth and long to this JSON file")
     ap.add_argument("--check", help="compare the estimates with this recorded JSON file")
     ap.add_argument("--out")
@@ -125,6 +128,17 @@ def main():
                 out["scenarios"]["many"] = {"K": a.many, "one_best_s": min(one), "one_runs_s": one,
                                             "many_s": t_many, "ratio": t_many / min(one),
                                             "converged": int(sum(c.converged for c in many))}
+                if a.sequential:   # the same fits one after the other (vascsim.calibrate each)
+                    from vascsim import calibrate as calibrate_one
+
+                    t0 = time.perf_counter()
+                    alone = [calibrate_one(vessel, ds) for ds in sets]
+                    t_seq = time.perf_counter() - t0
+                    worst = max(abs(c.estimates[k]["estimate"] - a_.estimates[k]["estimate"])
+                                / max(abs(a_.estimates[k]["estimate"]), a_.estimates[k]["std_error"] or 0.0, 1e-300)
+                                for c, a_ in zip(many, alone) for k in a_.estimates)
+                    out["scenarios"]["many"].update(sequential_s=t_seq, many_over_sequential=t_many / t_seq,
+                                                    max_rel_difference_batch_vs_alone=worst)
                 print("many", out["scenarios"]["many"], flush=True)
     if a.record:
         Path(a.record).write_text(json.dumps(est, indent=1, sort_keys=True) + "\n")

@@ -23,6 +23,7 @@ import numpy as np
 
 from vascsim.core.errors import InputError
 from vascsim.kernels.jacobian import chain_normal
+from vascsim.kernels.walk import default_groups
 
 
 def check_batch(problems) -> None:
@@ -168,7 +169,7 @@ class Batcher:
             self.weight.assign(w)
         st = self._steps(active, self.weight)
         sel = [k for k in ks if k not in bad]
-        groups = min(self.Bm, 1024) if self.sim.device.is_cuda else 1
+        groups = default_groups(self.Bm, self.sim.device)
         loss, A, h, D = self.sim.normal_of(rows, corrs, st, groups, sets=sel)
         jtj, jtr = chain_normal(D, A, h)
         out = dict(bad)

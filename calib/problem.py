@@ -276,13 +276,6 @@ class Problem:
         d = self.data
         return self.sim.rollout(d.depth_m, d.velocity_m_s, d.angle_rad, params=rows, radius_correction=corr).force_N
 
-    def step_jacobian_np(self, theta) -> np.ndarray:
-        """Exact per-sample Jacobian d F_s / d theta (B*T, n) at one parameter vector (zero rows outside the
-        mask): the steps' local gradients (kernels/walk.py) chained with d rows / d theta."""
-        row, corr = self.rows_np(theta)
-        J = self.sim.jacobian_of(row[None, :], corr[None, :], self.fit_steps(1))
-        return J.reshape(self.B * self.T, -1) @ self.rows_jacobian(theta)
-
     # ---- the data on the device, for the walking kernels (time-major [T, B]) --------------------------
     def _host_steps(self):
         """(data, host arrays [T, B], device cache) of the data in hand; ``_geometry`` is reset with the data."""

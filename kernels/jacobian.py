@@ -67,7 +67,8 @@ def local_jacobian(sim, rows: np.ndarray, corr: np.ndarray) -> np.ndarray:
 
 def chain_normal(D: np.ndarray, A: np.ndarray, h: np.ndarray):
     """(J^T W J (P, M, M), J^T W r (P, M)) from D (P, N, LOCAL, M) and the per-segment sums A (P, N, LOCAL,
-    LOCAL), h (P, N, LOCAL)."""
+    LOCAL; its upper triangle, as the kernel accumulates it), h (P, N, LOCAL)."""
+    A = np.triu(A) + np.swapaxes(np.triu(A, 1), -1, -2)
     X = np.einsum("pilm,pimb->pilb", A, D)
     return np.einsum("pila,pilb->pab", D, X), np.einsum("pila,pil->pa", D, h)
 

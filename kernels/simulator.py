@@ -190,12 +190,13 @@ class Simulator:
         W.launch_walk_force(self.model, records.params, records.segments, steps, f, self.threads(steps), self.types)
         return f
 
-    def normal_of(self, rows: np.ndarray, corr: np.ndarray, steps, groups: int = 1, sets=None):
+    def normal_of(self, rows: np.ndarray, corr: np.ndarray, steps, groups: int | None = None, sets=None):
         """Per-segment Gauss-Newton sums at P parameter sets on consecutive blocks of insertions, of the sets
         ``sets`` (default all): (loss, A (., N, LOCAL, LOCAL), h (., N, LOCAL), D (., N, LOCAL, K + N)); chain
         with jacobian.chain_normal."""
         P = rows.shape[0]
         sel = np.arange(P) if sets is None else np.asarray(sets)
+        groups = groups or W.default_groups(steps.per_set, self.device)
         rec = self.records(rows, corr)
         jtj, jtr, loss = W.launch_walk_gauss_newton(self.model, rec.params, rec.segments, steps,
                                                     self.threads(steps), groups, self.types)
@@ -260,7 +261,7 @@ class Simulator:
         rows, corr = params_wp.numpy().astype(np.float64), correction_wp.numpy().astype(np.float64)
         P, n = rows.shape[0], self.vessel.segment_count
         per_set = self._per_set(B, P)
-        groups = min(per_set, groups or (1024 if self.device.is_cuda else 1))
+        groups = min(per_set, groups or W.default_groups(per_set, self.device))
         st = self.steps(depth_tb, velocity_tb, angle_tb, measured_tb, weight_tb, per_set=per_set, chunk=chunk)
         rec = self.records(rows, corr)
         grad, loss = W.launch_walk_loss_grad(self.model, rec.params, rec.segments, st, self.threads(st), groups,
@@ -302,7 +303,7 @@ class Simulator:
         wt = None if weight is None else self.time_major(np.broadcast_to(np.asarray(weight, dtype=np.float64), (B, T)))
         st = self.steps(self.time_major(d), self.time_major(v), self.time_major(a), self.time_major(meas), wt,
                         per_set=self._per_set(B, pk.shape[0]))
-        groups = min(st.per_set, 1024) if self.device.is_cuda else 1
+        groups = W.default_groups(st.per_set, self.device)
         loss, A, h, D = self.normal_of(pk, corr, st, groups)
         jtj, jtr = JC.chain_normal(D, A, h)
         return loss, jtj, jtr

@@ -12,7 +12,7 @@ Two kernels, each with its launchers below it:
                       (J^T W J; both chained to the parameters outside: jacobian.py), the loss sum w r^2 per
                       thread, and, when asked, g and the segment of every step (a per-sample Jacobian)
 Per-segment sums go to row ``p * groups + (b % per_set) % groups`` of a buffer (atomic adds only at segment
-crossings; ``groups`` rows spread the threads of a warp over distinct addresses on a GPU).
+crossings; ``groups`` rows (default_groups) spread the threads of a warp over distinct addresses on a GPU).
 """
 
 from __future__ import annotations
@@ -191,8 +191,12 @@ def walk_fit_kernel(
             r = f - fm
             loss = loss + wt * r * r
             h = h + (wt * r) * g
-            if normal:
-                A = A + wt * wp.outer(g, g)
+            if normal:   # the upper triangle, rows of zero derivative skipped (most steps touch no wall)
+                for ia in range(wp.static(LOCAL)):
+                    ga = wt * g[ia]
+                    if ga != zero:
+                        for ib in range(ia, wp.static(LOCAL)):
+                            A[ia, ib] = A[ia, ib] + ga * g[ib]
             if per_step:
                 grad_out[t, b] = g
                 segment_out[t, b] = seg
@@ -231,6 +235,13 @@ def launch_walk_loss_grad(m, ps, rec, steps, threads, groups, types):
 def launch_walk_local_grad(m, ps, rec, steps, threads, types):
     """(local gradients [T, B] (zero outside the route), segments [T, B])."""
     return _fit_launch(m, ps, rec, steps, threads, 1, types, False, True)[3:]
+
+
+def default_groups(per_set: int, device) -> int:
+    """Buffer rows per parameter set for the per-segment sums: one on CPU; 32 on a GPU (the threads of a warp,
+    consecutive insertions, add into distinct rows; other warps meet them only at segment crossings), few
+    enough that the sums come back to the host in a few MB."""
+    return min(per_set, 32) if device.is_cuda else 1
 
 
 def default_chunk(T: int, device) -> int:
