@@ -65,17 +65,43 @@ def local_jacobian(sim, rows: np.ndarray, corr: np.ndarray) -> np.ndarray:
     return D
 
 
+def local_vjp(sim, rows: np.ndarray, corr: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """sum_i D_i^T h_i (P, K + N) without forming D: ONE adjoint launch of the table kernel over the P sets,
+    seeded with the per-segment sums h (P, N, LOCAL) mapped onto the table entries (O(P N), where D is O(P N^2))."""
+    P, K = rows.shape
+    n = sim.vessel.segment_count
+    corr = np.broadcast_to(corr, (P, n))
+    prow, pcor = sim.array(rows), sim.array(corr)
+    tabs = launch_tables(sim.model, prow, pcor)
+    seed = {name: np.zeros(tabs[name].shape) for name in TABLE_NAMES}
+    for slot, name in enumerate(REC_TABLES[:6]):
+        seed[name][:, :n] = h[:, :, slot]
+    i = np.arange(n)
+    rad = seed["radius"]
+    np.add.at(rad, (slice(None), np.maximum(i - 1, 0)), h[:, :, LOCAL_RECORD.index("radius_prev_m")])
+    rad += h[:, :, LOCAL_RECORD.index("radius_m")]
+    np.add.at(rad, (slice(None), np.minimum(i + 1, n - 1)), h[:, :, LOCAL_RECORD.index("radius_next_m")])
+    gp, gc = sim.array(np.zeros(prow.shape)), sim.array(np.zeros(pcor.shape))
+    m = sim.model
+    wp.launch(segment_tables_kernel, dim=P, inputs=[m.seg_length, m.radius0, m.mode, m.carreau, prow, pcor],
+              outputs=[tabs[k] for k in TABLE_NAMES], adj_inputs=[None, None, 0, 0, gp, gc],
+              adj_outputs=[sim.array(seed[k]) for k in TABLE_NAMES], adjoint=True, device=prow.device)
+    g = np.concatenate([gp.numpy(), gc.numpy()], axis=1)
+    hd = h[:, :, len(LOCAL_RECORD):].sum(axis=1)
+    for j, name in enumerate(LOCAL_DIRECT):
+        if name == "sin_tip_bend":
+            g[:, COL["tip_bend_rad"]] += hd[:, j] * np.cos(rows[:, COL["tip_bend_rad"]])
+        else:
+            g[:, COL[name]] += hd[:, j]
+    return g
+
+
 def chain_normal(D: np.ndarray, A: np.ndarray, h: np.ndarray):
     """(J^T W J (P, M, M), J^T W r (P, M)) from D (P, N, LOCAL, M) and the per-segment sums A (P, N, LOCAL,
     LOCAL; its upper triangle, as the kernel accumulates it), h (P, N, LOCAL)."""
     A = np.triu(A) + np.swapaxes(np.triu(A, 1), -1, -2)
     X = np.einsum("pilm,pimb->pilb", A, D)
     return np.einsum("pila,pilb->pab", D, X), np.einsum("pila,pil->pa", D, h)
-
-
-def chain_vector(D: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """sum_i D_i^T h_i: (P, M)."""
-    return np.einsum("pila,pil->pa", D, h)
 
 
 def per_sample(D: np.ndarray, g: np.ndarray, seg: np.ndarray, sets: np.ndarray) -> np.ndarray:

@@ -267,7 +267,7 @@ class Simulator:
         grad, loss = W.launch_walk_loss_grad(self.model, rec.params, rec.segments, st, self.threads(st), groups,
                                              self.types)
         h = 2.0 * grad.numpy().astype(np.float64).reshape(P, groups, n, LOCAL).sum(axis=1)
-        gr = JC.chain_vector(JC.local_jacobian(self, rows, np.broadcast_to(corr, (P, n))), h)
+        gr = JC.local_vjp(self, rows, corr, h)
         gc = gr[:, JC.PARAM_WIDTH:]
         if corr.shape[0] == 1:
             gc = gc.sum(axis=0, keepdims=True)
