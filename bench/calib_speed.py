@@ -6,7 +6,8 @@ Scenarios (paper vessel of 30 segments, default `calibrate` settings: --fit auto
   many      64 `synth` data sets (seeds 1..64) through vascsim.calibrate_many, against one of them alone
             (--sequential: and against the same fits one after the other, with the largest difference)
 
-Wall times are the best of --repeats runs (the machine is shared); ratios come from the same run.
+Wall times are the best of --repeats runs (the machine is shared); ratios come from the same run
+(``--baseline /path/with/main`` times main's code on the same data first, in a subprocess).
 ``--record FILE`` writes the estimates of synth and long (bench/results/calib_estimates_main.json: main's code
 before the fused path); ``--check FILE`` compares this code's with them (relative difference; the offset's,
 whose true value is 0, relative to its standard error).
@@ -96,8 +97,20 @@ def main():
     ap.add_argument("--sequential", action="store_true", help="also fit the --many data sets one after the other")
     ap.add_argument("--record", help="write the estimates of synth and long to this JSON file")
     ap.add_argument("--check", help="compare the estimates with this recorded JSON file")
+    ap.add_argument("--baseline", help="a PYTHONPATH holding another vascsim (e.g. main's): its synth and long "
+                                       "fits run first, in a subprocess of this run, for the ratios")
     ap.add_argument("--out")
     a = ap.parse_args()
+    baseline = None
+    if a.baseline:
+        import os
+        import subprocess
+
+        with tempfile.TemporaryDirectory() as tmp:
+            env = {**os.environ, "PYTHONPATH": a.baseline}
+            subprocess.run([sys.executable, __file__, "--scenarios", "synth", "long", "--repeats", str(a.repeats),
+                            "--out", f"{tmp}/b.json"], env=env, check=True, capture_output=True, text=True)
+            baseline = json.loads(Path(f"{tmp}/b.json").read_text())["scenarios"]
     vessel = paper_vessel()
     out = {"repeats": a.repeats, "scenarios": {}}
     est = {}
@@ -140,6 +153,13 @@ def main():
                     out["scenarios"]["many"].update(sequential_s=t_seq, many_over_sequential=t_many / t_seq,
                                                     max_rel_difference_batch_vs_alone=worst)
                 print("many", out["scenarios"]["many"], flush=True)
+    if baseline:
+        out["baseline"] = {"pythonpath": a.baseline, "scenarios": baseline}
+        for name, b in baseline.items():
+            if name in out["scenarios"]:
+                out["scenarios"][name]["baseline_best_s"] = b["best_s"]
+                out["scenarios"][name]["speedup_over_baseline"] = b["best_s"] / out["scenarios"][name]["best_s"]
+        print("against the baseline:", {k: v.get("speedup_over_baseline") for k, v in out["scenarios"].items()})
     if a.record:
         Path(a.record).write_text(json.dumps(est, indent=1, sort_keys=True) + "\n")
     if a.check:
