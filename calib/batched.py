@@ -72,7 +72,7 @@ class Batcher:
         self.running: set[int] = set()
         self.pending: dict[int, tuple] = {}
         self.results: dict[int, object] = {}
-        self.launches = {"forces": 0, "normal": 0}
+        self.launches = {"forces": 0, "normal": 0, "sets": 0}
 
     # ---- what the fits ask (backends.Backend with problem._batcher set) --------------------------------
     def forces(self, pb, theta):
@@ -80,6 +80,10 @@ class Batcher:
 
     def normal(self, pb, theta, weight):
         return self._ask(pb, ("normal", theta, weight))
+
+    def forces_of_sets(self, pb, rows, corrs):
+        """Forces (P, B, T) of P parameter rows on pb's data (Problem.batch_losses: starts, profile paths)."""
+        return self._ask(pb, ("sets", rows, corrs))
 
     # ---- the lockstep -------------------------------------------------------------------------------
     def start(self, k):
@@ -110,12 +114,12 @@ class Batcher:
     def _serve(self):
         """One launch per kind of request (called with the lock held)."""
         todo, self.pending = self.pending, {}
-        for kind in ("forces", "normal"):
+        for kind, serve in (("forces", self._forces), ("normal", self._normal), ("sets", self._sets)):
             ks = sorted(k for k, r in todo.items() if r[0] == kind)
             if not ks:
                 continue
             try:
-                out = self._forces(ks, todo) if kind == "forces" else self._normal(ks, todo)
+                out = serve(ks, todo)
                 self.launches[kind] += 1
             except BaseException as e:   # noqa: BLE001 - given to the fits that asked
                 out = {k: e for k in ks}
@@ -157,6 +161,20 @@ class Batcher:
         for k in ks:
             if k not in bad:
                 out[k] = np.ascontiguousarray(self._block(f, k, self.problems[k]))
+        return out
+
+    def _sets(self, ks, todo):
+        """Every asked parameter set over its own problem's data block (Steps.block): one launch."""
+        rows = np.concatenate([todo[k][1] for k in ks])
+        corrs = np.concatenate([todo[k][2] for k in ks])
+        block = np.concatenate([np.full(todo[k][1].shape[0], k) for k in ks])
+        st = self.sim.steps(self.d, self.v, self.a, self.f, per_set=self.Bm, block=block)
+        f = self.sim.force_of(self.sim.records(rows, corrs), st).numpy()
+        out, at = {}, 0
+        for k in ks:
+            pb, P = self.problems[k], todo[k][1].shape[0]
+            out[k] = np.stack([self._block(f, at + j, pb) for j in range(P)])
+            at += P
         return out
 
     def _normal(self, ks, todo):

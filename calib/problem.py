@@ -173,9 +173,10 @@ class Problem:
                 return np.full(P, np.inf)
             rows[bad], corrs[bad] = rows[ok[0]], corrs[ok[0]]
         d = self.data
-        # P copies of the data, set k on the k-th block of insertions: one walking launch
-        st = self.fit_steps(P)
-        f = self.sim.force_of(self.sim.records(rows, corrs), st).numpy().T.reshape(P, self.B, self.T)
+        if getattr(self, "_batcher", None) is not None:   # many fits at once (calib/batched.py): one launch for all
+            f = self._batcher.forces_of_sets(self, rows, corrs)
+        else:   # P sets over the one copy of the data: one walking launch
+            f = self.sim.force_of(self.sim.records(rows, corrs), self.fit_steps(P)).numpy().T.reshape(P, self.B, self.T)
         w = self.weight if getattr(self, "weight", None) is not None else d.mask
         with np.errstate(over="ignore", invalid="ignore"):
             err = np.where(d.mask[None], (f - np.where(d.mask, d.force_N, 0.0)[None]) ** 2 * w[None], 0.0)
@@ -298,17 +299,18 @@ class Problem:
         return np.ascontiguousarray(full.T)
 
     def fit_steps(self, copies: int = 1, weights=None):
-        """kernels.types.Steps of ``copies`` copies of the data (copy k on the k-th block of B insertions),
-        with per-copy weights [T, B] (None: the mask)."""
+        """kernels.types.Steps of ``copies`` parameter sets over the data (each reads the one copy on the device,
+        Steps.block), with weights [T, B] (None: the mask's; the same for every set)."""
         _, host, cache = self._host_steps()
-        sim = self.sim
-        if copies not in cache:
-            for k in [k for k in cache if k != 1]:
-                del cache[k]     # keep the single copy and the latest other
-            cache[copies] = [sim.array(np.tile(x, (1, copies))) for x in host]
-        dw, vw, aw, fw, mw = cache[copies]
-        ww = mw if weights is None else sim.array(np.concatenate(list(weights), axis=1))
-        return sim.steps(dw, vw, aw, fw, ww, per_set=self.B)
+        if "device" not in cache:
+            cache["device"] = [self.sim.array(x) for x in host]
+        dw, vw, aw, fw, mw = cache["device"]
+        ww = mw if weights is None else self.sim.array(np.asarray(weights[0]) if len(weights) == 1
+                                                       else np.concatenate(list(weights), axis=1))
+        if weights is not None and len(weights) > 1:   # a weight array per set: their own columns
+            dw, vw, aw, fw = (self.sim.array(np.tile(x, (1, copies))) for x in host[:4])
+            return self.sim.steps(dw, vw, aw, fw, ww, per_set=self.B)
+        return self.sim.steps(dw, vw, aw, fw, ww, per_set=self.B, block=np.zeros(copies) if copies > 1 else None)
 
     def smooth_rows(self, theta) -> np.ndarray:
         """Smoothness penalty residuals sqrt(lambda) (theta_{i+1} - theta_i) between adjacent fitted segments."""

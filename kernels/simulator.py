@@ -168,25 +168,34 @@ class Simulator:
     def records(self, rows: np.ndarray, corr: np.ndarray) -> Records:
         return self.launch_records(self.array(rows), self.array(corr))[1]
 
-    def steps(self, depth_tb, velocity_tb, angle_tb, measured_tb=None, weight_tb=None, per_set=1, chunk=None):
-        """types.Steps of device arrays [T, B] (measured and weights only for the fit kernels)."""
+    def steps(self, depth_tb, velocity_tb, angle_tb, measured_tb=None, weight_tb=None, per_set=1, chunk=None,
+              block=None):
+        """types.Steps of device arrays [T, B] (measured and weights only for the fit kernels); ``block`` (P,):
+        the data block each of P sets reads (default: its own)."""
         T, B = depth_tb.shape
         s = self.types.Steps()
         s.depth_m, s.velocity_m_s, s.angle_rad = depth_tb, velocity_tb, angle_tb
         s.force_N = measured_tb if measured_tb is not None else wp.empty((0, B), dtype=self.wp_dtype, device=self.device)
         s.weight = weight_tb if weight_tb is not None else wp.empty((0, B), dtype=self.wp_dtype, device=self.device)
         s.active = wp.empty(0, dtype=wp.int32, device=self.device)
+        s.block = (wp.empty(0, dtype=wp.int32, device=self.device) if block is None
+                   else self.array(np.asarray(block), dtype=np.int32))
         s.per_set = int(per_set)
         s.chunk = int(chunk or W.default_chunk(T, self.device))
         return s
 
     def threads(self, steps):
+        """(chunks, threads): one thread column per insertion of each set (P * per_set with Steps.block)."""
         T, B = steps.depth_m.shape
+        if steps.block.shape[0]:
+            B = steps.block.shape[0] * steps.per_set
         return W.threads(T, B, steps.chunk)
 
     def force_of(self, records: Records, steps, out=None):
-        """Total force [T, B] (device array) of the steps."""
-        f = out if out is not None else wp.empty(steps.depth_m.shape, dtype=self.wp_dtype, device=self.device)
+        """Total force [T, threads] (device array) of the steps."""
+        th = self.threads(steps)
+        f = out if out is not None else wp.empty((steps.depth_m.shape[0], th[1]), dtype=self.wp_dtype,
+                                                  device=self.device)
         W.launch_walk_force(self.model, records.params, records.segments, steps, f, self.threads(steps), self.types)
         return f
 

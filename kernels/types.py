@@ -97,13 +97,16 @@ def _structs(s):
         """Data in of the walking kernels: per-step arrays, time-major [T, B] (a warp reads consecutive
         addresses at every step), the measured force and per-step weights ([0, B]: unit weights) of a fit;
         insertion b uses parameter set (b // per_set) % P; a thread walks ``chunk`` steps; ``active`` [P]
-        (empty: all) leaves out the sets marked 0 (many fits in one launch, some done or waiting)."""
+        (empty: all) leaves out the sets marked 0 (many fits in one launch, some done or waiting); ``block``
+        [P] (empty: set p's own block p) names the block of ``per_set`` insertions (columns) set p reads, so
+        that many sets share one copy of the data (multi-start, profile paths)."""
         depth_m: wp.array2d(dtype=s)
         velocity_m_s: wp.array2d(dtype=s)
         angle_rad: wp.array2d(dtype=s)
         force_N: wp.array2d(dtype=s)
         weight: wp.array2d(dtype=s)
         active: wp.array(dtype=wp.int32)
+        block: wp.array(dtype=wp.int32)
         per_set: int
         chunk: int
 

@@ -62,6 +62,14 @@ def set_of(steps: Any, b: int, sets: int):
 
 
 @wp.func
+def column(steps: Any, b: int, p: int):
+    """The data column thread b of set p reads (Steps.block)."""
+    if steps.block.shape[0] == 0:
+        return b
+    return steps.block[p] * steps.per_set + b % steps.per_set
+
+
+@wp.func
 def idle(steps: Any, p: int):
     """Set p is left out of this launch."""
     return steps.active.shape[0] > 0 and steps.active[p] == 0
@@ -85,11 +93,12 @@ def walk_forces_kernel(
     if idle(steps, p):
         return
     full = out.segment.shape[0] > 0
+    col = column(steps, b, p)
     ps, rec, cell, seg, g_cur, n, length, t0, t1 = thread_start(m, ps_in, rec_in, steps, p, c)
     for t in range(t0, t1):
-        d = steps.depth_m[t, b]
-        v = steps.velocity_m_s[t, b]
-        ang = steps.angle_rad[t, b]
+        d = steps.depth_m[t, col]
+        v = steps.velocity_m_s[t, col]
+        ang = steps.angle_rad[t, col]
         if not in_route(d, v, ang, length):
             out.force_N[t, b] = type(length)(0.0)
             if full:
@@ -153,6 +162,7 @@ def walk_fit_kernel(
     c, b = wp.tid()
     p = b // steps.per_set
     row = p * groups + (b % steps.per_set) % groups
+    col = column(steps, b, p)
     ps, rec, cell, seg, g_cur, n, length, t0, t1 = thread_start(m, ps_in, rec_in, steps, p, c)
     zero = type(length)(0.0)
     A = wp.matrix(shape=(wp.static(LOCAL), wp.static(LOCAL)), dtype=type(length))
@@ -165,15 +175,15 @@ def walk_fit_kernel(
     if idle(steps, p):
         t1 = t0
     for t in range(t0, t1):
-        d = steps.depth_m[t, b]
-        v = steps.velocity_m_s[t, b]
-        ang = steps.angle_rad[t, b]
+        d = steps.depth_m[t, col]
+        v = steps.velocity_m_s[t, col]
+        ang = steps.angle_rad[t, col]
         fm = zero
         if measured:
-            fm = steps.force_N[t, b]
+            fm = steps.force_N[t, col]
         wt = type(length)(1.0)
         if weighted:
-            wt = steps.weight[t, b]
+            wt = steps.weight[t, col]
         if not in_route(d, v, ang, length):
             loss = loss + wt * fm * fm
             if per_step:
@@ -210,7 +220,7 @@ def walk_fit_kernel(
 def _fit_launch(m, ps, rec, steps, threads, groups, types, normal, per_step):
     P, n = rec.shape
     dev = ps.device
-    T, B = steps.depth_m.shape
+    T, B = steps.depth_m.shape[0], threads[1]
     jtj = wp.zeros((P * groups, n) if normal else (0, n), dtype=types.local_mat, device=dev)
     jtr = wp.zeros((P * groups, n), dtype=types.local_vec, device=dev)
     loss = wp.empty(threads, dtype=types.scalar, device=dev)
@@ -251,5 +261,6 @@ def default_chunk(T: int, device) -> int:
 
 
 def threads(T: int, B: int, chunk: int) -> tuple[int, int]:
+    """(chunks, threads along the insertions) of a launch."""
     return -(-T // chunk), B
 
