@@ -106,8 +106,10 @@ def _sensor(problem, x):
 
 
 def forces_at(problem, theta) -> np.ndarray:
-    """Model force (B, T) at theta (zero outside the mask)."""
-    row, corr = problem.rows_np(theta)
+    """Model force (B, T) at theta (zero outside the mask); a theta out of range (exp overflow) is refused by
+    the simulator's check of the corrections (InputError), without a warning on the way."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        row, corr = problem.rows_np(theta)
     return problem.forces_np(row[None, :], corr[None, :])
 
 
