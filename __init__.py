@@ -23,7 +23,7 @@ __version__ = "0.1.0"
 _API = {
     # vessels
     "VesselModel": ("vascsim.core.vessel", "VesselModel"),
-    "build_vessel": ("vascsim.geometry.build", "build_vessel"),
+    "build_vessel": ("vascsim.api", "build_vessel"),
     "synth_vessel": ("vascsim.geometry.synth", "synth_vessel"),
     "load_vessel": ("vascsim.api", "load_vessel"),
     # parameters and models

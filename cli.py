@@ -34,19 +34,75 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
         return h
 
 class _Parser(argparse.ArgumentParser):
+    """Every parser (the top one and each verb's) takes -v/--verbose and -q/--quiet, before or after the verb.
+    Their default is SUPPRESS, so that a verb's parser does not reset what was given before the verb."""
+
     def __init__(self, *args, **kw):
         kw.setdefault("formatter_class", _Formatter)
         super().__init__(*args, **kw)
+        if kw.get("add_help", True):
+            self.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                              help="let Warp, JAX, Ray and rerun print their own messages; tracebacks of internal "
+                                   "errors (anywhere on the line)")
+            self.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+                              help="no progress lines or notes on stderr (warnings and errors still), anywhere on "
+                                   "the line")
 
     def error(self, message):
         self.exit(2, f"vascsim: error: {message} (see --help)\n")
 
 
+_quiet = False
+
+
 def _say(msg: str) -> None:
+    """A progress line or note on stderr (none with --quiet)."""
+    if not _quiet:
+        print(msg, file=sys.stderr, flush=True)
+
+
+def _warn(msg: str) -> None:
+    """A warning on stderr (also with --quiet)."""
     print(msg, file=sys.stderr, flush=True)
 
 
+def _progress():
+    """The API's progress sink: stderr, or nothing with --quiet."""
+    return not _quiet
+
+
+def _emit_json(doc) -> None:
+    """One JSON document on stdout (finite numbers or null)."""
+    import json
+
+    from vascsim.api import finite_json
+
+    print(json.dumps(finite_json(doc), indent=1, allow_nan=False))
+
+
+def _check_writable(path, overwrite, field, suffixes=None, folder=False):
+    from vascsim.api import check_writable
+
+    return check_writable(path, overwrite, field, suffixes, folder)
+
+
 # ---- vessel -------------------------------------------------------------------------------------------
+def _vessel_doc(v, viscosity_Pa_s=3.5e-3) -> dict:
+    """A vessel's segment table and route as a JSON document (vessel info / build --json)."""
+    rh = v.poiseuille_resistance(viscosity_Pa_s)
+    return {"name": v.name, "segment_count": v.segment_count, "route_length_m": v.route_length_m,
+            "viscosity_Pa_s": viscosity_Pa_s, "total_resistance_Pa_s_m3": float(rh.sum()),
+            "segments": [{"index": i, "start_m": float(v.segment_start_m[i]), "length_m": float(v.segment_length_m[i]),
+                          "radius_m": float(v.segment_radius_m[i]), "resistance_Pa_s_m3": float(rh[i])}
+                         for i in range(v.segment_count)],
+            "route": v.route}
+
+
+def _opening_doc(o, inlet) -> dict:
+    return {"index": o.index, "centre_m": [float(x) for x in o.centroid_m], "radius_m": float(o.radius_m),
+            "piece": int(o.component), "inlet": o.index == inlet}
+
+
 def cmd_vessel_build(a):
     from vascsim.geometry.build import build_vessel
 
@@ -54,24 +110,34 @@ def cmd_vessel_build(a):
         raise InputError("give --segments or --segment-length-m, not both", field="--segments")
     from vascsim.geometry.readers import is_vmtk_centreline, vessel_from_centreline
 
+    _check_writable(a.output, a.overwrite, "--output")
+    from vascsim.api import Progress
+
     n = a.segments if a.segment_length_m is None else None
-    if is_vmtk_centreline(a.mesh) if Path(a.mesh).is_file() else False:
-        model = vessel_from_centreline(a.mesh, units=a.units, segment_count=n, segment_length_m=a.segment_length_m)
-    else:
-        model = build_vessel(a.mesh, units=a.units, segment_count=n, segment_length_m=a.segment_length_m,
-                             start=a.from_, end=a.to)
+    with Progress(_progress()).phase(f"building the vessel from {Path(a.mesh).name}"):
+        if is_vmtk_centreline(a.mesh) if Path(a.mesh).is_file() else False:
+            model = vessel_from_centreline(a.mesh, units=a.units, segment_count=n,
+                                           segment_length_m=a.segment_length_m)
+        else:
+            model = build_vessel(a.mesh, units=a.units, segment_count=n, segment_length_m=a.segment_length_m,
+                                 start=a.from_, end=a.to)
     model.save(a.output)
-    for r in model.build.get("repairs", []):
-        _say(f"note: {r}")
+    notes = [f"note: {r}" for r in model.build.get("repairs", [])]
     chk = model.build.get("lumen_check")
     if chk:
-        _say(f"centreline at least {chk['min_wall_distance_m'] * 1e3:.2f} mm inside the wall; radius of curvature "
-             f"at least {chk['min_curvature_radius_over_lumen_radius']:.2f} x the lumen radius")
+        notes.append(f"centreline at least {chk['min_wall_distance_m'] * 1e3:.2f} mm inside the wall; radius of "
+                     f"curvature at least {chk['min_curvature_radius_over_lumen_radius']:.2f} x the lumen radius")
     if model.route:
         js = ", ".join(f"{j['depth_m'] * 1e3:.1f} mm" for j in model.route["junctions"]) or "none"
-        _say(f"route: opening {model.route['from_opening']} -> {model.route['to_opening']} "
-             f"(inlet {model.route['inlet_opening']}); junctions passed at {js}")
-    print(model.table())
+        notes.append(f"route: opening {model.route['from_opening']} -> {model.route['to_opening']} "
+                     f"(inlet {model.route['inlet_opening']}); junctions passed at {js}")
+    for n_ in notes:
+        _say(n_)
+    if a.json:
+        _emit_json({**_vessel_doc(model), "output": str(a.output), "repairs": model.build.get("repairs", []),
+                    "lumen_check": chk})
+    else:
+        print(model.table())
     _say(f"wrote {a.output}")
 
 
@@ -79,6 +145,9 @@ def cmd_vessel_info(a):
     from vascsim.core.vessel import VesselModel
 
     v = VesselModel.load(a.vessel)
+    if a.json:
+        _emit_json(_vessel_doc(v, a.viscosity_Pa_s))
+        return
     print(v.table(a.viscosity_Pa_s))
     if v.route:
         js = ", ".join(f"{j['depth_m'] * 1e3:.1f} mm" for j in v.route.get("junctions", [])) or "none"
@@ -87,23 +156,31 @@ def cmd_vessel_info(a):
 
 
 def cmd_vessel_openings(a):
+    from vascsim.api import Progress
     from vascsim.geometry.build import load_mesh, pick_inlet
 
-    m = load_mesh(a.mesh, a.units)
+    with Progress(_progress()).phase(f"reading {Path(a.mesh).name}"):
+        m = load_mesh(a.mesh, a.units)
     for r in m.repairs:
         _say(f"note: {r}")
+    inlet = pick_inlet(m) if m.openings else None
+    if a.json:
+        _emit_json({"mesh": str(a.mesh), "units": m.units, "openings": [_opening_doc(o, inlet) for o in m.openings],
+                    "repairs": m.repairs})
+        return
     if not m.openings:
         print("no openings: the mesh is a closed surface (a route needs two open ends)")
-    inlet = pick_inlet(m)
     for o in m.openings:
         print(o.describe() + ("  inlet" if o.index == inlet else ""))
 
 
 def cmd_vessel_tree(a):
+    from vascsim.api import Progress
     from vascsim.geometry.build import load_mesh, pick_inlet
     from vascsim.geometry.lumen import Lumen
 
-    m = load_mesh(a.mesh, a.units)
+    with Progress(_progress()).phase(f"reading {Path(a.mesh).name}"):
+        m = load_mesh(a.mesh, a.units)
     for r in m.repairs:
         _say(f"note: {r}")
     if len(m.openings) < 2:
@@ -111,13 +188,24 @@ def cmd_vessel_tree(a):
     inlet = pick_inlet(m) if a.inlet is None else a.inlet
     if not (0 <= inlet < len(m.openings)):
         raise InputError(f"opening {inlet} does not exist (0..{len(m.openings) - 1})", field="--inlet")
-    lumen = Lumen(m.mesh.vertices, m.mesh.faces, m.openings)
-    tree = lumen.tree(inlet)
+    with Progress(_progress()).phase("tracing the lumen (voxel distance field)"):
+        lumen = Lumen(m.mesh.vertices, m.mesh.faces, m.openings)
+        tree = lumen.tree(inlet)
+    unreached = [o.index for o in m.openings if o.index != inlet and o.index not in tree.paths]
+    if a.json:
+        _emit_json({"mesh": str(a.mesh), "units": m.units, "inlet": inlet, "inlet_given": a.inlet is not None,
+                    "openings": [_opening_doc(o, inlet) for o in m.openings],
+                    "junctions": [{"index": k, "centre_m": [float(x) for x in j["point_m"]],
+                                   "radius_m": float(j["radius_m"]), "subtrees": [list(map(int, s)) for s in j["subtrees"]]}
+                                  for k, j in enumerate(tree.junctions)],
+                    "branches": [{"id": b["id"], "from": b["from"], "to": b["to"], "length_m": float(b["length_m"]),
+                                  "median_radius_m": float(b["median_radius_m"])} for b in tree.branches],
+                    "unreached_openings": unreached, "voxel_pitch_m": float(lumen.pitch)})
+        return
     print(f"openings ({len(m.openings)}; inlet: opening {inlet}"
           + (")" if a.inlet is not None else ", the widest; among equals, the one apart from the others)"))
     for o in m.openings:
         print("  " + o.describe() + ("  inlet" if o.index == inlet else ""))
-    unreached = [o.index for o in m.openings if o.index != inlet and o.index not in tree.paths]
     print(f"junctions ({len(tree.junctions)})")
     for k, j in enumerate(tree.junctions):
         c = j["point_m"] * 1e3
@@ -138,11 +226,13 @@ def cmd_vessel_synth(a):
     from vascsim.core.jsonio import write_json
     from vascsim.geometry.synth import synth_vessel
 
-    sv = synth_vessel(a.kind, ring_vertices=a.ring_vertices)
     out = Path(a.output)
+    truth = Path(a.truth) if a.truth else out.with_suffix(".truth.json")
+    _check_writable(out, a.overwrite, "--output")
+    _check_writable(truth, a.overwrite, "--truth")
+    sv = synth_vessel(a.kind, ring_vertices=a.ring_vertices)
     out.parent.mkdir(parents=True, exist_ok=True)
     sv.trimesh().export(out)
-    truth = Path(a.truth) if a.truth else out.with_suffix(".truth.json")
     doc = sv.truth()
     doc["segment_radius_m_30"] = sv.segment_radius_m(30).tolist()
     write_json(truth, doc)
@@ -171,181 +261,165 @@ def _check_device(device):
     raise InputError(f"Warp device {device!r} is not available here (devices: {', '.join(devs)})", field="--device")
 
 
-def _check_out(path, overwrite, suffixes):
-    out = Path(path)
-    if out.suffix.lower() not in suffixes:
-        raise InputError(f"must end in {' or '.join(suffixes)}", field="--out")
-    if out.exists() and not overwrite:
-        raise InputError(f"{out} exists; pass --overwrite", field="--out")
-    return out
-
-
 def cmd_simulate(a):
     import numpy as np
 
-    from vascsim.kernels.simulator import Simulator, motion_batch
+    from vascsim import api
 
-    out = _check_out(a.out, a.overwrite, (".npz", ".csv", ".parquet"))
+    out = _check_writable(a.out, a.overwrite, "--out", (".npz", ".csv", ".parquet"))
     vessel, params = _load_vp(a)
-    sim = Simulator(vessel, params, a.mode, device=_check_device(a.device))
+    device = _check_device(a.device)
     if a.trajectory:
         from vascsim.core.session import read_session
 
         s = read_session(a.trajectory, require_force=False)
         for w in s.warnings:
             _say(f"note: {w}")
-        d = s.depth_m[None, :]
-        bad = np.flatnonzero((d[0] < 0) | (d[0] > vessel.route_length_m))
+        bad = np.flatnonzero((s.depth_m < 0) | (s.depth_m > vessel.route_length_m))
         if bad.size:
             _say(f"note: {bad.size} rows lie outside the route (0..{vessel.route_length_m:.4g} m): flagged, force 0")
-        f = sim.rollout(d, s.velocity()[None, :], None if s.angle_rad is None else s.angle_rad[None, :])
-        t = s.time_s[None, :]
-        ids = (s.insertion_id if s.insertion_id is not None else np.zeros(len(s), dtype=np.int64))[None, :]
+        t, d, f, ids = api.simulate_session(vessel, s, params, mode=a.mode, device=device, progress=_progress())
+        prov = {"profile": f"trajectory {a.trajectory}", "dt_s": None}
     else:
         if not a.profile:
             raise InputError("give --profile KIND (with --batch) or --trajectory session.csv", field="--profile")
-        d, ang = motion_batch(a.profile, a.batch, a.steps, a.dt_s, vessel, seed=a.seed)
-        f = sim.rollout(d, None, ang, dt_s=a.dt_s)
-        t = np.broadcast_to(np.arange(a.steps) * a.dt_s, d.shape)
+        t1, d, f = api.run_simulation(vessel, params, profile=a.profile, batch=a.batch, steps=a.steps, dt_s=a.dt_s,
+                                      mode=a.mode, seed=a.seed, device=device, progress=_progress())
+        t = np.broadcast_to(t1, d.shape)
         ids = np.broadcast_to(np.arange(d.shape[0])[:, None], d.shape)
-    out.parent.mkdir(parents=True, exist_ok=True)
+        prov = {"profile": a.profile, "dt_s": a.dt_s, "seed": a.seed, "batch": a.batch, "steps": a.steps}
     from vascsim.core.hashing import file_sha256
 
-    meta = {"source": "vascsim simulate", "mode": a.mode, "vessel_sha256": file_sha256(a.vessel),
-            "device": str(sim.device)}
     if out.suffix == ".npz":
-        np.savez_compressed(out, **forces_npz(t, d, f))
+        api.save_forces(out, t, d, f, overwrite=a.overwrite, vessel=vessel, params=params, mode=a.mode,
+                        source="vascsim simulate", vessel_path=str(a.vessel), vessel_file_sha256=file_sha256(a.vessel),
+                        device=str(device or "default"), **prov)
     else:
         from vascsim.core.session import write_session
 
+        meta = {"source": "vascsim simulate", "kind": "simulation", "mode": a.mode,
+                "vessel_sha256": file_sha256(a.vessel), "vessel_path": str(a.vessel), "profile": prov["profile"],
+                "dt_s": prov["dt_s"], "device": str(device or "default")}
         cols = {"insertion_id": ids, "time_s": t, "depth_m": d, "force_N": f.force_N, "drag_N": f.drag_N,
                 "shear_N": f.shear_N, "contact_N": f.contact_N, "segment": f.segment,
                 "resistance_Pa_s_m3": f.resistance_Pa_s_m3, "outside_route": (f.flags & 1).astype(np.int8)}
+        out.parent.mkdir(parents=True, exist_ok=True)
         write_session(out, {k: np.ascontiguousarray(v).reshape(-1) for k, v in cols.items()},
                       meta, overwrite=a.overwrite)
     _say(f"wrote {out}: {d.shape[0]} insertions x {d.shape[1]} steps; peak force {np.abs(f.force_N).max():.4g} N")
 
 
-def forces_npz(time_s, depth_m, forces) -> dict:
-    """The arrays of forces.npz (docs/formats.md), each (B, T): time_s, depth_m, every output of the
-    simulator, with its bit field ``flags`` split into named boolean arrays."""
-    import numpy as np
+def forces_npz(time_s, depth_m, forces, **provenance) -> dict:
+    """Moved to :func:`vascsim.api.forces_npz` (kept here for callers of the old place)."""
+    from vascsim.api import forces_npz as _f
 
-    out = {"time_s": np.ascontiguousarray(np.broadcast_to(time_s, depth_m.shape)), "depth_m": depth_m}
-    for k, v in forces.as_dict().items():
-        if k == "flags":
-            out["outside_route"] = (v & 1) != 0
-            out["wall_contact"] = (v & 2) != 0
-            out["reynolds_out_of_range"] = (v & 4) != 0
-        else:
-            out[k] = v
-    return out
+    return _f(time_s, depth_m, forces, **provenance)
 
 
 def cmd_synth(a):
     from vascsim.calib.synth import synth_sessions
 
     vessel, params = _load_vp(a)
-    truth = synth_sessions(vessel, params, a.out, mode=a.mode, insertions=a.insertions, sample_rate_hz=a.sample_rate_hz,
-                           noise_fraction=a.noise_fraction, offset_N=a.offset_N, quantum_N=a.quantum_N, seed=a.seed,
-                           overwrite=a.overwrite)
+    from vascsim.api import Progress
+
+    with Progress(_progress()).phase(f"simulating {a.insertions} sessions"):
+        truth = synth_sessions(vessel, params, a.out, mode=a.mode, insertions=a.insertions,
+                               sample_rate_hz=a.sample_rate_hz, noise_fraction=a.noise_fraction, offset_N=a.offset_N,
+                               quantum_N=a.quantum_N, seed=a.seed, overwrite=a.overwrite)
     _say(f"wrote {len(truth['files'])} sessions and truth.json to {a.out}")
 
 
 def cmd_model_build(a):
     from vascsim.core.modelfile import CalibratedModel
 
+    _check_writable(a.output, a.overwrite, "--output")
     vessel, params = _load_vp(a)
     CalibratedModel(vessel, params, a.mode).save(a.output)
     _say(f"wrote {a.output} (nominal model, no fit)")
 
 
 def cmd_calibrate(a):
-    import glob
     import math
 
-    from vascsim.calib.data import load_sessions
-    from vascsim.calib.fit import FitError, calibrate
-    from vascsim.calib.problem import Problem, parse_groups
-    from vascsim.calib.report import baseline_errors, calibrated_model, write_report
+    from vascsim import api
+    from vascsim.calib.fit import FitError
 
+    _check_writable(a.out, a.overwrite, "--out", (".json",))
+    if a.report:
+        _check_writable(a.report, a.overwrite, "--report", folder=True)
     vessel, params = _load_vp(a)
-    files = []
-    for pat in a.data:
-        hits = sorted(glob.glob(pat))
-        files += hits if hits else [pat]
-    data = load_sessions(files)
-    for w in data.warnings:
-        _say(f"note: {w}")
-    pb = Problem(vessel, params, data, mode=a.mode, fit=parse_groups(a.fit), fix=parse_groups(a.fix),
-                 smoothness=a.smoothness, device=a.device)
-    for note in pb.notes:
-        _say(f"note: {note}")
-    _say(f"calibrating {', '.join(pb.fit)} on {data.sample_count} samples from {len(files)} files "
-         f"({len(pb.names)} parameters, backend {a.backend}, {a.starts} starts"
-         + (", wall contact in the data" if pb.contact["in_data"] else "") + ")")
     try:
-        res = calibrate(pb, backend=a.backend, method=a.method, starts=a.starts, max_iterations=a.max_evaluations,
-                        progress=True, shear_uncertainty=a.shear_uncertainty, robust=a.robust,
-                        radius_accuracy=a.radius_accuracy)
+        cal = api.run_calibration(vessel, a.data, params, fit=a.fit, fix=a.fix, mode=a.mode, backend=a.backend,
+                                  method=a.method, starts=a.starts, smoothness=a.smoothness, robust=a.robust,
+                                  radius_accuracy=a.radius_accuracy, shear_uncertainty=a.shear_uncertainty,
+                                  max_evaluations=a.max_evaluations, device=a.device, progress=_progress())
     except FitError as e:
-        _say(f"vascsim: fit failed: {e}")
+        _warn(f"vascsim: fit failed: {_one_line(e)}")
         return 3
-    model = calibrated_model(pb, res)
-    model.save(a.out)
+    if _quiet:
+        for n in cal.notes:
+            _warn(f"note: {n}")
+    pb, res = cal.problem, cal.result
+    cal.save(a.out, overwrite=True)  # checked above, before the fit
     truth = None
-    tp = Path(files[0]).parent / "truth.json"
+    tp = Path(cal.files[0]).parent / "truth.json"
     if tp.exists():
         from vascsim.core.jsonio import read_json
 
         truth = read_json(tp)
     if a.report:
-        write_report(pb, res, model, a.report, truth, model_path=a.out, vessel_path=a.vessel, params_path=a.params)
-    for key, st in res.estimates.items():
-        if "[" in key:
-            continue
-        if st["ci95"]:
-            _say(f"{key} {st['estimate']:.5g}, 95% interval {st['ci95'][0]:.5g} .. {st['ci95'][1]:.5g} "
-                 f"({st.get('interval', 'laplace')})")
-        else:
-            _say(f"{key} {st['estimate']:.5g}: not identifiable: {st.get('reason', '')}")
-    nrad = sum(1 for k in res.estimates if k.startswith("radius_m["))
-    held_r = [k for k, st in res.estimates.items() if k.startswith("radius_m[") and not st["identifiable"]]
-    if nrad:
-        _say(f"radii: {nrad - len(held_r)} of {nrad} segments identifiable" +
-             (f"; held at the nominal radius: {', '.join(k[9:-1] for k in held_r)} (reasons in the report and "
-              "model.json)" if held_r else ""))
-    for k, v in pb.not_identifiable.items():
-        _say(f"not identifiable: {k}: {v}")
-    cn = res.condition_number
-    _say(f"condition number of the scaled J^T J of the {sum(1 for s in res.estimates.values() if s['identifiable'])} "
-         f"kept parameters: {cn:.3g}" if math.isfinite(cn) else "condition number: infinite")
-    if truth is not None:
-        be_ = baseline_errors(pb, res, truth)
-        if be_:
-            _say(f"radius RMS error against the truth: calibrated {be_['calibrated_rms']:.2%}, uncalibrated "
-                 f"(nominal) {be_['nominal_rms']:.2%}; 95% intervals cover {be_['covered']} of {be_['intervals']}")
-    dg = res.diagnostics
-    rb = dg.get("robust", {})
-    if rb.get("method") == "huber":
-        where = ""
-        if rb.get("down_weighted"):
-            lo, hi = rb.get("depth_range_m", [math.nan, math.nan])
-            segs = ", ".join(str(k) for k in rb.get("segments", {}))
-            where = (f"; {rb['below_half_weight']} below half weight, at depth {lo * 1e3:.1f}-{hi * 1e3:.1f} mm"
-                     + (f" (segments {segs})" if segs else "") + f", in {len(rb.get('insertions', {}))} insertions")
-        _say(f"robust fit (Huber, c = {rb['threshold_sd']:g} sd of {rb['noise_N']:.3g} N; {rb.get('why', '')}): "
-             f"{rb['down_weighted']} of {rb['samples']} samples down-weighted (Gaussian noise alone: about "
-             f"{rb['expected_down_weighted_gaussian']:.0f}){where}; intervals from the sandwich covariance")
-    if dg.get("round_off_fit"):
-        _say(f"note: {dg['note']}")
-    for f in dg.get("flags", []):
-        _say(f"misfit: {f}")
-    for c in dg.get("likely_causes", []):
-        _say(f"likely cause: {c}")
+        cal.write_report(a.report, truth, overwrite=True, model_path=a.out, vessel_path=a.vessel,
+                         params_path=a.params, progress=_progress())
+    if a.json:
+        doc = cal.summary(truth)
+        doc.update(model=str(a.out), report=str(a.report) if a.report else None)
+        _emit_json(doc)
+    else:
+        lines = [cal.table()]
+        nrad = sum(1 for k in res.estimates if k.startswith("radius_m["))
+        held_r = [k for k, st in res.estimates.items() if k.startswith("radius_m[") and not st["identifiable"]]
+        if nrad:
+            lines.append(f"radii: {nrad - len(held_r)} of {nrad} segments identifiable" +
+                         (f"; held at the nominal radius: {', '.join(k[9:-1] for k in held_r)} (reasons in the "
+                          "report and model.json)" if held_r else ""))
+        for k, v in pb.not_identifiable.items():
+            lines.append(f"not identifiable: {k}: {v}")
+        cn = res.condition_number
+        nk = sum(1 for s_ in res.estimates.values() if s_["identifiable"])
+        lines.append(f"condition number of the scaled J^T J of the {nk} kept parameters: {cn:.3g}"
+                     if math.isfinite(cn) else "condition number: infinite")
+        if truth is not None:
+            from vascsim.calib.report import baseline_errors
+
+            be_ = baseline_errors(pb, res, truth)
+            if be_:
+                lines.append(f"radius RMS error against the truth: calibrated {be_['calibrated_rms']:.2%}, "
+                             f"uncalibrated (nominal) {be_['nominal_rms']:.2%}; 95% intervals cover {be_['covered']} "
+                             f"of {be_['intervals']}")
+        dg = res.diagnostics
+        rb = dg.get("robust", {})
+        if rb.get("method") == "huber":
+            where = ""
+            if rb.get("down_weighted"):
+                lo, hi = rb.get("depth_range_m") or [math.nan, math.nan]
+                lo, hi = (math.nan if lo is None else lo), (math.nan if hi is None else hi)
+                segs = ", ".join(str(k) for k in rb.get("segments", {}))
+                where = (f"; {rb['below_half_weight']} below half weight, at depth {lo * 1e3:.1f}-{hi * 1e3:.1f} mm"
+                         + (f" (segments {segs})" if segs else "") + f", in {len(rb.get('insertions', {}))} insertions")
+            lines.append(f"robust fit (Huber, c = {rb['threshold_sd']:g} sd of {rb['noise_N']:.3g} N; "
+                         f"{rb.get('why', '')}): {rb['down_weighted']} of {rb['samples']} samples down-weighted "
+                         f"(Gaussian noise alone: about {rb['expected_down_weighted_gaussian']:.0f}){where}; "
+                         "intervals from the sandwich covariance")
+        if dg.get("round_off_fit"):
+            lines.append(f"note: {dg['note']}")
+        if dg.get("convergence_note"):
+            lines.append(f"note: {dg['convergence_note']}")
+        lines += [f"misfit: {f}" for f in dg.get("flags", [])]
+        lines += [f"likely cause: {c}" for c in dg.get("likely_causes", [])]
+        print("\n".join(lines))
     _say(f"wrote {a.out}" + (f" and the report in {a.report}" if a.report else ""))
     if not res.converged:
-        _say(f"warning: the fit did not converge: {res.hint}")
+        _warn(f"warning: the fit did not meet its tolerance: {api._hint(res, '--max-evaluations')}")
         return 3
     return 0
 
@@ -374,6 +448,8 @@ def cmd_model_sign(a):
     from vascsim.runtime.modelload import key_id, sign_model_file
 
     key = load_key(a.key)
+    if a.output and Path(a.output).resolve() != Path(a.model).resolve():
+        _check_writable(a.output, a.overwrite, "--output")
     out = sign_model_file(a.model, key, a.output)
     _say(f"signed {out} (key id {key_id(key)})")
 
@@ -402,11 +478,19 @@ def cmd_bench(a):
         raise InputError("the benchmark scripts live in the source checkout (bench/); this install has none",
                          field="NAME")
     if a.name is None:
-        print("benchmarks: " + ", ".join(scripts) + "  (vascsim bench NAME [args]; JSON to bench/results/)")
+        print("benchmarks: " + ", ".join(scripts) + "  (vascsim bench NAME [--out DIR|FILE.json] [args]; JSON to "
+              "~/.cache/vascsim/bench/ by default, to the committed bench/results/ only with --results)")
         return 0
     if a.name not in scripts:
         raise InputError(f"unknown benchmark {a.name!r}; choose one of {', '.join(scripts)}", field="NAME")
-    return subprocess.call([sys.executable, str(root / f"{a.name}.py"), *a.args])
+    import os
+
+    env = dict(os.environ)
+    args = list(a.args)
+    if "--results" in args:  # on purpose: the committed figures
+        args = [x for x in args if x != "--results"]
+        env["VASCSIM_BENCH_RESULTS"] = "1"
+    return subprocess.call([sys.executable, str(root / f"{a.name}.py"), *args], env=env)
 
 
 def cmd_demo(a):
@@ -452,8 +536,6 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="vascsim", description="Vascular interventional surgery training simulator (SI units).",
                 epilog="Every verb has --help. Bad input: one line naming file, line and field; exit code 2.")
     p.add_argument("--version", action="version", version=f"vascsim {__version__}")
-    p.add_argument("-v", "--verbose", action="store_true",
-                   help="let Warp, JAX, Ray and rerun print their own messages; tracebacks of internal errors")
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
 
     v = sub.add_parser("vessel", help="build and inspect segmented vessel models")
@@ -467,25 +549,31 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--from", dest="from_", type=int, help="start opening index (see `vessel openings`)")
     b.add_argument("--to", type=int, help="end opening index")
     b.add_argument("-o", "--output", required=True, help="vessel.json to write")
+    b.add_argument("--overwrite", action="store_true", help="replace an existing --output file")
+    b.add_argument("--json", action="store_true", help="the segment table as one JSON document on stdout")
     b.set_defaults(func=cmd_vessel_build, _segments_default=30)
     i = vs.add_parser("info", help="segment table of a vessel.json")
     i.add_argument("vessel")
     i.add_argument("--viscosity-Pa-s", type=float, default=3.5e-3, help="viscosity for the resistance column")
+    i.add_argument("--json", action="store_true", help="one JSON document on stdout instead of the table")
     i.set_defaults(func=cmd_vessel_info)
     o = vs.add_parser("openings", help="list the open ends of a mesh")
     o.add_argument("mesh")
     o.add_argument("--units", choices=["mm", "m"])
+    o.add_argument("--json", action="store_true", help="one JSON document on stdout instead of the list")
     o.set_defaults(func=cmd_vessel_openings)
     tr = vs.add_parser("tree", help="branch graph of a mesh: openings (inlet named), junctions, branches")
     tr.add_argument("mesh")
     tr.add_argument("--units", choices=["mm", "m"])
     tr.add_argument("--inlet", type=int, help="opening the tree starts from (default: the widest)")
+    tr.add_argument("--json", action="store_true", help="one JSON document on stdout instead of the listing")
     tr.set_defaults(func=cmd_vessel_tree)
     s = vs.add_parser("synth", help="synthetic vessel mesh with exact truth")
     s.add_argument("kind", help="straight, tapered, stenosis, curved, paper or bifurcation (a Y)")
     s.add_argument("-o", "--output", required=True, help="mesh file to write (.stl, .ply, .obj), in metres")
     s.add_argument("--ring-vertices", type=int, default=64)
     s.add_argument("--truth", help="truth JSON (default: beside the mesh)")
+    s.add_argument("--overwrite", action="store_true", help="replace existing mesh and truth files")
     s.set_defaults(func=cmd_vessel_synth)
 
     def vp(x, params_required=False):
@@ -547,6 +635,9 @@ def build_parser() -> argparse.ArgumentParser:
     ca.add_argument("--device", default="cpu", help="Warp device of the force kernels: cpu or cuda (same estimates)")
     ca.add_argument("--out", required=True, help="model.json to write")
     ca.add_argument("--report", help="folder for report.md, report.json and plots")
+    ca.add_argument("--overwrite", action="store_true", help="replace an existing --out file and --report folder")
+    ca.add_argument("--json", action="store_true", help="the results as one JSON document on stdout instead of "
+                                                        "the table")
     ca.set_defaults(func=cmd_calibrate)
 
     mo = sub.add_parser("model", help="model files")
@@ -554,11 +645,13 @@ def build_parser() -> argparse.ArgumentParser:
     mb = ms.add_parser("build", help="a model.json from fixed parameters (no fit)")
     vp(mb)
     mb.add_argument("-o", "--output", required=True)
+    mb.add_argument("--overwrite", action="store_true", help="replace an existing --output file")
     mb.set_defaults(func=cmd_model_build)
     mg = ms.add_parser("sign", help="sign a model.json with a local key (HMAC-SHA256; serve --require-signature)")
     mg.add_argument("model")
     mg.add_argument("--key", required=True, help="key file (vascsim keygen)")
     mg.add_argument("-o", "--output", help="signed model to write (default: in place)")
+    mg.add_argument("--overwrite", action="store_true", help="let --output replace an existing file")
     mg.set_defaults(func=cmd_model_sign)
 
     sv = sub.add_parser("serve", help="serve a model to the console in real time")
@@ -639,7 +732,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray instance")
     sw.set_defaults(func=cmd_sweep)
 
-    be = sub.add_parser("bench", help="run a benchmark script of bench/ (JSON out)")
+    be = sub.add_parser("bench", help="run a benchmark script of bench/ (JSON to ~/.cache/vascsim/bench, or --out; "
+                                      "--results: to the committed bench/results/)")
     be.add_argument("name", nargs="?", help="benchmark name (none: list them)")
     be.add_argument("args", nargs=argparse.REMAINDER, help="arguments passed to the script")
     be.set_defaults(func=cmd_bench)
@@ -653,9 +747,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    global _quiet
     parser = build_parser()
     a = parser.parse_args(argv)
-    set_verbose(a.verbose)
+    set_verbose(getattr(a, "verbose", False))
+    _quiet = bool(getattr(a, "quiet", False))
     quiet_libraries()
     if getattr(a, "func", None) is cmd_vessel_build and a.segments is None and a.segment_length_m is None:
         a.segments = 30

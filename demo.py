@@ -16,8 +16,8 @@ def _step(msg):
 
 def write_recording(out, vessel, forces, depth, dt, session_csv, model=None, truth=None, result=None, data=None):
     """One .rrd with the operator layout: the vessel, insertion 0 of the simulation (time in s), the served
-    session (its rendered force in the "Rendered force" panel, every column under /served) and the
-    calibration (radii with 95% intervals against the nominal and true radii, viscosity, residuals)."""
+    session (its rendered force in the "Rendered force" panel, every column of the console's recording under
+    /console) and the calibration (radii with 95% intervals against the nominal and true radii, viscosity, residuals)."""
     import rerun as rr
 
     from vascsim.core.session import read_session
@@ -36,7 +36,7 @@ def write_recording(out, vessel, forces, depth, dt, session_csv, model=None, tru
     rr.send_columns("forces/rendered/force_N", indexes=[rr.TimeColumn("time", duration=s.time_s)],
                     columns=rr.Scalars.columns(scalars=s.extra["rendered_force_N"]))
     rv._mark("/forces/rendered")
-    rv.log_session(s, "served")
+    rv.log_session(s)
     if model is not None:
         rv.log_calibration(model, truth=truth, nominal_radius_m=vessel.segment_radius_m,
                            residuals=None if result is None else result.residuals, data=data)
@@ -91,7 +91,7 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
     from vascsim.data import MESH_DIR
     from vascsim.geometry.build import build_vessel
     from vascsim.geometry.synth import synth_vessel
-    from vascsim.kernels.simulator import Simulator, motion_batch
+    from vascsim import api
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -109,14 +109,12 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
     car.save(out / "carotids_vessel.json")
     _step("3/5 simulating a batch of insertions with the Warp kernels")
     B, T = (16, 500) if quick else (256, 2000)
-    d, ang = motion_batch("push", B, T, 2e-3, vessel, seed=1)
-    sim = Simulator(vessel, Params(), "paper", device=None)
     t1 = time.perf_counter()
-    f = sim.rollout(d, None, ang, dt_s=2e-3)
+    t_s, d, f = api.run_simulation(vessel, Params(), profile="push", batch=B, steps=T, dt_s=2e-3, mode="paper",
+                                   seed=1)
     sim_s = time.perf_counter() - t1
-    from vascsim.cli import forces_npz
-
-    np.savez_compressed(out / "forces.npz", **forces_npz(np.arange(T) * 2e-3, d, f))
+    api.save_forces(out / "forces.npz", t_s, d, f, overwrite=True, vessel=vessel, params=Params(), mode="paper",
+                    dt_s=2e-3, profile="push", seed=1, source="vascsim demo")
     _step("4/5 recording synthetic sessions (vascsim synth defaults: tip contact on, 5% noise, a 3 mN sensor "
           "offset) and calibrating with the default settings")
     truth_params = Params()  # the defaults a new user gets: the tip meets the wall
@@ -163,7 +161,7 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
     print("\nvascsim demo summary")
     print(f"  geometry: paper-like vessel rebuilt from its mesh, max radius error {geo_err:.3%}; carotid route "
           f"{car.route_length_m * 1e3:.1f} mm")
-    print(f"  kernels: {B} x {T} insertion steps at {B * T / sim_s:.3g} steps/s on {sim.device} (with transfers); "
+    print(f"  kernels: {B} x {T} insertion steps at {B * T / sim_s:.3g} steps/s on Warp's default device (with set-up and transfers); "
           f"peak force {summary['peak_force_N']:.3g} N")
     if vis.get("ci95"):
         vtxt = (f"viscosity {vis['estimate'] * 1e3:.4f} mPa s (truth {truth_params.viscosity_Pa_s * 1e3:.2f}, "

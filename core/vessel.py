@@ -119,9 +119,17 @@ class VesselModel:
         return 8.0 * viscosity_Pa_s * self.segment_length_m / (math.pi * self.segment_radius_m ** 4)
 
     def with_radii(self, segment_radius_m) -> "VesselModel":
-        """A copy with other segment radii (e.g. calibrated ones)."""
+        """A copy with other segment radii (e.g. calibrated ones): ``segment_radius_m`` (N,) in m, positive and
+        finite, one per segment."""
+        r_ = np.asarray(segment_radius_m, dtype=np.float64)
+        if r_.shape != (self.segment_count,):
+            raise InputError(f"with_radii needs {self.segment_count} radii (one per segment), got shape "
+                             f"{r_.shape}", field="segment_radius_m")
+        if not np.all(np.isfinite(r_) & (r_ > 0)):
+            raise InputError(f"radii must be positive and finite (segment {int(np.flatnonzero(~(np.isfinite(r_) & (r_ > 0)))[0])})",
+                             field="segment_radius_m")
         d = self.to_dict()
-        for seg, r in zip(d["segments"], np.asarray(segment_radius_m, dtype=np.float64)):
+        for seg, r in zip(d["segments"], r_):
             seg["radius_m"] = float(r)
         return VesselModel.from_dict(d, verify=False)
 

@@ -150,14 +150,18 @@ def test_telemetry_switches_are_the_ones_installed_versions_read():
 
 
 def test_example_scripts_run(tmp_path):
-    r = subprocess.run([sys.executable, str(ROOT / "examples" / "quickstart.py"), str(tmp_path / "q")],
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    assert "converged True" in r.stdout and (tmp_path / "q" / "report" / "resistance.png").exists()
-    assert "Warp" not in r.stdout + r.stderr
-    r = subprocess.run([sys.executable, str(ROOT / "examples" / "paper_experiment.py"), str(tmp_path / "p")],
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
+    """Each example runs twice in a row into the same folder; quickstart reports progress on stderr."""
+    for k in range(2):
+        r = subprocess.run([sys.executable, str(ROOT / "examples" / "quickstart.py"), str(tmp_path / "q")],
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, (k, r.stderr)
+        assert "converged True" in r.stdout and (tmp_path / "q" / "report" / "resistance.png").exists()
+        assert "Warp" not in r.stdout + r.stderr
+        assert "calibrating" in r.stderr and "fit: evaluation" in r.stderr  # not silent while it fits
+    for k in range(2):
+        r = subprocess.run([sys.executable, str(ROOT / "examples" / "paper_experiment.py"), str(tmp_path / "p")],
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, (k, r.stderr)
     for f in ("resistance_per_segment.csv", "force_trace.csv"):
         check_standard_csv(tmp_path / "p" / f)
     assert read_session(tmp_path / "p" / "force_trace.csv").force_N is not None
@@ -192,7 +196,8 @@ def test_readme_command_list_end_to_end(tmp_path):
     cmds = _readme_commands()
     assert len(cmds) >= 15
     server = None
-    for line in cmds:
+    # top to bottom, twice in the same folder (every output is replaced on purpose, nothing fails)
+    for line in cmds + cmds:
         line = line.replace("127.0.0.1:9000", f"127.0.0.1:{port}").replace("[--view]", "")
         line = line.replace("[NAME]", "").replace("[", "").replace("]", "")
         args = shlex.split(line)
@@ -220,6 +225,8 @@ def test_readme_command_list_end_to_end(tmp_path):
                             "--out", "clear", cwd=tmp_path)
             assert r.returncode == 0, r.stderr
         r = vascsim_run(*rest, cwd=tmp_path)
+        if rest[0] == "calibrate" and r.returncode == 0 and "--json" not in rest:
+            assert r.stdout.splitlines()[0].split()[:2] == ["parameter", "estimate"], r.stdout  # the table
         if rest[0] == "calibrate" and r.returncode == 3:
             # exit 3: the fit said honestly that it did not converge (the README's default synthetic sessions
             # include wall contact); the model and the report are still written
@@ -232,8 +239,13 @@ def test_readme_command_list_end_to_end(tmp_path):
             out, err = server.communicate(timeout=30)
             assert server.returncode in (0, 130), err
     for name in ("vessel.json", "forces.npz", "model.json", "report/report.md", "served.csv", "session.csv",
-                 "model.rrd", "results/results.csv"):
+                 "model.rrd", "results/results.csv", "nominal_model.json", "forces.rrd", "session.rrd"):
         assert (tmp_path / name).exists(), name
+    import json
+
+    model = json.loads((tmp_path / "model.json").read_text())
+    assert model["fit"] is not None and model.get("signature"), "the calibrated, signed model stays in place"
+    assert json.loads((tmp_path / "nominal_model.json").read_text())["fit"] is None
     csvs = sorted(tmp_path.rglob("*.csv"))
     assert len(csvs) >= 13
     for p in csvs:
@@ -252,3 +264,219 @@ def test_import_vascsim_stays_light_and_exports_the_api():
     heavy, missing = r.stdout.strip().splitlines()
     assert heavy == "[]" and missing == "[]", r.stdout
     assert "Warp" not in r.stdout + r.stderr  # resolving Simulator initialised Warp quietly
+
+
+# ---- issue 20: outputs, --json, progress, errors -------------------------------------------------------------
+def _one_error_line(r, *needles):
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("vascsim: error:") and "Traceback" not in r.stderr, r.stderr
+    for n in needles:
+        assert n in r.stderr, (n, r.stderr)
+
+
+def test_every_writing_command_refuses_to_replace_its_output(tmp_path, paper_vessel):
+    """vessel synth/build, model build, simulate, synth and calibrate (model and report) refuse an existing
+    output without --overwrite (one line, exit 2, the file untouched, before any work), and accept it with."""
+    import time
+
+    v = tmp_path / "v.json"
+    paper_vessel.save(v)
+    for name in ("t.stl", "t.truth.json", "built.json", "m.json", "f.npz", "model.json"):
+        (tmp_path / name).write_text("precious")
+    (tmp_path / "rep").mkdir()
+    (tmp_path / "rep" / "report.md").write_text("precious")
+    (tmp_path / "s").mkdir()
+    write_session(tmp_path / "s" / "session_000.csv", {"time_s": np.arange(3) * 1e-3, "depth_m": np.zeros(3),
+                                                       "force_N": np.zeros(3)})
+    cases = [
+        (["vessel", "synth", "tapered", "-o", str(tmp_path / "t.stl")], "t.stl"),
+        (["vessel", "synth", "tapered", "-o", str(tmp_path / "u.stl"), "--truth", str(tmp_path / "t.truth.json")],
+         "t.truth.json"),
+        (["model", "build", "--vessel", str(v), "-o", str(tmp_path / "m.json")], "m.json"),
+        (["simulate", "--vessel", str(v), "--profile", "push", "--batch", "1", "--steps", "10", "--out",
+          str(tmp_path / "f.npz")], "f.npz"),
+        (["calibrate", "--vessel", str(v), "--data", str(tmp_path / "s" / "*.csv"), "--out",
+          str(tmp_path / "model.json")], "model.json"),
+        (["calibrate", "--vessel", str(v), "--data", str(tmp_path / "s" / "*.csv"), "--out",
+          str(tmp_path / "new_model.json"), "--report", str(tmp_path / "rep")], "rep"),
+        (["synth", "--vessel", str(v), "--insertions", "1", "--out", str(tmp_path / "s")], "session_000.csv"),
+    ]
+    for args, name in cases:
+        t0 = time.perf_counter()
+        r = vascsim_run(*args)
+        _one_error_line(r, "--overwrite", name)
+        assert time.perf_counter() - t0 < 30
+    for name in ("t.stl", "t.truth.json", "m.json", "f.npz", "model.json"):
+        assert (tmp_path / name).read_text() == "precious", name
+    assert (tmp_path / "rep" / "report.md").read_text() == "precious"
+    assert not (tmp_path / "new_model.json").exists() and not (tmp_path / "u.stl").exists()
+    r = vascsim_run("vessel", "synth", "tapered", "-o", str(tmp_path / "t.stl"))
+    _one_error_line(r, "--overwrite")
+    r = vascsim_run("vessel", "synth", "tapered", "-o", str(tmp_path / "t.stl"), "--overwrite")
+    assert r.returncode == 0, r.stderr
+    r = vascsim_run("vessel", "build", str(tmp_path / "t.stl"), "--units", "m", "--segments", "10", "-o",
+                    str(tmp_path / "built.json"))
+    _one_error_line(r, "--overwrite", "built.json")
+    assert (tmp_path / "built.json").read_text() == "precious"
+    r = vascsim_run("model", "build", "--vessel", str(v), "-o", str(tmp_path / "m.json"), "--overwrite")
+    assert r.returncode == 0 and (tmp_path / "m.json").read_text() != "precious"
+
+
+def test_verbose_and_quiet_anywhere_and_vessel_json(tmp_path):
+    import json
+
+    r = vascsim_run("vessel", "synth", "bifurcation", "-o", str(tmp_path / "y.stl"), "--verbose")
+    assert r.returncode == 0, r.stderr
+    r = vascsim_run("-q", "vessel", "build", str(tmp_path / "y.stl"), "--units", "m", "--segments", "10",
+                    "-o", str(tmp_path / "v.json"), "--json")
+    assert r.returncode == 0 and r.stderr == "", r.stderr  # --quiet before the verb: no notes, no progress
+    doc = json.loads(r.stdout)
+    assert doc["segment_count"] == 10 and len(doc["segments"]) == 10 and doc["output"].endswith("v.json")
+    for args in (["vessel", "info", str(tmp_path / "v.json"), "--json", "--quiet"],
+                 ["--verbose", "vessel", "info", str(tmp_path / "v.json"), "--json"],
+                 ["vessel", "info", "--verbose", str(tmp_path / "v.json"), "--json"]):
+        r = vascsim_run(*args)
+        assert r.returncode == 0, (args, r.stderr)
+        info = json.loads(r.stdout)  # exactly one JSON document on stdout
+        assert [s["radius_m"] for s in info["segments"]] == [s["radius_m"] for s in doc["segments"]]
+        assert info["total_resistance_Pa_s_m3"] == pytest.approx(sum(s["resistance_Pa_s_m3"] for s in info["segments"]))
+    r = vascsim_run("vessel", "openings", str(tmp_path / "y.stl"), "--units", "m", "--json")
+    ops = json.loads(r.stdout)["openings"]
+    assert len(ops) == 3 and sum(o["inlet"] for o in ops) == 1 and all(o["radius_m"] > 0 for o in ops)
+    r = vascsim_run("vessel", "tree", str(tmp_path / "y.stl"), "--units", "m", "--json", "-q")
+    assert r.returncode == 0, r.stderr
+    tree = json.loads(r.stdout)
+    assert tree["inlet"] in [o["index"] for o in ops] and len(tree["junctions"]) == 1 and len(tree["branches"]) == 3
+    r = vascsim_run("vessel", "info", str(tmp_path / "v.json"))
+    assert r.returncode == 0 and "total resistance" in r.stdout  # the table without --json
+
+
+@pytest.fixture(scope="module")
+def small_sessions(tmp_path_factory):
+    """A 5-segment tube and two short contact-free sessions (a fit of a few seconds)."""
+    from vascsim.calib.synth import synth_sessions
+    from vascsim.core.params import Params
+    from vascsim.core.vessel import VesselModel
+
+    d = tmp_path_factory.mktemp("small")
+    v = VesselModel.straight(np.linspace(3e-3, 2.4e-3, 5), 8e-3)
+    v.save(d / "v.json")
+    clear = Params(tip_bend_rad=0.0, tip_radius_m=0.5e-3)
+    clear.save(d / "clear.json")
+    synth_sessions(v, clear, d / "s", insertions=2, sample_rate_hz=60.0, seed=2)
+    return d
+
+
+def test_calibrate_table_json_and_exit_codes(small_sessions, tmp_path):
+    import json
+
+    d = small_sessions
+    base = ["calibrate", "--vessel", str(d / "v.json"), "--params", str(d / "clear.json"), "--data",
+            str(d / "s" / "session_*.csv")]
+    r = vascsim_run(*base, "--out", str(tmp_path / "m.json"), "--report", str(tmp_path / "rep"))
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0].split()[:3] == ["parameter", "estimate", "std_error"]
+    assert any(ln.startswith("viscosity_Pa_s") for ln in lines) and any(ln.startswith("radius_mm[") for ln in lines)
+    assert "fitting" in r.stderr or "calibrating" in r.stderr  # progress on stderr
+    assert (tmp_path / "rep" / "report.md").exists()
+    r = vascsim_run(*base, "--out", str(tmp_path / "m.json"), "--json", "--overwrite", "--quiet")
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    doc = json.loads(r.stdout)
+    vis = doc["parameters"]["viscosity_Pa_s"]
+    assert doc["converged"] is True and doc["model"].endswith("m.json") and len(doc["radii"]) == 5
+    assert vis["identifiable"] and vis["ci95"][0] < vis["estimate"] < vis["ci95"][1]
+    model = json.loads((tmp_path / "m.json").read_text())
+    assert model["fit"] is not None
+    # a polish cut at 2 residual evaluations does not meet its tolerance: exit 3, the hint names the flag
+    r = vascsim_run(*base, "--out", str(tmp_path / "m3.json"), "--max-evaluations", "2", "--starts", "1",
+                    "--robust", "off")
+    assert r.returncode == 3, r.stderr
+    assert "--max-evaluations" in r.stderr and "max_iterations" not in r.stderr
+    assert (tmp_path / "m3.json").exists()
+
+
+def test_short_session_is_a_one_line_error_before_fitting(small_sessions, tmp_path):
+    import time
+
+    d = small_sessions
+    src = sorted((d / "s").glob("session_*.csv"))[0]
+    (tmp_path / "short.csv").write_bytes(src.read_bytes()[:3000])
+    side = Path(str(src) + ".json")
+    if side.exists():
+        (tmp_path / "short.csv.json").write_bytes(side.read_bytes())
+    t0 = time.perf_counter()
+    r = vascsim_run("calibrate", "--vessel", str(d / "v.json"), "--data", str(tmp_path / "short.csv"),
+                    "--out", str(tmp_path / "m.json"))
+    _one_error_line(r, "too few", "samples", "short.csv")
+    assert time.perf_counter() - t0 < 30 and not (tmp_path / "m.json").exists()
+
+
+def test_api_errors_name_api_arguments_and_with_radii_checks(small_sessions, paper_vessel):
+    import vascsim
+    from vascsim.core.errors import InputError
+
+    d = small_sessions
+    data = str(d / "s" / "session_*.csv")
+    for kw, name in (({"starts": 0}, "starts"), ({"max_evaluations": -1}, "max_evaluations"),
+                     ({"robust": "maybe"}, "robust"), ({"radius_accuracy": 2.0}, "radius_accuracy"),
+                     ({"fit": "banana"}, "fit")):
+        with pytest.raises(InputError) as e:
+            vascsim.calibrate(str(d / "v.json"), data, **kw, progress=False)
+        assert e.value.field == name and "--" not in str(e.value), (kw, str(e.value))
+    with pytest.raises(InputError) as e:
+        vascsim.simulate(paper_vessel, batch=0, progress=False)
+    assert e.value.field == "batch"
+    with pytest.raises(InputError, match="30 radii"):
+        paper_vessel.with_radii(np.ones(29) * 1e-3)
+    with pytest.raises(InputError):
+        paper_vessel.with_radii(np.full(30, np.nan))
+    assert paper_vessel.with_radii(paper_vessel.segment_radius_m * 1.1).segment_radius_m[0] == pytest.approx(
+        paper_vessel.segment_radius_m[0] * 1.1)
+
+
+def test_api_progress_default_on_off_and_callback(small_sessions, capsys):
+    import vascsim
+    from vascsim.api import Progress
+
+    d = small_sessions
+    lines = []
+    cal = vascsim.calibrate(str(d / "v.json"), str(d / "s" / "session_*.csv"), str(d / "clear.json"),
+                            progress=lines.append)
+    assert cal.converged and any(ln.startswith("calibrating") for ln in lines)
+    assert capsys.readouterr().err == ""  # a callback: nothing on stderr
+    cal = vascsim.calibrate(str(d / "v.json"), str(d / "s" / "session_*.csv"), str(d / "clear.json"),
+                            progress=False)
+    assert capsys.readouterr().err == ""
+    import time
+
+    p = Progress(lines.append, after_s=0.3, every_s=0.5)
+    lines.clear()
+    with p.phase("waiting"):
+        time.sleep(1.3)
+    assert lines[0] == "waiting ..." and any("still running" in x for x in lines) and lines[-1].startswith("waiting: done")
+    lines.clear()
+    with p.phase("quick"):
+        pass
+    assert lines == []  # a phase shorter than a second says nothing
+    vascsim.calibrate(str(d / "v.json"), str(d / "s" / "session_*.csv"), str(d / "clear.json"))
+    assert "calibrating" in capsys.readouterr().err  # the default: progress on stderr
+    summary = cal.summary()
+    import json
+
+    json.dumps(summary, allow_nan=False)
+    from vascsim.core.errors import InputError
+
+    with pytest.raises(InputError, match="overwrite"):
+        cal.save(d / "v.json")  # refuses to replace a file
+
+
+def test_finite_json_never_writes_nan():
+    import json
+
+    from vascsim.api import finite_json
+
+    doc = finite_json({"a": float("nan"), "b": [1.0, float("inf"), np.float64(2.0)], "c": {"d": np.nan}})
+    assert doc == {"a": None, "b": [1.0, None, 2.0], "c": {"d": None}}
+    json.dumps(doc, allow_nan=False)

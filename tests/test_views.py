@@ -236,11 +236,15 @@ def test_model_and_session_recordings_have_every_panel_filled(tmp_path, paper_ve
     rv.send_blueprint()
     rr.disconnect()
     rows = rows_by_entity(tmp_path / "d.rrd")
-    demo_roots = {p[0] for p in rv.PANELS} - set(rv.REPORT_ROOTS)
+    demo_roots = {p[0] for p in rv.PANELS} - set(rv.REPORT_ROOTS) - (set(rv.SESSION_PANEL_ROOTS) - {"/served"})
     assert demo_roots <= rv._LOGGED
     for root in demo_roots:
         assert sum(n for e, n in rows.items() if e.startswith(root + "/") or e == root) > 0, root
     assert rows["/calibration/residual_N/insertion_1"] == int(data.mask[1].sum())
+    for col in ("depth_m", "force_N", "angle_rad", "velocity_m_s"):  # every session column is shown
+        if getattr(s, col) is not None:
+            assert rows[f"/served/{col}"] == len(s), col
+    assert s.angle_rad is not None
 
 
 def test_view_report_folder(tmp_path, capsys):
@@ -347,3 +351,134 @@ def test_view_report_folder(tmp_path, capsys):
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "no report.json" in r.stderr and str(tmp_path / "s") in r.stderr
     assert not (tmp_path / "no.rrd").exists()
+
+
+# ---- issue 20: every file opens under its own name; read back; --web on signals and busy ports -------------
+def test_forces_npz_carries_its_vessel_and_provenance(tmp_path, paper_vessel):
+    """`vascsim simulate --out f.npz` then `vascsim view f.npz --save` without --vessel: the vessel and the
+    provenance come from inside the npz; the recording reads back (read_recording) with the npz's force."""
+    import json
+
+    from vascsim.views.rerun_views import read_recording
+
+    vp = tmp_path / "v.json"
+    paper_vessel.save(vp)
+    r = subprocess.run([sys.executable, "-m", "vascsim", "simulate", "--vessel", str(vp), "--profile", "strokes",
+                        "--batch", "2", "--steps", "300", "--dt-s", "2e-3", "--out", str(tmp_path / "f.npz")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    vp.unlink()  # the npz alone must be enough
+    with np.load(tmp_path / "f.npz", allow_pickle=False) as z:
+        prov = json.loads(str(z["provenance_json"][()]))
+        force = z["force_N"][1].copy()
+        t = z["time_s"][1].copy()
+    assert prov["format"] == "vascsim.forces" and prov["dt_s"] == 2e-3 and prov["profile"] == "strokes"
+    assert prov["params"]["viscosity_Pa_s"] > 0 and len(prov["vessel_sha256"]) == 64
+    r = subprocess.run([sys.executable, "-m", "vascsim", "view", str(tmp_path / "f.npz"), "--insertion", "1",
+                        "--save", str(tmp_path / "f.rrd")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    rec = read_recording(tmp_path / "f.rrd")
+    got = rec["/forces/physical/force_N"]
+    np.testing.assert_allclose(got["time_s"], t, atol=1e-9)
+    np.testing.assert_allclose(got["Scalars:scalars"], force, rtol=1e-6, atol=1e-12)
+    assert "vessel_sha256" in rec["/info/simulation"]["TextDocument:text"][0]
+    assert rec["/vessel/mesh"] is not None
+    # an old npz without provenance still needs --vessel: a one-line error that says so
+    np.savez(tmp_path / "old.npz", depth_m=np.zeros((1, 5)), force_N=np.zeros((1, 5)))
+    r = subprocess.run([sys.executable, "-m", "vascsim", "view", str(tmp_path / "old.npz"), "--save",
+                        str(tmp_path / "old.rrd")], capture_output=True, text=True)
+    assert r.returncode == 2 and "--vessel" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_session_files_are_filed_under_what_wrote_them(tmp_path, paper_vessel):
+    """A simulation CSV goes under /simulation (not /served), a synthetic session under /synthetic with all its
+    columns (angle and velocity included)."""
+    from vascsim.calib.synth import synth_sessions
+    from vascsim.core.params import Params
+    from vascsim.core.session import read_session
+    from vascsim.views.rerun_views import read_recording, view_file
+
+    vp = tmp_path / "v.json"
+    paper_vessel.save(vp)
+    r = subprocess.run([sys.executable, "-m", "vascsim", "simulate", "--vessel", str(vp), "--profile", "push",
+                        "--batch", "1", "--steps", "200", "--out", str(tmp_path / "f.csv")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    view_file(tmp_path / "f.csv", save=tmp_path / "f.rrd")
+    ents = set(read_recording(tmp_path / "f.rrd"))
+    assert "/simulation/force_N" in ents and "/simulation/drag_N" in ents
+    assert not any(e.startswith("/served") for e in ents)
+    truth = synth_sessions(paper_vessel, Params(), tmp_path / "s", insertions=1, sample_rate_hz=50.0, seed=1)
+    s = read_session(truth["files"][0])
+    view_file(truth["files"][0], save=tmp_path / "s.rrd")
+    rec = read_recording(tmp_path / "s.rrd", ["/synthetic"])
+    for col in ("depth_m", "force_N", "angle_rad", "velocity_m_s"):
+        if getattr(s, col) is not None:
+            assert len(rec[f"/synthetic/{col}"]["Scalars:scalars"]) == len(s), col
+    assert s.angle_rad is not None and "/synthetic/angle_rad" in rec
+
+
+def test_read_recording_refuses_what_is_not_a_recording(tmp_path):
+    from vascsim.core.errors import InputError
+    from vascsim.views.rerun_views import read_recording
+
+    (tmp_path / "x.rrd").write_bytes(b"not a recording")
+    with pytest.raises(InputError):
+        read_recording(tmp_path / "x.rrd")
+    with pytest.raises(InputError, match="not found"):
+        read_recording(tmp_path / "missing.rrd")
+
+
+def test_web_view_refuses_a_busy_port(tmp_path, paper_vessel):
+    import socket
+
+    vp = tmp_path / "v.json"
+    paper_vessel.save(vp)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        r = subprocess.run([sys.executable, "-m", "vascsim", "view", str(vp), "--web", "--web-port", str(port)],
+                           capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "in use" in r.stderr and str(port) in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and r.stdout == ""
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])
+def test_web_view_stops_its_viewer_on_signals(tmp_path, paper_vessel, sig):
+    """SIGTERM / SIGHUP to `vascsim view --web`: the viewer it started is gone and its port is free."""
+    import os
+    import signal
+    import socket
+    import time
+
+    vp = tmp_path / "v.json"
+    paper_vessel.save(vp)
+    rrd = tmp_path / "v.rrd"
+    assert subprocess.run([sys.executable, "-m", "vascsim", "view", str(vp), "--save", str(rrd)]).returncode == 0
+    port = _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "vascsim", "view", str(rrd), "--web", "--web-port", str(port)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.monotonic()
+    up = False
+    while time.monotonic() - t0 < 60 and proc.poll() is None:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                up = True
+                break
+        time.sleep(0.2)
+    assert up, proc.stderr.read() if proc.poll() is not None else "viewer not up"
+    time.sleep(0.5)
+    proc.send_signal(getattr(signal, sig))
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 128 + getattr(signal, sig), (proc.returncode, err)
+    assert "Traceback" not in err
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) != 0:
+                break
+        time.sleep(0.2)
+    with socket.socket() as s:
+        assert s.connect_ex(("127.0.0.1", port)) != 0, "the web viewer still listens after " + sig
+    del os

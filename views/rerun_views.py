@@ -1,8 +1,10 @@
 """rerun recordings of vessels, models, simulations, sessions and calibrations, and a local viewer.
 
 Entity paths: ``/vessel`` (3D mesh, centreline, segment points), ``/catheter`` (tip, body, depth),
-``/events/contact``, ``/forces/physical/<component>``, ``/forces/rendered/force_N``, ``/served/<column>`` (a
-served or console session), ``/resistance`` (bar chart, Pa s/m^3), ``/calibration/radius_mm/<series>`` (bar
+``/events/contact``, ``/forces/physical/<component>``, ``/forces/rendered/force_N``, ``/<kind>/<column>``: every
+column of a session file under the name of what wrote it (``/served`` a `serve --record` file, ``/console`` a
+`console --record` file, ``/simulation`` a `simulate` CSV, ``/synthetic`` a `synth` session, ``/session`` any
+other), ``/resistance`` (bar chart, Pa s/m^3), ``/calibration/radius_mm/<series>`` (bar
 charts over the 0-based segment index: nominal, estimate, ci95_low, ci95_high, truth),
 ``/calibration/residual_N/insertion_<k>``, ``/info/<name>`` (text documents); a calibration report folder
 (views/report_view.py) adds ``/fit/insertion_<k>/{measured_force_N, model_force_N}``, ``/sessions/<file>/<column>``,
@@ -17,8 +19,10 @@ never read or changed.
 
 from __future__ import annotations
 
+import json
 import math
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -80,7 +84,11 @@ PANELS = (
     # (root, kind, title)
     ("/forces/physical", "series", "Physical force components (N)"),
     ("/forces/rendered", "series", "Rendered force (N)"),
-    ("/served", "series", "Served session: force (N) and depth (m)"),
+    ("/served", "series", "Served session (serve --record): force (N), depth (m), angle (rad), velocity (m/s)"),
+    ("/console", "series", "Console recording (console --record): force (N), depth (m), angle (rad), velocity (m/s)"),
+    ("/simulation", "series", "Simulation (vascsim simulate): force components (N), depth (m)"),
+    ("/synthetic", "series", "Synthetic session (vascsim synth): force (N), depth (m), angle (rad), velocity (m/s)"),
+    ("/session", "series", "Session: force (N), depth (m), angle (rad), velocity (m/s)"),
     ("/fit", "series", "Measured vs calibrated model force (N) per insertion; timeline time (s) or depth_um"),
     ("/sessions", "series", "Sessions of the fit: force (N), depth (m) against time (s)"),
     ("/calibration/residual_N", "series", "Residuals, fitted - measured (N), per insertion"),
@@ -91,6 +99,8 @@ PANELS = (
 )
 # The panels only a calibration report folder fills (views/report_view.py), with ``/plots/<name>``.
 REPORT_ROOTS = ("/fit", "/sessions", "/report")
+# The panels of session files, one per kind of file (log_session fills the one of its file).
+SESSION_PANEL_ROOTS = ("/served", "/console", "/simulation", "/synthetic", "/session")
 
 
 def blueprint(roots=None):
@@ -193,13 +203,29 @@ def log_trace(vessel, time_s, depth_m, components: dict, rendered=None, tip_radi
         rr.log("catheter/body", rr.LineStrips3D([_point_at(vessel, s)], colors=[[240, 240, 255]], radii=0.0004))
 
 
-def log_session(session, prefix="served") -> None:
-    """Every numeric column of a recorded session under ``/<prefix>/<column>`` against time (s) (the panel
-    is the first part of ``prefix``)."""
+# A session file's ``source`` (its metadata) -> the entity root its columns go under.
+SESSION_ROOTS = {"vascsim serve": "served", "vascsim console": "console", "vascsim simulate": "simulation",
+                 "vascsim synth": "synthetic"}
+
+
+def session_root(session) -> str:
+    """Where a session's columns are filed: after what wrote it (metadata ``source``, or ``kind``)."""
+    md = session.metadata or {}
+    if md.get("kind") == "simulation":
+        return "simulation"
+    return SESSION_ROOTS.get(str(md.get("source", "")), "session")
+
+
+def log_session(session, prefix=None) -> None:
+    """Every numeric column of a recorded session (depth, force, angle, velocity, insertion id and the rest)
+    under ``/<prefix>/<column>`` against time (s); ``prefix`` default: :func:`session_root` (the panel is
+    the first part of ``prefix``)."""
     rr = _rr()
+    prefix = prefix or session_root(session)
     for rows in session.insertions():
         idx = [rr.TimeColumn("time", duration=session.time_s[rows])]
-        cols = {"depth_m": session.depth_m, "force_N": session.force_N, **session.extra}
+        cols = {"depth_m": session.depth_m, "force_N": session.force_N, "angle_rad": session.angle_rad,
+                "velocity_m_s": session.velocity_m_s, **session.extra}
         for k, v in cols.items():
             if v is None or k in ("row_crc32",):
                 continue
@@ -324,11 +350,12 @@ def _log_any(p: Path, vessel_path, insertion: int) -> None:
         else:
             raise InputError(f"not a vascsim vessel or model file (format {fmt!r})", file=str(p))
     elif p.suffix == ".npz":
-        if vessel is None:
-            raise InputError("a simulation output needs --vessel vessel.json", field="--vessel")
         with np.load(p, allow_pickle=False) as z:  # never unpickle
             if "depth_m" not in z:
                 raise InputError("not a vascsim forces.npz (no depth_m array)", file=str(p))
+            prov = npz_provenance(z, p)
+            if vessel is None:
+                vessel = _npz_vessel(z, p, prov)
             n_ins = z["depth_m"].shape[0]
             if not 0 <= insertion < n_ins:
                 raise InputError(f"insertion {insertion} does not exist (0..{n_ins - 1})", field="--insertion")
@@ -338,8 +365,13 @@ def _log_any(p: Path, vessel_path, insertion: int) -> None:
             else:
                 t = np.arange(z["depth_m"].shape[1]) * 1e-3
                 print("note: this forces.npz has no time_s: time assumes 1 ms steps", file=sys.stderr)
-            log_vessel(vessel)
+            log_vessel(vessel, prov.get("params", {}).get("viscosity_Pa_s", 3.5e-3))
             log_trace(vessel, t, z["depth_m"][insertion], comps)
+            if prov:
+                _rr().log("info/simulation", _rr().TextDocument(
+                    "Simulation provenance (forces.npz)\n\n" + "\n".join(
+                        f"- {k}: {json.dumps(v) if isinstance(v, (dict, list)) else v}" for k, v in prov.items())),
+                    static=True)
     elif p.suffix in (".csv", ".parquet"):
         from vascsim.core.session import read_session
 
@@ -354,10 +386,117 @@ def _log_any(p: Path, vessel_path, insertion: int) -> None:
             log_trace(vessel, s.time_s[rows], s.depth_m[rows], {k: v[rows] for k, v in comps.items()} or
                       ({"force_N": s.force_N[rows]} if s.force_N is not None else {}),
                       None if rendered is None else rendered[rows])
-        log_session(s, "served")
+        log_session(s)
     else:
         raise InputError("view reads vessel.json, model.json, forces.npz, a session .csv/.parquet, a .rrd or a "
                          "calibration report folder", file=str(p))
+
+
+def npz_provenance(z, p) -> dict:
+    """The provenance block of a forces.npz (vascsim.api.forces_npz): {} for a file without one."""
+    from vascsim.core.errors import InputError
+
+    if "provenance_json" not in z:
+        return {}
+    try:
+        doc = json.loads(str(z["provenance_json"][()]))
+    except (ValueError, TypeError) as e:
+        raise InputError(f"unreadable provenance_json ({e})", file=str(p), field="provenance_json") from None
+    if not isinstance(doc, dict):
+        raise InputError("provenance_json is not a JSON object", file=str(p), field="provenance_json")
+    return doc
+
+
+def _npz_vessel(z, p, prov):
+    """The vessel of a forces.npz without --vessel: the embedded vessel_json, else the vessel file the
+    provenance names (beside the npz or at its recorded path) when its content hash matches."""
+    from vascsim.core.errors import InputError
+    from vascsim.core.hashing import HASH_KEY
+    from vascsim.core.jsonio import read_json
+    from vascsim.core.vessel import VesselModel
+
+    if "vessel_json" in z:
+        try:
+            doc = json.loads(str(z["vessel_json"][()]))
+        except ValueError as e:
+            raise InputError(f"unreadable vessel_json ({e})", file=str(p), field="vessel_json") from None
+        return VesselModel.from_dict(doc, file=f"{p} (vessel_json)")
+    want = prov.get("vessel_sha256")
+    cands = []
+    if prov.get("vessel_path"):
+        vp = Path(prov["vessel_path"])
+        cands += [vp, p.parent / vp.name] if vp.is_absolute() else [p.parent / vp, vp, p.parent / vp.name]
+    for c in cands:
+        if c.is_file():
+            try:
+                doc = read_json(c)
+            except InputError:
+                continue
+            if isinstance(doc, dict) and (want is None or doc.get(HASH_KEY) == want):
+                return VesselModel.from_dict(doc, file=str(c))
+    raise InputError("this forces.npz holds no vessel and names none that is here: pass --vessel vessel.json",
+                     field="--vessel")
+
+
+def read_recording(path, entities=None) -> dict:
+    """Read a saved .rrd back into numpy: ``{entity_path: {"time_s": (n,) or absent for static data,
+    <component>: (n,) for one value a row (scalars, text) or (n, k) / a list for more}}``, rows sorted by time.
+    ``entities``: entity paths or path prefixes to keep (e.g. ``["/forces"]``; None: all but the recording's
+    properties). Uses rerun-sdk's chunk reader (``rerun.chunk.RrdReader``, rerun-sdk >= 0.46, no datafusion
+    needed); a truncated file is read up to its last complete message.
+
+        rec = read_recording("demo.rrd", ["/forces/physical"])
+        t, f = rec["/forces/physical/force_N"]["time_s"], rec["/forces/physical/force_N"]["Scalars:scalars"]
+    """
+    from vascsim.core.errors import InputError
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError("file not found", file=str(p))
+    try:
+        from rerun.chunk import RrdReader
+    except ImportError as e:  # an older rerun-sdk
+        raise InputError(f"reading a .rrd needs rerun-sdk >= 0.46 (rerun.chunk): {e}", file=str(p)) from None
+    try:
+        chunks = list(RrdReader(str(p)).stream())
+    except Exception as e:  # noqa: BLE001 - the reader's own errors: not a .rrd, unreadable
+        raise InputError(f"not a readable .rrd recording ({type(e).__name__}: {e})", file=str(p)) from None
+    parts: dict[str, list[dict]] = {}
+    for ch in chunks:
+        ent = ch.entity_path
+        if ent.startswith("/__") or (entities is not None and not any(
+                ent == e or ent.startswith(e.rstrip("/") + "/") for e in entities)):
+            continue
+        cols = ch.to_record_batch().to_pydict()
+        cols.pop("rerun.controls.RowId", None)
+        row = {}
+        for k, v in cols.items():
+            if k == "time":
+                row["time_s"] = np.array([x.total_seconds() if x is not None else np.nan for x in v])
+            elif k in ch.timeline_names:
+                row[k] = np.array(v)
+            else:
+                row[k] = [x[0] if isinstance(x, list) and len(x) == 1 else x for x in v]
+        parts.setdefault(ent, []).append(row)
+    out = {}
+    for ent, rows in parts.items():
+        keys = dict.fromkeys(k for r in rows for k in r)
+        merged = {}
+        for k in keys:
+            vals = [v for r in rows for v in (r[k] if k in r else [None] * len(next(iter(r.values()))))]
+            try:
+                arr = np.array(vals, dtype=float) if all(
+                    isinstance(x, (int, float, np.number)) for x in vals) else np.array(vals, dtype=object)
+                if arr.dtype == object and all(isinstance(x, list) for x in vals) and len({len(x) for x in vals}) == 1:
+                    arr = np.array(vals, dtype=float)
+            except (TypeError, ValueError):
+                arr = np.array(vals, dtype=object)
+            merged[k] = arr
+        if "time_s" in merged and merged["time_s"].dtype != object:
+            order = np.argsort(merged["time_s"], kind="stable")
+            merged = {k: v[order] for k, v in merged.items()}
+        out[ent] = merged
+    return out
 
 
 def _free_port() -> int:
@@ -377,9 +516,48 @@ def _wait_port(port: int, proc, timeout_s: float = 20.0) -> bool:
     return False
 
 
+class _Signalled(Exception):
+    """SIGTERM or SIGHUP arrived while a viewer ran (raised in the main thread by the handler)."""
+
+    def __init__(self, signum):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def _stop_viewer(proc) -> None:
+    """End the viewer process and its process group (it runs in its own session)."""
+    if proc.poll() is not None:
+        return
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+    except (ProcessLookupError, PermissionError):
+        proc.terminate()
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            proc.kill()
+        proc.wait(5)
+
+
 def open_viewer(rrd, *, web=False, web_port=9090, grpc_port=0, shown_name=None) -> int:
     """Open a .rrd in a local rerun viewer (native window, or ``web``: served on 127.0.0.1 until Ctrl-C),
-    with analytics off for that viewer only. Returns the viewer's exit code."""
+    with analytics off for that viewer only. Returns the viewer's exit code (128 + the signal number when
+    SIGTERM or SIGHUP ended it). The viewer is stopped on Ctrl-C, SIGTERM and SIGHUP; a busy port is refused
+    before anything starts."""
+    import threading
+
     from vascsim._env import has_display, is_verbose, rerun_executable, viewer_env
     from vascsim.core.errors import InputError
 
@@ -387,40 +565,54 @@ def open_viewer(rrd, *, web=False, web_port=9090, grpc_port=0, shown_name=None) 
     if not web and not has_display():
         raise InputError(f"no display here (DISPLAY and WAYLAND_DISPLAY are unset): run `vascsim view {name} --web` "
                          f"and open http://127.0.0.1:{web_port} in a browser, or --save a .rrd", field="view")
+    if web and not _port_free(web_port):
+        raise InputError(f"port {web_port} on 127.0.0.1 is in use (another viewer?): choose a free one with "
+                         f"--web-port", field="--web-port")
+    if grpc_port and not _port_free(grpc_port):
+        raise InputError(f"port {grpc_port} on 127.0.0.1 is in use: choose a free one with --port (0: any)",
+                         field="--port")
     exe = rerun_executable()
     grpc_port = grpc_port or _free_port()
     args = [exe, str(rrd), "--bind", "127.0.0.1", "--port", str(grpc_port)]
     if web:
         args += ["--web-viewer", "--web-viewer-port", str(web_port)]
-    with tempfile.TemporaryDirectory(prefix="vascsim-viewer-") as priv:
-        env = viewer_env(priv)
-        if web:
-            env["BROWSER"] = env.get("BROWSER", "true")  # print the address instead of opening a browser
-        log = open(Path(priv) / "viewer.log", "wb")
-        proc = subprocess.Popen(args, env=env, stdout=None if is_verbose() else log,
-                                stderr=None if is_verbose() else subprocess.STDOUT, start_new_session=True)
-        try:
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        def _raise(signum, frame):
+            raise _Signalled(signum)
+
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            handlers[sig] = signal.signal(sig, _raise)
+    try:
+        with tempfile.TemporaryDirectory(prefix="vascsim-viewer-") as priv:
+            env = viewer_env(priv)
             if web:
-                if not _wait_port(web_port, proc):
-                    proc.terminate()
-                    proc.wait(10)
-                    raise InputError(f"the web viewer did not start ({_last_line(priv)})", field="--web")
-                url = (f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy")
-                print(url, flush=True)
-                print(f"serving {name} at {url} (127.0.0.1 only) until Ctrl-C", file=sys.stderr, flush=True)
-            rc = proc.wait()
-        except KeyboardInterrupt:
-            proc.terminate()
+                env["BROWSER"] = env.get("BROWSER", "true")  # print the address instead of opening a browser
+            log = open(Path(priv) / "viewer.log", "wb")
+            proc = subprocess.Popen(args, env=env, stdout=None if is_verbose() else log,
+                                    stderr=None if is_verbose() else subprocess.STDOUT, start_new_session=True)
             try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-            rc = 0
-        finally:
-            log.close()
-        if rc not in (0, None) and not web:
-            raise InputError(f"the viewer exited with code {rc} ({_last_line(priv)})", field="view")
-        return int(rc or 0)
+                if web:
+                    if not _wait_port(web_port, proc):
+                        _stop_viewer(proc)
+                        raise InputError(f"the web viewer did not start ({_last_line(priv)})", field="--web")
+                    url = (f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy")
+                    print(url, flush=True)
+                    print(f"serving {name} at {url} (127.0.0.1 only) until Ctrl-C", file=sys.stderr, flush=True)
+                rc = proc.wait()
+            except KeyboardInterrupt:
+                rc = 0
+            except _Signalled as e:
+                rc = 128 + int(e.signum)
+            finally:
+                _stop_viewer(proc)
+                log.close()
+            if rc not in (0, None) and rc < 128 and not web:
+                raise InputError(f"the viewer exited with code {rc} ({_last_line(priv)})", field="view")
+            return int(rc or 0)
+    finally:
+        for sig, h in handlers.items():
+            signal.signal(sig, h)
 
 
 def _last_line(priv) -> str:
@@ -448,11 +640,15 @@ def view_file(path, *, vessel_path=None, save=None, insertion=0, web=False, web_
     if p.suffix == ".rrd":
         if not p.exists():
             raise InputError("file not found", file=str(p))
-        open_viewer(p, web=web, web_port=web_port, grpc_port=grpc_port)
+        rc = open_viewer(p, web=web, web_port=web_port, grpc_port=grpc_port)
+        if rc >= 128:
+            raise SystemExit(rc)
         return None
     with tempfile.TemporaryDirectory(prefix="vascsim-view-") as d:
         rrd = build_recording(p, Path(d) / (p.stem + ".rrd"), vessel_path=vessel_path, insertion=insertion)
-        open_viewer(rrd, web=web, web_port=web_port, grpc_port=grpc_port, shown_name=str(p))
+        rc = open_viewer(rrd, web=web, web_port=web_port, grpc_port=grpc_port, shown_name=str(p))
+    if rc >= 128:
+        raise SystemExit(rc)  # ended by SIGTERM/SIGHUP: the viewer is stopped, the exit code says why
     return None
 
 
