@@ -438,6 +438,28 @@ def _npz_vessel(z, p, prov):
                      field="--vessel")
 
 
+def _arrow_values(col):
+    """One column of a rerun chunk as numpy: durations and timestamps in seconds (float64, ns kept), one number
+    a row as (n,), else a list of each row's values."""
+    import pyarrow as pa
+
+    t = col.type
+    if pa.types.is_duration(t) or pa.types.is_timestamp(t):
+        scale = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}[t.unit]
+        return col.cast(pa.int64()).to_numpy(zero_copy_only=False).astype(np.float64) * scale
+    if pa.types.is_integer(t) or pa.types.is_floating(t):
+        return col.to_numpy(zero_copy_only=False)
+    if (pa.types.is_list(t) or pa.types.is_large_list(t)) and col.null_count == 0:
+        inner = col.type.value_type
+        lengths = np.asarray(pa.compute.list_value_length(col).to_numpy(zero_copy_only=False))
+        if lengths.size and np.all(lengths == 1) and (pa.types.is_integer(inner) or pa.types.is_floating(inner)):
+            return col.flatten().to_numpy(zero_copy_only=False)
+        v = col.to_pylist()
+        return [x[0] if isinstance(x, list) and len(x) == 1 else x for x in v]
+    v = col.to_pylist()
+    return [x[0] if isinstance(x, list) and len(x) == 1 else x for x in v]
+
+
 def read_recording(path, entities=None) -> dict:
     """Read a saved .rrd back into numpy: ``{entity_path: {"time_s": (n,) or absent for static data,
     <component>: (n,) for one value a row (scalars, text) or (n, k) / a list for more}}``, rows sorted by time.
@@ -467,30 +489,25 @@ def read_recording(path, entities=None) -> dict:
         if ent.startswith("/__") or (entities is not None and not any(
                 ent == e or ent.startswith(e.rstrip("/") + "/") for e in entities)):
             continue
-        cols = ch.to_record_batch().to_pydict()
-        cols.pop("rerun.controls.RowId", None)
+        rb = ch.to_record_batch()
         row = {}
-        for k, v in cols.items():
-            if k == "time":
-                row["time_s"] = np.array([x.total_seconds() if x is not None else np.nan for x in v])
-            elif k in ch.timeline_names:
-                row[k] = np.array(v)
-            else:
-                row[k] = [x[0] if isinstance(x, list) and len(x) == 1 else x for x in v]
+        for k, col in zip(rb.schema.names, rb.columns):
+            if k == "rerun.controls.RowId":
+                continue
+            row["time_s" if k == "time" else k] = _arrow_values(col)
         parts.setdefault(ent, []).append(row)
     out = {}
     for ent, rows in parts.items():
         keys = dict.fromkeys(k for r in rows for k in r)
         merged = {}
         for k in keys:
-            vals = [v for r in rows for v in (r[k] if k in r else [None] * len(next(iter(r.values()))))]
-            try:
-                arr = np.array(vals, dtype=float) if all(
-                    isinstance(x, (int, float, np.number)) for x in vals) else np.array(vals, dtype=object)
-                if arr.dtype == object and all(isinstance(x, list) for x in vals) and len({len(x) for x in vals}) == 1:
-                    arr = np.array(vals, dtype=float)
-            except (TypeError, ValueError):
-                arr = np.array(vals, dtype=object)
+            got = [r[k] if k in r else [None] * len(next(iter(r.values()))) for r in rows]
+            if all(isinstance(g, np.ndarray) and g.dtype != object for g in got):
+                merged[k] = np.concatenate(got)
+                continue
+            vals = [x for g in got for x in (list(g) if isinstance(g, np.ndarray) else g)]
+            arr = np.empty(len(vals), dtype=object)
+            arr[:] = vals
             merged[k] = arr
         if "time_s" in merged and merged["time_s"].dtype != object:
             order = np.argsort(merged["time_s"], kind="stable")
