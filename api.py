@@ -377,29 +377,29 @@ MIN_DOF = 30
 def check_data_sufficiency(problem) -> None:
     """Enough samples to fit ``problem``'s parameters (before any fitting): at least
     MIN_SAMPLES_PER_PARAMETER samples per parameter and MIN_DOF degrees of freedom, finite forces and depths,
-    and a tip that passes through the route. Raises InputError (naming ``--data``) with what to do."""
+    and a tip that passes through the route. Raises InputError (naming the files) with what to do."""
     d = problem.data
     m = int(d.sample_count)
     n = len(problem.names)
-    files = ", ".join(Path(f).name for f in d.files[:3]) + (" ..." if len(d.files) > 3 else "")
+    files = ", ".join(str(f) for f in d.files[:3]) + (" ..." if len(d.files) > 3 else "")
     need = max(MIN_SAMPLES_PER_PARAMETER * n, n + MIN_DOF)
     if n == 0:
-        raise InputError(f"{files}: nothing to fit (every parameter is held or not seen by the data: "
+        raise InputError(f"nothing to fit (every parameter is held or not seen by the data: "
                          f"{'; '.join(f'{k}: {v}' for k, v in list(problem.not_identifiable.items())[:3])})",
-                         field="--data")
+                         file=files)
     if m < need:
-        raise InputError(f"{files}: {m} samples for {n} parameters: too few to fit (need at least {need}: "
+        raise InputError(f"{m} samples for {n} parameters: too few to fit (need at least {need}: "
                          f"{MIN_SAMPLES_PER_PARAMETER} per parameter and {MIN_DOF} to spare); record longer "
-                         "sessions or fit fewer parameters (--fit, --fix)", field="--data")
+                         "sessions or fit fewer parameters (--fit, --fix)", file=files)
     f = d.force_N[d.mask]
     z = d.depth_m[d.mask]
     if not (np.all(np.isfinite(f)) and np.all(np.isfinite(z))):
-        raise InputError(f"{files}: non-finite force_N or depth_m values", field="--data")
+        raise InputError("non-finite force_N or depth_m values", file=files)
     inside = (z >= 0) & (z <= problem.vessel.route_length_m)
     if inside.sum() < need:
-        raise InputError(f"{files}: {int(inside.sum())} of {m} samples lie on the route (0..{problem.vessel.route_length_m:.4g} m): "
+        raise InputError(f"{int(inside.sum())} of {m} samples lie on the route (0..{problem.vessel.route_length_m:.4g} m): "
                          f"too few to fit {n} parameters (is depth_m in metres, from the route's start?)",
-                         field="--data")
+                         file=files)
 
 
 def _hint(res, flag: str) -> str:

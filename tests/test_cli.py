@@ -409,7 +409,11 @@ def test_short_session_is_a_one_line_error_before_fitting(small_sessions, tmp_pa
     t0 = time.perf_counter()
     r = vascsim_run("calibrate", "--vessel", str(d / "v.json"), "--data", str(tmp_path / "short.csv"),
                     "--out", str(tmp_path / "m.json"))
-    _one_error_line(r, "too few", "samples", "short.csv")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    errors = [ln for ln in r.stderr.splitlines() if "error" in ln]
+    assert len(errors) == 1 and errors[0] == r.stderr.strip().splitlines()[-1], r.stderr  # notes, then one error
+    assert errors[0].startswith("vascsim: error: ") and "short.csv" in errors[0] and "too few" in errors[0]
+    assert "fitting" not in r.stderr and "internal error" not in r.stderr  # refused before any fit
     assert time.perf_counter() - t0 < 30 and not (tmp_path / "m.json").exists()
 
 
