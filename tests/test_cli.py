@@ -484,3 +484,34 @@ def test_finite_json_never_writes_nan():
     doc = finite_json({"a": float("nan"), "b": [1.0, float("inf"), np.float64(2.0)], "c": {"d": np.nan}})
     assert doc == {"a": None, "b": [1.0, None, 2.0], "c": {"d": None}}
     json.dumps(doc, allow_nan=False)
+
+
+def test_console_recording_of_a_served_nominal_tube_calibrates(tmp_path):
+    """serve a nominal 30-segment tube, record it with the console, calibrate the recording: a fit (no
+    ZeroDivisionError), the model written."""
+    import socket
+    import time
+
+    for args in (["vessel", "synth", "straight", "-o", "tube.stl"],
+                 ["vessel", "build", "tube.stl", "--units", "m", "-o", "tube.json", "-q"],
+                 ["model", "build", "--vessel", "tube.json", "-o", "nominal.json"]):
+        r = vascsim_run(*args, cwd=tmp_path)
+        assert r.returncode == 0, (args, r.stderr)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = subprocess.Popen([sys.executable, "-m", "vascsim", "serve", "--model", "nominal.json", "--udp",
+                               f"127.0.0.1:{port}", "--status-interval-s", "0"], cwd=tmp_path,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(2.0)
+        r = vascsim_run("console", "--udp", f"127.0.0.1:{port}", "--motion", "strokes", "--duration-s", "3",
+                        "--record", "console.csv", cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+    finally:
+        server.send_signal(signal.SIGINT)
+        server.communicate(timeout=30)
+    r = vascsim_run("calibrate", "--vessel", "tube.json", "--data", "console.csv", "--out", "m.json", cwd=tmp_path)
+    assert "ZeroDivisionError" not in r.stderr and "internal error" not in r.stderr, r.stderr
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "m.json").exists() and r.stdout.startswith("parameter")

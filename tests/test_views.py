@@ -447,7 +447,6 @@ def test_web_view_refuses_a_busy_port(tmp_path, paper_vessel):
 @pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])
 def test_web_view_stops_its_viewer_on_signals(tmp_path, paper_vessel, sig):
     """SIGTERM / SIGHUP to `vascsim view --web`: the viewer it started is gone and its port is free."""
-    import os
     import signal
     import socket
     import time
@@ -481,4 +480,3 @@ def test_web_view_stops_its_viewer_on_signals(tmp_path, paper_vessel, sig):
         time.sleep(0.2)
     with socket.socket() as s:
         assert s.connect_ex(("127.0.0.1", port)) != 0, "the web viewer still listens after " + sig
-    del os
