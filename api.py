@@ -93,14 +93,16 @@ class Progress:
             tap = sys.stderr = _Tap(sys.stderr, self)
         th = threading.Thread(target=beat, daemon=True)
         th.start()
+        ok = False
         try:
             yield
+            ok = True
         finally:
             stop.set()
             th.join()
             if tap is not None and sys.stderr is tap:
                 sys.stderr = tap._stream
-            if said[0]:
+            if said[0] and ok:  # a failure says why itself
                 self.say(f"{name}: done in {time.monotonic() - t0:.1f} s")
 
 

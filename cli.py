@@ -457,8 +457,12 @@ def cmd_model_sign(a):
 def cmd_view(a):
     from vascsim.views.rerun_views import view_file
 
-    out = view_file(a.file, vessel_path=a.vessel, save=a.save, insertion=a.insertion, web=a.web,
-                    web_port=a.web_port, grpc_port=a.port, overwrite=a.overwrite)
+    from vascsim.api import Progress
+
+    # a phase while a .rrd is written (a viewer, once open, runs until closed: no "still running" lines)
+    with Progress(_progress() and bool(a.save)).phase(f"recording {Path(a.file).name}"):
+        out = view_file(a.file, vessel_path=a.vessel, save=a.save, insertion=a.insertion, web=a.web,
+                        web_port=a.web_port, grpc_port=a.port, overwrite=a.overwrite)
     if out:
         _say(f"wrote {out}")
 

@@ -387,7 +387,9 @@ def test_forces_npz_carries_its_vessel_and_provenance(tmp_path, paper_vessel):
     np.savez(tmp_path / "old.npz", depth_m=np.zeros((1, 5)), force_N=np.zeros((1, 5)))
     r = subprocess.run([sys.executable, "-m", "vascsim", "view", str(tmp_path / "old.npz"), "--save",
                         str(tmp_path / "old.rrd")], capture_output=True, text=True)
-    assert r.returncode == 2 and "--vessel" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    last = r.stderr.strip().splitlines()[-1]
+    assert r.returncode == 2 and last.startswith("vascsim: error:") and "--vessel" in last
+    assert r.stderr.count("error") == 1 and "Traceback" not in r.stderr
 
 
 def test_session_files_are_filed_under_what_wrote_them(tmp_path, paper_vessel):

@@ -378,6 +378,8 @@ def _log_any(p: Path, vessel_path, insertion: int) -> None:
         s = read_session(p, require_force=False)
         for w in s.warnings:
             print(f"note: {w}", file=sys.stderr)
+        if vessel is None:
+            vessel = _session_vessel(s, p)
         if vessel is not None:
             comps = {k: s.extra[k] for k in ("drag_N", "shear_N", "contact_N", "physical_force_N") if k in s.extra}
             rows = s.insertions()[min(max(insertion, 0), len(s.insertions()) - 1)]
@@ -514,6 +516,26 @@ def read_recording(path, entities=None) -> dict:
             merged = {k: v[order] for k, v in merged.items()}
         out[ent] = merged
     return out
+
+
+def _session_vessel(s, p):
+    """The vessel a session file's metadata names (``vessel_path``, as `vascsim simulate` writes), when that
+    file is there and its sha256 matches ``vessel_sha256``; else None (the session is shown without 3D)."""
+    from vascsim.core.hashing import file_sha256
+    from vascsim.core.vessel import VesselModel
+
+    md = s.metadata or {}
+    vp = md.get("vessel_path")
+    if not vp:
+        return None
+    for c in (Path(vp), p.parent / Path(vp).name) if Path(vp).is_absolute() else (p.parent / vp, Path(vp),
+                                                                                    p.parent / Path(vp).name):
+        if c.is_file() and (not md.get("vessel_sha256") or file_sha256(c) == md["vessel_sha256"]):
+            try:
+                return VesselModel.load(c)
+            except Exception:  # noqa: BLE001 - a file that does not load is not the vessel
+                continue
+    return None
 
 
 def _free_port() -> int:
