@@ -482,3 +482,26 @@ def test_web_view_stops_its_viewer_on_signals(tmp_path, paper_vessel, sig):
         time.sleep(0.2)
     with socket.socket() as s:
         assert s.connect_ex(("127.0.0.1", port)) != 0, "the web viewer still listens after " + sig
+
+
+def test_meshes_documents_and_tables_open_too(tmp_path):
+    """The other files vascsim writes open as well: a mesh (vessel synth), truth.json, a results table."""
+    from vascsim.core.errors import InputError
+    from vascsim.core.jsonio import write_json
+    from vascsim.core.session import write_csv_table
+    from vascsim.geometry.synth import synth_vessel
+    from vascsim.views.rerun_views import read_recording, view_file
+
+    synth_vessel("straight").trimesh().export(tmp_path / "t.stl")
+    view_file(tmp_path / "t.stl", save=tmp_path / "t.rrd")
+    rec = read_recording(tmp_path / "t.rrd")
+    assert len(rec["/vessel/openings"]["Points3D:labels"][0]) == 2 and "/vessel/mesh" in rec
+    write_json(tmp_path / "truth.json", {"radius_m": [1e-3, 2e-3], "parameters": {"viscosity_Pa_s": 3.5e-3}})
+    view_file(tmp_path / "truth.json", save=tmp_path / "j.rrd")
+    assert "viscosity_Pa_s" in read_recording(tmp_path / "j.rrd")["/info/truth"]["TextDocument:text"][0]
+    write_csv_table(tmp_path / "results.csv", {"job_id": np.arange(3), "loss_N2": np.ones(3)})
+    view_file(tmp_path / "results.csv", save=tmp_path / "r.rrd")
+    assert "loss_N2" in read_recording(tmp_path / "r.rrd")["/info/results"]["TextDocument:text"][0]
+    (tmp_path / "broken.csv").write_text("time_s,depth_m\n0,x\n")
+    with pytest.raises(InputError):  # a broken session is still an error, not a text panel
+        view_file(tmp_path / "broken.csv", save=tmp_path / "b.rrd")

@@ -347,6 +347,13 @@ def _log_any(p: Path, vessel_path, insertion: int) -> None:
             log_vessel(m.vessel, m.params.viscosity_Pa_s)
             if m.fit:
                 log_calibration(m)
+        elif p.name == "report.json" and isinstance(doc, dict) and "fit" in doc and "inputs" in doc:
+            from vascsim.views.report_view import check_report_folder, log_report
+
+            check_report_folder(p.parent)
+            log_report(p.parent, insertion=insertion)
+        elif fmt is None and isinstance(doc, dict):  # truth.json, summary.json and other vascsim documents
+            log_text(p, "```json\n" + json.dumps(doc, indent=1)[:200_000] + "\n```")
         else:
             raise InputError(f"not a vascsim vessel or model file (format {fmt!r})", file=str(p))
     elif p.suffix == ".npz":
@@ -372,10 +379,20 @@ def _log_any(p: Path, vessel_path, insertion: int) -> None:
                     "Simulation provenance (forces.npz)\n\n" + "\n".join(
                         f"- {k}: {json.dumps(v) if isinstance(v, (dict, list)) else v}" for k, v in prov.items())),
                     static=True)
+    elif p.suffix.lower() in MESH_SUFFIXES:
+        log_mesh_file(p)
     elif p.suffix in (".csv", ".parquet"):
         from vascsim.core.session import read_session
 
-        s = read_session(p, require_force=False)
+        try:
+            s = read_session(p, require_force=False)
+        except InputError:
+            head = _csv_header(p)
+            if head is None or "time_s" in head:
+                raise  # a broken session file: say what is wrong with it
+            # a table vascsim writes that is not a session (sweep results.csv, resistance_per_segment.csv)
+            log_text(p, "```\n" + "".join(_first_lines(p, 400)) + "\n```")
+            return
         for w in s.warnings:
             print(f"note: {w}", file=sys.stderr)
         if vessel is None:
@@ -390,8 +407,62 @@ def _log_any(p: Path, vessel_path, insertion: int) -> None:
                       None if rendered is None else rendered[rows])
         log_session(s)
     else:
-        raise InputError("view reads vessel.json, model.json, forces.npz, a session .csv/.parquet, a .rrd or a "
-                         "calibration report folder", file=str(p))
+        raise InputError("view reads vessel.json, model.json, forces.npz, a session .csv/.parquet, a mesh, a .rrd or "
+                         "a calibration report folder", file=str(p))
+
+
+MESH_SUFFIXES = (".stl", ".obj", ".ply", ".vtp", ".vtk", ".nii", ".gz", ".nrrd")
+
+
+def log_text(p: Path, body: str) -> None:
+    """A document (a JSON file, a table) in the text panel ``/info/<file stem>``."""
+    rr = _rr()
+    rr.log(f"info/{p.stem.replace('.', '_')}", rr.TextDocument(f"{p.name}\n\n{body}", media_type="text/markdown"),
+           static=True)
+    _mark("/info")
+
+
+def log_mesh_file(p: Path) -> None:
+    """A surface mesh (or a label volume's surface) as vascsim reads it (in metres), with its openings."""
+    from vascsim.geometry.build import load_mesh, pick_inlet
+
+    rr = _rr()
+    m = load_mesh(p)
+    rr.log("vessel/mesh", rr.Mesh3D(vertex_positions=np.asarray(m.mesh.vertices),
+                                    triangle_indices=np.asarray(m.mesh.faces)), static=True)
+    inlet = pick_inlet(m) if m.openings else None
+    if m.openings:
+        rr.log("vessel/openings", rr.Points3D(np.array([o.centroid_m for o in m.openings]),
+                                              radii=np.array([o.radius_m for o in m.openings]) * 0.2,
+                                              labels=[f"opening {o.index}" + (" (inlet)" if o.index == inlet else "")
+                                                      for o in m.openings]), static=True)
+    lines = [f"{p.name}: {len(m.mesh.vertices)} vertices, {len(m.mesh.faces)} faces, units {m.units}, "
+             f"{len(m.openings)} openings"] + [o.describe() for o in m.openings] + [f"note: {r}" for r in m.repairs]
+    rr.log("info/mesh", rr.TextDocument("\n".join(lines)), static=True)
+    _mark("/vessel")
+    _mark("/info")
+
+
+def _csv_header(p: Path):
+    try:
+        with open(p, encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.strip() and not line.startswith("#"):
+                    return [c.strip() for c in line.split(",")]
+    except OSError:
+        return None
+    return None
+
+
+def _first_lines(p: Path, n: int) -> list[str]:
+    out = []
+    with open(p, encoding="utf-8", errors="replace") as f:
+        for k, line in enumerate(f):
+            if k >= n:
+                out.append("...\n")
+                break
+            out.append(line)
+    return out
 
 
 def npz_provenance(z, p) -> dict:
@@ -444,6 +515,7 @@ def _arrow_values(col):
     """One column of a rerun chunk as numpy: durations and timestamps in seconds (float64, ns kept), one number
     a row as (n,), else a list of each row's values."""
     import pyarrow as pa
+    import pyarrow.compute as pc
 
     t = col.type
     if pa.types.is_duration(t) or pa.types.is_timestamp(t):
@@ -453,7 +525,7 @@ def _arrow_values(col):
         return col.to_numpy(zero_copy_only=False)
     if (pa.types.is_list(t) or pa.types.is_large_list(t)) and col.null_count == 0:
         inner = col.type.value_type
-        lengths = np.asarray(pa.compute.list_value_length(col).to_numpy(zero_copy_only=False))
+        lengths = np.asarray(pc.list_value_length(col).to_numpy(zero_copy_only=False))
         if lengths.size and np.all(lengths == 1) and (pa.types.is_integer(inner) or pa.types.is_floating(inner)):
             return col.flatten().to_numpy(zero_copy_only=False)
         v = col.to_pylist()
