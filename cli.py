@@ -712,14 +712,16 @@ def build_parser() -> argparse.ArgumentParser:
     kg.add_argument("--overwrite", action="store_true")
     kg.set_defaults(func=cmd_keygen)
 
-    vw = sub.add_parser("view", help="open any recording: vessel.json, model.json, forces.npz, a session CSV/Parquet, "
-                                     "a .rrd or a calibration report folder",
+    vw = sub.add_parser("view", help="open any file vascsim writes: vessel.json, model.json, forces.npz, a session "
+                                     "CSV/Parquet, a mesh, truth/summary JSON, a results table, a .rrd or a "
+                                     "calibration report folder",
                         description="Open any vascsim file in the rerun viewer (analytics off for that viewer only; "
                                     "your own rerun setting is not changed), or --save it as a .rrd. A calibration "
                                     "report folder (calibrate --report DIR) shows the fit: the calibrated vessel, the "
                                     "sessions with the model against the data, the residuals, the report and its plots.")
     vw.add_argument("file", help="vessel.json, model.json, forces.npz, session .csv/.parquet, .rrd or a report folder")
-    vw.add_argument("--vessel", help="vessel.json (for forces.npz and session files)")
+    vw.add_argument("--vessel", help="vessel.json for a session file, or an old forces.npz (one from vascsim "
+                                     "simulate carries its vessel)")
     vw.add_argument("--save", help="write a .rrd recording instead of opening a viewer")
     vw.add_argument("--overwrite", action="store_true", help="replace an existing --save file")
     vw.add_argument("--insertion", type=int, default=0, help="which insertion of a simulation, session or report folder to show in 3D (0-based)")
