@@ -45,6 +45,25 @@ def write_recording(out, vessel, forces, depth, dt, session_csv, model=None, tru
     return path
 
 
+def _wait_for_server(proc, timeout_s):
+    """Until ``vascsim serve`` (``proc``, stderr piped) says it listens; then its stderr drains in a thread."""
+    import threading
+
+    ready = threading.Event()
+    lines = []
+
+    def drain():
+        for line in proc.stderr:
+            lines.append(line)
+            if line.startswith("serve: model"):
+                ready.set()
+        ready.set()
+
+    threading.Thread(target=drain, daemon=True).start()
+    if not ready.wait(timeout_s) or proc.poll() is not None:
+        raise RuntimeError(f"vascsim serve did not start: {''.join(lines[-3:]).strip() or 'no output'}")
+
+
 def serve_to_console(model_path, record_path, seconds):
     """``vascsim serve`` in its own process, the virtual console here; returns the measured figures."""
     import socket
@@ -63,9 +82,9 @@ def serve_to_console(model_path, record_path, seconds):
     port = s.getsockname()[1]
     s.close()
     proc = subprocess.Popen([sys.executable, "-m", "vascsim", "serve", "--model", str(model_path), "--udp",
-                             f"127.0.0.1:{port}", "--status-interval-s", "0"], stderr=subprocess.DEVNULL)
+                             f"127.0.0.1:{port}", "--status-interval-s", "0"], stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(1.0)
+        _wait_for_server(proc, 120.0)  # its "serve: model ... on HOST:PORT" line: listening (a busy machine is slow)
         tr = UdpTransport(("127.0.0.1", 0), ("127.0.0.1", port))
         con = VirtualConsole(tr, ConsoleProfile(), Motion("strokes", seconds, speed_m_s=0.02), record=str(record_path),
                              sensor_noise_N=0.002)

@@ -213,7 +213,7 @@ def test_readme_command_list_end_to_end(tmp_path):
             time.sleep(2.0)
             continue
         if rest[0] == "view" and rest[1] == "out/demo/demo.rrd":
-            r = vascsim_run("view", "model.json", "--save", "out/demo/demo.rrd", cwd=tmp_path)
+            r = vascsim_run("view", "model.json", "--save", "out/demo/demo.rrd", "--overwrite", cwd=tmp_path)
             assert r.returncode == 0, r.stderr
             if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
                 continue  # would open a window
