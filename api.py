@@ -458,11 +458,12 @@ class Calibration:
             return write_report(self.problem, self.result, self.model, out_dir, _truth(truth),
                                 model_path=model_path, vessel_path=vessel_path, params_path=params_path)
 
-    def plot(self, out_dir, truth=None) -> list[Path]:
+    def plot(self, out_dir, truth=None, progress=True) -> list[Path]:
         """Write the report plots (calib/plots.py) into ``out_dir``; ``truth``: a truth.json dict or path."""
         from vascsim.calib.plots import write_plots
 
-        return write_plots(self.problem, self.result, out_dir, _truth(truth))
+        with Progress(progress).phase("writing the plots"):
+            return write_plots(self.problem, self.result, out_dir, _truth(truth))
 
     def summary(self, truth=None) -> dict:
         """The fit as one JSON-able document (finite numbers or null): convergence, each scalar parameter and

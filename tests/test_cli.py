@@ -519,3 +519,25 @@ def test_console_recording_of_a_served_nominal_tube_calibrates(tmp_path):
     assert "ZeroDivisionError" not in r.stderr and "internal error" not in r.stderr, r.stderr
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "m.json").exists() and r.stdout.startswith("parameter")
+
+
+def test_cli_and_api_calibrate_share_their_defaults():
+    """`vascsim calibrate` and vascsim.calibrate: the same defaults (the CLI calls the API's pipeline)."""
+    import inspect
+
+    import vascsim.api as api
+    from vascsim.cli import build_parser
+
+    p = build_parser()
+    sub = next(a for a in p._actions if a.__class__.__name__ == "_SubParsersAction").choices["calibrate"]
+    cli = {a.dest: a.default for a in sub._actions}
+    sig = inspect.signature(api.calibrate).parameters
+    names = {"fit": "fit", "fix": "fix", "mode": "mode", "backend": "backend", "method": "method", "starts": "starts",
+             "smoothness": "smoothness", "robust": "robust", "radius_accuracy": "radius_accuracy",
+             "shear_uncertainty": "shear_uncertainty", "max_evaluations": "max_evaluations", "device": "device"}
+    for cli_name, api_name in names.items():
+        d_api = sig[api_name].default
+        d_cli = cli[cli_name]
+        assert (tuple(d_api) if isinstance(d_api, tuple) else d_api) == (() if d_cli == "" else d_cli), cli_name
+    assert inspect.signature(api.run_calibration).parameters.keys() == sig.keys()
+    assert all(inspect.signature(api.run_calibration).parameters[k].default == v.default for k, v in sig.items())
