@@ -222,7 +222,7 @@ def test_readme_command_list_end_to_end(tmp_path):
             continue
         if rest[0] == "sweep":
             r = vascsim_run("synth", "--vessel", "vessel.json", "--params", "clear.json", "--insertions", "2",
-                            "--out", "clear", cwd=tmp_path)
+                            "--out", "clear", "--overwrite", cwd=tmp_path)
             assert r.returncode == 0, r.stderr
         r = vascsim_run(*rest, cwd=tmp_path)
         if rest[0] == "calibrate" and r.returncode == 0 and "--json" not in rest:
