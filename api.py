@@ -120,7 +120,9 @@ _API_NAMES = {"--data": "sessions", "--fit": "fit", "--fix": "fix", "--mode": "m
               "--max-evaluations": "max_evaluations", "--device": "device", "--params": "params",
               "--vessel": "vessel", "--out": "path", "--report": "out_dir", "--profile": "profile",
               "--batch": "batch", "--steps": "steps", "--dt-s": "dt_s", "--trajectory": "trajectory",
-              "--overwrite": "overwrite=True", "--segments": "segment_count", "--units": "units"}
+              "--overwrite": "overwrite=True", "--segments": "segment_count", "--units": "units", "--save": "save",
+              "--web": "web", "--web-port": "web_port", "--port": "grpc_port", "--insertion": "insertion",
+              "--segment-length-m": "segment_length_m", "--from": "start", "--to": "end"}
 
 
 def _api_text(s: str) -> str:
