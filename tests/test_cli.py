@@ -541,3 +541,19 @@ def test_cli_and_api_calibrate_share_their_defaults():
         assert (tuple(d_api) if isinstance(d_api, tuple) else d_api) == (() if d_cli == "" else d_cli), cli_name
     assert inspect.signature(api.run_calibration).parameters.keys() == sig.keys()
     assert all(inspect.signature(api.run_calibration).parameters[k].default == v.default for k, v in sig.items())
+
+
+def test_exit_3_only_when_the_final_polish_missed_its_tolerance(small_sessions):
+    """converged: the solver's final verdict (a tolerance met); the API's hint names API arguments."""
+    from types import SimpleNamespace
+
+    import vascsim
+    from vascsim.api import _met_tolerance
+
+    assert _met_tolerance(SimpleNamespace(converged=False, message="`ftol` termination condition is satisfied."))
+    assert not _met_tolerance(SimpleNamespace(converged=False,
+                                              message="The maximum number of function evaluations is exceeded."))
+    d = small_sessions
+    cal = vascsim.calibrate(str(d / "v.json"), str(d / "s" / "session_*.csv"), str(d / "clear.json"),
+                            max_evaluations=2, starts=1, robust="off", progress=False)
+    assert not cal.converged and "max_evaluations" in cal.hint and "--" not in cal.hint, cal.hint
