@@ -408,8 +408,14 @@ def test_short_session_is_a_one_line_error_before_fitting(small_sessions, tmp_pa
     src = sorted((d / "s").glob("session_*.csv"))[0]
     (tmp_path / "short.csv").write_bytes(src.read_bytes()[:3000])
     side = Path(str(src) + ".json")
-    if side.exists():
+    if side.exists():   # beside its finalised sidecar a cut file is refused as cut (one line, exit 2)
         (tmp_path / "short.csv.json").write_bytes(side.read_bytes())
+        r = vascsim_run("calibrate", "--vessel", str(d / "v.json"), "--data", str(tmp_path / "short.csv"),
+                        "--out", str(tmp_path / "m.json"))
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        last = r.stderr.strip().splitlines()[-1]
+        assert last.startswith("vascsim: error: ") and "short.csv" in last and "cut" in last, r.stderr
+        (tmp_path / "short.csv.json").unlink()
     t0 = time.perf_counter()
     r = vascsim_run("calibrate", "--vessel", str(d / "v.json"), "--data", str(tmp_path / "short.csv"),
                     "--out", str(tmp_path / "m.json"))
