@@ -11,6 +11,7 @@ import numpy as np
 from vascsim.core.errors import InputError
 from vascsim.core.hashing import file_sha256
 from vascsim.core.session import read_session
+from vascsim.calib.sensor import declared_sensor
 
 
 @dataclass
@@ -26,6 +27,9 @@ class Dataset:
     warnings: list[str] = field(default_factory=list)
     contact_flag: np.ndarray | None = None   # (B, T) bool from a flags (bit 1) or contact column, if any
     noise_N: np.ndarray | None = None        # (B,) declared sensor noise sd per insertion (NaN: not declared)
+    session: np.ndarray | None = None        # (B,) index of the file (session) each insertion came from
+    lag_s: np.ndarray | None = None          # (B,) declared sensor lag (s; NaN: not declared)
+    window_s: np.ndarray | None = None       # (B,) declared sample-averaging window (s; NaN: not declared)
 
     @property
     def sample_count(self) -> int:
@@ -62,7 +66,7 @@ def load_sessions(paths) -> Dataset:
         raise InputError("no session files given", field="--data")
     rows = []
     sha, warns = {}, []
-    for p in paths:
+    for fi, p in enumerate(paths):
         s = read_session(p, require_force=True)
         sha[p] = file_sha256(p)
         warns += s.warnings
@@ -75,9 +79,10 @@ def load_sessions(paths) -> Dataset:
         elif "contact" in s.extra:
             flag = np.nan_to_num(s.extra["contact"]) > 0
         noise = declared_noise(s.metadata)
+        sens = declared_sensor(s.metadata)
         for idx in s.insertions():
             rows.append((s.depth_m[idx], vel[idx], ang[idx], s.force_N[idx], s.time_s[idx],
-                         None if flag is None else flag[idx], noise))
+                         None if flag is None else flag[idx], noise, fi, sens["lag_s"], sens["window_s"]))
     T = max(len(r[0]) for r in rows)
     B = len(rows)
     out = [np.zeros((B, T)) for _ in range(5)]
@@ -92,4 +97,5 @@ def load_sessions(paths) -> Dataset:
         if flags is not None and r[5] is not None:
             flags[b, :n] = r[5]
     noise = np.array([r[6] for r in rows])
-    return Dataset(out[0], out[1], out[2], out[3], out[4], mask, paths, sha, warns, flags, noise)
+    return Dataset(out[0], out[1], out[2], out[3], out[4], mask, paths, sha, warns, flags, noise,
+                   np.array([r[7] for r in rows]), np.array([r[8] for r in rows]), np.array([r[9] for r in rows]))

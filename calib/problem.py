@@ -8,6 +8,13 @@ Fitted vector theta (names in ``Problem.names``):
 
 ``fit=("auto",)`` (the default) fits viscosity, radii and the sensor offset, plus the contact stiffness and
 friction when the data hold contact (see ``Problem.contact``); ``fix`` removes groups from that list.
+
+The force sensor (calib/sensor.py) sits between the model force and the data: ``sensor`` (a Sensor or a dict
+with ``lag_s``, ``window_s``, ``drift_order``; default: what the sessions' metadata declare, else none) filters
+the model force and its Jacobian columns per insertion (``sensor_filter``), and a drift of order p adds the
+nuisance parameters ``drift[s,k]`` (N, per session s and Legendre order k = 1..p, added after the filter,
+outside the kernels). ``prior`` (a model.json path, dict or calib.prior.Prior) adds Gaussian prior rows for the
+blood and catheter properties an earlier fit identified (calib/prior.py).
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ import numpy as np
 import warp as wp
 
 from vascsim.calib.data import Dataset
+from vascsim.calib import sensor as _sensor
 from vascsim.core.errors import InputError
 from vascsim.core.forcemodel import COL, PARAM_COLUMNS, pack_params
 from vascsim.core.params import Params
@@ -59,6 +67,8 @@ class Problem:
     smoothness: float = 0.0
     device: str = "cpu"
     fix: tuple[str, ...] = ()
+    sensor: object = None
+    prior: object = None
     names: list[str] = field(init=False)
     not_identifiable: dict[str, str] = field(init=False)
 
@@ -69,8 +79,9 @@ class Problem:
             if f not in FITTABLE + ("auto",):
                 raise InputError(f"cannot fit {f!r}; choose from auto, {', '.join(FITTABLE)}",
                                  field="--fix" if f in self.fix else "--fit")
-        self.sim = Simulator(self.vessel, self.params, self.mode, device=self.device, dtype=np.float64)
         self.notes: list[str] = []
+        self._setup_prior()
+        self.sim = Simulator(self.vessel, self.params, self.mode, device=self.device, dtype=np.float64)
         self.contact = self._detect_contact()
         fit = []
         for f in self.fit:
@@ -93,6 +104,16 @@ class Problem:
         seg = self.vessel.segment_index(np.where(d.mask, d.depth_m, -1.0))
         counts = np.bincount(seg[seg >= 0], minlength=self.vessel.segment_count)
         self.segment_samples = counts
+        self.B, self.T = d.depth_m.shape
+        self._geometry = None
+        self.measured = d.force_N[d.mask]
+        self.weight = d.mask.astype(np.float64)
+        self._setup_sensor()
+        self._build_names()
+
+    def _build_names(self):
+        counts = self.segment_samples
+        self._lay = None
         self.names, self.not_identifiable = [], {}
         self.radius_index = []
         if "viscosity" in self.fit:
@@ -118,10 +139,162 @@ class Problem:
                     self.names.append(nm)
         if not self.names:
             raise InputError("nothing left to fit (check --fit and --fix)", field="--fit")
-        self.B, self.T = d.depth_m.shape
-        self._geometry = None
-        self.measured = d.force_N[d.mask]
-        self.weight = d.mask.astype(np.float64)
+        self.drift_names = []
+        if self.sensor.drift_order > 0:
+            for si in range(self.sessions.size):
+                for k in range(1, self.sensor.drift_order + 1):
+                    self.drift_names.append(f"drift[{si},{k}]")
+            self.names += self.drift_names
+        self._drift_basis = _sensor.drift_basis(self.data.time_s, self.data.mask, self.session_of,
+                                                self.sensor.drift_order)
+
+    # ---- the force sensor -----------------------------------------------------------------------------
+    def _setup_sensor(self):
+        d = self.data
+        self.session_of = (np.asarray(d.session) if getattr(d, "session", None) is not None
+                           else np.zeros(self.B, dtype=int))
+        self.sessions = np.unique(self.session_of)
+        self.sample_dt = _sensor.sample_interval(d.time_s, d.mask)
+        given = self.sensor
+        if isinstance(given, _sensor.Sensor):
+            self.sensor = _sensor.Sensor(given.lag_s, given.window_s, given.drift_order, dict(given.source))
+            return
+        given = dict(given or {})
+        for k in given:
+            if k not in ("lag_s", "window_s", "drift_order"):
+                raise InputError(f"unknown sensor setting {k!r}; choose lag_s, window_s, drift_order", field="sensor")
+        sen = _sensor.Sensor()
+        for key, flag in (("lag_s", "--sensor-lag-s"), ("window_s", "--sensor-window-s")):
+            v = given.get(key)
+            decl = getattr(d, key, None)
+            decl = decl[np.isfinite(decl)] if decl is not None else np.zeros(0)
+            if v is not None:
+                if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v < 10):
+                    raise InputError(f"must be a time in s (0 <= x < 10), not {v!r}", field=flag)
+                setattr(sen, key, float(v))
+                sen.source[key] = f"given ({flag})"
+            elif decl.size:
+                setattr(sen, key, float(np.median(decl)))
+                sen.source[key] = "declared in the session metadata"
+        order = given.get("drift_order")
+        if order is not None:
+            if not (isinstance(order, int) and 0 <= order <= _sensor.MAX_DRIFT_ORDER):
+                raise InputError(f"must be an integer 0..{_sensor.MAX_DRIFT_ORDER}, not {order!r}",
+                                 field="--drift-order")
+            sen.drift_order = int(order)
+            sen.source["drift_order"] = "given (--drift-order)"
+        self.sensor = sen
+
+    def set_sensor(self, *, lag_s=None, window_s=None, drift_order=None, source: str = "estimated"):
+        """Change the sensor (the fit's estimates of lag, averaging, drift order); rebuilds the parameter list."""
+        for key, v in (("lag_s", lag_s), ("window_s", window_s), ("drift_order", drift_order)):
+            if v is not None:
+                setattr(self.sensor, key, v)
+                self.sensor.source[key] = source
+        self._build_names()
+
+    @property
+    def sensor_is_identity(self) -> bool:
+        """No lag, no averaging, no drift terms: the model force is what the sensor records."""
+        return self.sensor.is_identity
+
+    def sensor_filter(self, force: np.ndarray) -> np.ndarray:
+        """The sensor's lag and averaging applied per insertion to model force samples: (B, T), (B*T,) or
+        (B*T, k) in row order, or (samples,) / (samples, k) in mask order. Linear and causal."""
+        f = np.asarray(force, dtype=np.float64)
+        if not self.sensor.filters:
+            return f
+        m = self.data.mask
+        S = self.B * self.T
+        if f.shape[:2] == (self.B, self.T):
+            return self._filter_rows(f, self.sample_dt)
+        if f.shape[0] == S:
+            return self._filter_rows(f.reshape((self.B, self.T) + f.shape[1:]), self.sample_dt).reshape(f.shape)
+        if f.shape[0] == int(m.sum()):
+            full = np.zeros((self.B, self.T) + f.shape[1:])
+            full[m] = f
+            return self._filter_rows(full, self.sample_dt)[m]
+        raise ValueError(f"sensor_filter: {f.shape[0]} rows is neither the sample count nor B*T")
+
+    def _filter_rows(self, F: np.ndarray, dts: np.ndarray, adjoint: bool = False) -> np.ndarray:
+        """Filter (R, T) or (R, T, k) along T, row r at sample interval dts[r]."""
+        if not self.sensor.filters:
+            return F
+        out = np.empty_like(F, dtype=np.float64)
+        fn = _sensor.filter_adjoint if adjoint else _sensor.apply_filter
+        for r in range(F.shape[0]):
+            out[r] = fn(F[r], dts[r], self.sensor.lag_s, self.sensor.window_s) if dts[r] > 0 else F[r]
+        return out
+
+    def _split_drift(self, corr: np.ndarray):
+        """(corr (P, N), drift coefficients (P, D) or None) from a correction block that may carry the drift tail."""
+        N = self.vessel.segment_count
+        if corr.shape[-1] > N:
+            return corr[..., :N], corr[..., N:]
+        return corr, None
+
+    def _add_drift(self, f: np.ndarray, c) -> np.ndarray:
+        """f (B, T) plus the drift of coefficients c (D,) (after the filter: an offset in the sensor's output)."""
+        if c is None or self._drift_basis.shape[-1] == 0:
+            return f
+        return f + self._drift_basis @ np.asarray(c, dtype=np.float64)
+
+    # ---- priors from an earlier fit -------------------------------------------------------------------
+    def _setup_prior(self):
+        from vascsim.calib.prior import CARRIED, Prior, load_prior
+
+        self.prior_info = None
+        if self.prior is None:
+            return
+        pr = self.prior if isinstance(self.prior, Prior) else load_prior(self.prior)
+        self.prior_info = pr
+        self.params = self.params.replace(**{CARRIED[nm]: float(math.exp(mu)) for nm, mu in zip(pr.names, pr.mean)})
+        if pr.mode and pr.mode != self.mode:
+            self.notes.append(f"the prior ({pr.source}) was fitted in {pr.mode} mode, this fit is in {self.mode} mode: "
+                              "the parameters mean the same physics only if both modes model it alike")
+        for k, why in pr.skipped.items():
+            self.notes.append(f"prior: {k} not carried: {why}")
+
+    def _prior_rows_layout(self):
+        """(mu (n,), L (q, n)) of the prior rows on the fitted names, L^T L = C^-1 on those carried and fitted."""
+        pr = self.prior_info
+        if pr is None:
+            return None
+        idx = [(a, self.names.index(nm)) for a, nm in enumerate(pr.names) if nm in self.names]
+        if not idx:
+            return None
+        a_, j_ = zip(*idx)
+        C = pr.cov[np.ix_(a_, a_)]
+        L = np.linalg.cholesky(np.linalg.inv(C)).T        # L^T L = C^-1
+        Lf = np.zeros((len(a_), len(self.names)))
+        Lf[:, list(j_)] = L
+        mu = np.zeros(len(self.names))
+        mu[list(j_)] = pr.mean[list(a_)]
+        return mu, Lf
+
+    def prior_sigma(self) -> float:
+        """The noise level (N) that scales the prior rows: the declared noise, else the data's estimate."""
+        if getattr(self, "_prior_sigma", None) is None:
+            from vascsim.calib.diagnostics import noise_estimate
+
+            d = self.data
+            decl = d.noise_N[np.isfinite(d.noise_N)] if getattr(d, "noise_N", None) is not None else np.zeros(0)
+            s = float(np.median(decl)) if decl.size else float(noise_estimate(self))
+            self._prior_sigma = s if math.isfinite(s) and s > 0 else 1.0
+        return self._prior_sigma
+
+    def prior_rows(self, theta) -> np.ndarray:
+        lay = self._prior_rows_layout()
+        if lay is None:
+            return np.zeros(0)
+        mu, L = lay
+        return self.prior_sigma() * (L @ (np.asarray(theta, dtype=np.float64) - mu))
+
+    def prior_jac(self) -> np.ndarray:
+        lay = self._prior_rows_layout()
+        if lay is None:
+            return np.zeros((0, len(self.names)))
+        return self.prior_sigma() * lay[1]
 
     def _detect_contact(self) -> dict:
         """Does the recording hold tip-wall contact? From a flags/contact column (bit 1 = touching), from the
@@ -165,8 +338,8 @@ class Problem:
         th = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
         P = th.shape[0]
         with np.errstate(over="ignore", invalid="ignore"):
-            rows, corrs = zip(*(self.rows_np(t) for t in th))
-        rows, corrs = np.stack(rows), np.stack(corrs)
+            rows, corrs, drifts = zip(*(self._rows3(t) for t in th))
+        rows, corrs, drifts = np.stack(rows), np.stack(corrs), np.stack(drifts)
         # a point out of range (exp overflow: a radius or a scale at infinity) is not launched: its loss is inf
         bad = ~(np.isfinite(rows).all(axis=1) & np.isfinite(corrs).all(axis=1) & (corrs > -1).all(axis=1))
         if bad.any():
@@ -177,6 +350,10 @@ class Problem:
         d = self.data
         f = self.sim.rollout(np.repeat(d.depth_m, P, 0), np.repeat(d.velocity_m_s, P, 0),
                              np.repeat(d.angle_rad, P, 0), params=rows, radius_correction=corrs).force_N
+        f = self._filter_rows(f, np.repeat(self.sample_dt, P))
+        if drifts.shape[1]:
+            # batch index j P + k: insertion j, parameter set k
+            f = f + np.einsum("jtd,kd->jkt", self._drift_basis, drifts).reshape(self.B * P, self.T)
         w = self.weight if getattr(self, "weight", None) is not None else d.mask
         err = ((f - np.repeat(d.force_N, P, 0)) ** 2 * np.repeat(w * d.mask, P, 0)).sum(axis=1)
         loss = err.reshape(self.B, P).sum(axis=0)
@@ -203,6 +380,8 @@ class Problem:
                 th.append(math.log(max(self.params.shear_coefficient, 1e-9)))
             elif n == "force_offset_N":
                 th.append(self.params.force_offset_N)
+            elif n.startswith("drift["):
+                th.append(0.0)
         return np.array(th)
 
     def _layout(self):
@@ -213,9 +392,12 @@ class Problem:
             is_log = np.zeros(n, dtype=bool)
             keep = np.ones(K)
             seg = np.zeros((N, n))            # radius parameters into their segments
+            dsel = np.zeros((len(self.drift_names), n))   # drift coefficients (after the radius block)
             for k, name in enumerate(self.names):
                 if name.startswith("radius["):
                     seg[int(name[7:-1]), k] = 1.0
+                elif name.startswith("drift["):
+                    dsel[self.drift_names.index(name), k] = 1.0
                 else:
                     col, log = SCALARS[name]
                     place[COL[col], k] = 1.0
@@ -223,14 +405,14 @@ class Problem:
                     is_log[k] = log
             is_radius = seg.sum(axis=0) > 0
             r0 = seg.T @ self.R0 + ~is_radius  # R0 of each radius parameter (1 elsewhere, unused)
-            self._lay = (place, is_log, keep, seg, is_radius, r0)
+            self._lay = (place, is_log, keep, seg, is_radius, r0, dsel)
         return self._lay
 
     def rows(self, theta, xp=np):
-        """theta -> concatenated (packed parameter row (K,), radius correction row (N,)), written once with
-        array operations only (exp, where, matmul), so that numpy, torch and jax evaluate and differentiate
-        the same code: ``xp`` is the array namespace."""
-        place, is_log, keep, seg, is_radius, r0 = (xp.asarray(x) for x in self._layout())
+        """theta -> concatenated (packed parameter row (K,), radius correction row (N,), drift coefficients
+        (D,): only with a drift model), written once with array operations only (exp, where, matmul), so that
+        numpy, torch and jax evaluate and differentiate the same code: ``xp`` is the array namespace."""
+        place, is_log, keep, seg, is_radius, r0, dsel = (xp.asarray(x) for x in self._layout())
         base = xp.asarray(self.base_row)
         e = xp.exp(theta)
         scalars = xp.where(is_log, e, theta)
@@ -238,21 +420,28 @@ class Problem:
         row = base * keep + place @ scalars
         rel = (self.a + (r0 - self.a) * e) / r0 - 1.0
         corr = seg @ xp.where(is_radius, rel, 0.0 * theta)
+        if self.drift_names:
+            return xp.concatenate([row, corr, dsel @ theta])
         return xp.concatenate([row, corr])
 
     def rows_jacobian(self, theta) -> np.ndarray:
         """d rows(theta) / d theta, (K + N, n), in closed form (the map is elementwise exp and placement)."""
-        place, is_log, keep, seg, is_radius, r0 = self._layout()
+        place, is_log, keep, seg, is_radius, r0, dsel = self._layout()
         th = np.asarray(theta, dtype=np.float64)
         e = np.exp(th)
         ds = np.where(is_log, e, 1.0) * ~is_radius
         dr = np.where(is_radius, (r0 - self.a) * e / r0, 0.0)
-        return np.concatenate([place * ds[None, :], seg * dr[None, :]], axis=0)
+        return np.concatenate([place * ds[None, :], seg * dr[None, :], dsel], axis=0)
 
     def rows_np(self, theta) -> tuple[np.ndarray, np.ndarray]:
-        """theta -> (packed parameter row (K,), radius correction row (N,))."""
+        """theta -> (packed parameter row (K,), radius correction row (N,)) (the drift: ``_rows3``)."""
+        row, corr, _ = self._rows3(theta)
+        return row, corr
+
+    def _rows3(self, theta):
         x = self.rows(np.asarray(theta, dtype=np.float64))
-        return x[:len(PARAM_COLUMNS)], x[len(PARAM_COLUMNS):]
+        K, N = len(PARAM_COLUMNS), self.vessel.segment_count
+        return x[:K], x[K:K + N], x[K + N:]
 
     def physical(self, theta) -> dict[str, float]:
         """Fitted values in SI units, by name."""
@@ -262,6 +451,8 @@ class Problem:
             if name.startswith("radius["):
                 i = int(name[7:-1])
                 out[f"radius_m[{i}]"] = self.R0[i] * (1 + corr[i])
+            elif name.startswith("drift["):
+                out["drift_N" + name[5:]] = float(np.asarray(theta)[self.names.index(name)])
             else:
                 col = SCALARS[name][0]
                 out[col] = row[COL[col]]
@@ -269,17 +460,24 @@ class Problem:
 
     # ---- the Warp force function -----------------------------------------------------------------
     def forces_np(self, rows: np.ndarray, corr: np.ndarray) -> np.ndarray:
-        """Forces (B, T) for P parameter rows; P == B*T gives one row per step."""
+        """Forces (B, T) as the sensor records them (filtered, plus the drift where ``corr`` carries its
+        coefficients after the N radius corrections) for P parameter rows; P == B*T gives one row per step."""
         d, v, a = self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad
+        corr, drift = self._split_drift(np.asarray(corr))
         per_step = rows.shape[0] == self.B * self.T and self.B * self.T > 1
-        if per_step and _all_equal(rows, corr):
+        if per_step and _all_equal(rows, corr) and (drift is None or np.all(drift == drift[:1])):
             rows, corr, per_step = rows[:1], corr[:1], False  # one set copied per step: one row does
+            drift = None if drift is None else drift[:1]
         if per_step:
             tape, pw, cw, out = self.sim.tape_rollout(d, v, a, params=rows, radius_correction=corr,
                                                       param_per_step=True)
-            return out["force_N"].numpy()
-        f = self.sim.rollout(d, v, a, params=rows, radius_correction=corr)
-        return f.force_N
+            f = self._filter_rows(out["force_N"].numpy(), self.sample_dt)
+            if drift is not None:
+                f = f + np.einsum("btd,btd->bt", self._drift_basis, drift.reshape(self.B, self.T, -1))
+            return f
+        f = self._filter_rows(self.sim.rollout(d, v, a, params=rows, radius_correction=corr).force_N,
+                              self.sample_dt)
+        return self._add_drift(f, None if drift is None else drift[0])
 
     def step_jacobian_np(self, theta) -> np.ndarray:
         """Exact Jacobian d F_s / d theta (B*T, n) of every step at one parameter vector: the kernels' two small
@@ -289,10 +487,27 @@ class Problem:
             self._geometry = self.sim.step_geometry(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad)
         jp, jc = self.sim.step_jacobian(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad, row, corr,
                                         geometry=self._geometry)
-        return np.concatenate([jp, jc], axis=1) @ self.rows_jacobian(theta)
+        M = self.rows_jacobian(theta)
+        KN = jp.shape[1] + jc.shape[1]
+        J = np.concatenate([jp, jc], axis=1) @ M[:KN]
+        J = self.sensor_filter(J)          # the sensor's lag and averaging act on each column like on the force
+        if self.drift_names:
+            J = J + self._drift_basis.reshape(self.B * self.T, -1) @ M[KN:]
+        return J
 
     def vjp_np(self, rows: np.ndarray, corr: np.ndarray, g: np.ndarray):
         """(d<g, F>/d rows, d<g, F>/d corr) through the Warp tape; rows may be one per step."""
+        corr, drift = self._split_drift(np.asarray(corr))
+        g = np.asarray(g, dtype=np.float64)
+        if drift is not None:
+            gd = self._drift_basis * g.reshape(self.B, self.T, 1)
+            gd = gd.reshape(self.B * self.T, -1) if rows.shape[0] == self.B * self.T else gd.sum(axis=(0, 1))[None]
+        if self.sensor.filters:      # d<g, L F>/dF = L^T g
+            g = self._filter_rows(g.reshape(self.B, self.T), self.sample_dt, adjoint=True)
+        gr, gc = self._vjp_kernels(rows, corr, g)
+        return (gr, gc) if drift is None else (gr, np.concatenate([gc, gd], axis=1))
+
+    def _vjp_kernels(self, rows, corr, g):
         per_step = rows.shape[0] == self.B * self.T
         if per_step and _all_equal(rows, corr):
             # every step has the same copy (the Jacobian's case): exact per-step rows from the two small
@@ -311,14 +526,21 @@ class Problem:
         return pw.grad.numpy().copy(), cw.grad.numpy().copy()
 
     def smooth_rows(self, theta) -> np.ndarray:
-        """Smoothness penalty residuals sqrt(lambda) (theta_{i+1} - theta_i) between adjacent fitted segments."""
+        """Extra residual rows after the data's: the smoothness penalty sqrt(lambda) (theta_{i+1} - theta_i)
+        between adjacent fitted segments, then the prior rows (``prior_rows``)."""
+        return np.concatenate([self._smooth_rows(theta), self.prior_rows(theta)])
+
+    def smooth_jac(self) -> np.ndarray:
+        return np.concatenate([self._smooth_jac(), self.prior_jac()], axis=0)
+
+    def _smooth_rows(self, theta) -> np.ndarray:
         if self.smoothness <= 0 or len(self.radius_index) < 2:
             return np.zeros(0)
         k0 = self.names.index(f"radius[{self.radius_index[0]}]")
         r = theta[k0:k0 + len(self.radius_index)]
         return math.sqrt(self.smoothness) * np.diff(r)
 
-    def smooth_jac(self) -> np.ndarray:
+    def _smooth_jac(self) -> np.ndarray:
         m = len(self.radius_index)
         if self.smoothness <= 0 or m < 2:
             return np.zeros((0, len(self.names)))
