@@ -117,7 +117,7 @@ class Calibration:
 
 def calibrate(vessel, sessions, params=None, *, fit="auto", fix=(), mode="paper", backend="torch", method="lm",
               starts=8, smoothness=0.0, robust="auto", radius_accuracy=0.05, shear_uncertainty=0.0,
-              max_evaluations=200, device="cpu", progress=False) -> Calibration:
+              max_evaluations=200, device="cpu", progress=False, prior=None, sensor=None) -> Calibration:
     """Fit viscosity and per-segment radius corrections (and the sensor offset, contact and more) to recorded
     forces in one call, with the same defaults as `vascsim calibrate` (docs/calibration.md).
 
@@ -125,7 +125,10 @@ def calibrate(vessel, sessions, params=None, *, fit="auto", fix=(), mode="paper"
     ``params``: starting and fixed values (Params, dict, params.json or None); ``fit`` / ``fix``: parameter groups
     (comma string or sequence; "auto": viscosity, radii, offset, plus contact stiffness and friction when the data
     hold contact); ``robust``: "auto" | "huber" | "off"; ``radius_accuracy``: the mesh's relative radius accuracy
-    (1 sd); ``shear_uncertainty``: relative 1-sd uncertainty of the shear coefficient carried into the intervals.
+    (1 sd); ``shear_uncertainty``: relative 1-sd uncertainty of the shear coefficient carried into the intervals;
+    ``prior``: an earlier fit (model.json path, dict, CalibratedModel or Calibration) whose identified viscosity,
+    shear coefficient, contact stiffness and friction become Gaussian priors; ``sensor``: {"lag_s", "window_s",
+    "drift_order"} of the force sensor (default: the sessions' metadata, else estimated where the data call for it).
     Returns a :class:`Calibration`. A fit that did not converge is returned with ``converged`` False (check it);
     a fit that cannot proceed raises ``vascsim.calib.fit.FitError`` with the reason.
     """
@@ -135,8 +138,10 @@ def calibrate(vessel, sessions, params=None, *, fit="auto", fix=(), mode="paper"
     from vascsim.calib.report import calibrated_model
 
     data = sessions if isinstance(sessions, Dataset) else load_sessions(sessions)
+    if isinstance(prior, Calibration):
+        prior = prior.model
     pb = Problem(_vessel(vessel), _params(params), data, mode=mode, fit=parse_groups(fit), fix=parse_groups(fix),
-                 smoothness=smoothness, device=device)
+                 smoothness=smoothness, device=device, prior=prior, sensor=sensor)
     res = _fit(pb, backend=backend, method=method, starts=starts, max_iterations=max_evaluations, progress=progress,
                shear_uncertainty=shear_uncertainty, robust=robust, radius_accuracy=radius_accuracy)
     return Calibration(pb, res, calibrated_model(pb, res))

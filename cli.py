@@ -277,8 +277,10 @@ def cmd_calibrate(a):
     data = load_sessions(files)
     for w in data.warnings:
         _say(f"note: {w}")
+    sensor = {k: v for k, v in (("lag_s", a.sensor_lag_s), ("window_s", a.sensor_window_s),
+                                ("drift_order", a.drift_order)) if v is not None}
     pb = Problem(vessel, params, data, mode=a.mode, fit=parse_groups(a.fit), fix=parse_groups(a.fix),
-                 smoothness=a.smoothness, device=a.device)
+                 smoothness=a.smoothness, device=a.device, sensor=sensor, prior=a.prior)
     for note in pb.notes:
         _say(f"note: {note}")
     _say(f"calibrating {', '.join(pb.fit)} on {data.sample_count} samples from {len(files)} files "
@@ -308,7 +310,8 @@ def cmd_calibrate(a):
             _say(f"{key} {st['estimate']:.5g}, 95% interval {st['ci95'][0]:.5g} .. {st['ci95'][1]:.5g} "
                  f"({st.get('interval', 'laplace')})")
         else:
-            _say(f"{key} {st['estimate']:.5g}: not identifiable: {st.get('reason', '')}")
+            _say(f"{key} {st['estimate']:.5g}: HELD AT THE PRIOR (not fitted; not identifiable: "
+                 f"{st.get('reason', '')})")
     nrad = sum(1 for k in res.estimates if k.startswith("radius_m["))
     held_r = [k for k, st in res.estimates.items() if k.startswith("radius_m[") and not st["identifiable"]]
     if nrad:
@@ -545,6 +548,18 @@ def build_parser() -> argparse.ArgumentParser:
                     help="residual evaluations of each local polish (default 200)")
     ca.add_argument("--smoothness", type=float, default=0.0, help="weight of the radius smoothness penalty")
     ca.add_argument("--device", default="cpu", help="Warp device of the force kernels: cpu or cuda (same estimates)")
+    ca.add_argument("--prior", help="an earlier fit's model.json: the viscosity, shear coefficient, contact stiffness "
+                                    "and friction it identified become Gaussian priors (estimates and covariance), "
+                                    "e.g. viscosity from contact-free phantom sessions")
+    ca.add_argument("--sensor-lag-s", type=float, default=None,
+                    help="the force sensor's first-order lag (s; default: the sessions' sensor_lag_s, else none, or "
+                         "estimated when the residuals call for it)")
+    ca.add_argument("--sensor-window-s", type=float, default=None,
+                    help="each sample is the mean of the last this many s (an integrating ADC; default: the sessions' "
+                         "sensor_window_s, else none, or estimated)")
+    ca.add_argument("--drift-order", type=int, default=None,
+                    help="per-session polynomial order of the sensor offset drift (default: 0, raised when an "
+                         "information criterion says the data call for it)")
     ca.add_argument("--out", required=True, help="model.json to write")
     ca.add_argument("--report", help="folder for report.md, report.json and plots")
     ca.set_defaults(func=cmd_calibrate)

@@ -52,6 +52,56 @@ def depth_bins(problem) -> np.ndarray:
     return (np.maximum(seg, 0) * 4 + q) * 2 + sgn
 
 
+# the local refit: a depth bin is "off" when its mean residual is beyond LOCAL_Z standard errors (of the residual
+# sd outside the off bins); the structure is local when 2 or more, and at most BIN_MINORITY, of the bins are off
+# and the other bins' chi^2 is what the noise gives (p above LOCAL_REST_P): least squares' residuals are within
+# the noise model everywhere else, and there its estimates stand
+LOCAL_Z = 5.0
+LOCAL_REST_P = 1e-4
+
+
+def local_structure(problem, r, keep=None) -> dict | None:
+    """Force the model does not produce, localised in depth: {"drop": (samples,) bool of the off bins' samples,
+    "bins", "why"} or None when the residuals are within the noise model (white, any tail shape: only the bins'
+    means are tested) or the structure is everywhere (a model-scale or sensor misfit, which leaving data out does
+    not fix). ``keep``: samples still in the fit (the others are not tested again)."""
+    r = np.asarray(r, dtype=np.float64)
+    keep = np.ones(r.size, dtype=bool) if keep is None else np.asarray(keep, dtype=bool)
+    key = depth_bins(problem)
+    nbin = int(key.max()) + 1 if key.size else 0
+    cnt = np.bincount(key[keep], minlength=nbin)
+    use = cnt >= 10
+    if use.sum() < 5:
+        return None
+    off = np.zeros(nbin, dtype=bool)
+    rc = r - np.median(r[keep])
+    for _ in range(4):
+        sel = keep & ~off[key]
+        s = float(np.sqrt(np.mean(rc[sel] ** 2))) if sel.any() else 0.0
+        if not s > 0:
+            return None
+        zb = np.bincount(key[keep], weights=rc[keep], minlength=nbin) / (s * np.sqrt(np.maximum(cnt, 1)))
+        new = use & (np.abs(zb) > LOCAL_Z)
+        if np.array_equal(new, off):
+            break
+        off = new
+    nb, nbad = int(use.sum()), int(off.sum())
+    if nbad < 2 or nbad > BIN_MINORITY * nb:
+        return None
+    rest = use & ~off
+    chi = float(zb[rest] @ zb[rest])
+    p_rest = float(stats.chi2.sf(chi, max(1, int(rest.sum()))))
+    if p_rest < LOCAL_REST_P:
+        return None
+    segs = sorted({int(k) // 8 for k in np.flatnonzero(off)})
+    return {"drop": off[key] & keep, "bins": [int(k) for k in np.flatnonzero(off)], "segments": segs,
+            "rest_p_value": p_rest,
+            "why": (f"{nbad} of {nb} depth bins (quarter segment x direction; segments "
+                    f"{', '.join(map(str, segs))}) have a mean residual beyond {LOCAL_Z:g} standard errors while the "
+                    f"other bins are within the noise (chi^2 p = {p_rest:.2g}): force the model does not produce, "
+                    "localised in depth; those bins are left out")}
+
+
 def lag1_autocorrelation(r: np.ndarray) -> float | None:
     """Lag-1 autocorrelation of the residuals; None where it does not exist (fewer than 4, or constant)."""
     r = np.asarray(r)
@@ -218,6 +268,30 @@ def diagnose(problem, res, J) -> dict:
             flags.append(f"adding the {name} would explain the residuals (score test z = {z:.1f})")
             causes.insert(0, SCORE_CAUSES[name])
             break
+    # 7c. the other --mode: the residuals along (its force - this mode's force) at the fit, after the kept
+    # parameters re-adjust; named when a coefficient near 1 explains most of the misfit
+    mt = _mode_test(problem, res, J)
+    out["other_mode_test"] = mt
+    excess = (out.get("chi2_per_dof", 1.0) - 1.0) * res.dof
+    if mt and abs(mt["z"]) > Z_FLAG and 0.3 < mt["coefficient"] < 3.0 and mt["z"] ** 2 > 0.5 * excess and flags:
+        causes.insert(0, f"wrong --mode: the residuals are {mt['coefficient']:.2f} times the difference between the "
+                         f"{mt['mode']}-mode and the {problem.mode}-mode force (score z = {mt['z']:.1f}; it explains "
+                         f"{min(1.0, mt['z'] ** 2 / max(excess, 1e-300)):.0%} of the excess chi^2): fit with --mode "
+                         f"{mt['mode']}")
+    # 7d. the noise's shape: heavy tails (kurtosis) and quantisation (a lattice of values), which least squares
+    # handles (its estimates stand; no refit), named so that the flags above are not misread
+    ns = noise_shape(problem, r)
+    out["noise_shape"] = ns
+    if ns.get("beyond_2sd_z", 0) > Z_FLAG and ns["beyond_2sd_fraction"] > 1.5 * ns["beyond_2sd_gaussian"]:
+        causes.append(f"heavy-tailed noise: {ns['beyond_2sd_fraction']:.1%} of the residuals lie beyond 2 robust sd "
+                      f"(Gaussian: {ns['beyond_2sd_gaussian']:.1%}; z = {ns['beyond_2sd_z']:.1f}; excess kurtosis "
+                      f"{ns.get('excess_kurtosis', math.nan):.3g}) throughout, not in a few places: the noise's shape, "
+                      "not force the model lacks; least squares' estimates and intervals stand (the noise has a "
+                      "finite variance)")
+    if ns.get("quantum_N") and sigma > 0 and ns["quantum_N"] > 0.1 * sigma:
+        causes.append(f"quantisation: force_N takes values on a lattice of {ns['quantum_N']:.3g} N "
+                      f"({ns['quantum_N'] / sigma:.2f} noise sd): it adds q^2/12 to the noise variance; the estimates "
+                      "stand")
     # 8. force scale: recorded against the nominal model's (a rendered force with a haptic gain?)
     nom = problem.nominal_force[m]
     meas = d.force_N[m]
@@ -249,6 +323,76 @@ def diagnose(problem, res, J) -> dict:
     out["likely_causes"] = causes
     out["misfit"] = bool(flags)
     return out
+
+
+def noise_shape(problem, r) -> dict:
+    """Excess kurtosis of the residuals (with its z under Gaussian noise) and the lattice step of the recorded
+    force, if its values lie on one (quantisation)."""
+    r = np.asarray(r, dtype=np.float64)
+    out = {}
+    if r.size > 30:
+        rc = r - r.mean()
+        v = float(np.mean(rc ** 2))
+        if v > 0:
+            k = float(np.mean(rc ** 4) / v ** 2 - 3.0)
+            out["excess_kurtosis"] = k
+            out["excess_kurtosis_z"] = k / math.sqrt(24.0 / r.size)
+        # a broad tail (t-like noise) moves the fraction beyond 2 robust sd; a few outliers do not
+        sr = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        if sr > 0:
+            g = float(2 * stats.norm.sf(2.0))
+            f2 = float(np.mean(np.abs(r - np.median(r)) > 2 * sr))
+            out.update(beyond_2sd_fraction=f2, beyond_2sd_gaussian=g,
+                       beyond_2sd_z=(f2 - g) / math.sqrt(g * (1 - g) / r.size))
+    q = lattice_step(problem.measured)
+    if q:
+        out["quantum_N"] = q
+    return out
+
+
+def lattice_step(x) -> float | None:
+    """The step q of a lattice the values x lie on (|x / q - round(x / q)| < 1e-3 for 99.5%), or None."""
+    x = np.asarray(x, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    if x.size < 50:
+        return None
+    u = np.unique(x)
+    if u.size < 3 or u.size > 0.5 * x.size:
+        return None
+    dif = np.diff(u)
+    q = float(np.min(dif[dif > 1e-12 * max(float(np.max(np.abs(u))), 1e-300)]))
+    frac = x / q - np.round(x / q)
+    return q if np.mean(np.abs(frac) < 1e-3) > 0.995 else None
+
+
+def _mode_test(problem, res, J) -> dict | None:
+    """Score of the residuals along the other mode's force minus this mode's at the fit (the kept parameters'
+    columns projected out): z, the coefficient that explains them (1: the other mode exactly)."""
+    from vascsim.kernels.simulator import Simulator
+
+    other = "physical" if problem.mode == "paper" else "paper"
+    r = np.asarray(res.residuals)
+    kept = [j for j in range(len(res.names)) if res.names[j] not in res.held]
+    s = res.residual_std_N
+    if not kept or r.size == 0 or not s > 0:
+        return None
+    try:
+        row, corr = problem.rows_np(res.theta)
+        d = problem.data
+        sim = Simulator(problem.vessel, problem.params, other, device=problem.device, dtype=np.float64)
+        fo = sim.rollout(d.depth_m, d.velocity_m_s, d.angle_rad, params=row[None, :],
+                         radius_correction=corr[None, :]).force_N
+        ft = problem.sim.rollout(d.depth_m, d.velocity_m_s, d.angle_rad, params=row[None, :],
+                                 radius_correction=corr[None, :]).force_N
+    except Exception:       # the other mode cannot run these parameters: no test
+        return None
+    c = problem.sensor_filter(fo - ft)[d.mask] if hasattr(problem, "sensor_filter") else (fo - ft)[d.mask]
+    Q, _ = np.linalg.qr(J[:r.size][:, kept])
+    cp = c - Q @ (Q.T @ c)
+    nc = float(cp @ cp)
+    if not nc > 0:
+        return None
+    return {"mode": other, "z": float(cp @ r) / (s * math.sqrt(nc)), "coefficient": -float(cp @ r) / nc}
 
 
 def robust_summary(problem, w, c, sigma, rounds) -> dict:

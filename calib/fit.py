@@ -54,6 +54,17 @@ IRLS_ROUNDS = 6       # reweighting rounds at most (each a warm-started LM polis
 IRLS_TOL = 0.02       # a weight "changed" when it moved by more than this
 IRLS_SETTLED = 0.005  # stop reweighting when at most this fraction of the weights changed
 ROBUST_MODES = ("auto", "huber", "off")
+SENSOR_ROUNDS = 4     # refits for the sensor's drift order and delay at most
+LOCAL_ROUNDS = 3      # local refits at most (each may leave out more depth bins)
+# a per-session drift order is added when its chi^2 gain exceeds this many times ln(samples) per coefficient
+# (the Bayesian information criterion's penalty)
+DRIFT_BIC = 1.0
+# a delay of the recorded force against the model (lag, sample averaging) is estimated when the residuals'
+# score along the model force's time derivative exceeds this many standard errors
+DELAY_Z = 5.0
+# an estimated delay at most this fraction of the sample interval is sample averaging (an integrating ADC
+# averages over at most its own sample period: delay = window / 2); a longer one a first-order lag
+ADC_DELAY_FRACTION = 0.6
 
 
 class FitError(RuntimeError):
@@ -129,31 +140,65 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
     if not huber_c > 0:
         raise InputError(f"the Huber threshold must be positive, got {huber_c!r}", field="--robust")
     problem._nuisance = {"shear_coefficient": float(shear_uncertainty)} if shear_uncertainty > 0 else {}
+    pr = getattr(problem, "prior_info", None)
+    if pr is not None and "log_shear_coefficient" in pr.names and "log_shear_coefficient" not in problem.names:
+        # a shear coefficient an earlier fit identified, not fitted here: its uncertainty is carried
+        problem._nuisance["shear_coefficient"] = max(problem._nuisance.get("shear_coefficient", 0.0),
+                                                     pr.sd("log_shear_coefficient"))
+    if backend == "jax" and not getattr(problem, "sensor_is_identity", True):
+        backend = "torch"   # jax's Jacobian copies the parameters per sample: wrong through a filter over samples
+        problem.notes.append("the sensor model filters over samples: the torch backend is used (jax's per-sample "
+                             "Jacobian assumes each sample depends on its own step only)")
     try:
         if robust == "huber":
             res = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, huber_c)
             res.diagnostics["robust"]["why"] = "requested (--robust huber)"
-            return res
+            return _finish(problem, res, [])
         res = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, None)
-        why = res.diagnostics.get("spikes")
-        if robust == "auto" and why:
+        # ---- the sensor: drift order and a delay (lag / sample averaging) the residuals call for ----------
+        found = []
+        for _round in range(SENSOR_ROUNDS):
+            change = _sensor_checks(problem, res)
+            if not change:
+                break
+            found.append(change)
+            t_prev = res.seconds
+            problem.set_sensor(**change["set"], source="estimated from the data")
+            res = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, None)
+            res.seconds += t_prev
+        # ---- robust refit: only where the residuals show structure localised in depth, and only there ----
+        loc = None
+        if robust == "auto":
+            from vascsim.calib.diagnostics import local_structure
+
+            loc = local_structure(problem, res.residuals)
+        if loc is not None:
             plain = {"loss_N2": res.loss, "converged": res.converged,
                      "estimates": {k: st["estimate"] for k, st in res.estimates.items()}}
             t_plain = res.seconds
+            drop = loc["drop"]
+            rres = None
             try:
-                rres = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, huber_c)
+                for _k in range(LOCAL_ROUNDS):
+                    rres = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, None,
+                                      drop=drop)
+                    more = local_structure(problem, rres.residuals, keep=~drop)
+                    if more is None or not (more["drop"] & ~drop).any():
+                        break
+                    drop = drop | more["drop"]
             except FitError as e:   # keep the least-squares fit, and say why
                 problem.weight = problem.data.mask.astype(np.float64)
                 res.diagnostics["robust"] = {"method": "off", "down_weighted": 0,
-                                             "why": f"auto: {why}; the robust refit failed ({e}): least squares kept"}
-                return res
+                                             "why": f"auto: {loc['why']}; the local refit failed ({e}): least "
+                                                    "squares kept"}
+                return _finish(problem, res, found)
             res = rres
-            res.diagnostics["robust"].update(why=f"auto: {why}", least_squares_fit=plain)
+            res.diagnostics["robust"].update(why=f"auto: {loc['why']}", least_squares_fit=plain)
             res.seconds += t_plain
         else:
-            res.diagnostics["robust"] = {"method": "off" if robust == "off" else "off (auto: no force spikes beyond "
-                                         "the noise's tail)", "down_weighted": 0}
-        return res
+            res.diagnostics["robust"] = {"method": "off" if robust == "off" else "off (auto: the residuals show no "
+                                         "structure localised in depth beyond the noise)", "down_weighted": 0}
+        return _finish(problem, res, found)
     except FitError as e:
         r = getattr(problem, "force_scale_ratio", 1.0)
         if r > 10 or r < 0.1:
@@ -174,10 +219,13 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
                        "(--fit, --fix)") from None
 
 
-def _calibrate(problem, backend, method, starts, seed, max_iterations, progress, huber_c=None):
-    """One fit; ``huber_c`` not None: the Huber M-estimate (IRLS with weights min(1, c sigma / |r|))."""
+def _calibrate(problem, backend, method, starts, seed, max_iterations, progress, huber_c=None, drop=None):
+    """One fit; ``huber_c`` not None: the Huber M-estimate (IRLS with weights min(1, c sigma / |r|));
+    ``drop`` (samples,) bool: least squares without those samples (the local refit)."""
     t0 = time.perf_counter()
     robust = huber_c is not None
+    local = drop is not None and not robust
+    weighted = robust or local
     problem.weight = problem.data.mask.astype(np.float64)   # batch_losses' per-sample weights
     if method not in ("lm", "adam"):
         raise InputError(f"unknown method {method!r}; choose lm or adam", field="--method")
@@ -203,6 +251,9 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
 
     m = problem.data.sample_count
     sw = np.ones(m)       # sqrt of the robust weights of the data rows (the smoothness rows keep weight 1)
+    if local:
+        sw[np.asarray(drop, dtype=bool)] = 0.0
+        problem.weight[problem.data.mask] = sw ** 2
 
     def raw_res(th):
         key = th.tobytes()
@@ -222,7 +273,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
 
     def full_res(th):
         r = raw_res(th)
-        if not robust:
+        if not weighted:
             return r
         r = r.copy()
         r[:m] *= sw
@@ -230,7 +281,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
 
     def full_jac(th):
         J = raw_jac(th)
-        if not robust:
+        if not weighted:
             return J
         J = J.copy()
         J[:m] *= sw[:, None]
@@ -258,6 +309,8 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         """Residual variance: least squares s^2 = sum r^2 / (m - p); robust: the inliers' (weight 1) mean square
         over the dof, divided by the Gaussian truncation factor tau(c) (a consistent noise variance) unless
         ``truncated`` (the sandwich's B wants the inliers' own mean square)."""
+        if local:
+            return float(r_w[:m] @ r_w[:m]) / max(1, int(np.count_nonzero(sw > 0)) - p)
         if not robust:
             return float(r_w[:m] @ r_w[:m]) / max(1, m - p)
         inl = sw >= 1.0
@@ -309,8 +362,23 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
     held: list[str] = []
     free = np.ones(n, dtype=bool)
     J0 = full_jac(x0)
-    cn0 = np.linalg.norm(J0[:m], axis=0)
+    cn0 = _information_norm(problem, J0, m)
+    if local:   # a radius whose segment's samples the local refit mostly left out has no data left to fit it
+        from vascsim.calib.diagnostics import depth_bins
+
+        seg_s = depth_bins(problem) // 8
+        gone = np.bincount(seg_s, weights=(sw == 0).astype(float)) / np.maximum(np.bincount(seg_s), 1)
+        for j, name in enumerate(problem.names):
+            i_seg = int(name[7:-1]) if name.startswith("radius[") else -1
+            if 0 <= i_seg < gone.size and gone[i_seg] > ROBUST_SEGMENT_LOW:
+                free[j] = False
+                not_id[name] = (f"the local refit left out {gone[i_seg]:.0%} of its segment's samples (force the "
+                                "model does not produce there, beyond the noise): what is left does not fix the "
+                                "radius; held at the nominal radius")
+                held.append(name)
     for j, name in enumerate(problem.names):
+        if not free[j]:
+            continue
         rel_c = _rel_se(problem, name, x0[j], sig / cn0[j] if cn0[j] > 0 else math.inf)
         if not rel_c <= _limit(name, problem):
             free[j] = False
@@ -402,7 +470,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         nonlinear = True
         weak = _edge_pinned(problem, theta, prior, free & ~_mask(n, exempt))
         if not weak:
-            weak = _weak_parameters(problem, theta, r, J, free, m, s2=s2_of(r, int(free.sum())) if robust else None)
+            weak = _weak_parameters(problem, theta, r, J, free, m, s2=s2_of(r, int(free.sum())) if weighted else None)
             nonlinear = False
         if not weak and CHECK_PROFILE:
             weak = _open_intervals(problem, theta, r, J, free, m, exempt)
@@ -528,7 +596,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         for j in kept:
             name = problem.names[j]
             lo, hi = intervals[j]
-            if name == "force_offset_N" or _pass == 2:
+            if name == "force_offset_N" or name.startswith("drift[") or _pass == 2:
                 continue
             plo, phi = _to_phys(problem, name, lo), _to_phys(problem, name, hi)
             rel = math.log(phi / plo) / (2 * Z95) if plo > 0 and math.isfinite(phi) else math.inf
@@ -565,6 +633,13 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         sd = _phys_se(problem, name, val, theta[j], se[j])
         estimates[key] = {"estimate": val, "std_error": float(sd), "ci95": [float(ci[0]), float(ci[1])],
                           "identifiable": True, "interval": how[j]}
+    pr = getattr(problem, "prior_info", None)
+    for j, name in enumerate(problem.names):
+        if pr is not None and name in pr.names:
+            st = estimates[keys[j]]
+            st["prior"] = pr.physical()[keys[j]]
+            if st["identifiable"]:
+                st["interval"] = st["interval"] + ", with the prior from " + pr.source
     if not converged:
         hint = (f"the local fit stopped after {nit} evaluations ({msg}): raise the limit "
                 f"(max_iterations, now {max_iterations}), use more starts (--starts), or fit fewer parameters "
@@ -579,17 +654,198 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         condition_number=cond, eigenvalues=eig, weakest_direction=wk, residuals=r[:m], starts=starts,
         trace=trace, start_spread=spread, interval_method={keys[j]: how[j] for j in kept},
         prior={keys[j]: phys_prior[keys[j]] for j in range(n)}, held=held, hint=hint, covariance_data=cov_data)
-    if robust:
+    if weighted:
         r_raw = raw_res(theta)
         res.residuals = r_raw[:m]
         res.weights = sw ** 2
     from vascsim.calib.diagnostics import diagnose, robust_summary
 
+    for nm in getattr(problem, "sensor_names", []):     # the fitted lag / window: the sensor's values now
+        setattr(problem.sensor, nm[11:], float(math.exp(theta[problem.names.index(nm)])))
     res.diagnostics = diagnose(problem, res, J)
     res.diagnostics["radius_accuracy"] = getattr(problem, "radius_accuracy", RADIUS_REL_SE_MAX)
     if robust:
         res.diagnostics["robust"] = robust_summary(problem, res.weights, huber_c, sig, irls_total[0])
+    elif local:
+        res.diagnostics["robust"] = robust_summary(problem, res.weights, math.inf, sig, 0)
+        res.diagnostics["robust"].update(method="local", threshold_sd=None, threshold_N=None,
+                                         covariance="least squares on the samples kept",
+                                         left_out=int(np.count_nonzero(sw == 0)))
     res.seconds = time.perf_counter() - t0
+    return res
+
+
+def _information_norm(problem, J, m) -> np.ndarray:
+    """(n,) column norms of the data rows of J together with the prior rows (an earlier fit's information)."""
+    cn = np.linalg.norm(J[:m], axis=0) ** 2
+    pj = problem.prior_jac() if hasattr(problem, "prior_jac") else np.zeros((0, J.shape[1]))
+    if pj.shape[0]:
+        cn = cn + np.linalg.norm(pj, axis=0) ** 2
+    return np.sqrt(cn)
+
+
+def _model_force_derivative(problem, model_force) -> np.ndarray:
+    """(samples,) time derivative (N/s) of the model force (mask order), per insertion."""
+    d = problem.data
+    F = np.zeros(d.mask.shape)
+    F[d.mask] = model_force
+    out = np.zeros_like(F)
+    for b in range(F.shape[0]):
+        n = int(d.mask[b].sum())
+        if n > 2:
+            out[b, :n] = np.gradient(F[b, :n], d.time_s[b, :n])
+    return out[d.mask]
+
+
+def _unfiltered_model(problem, theta):
+    """(model force (B, T) before the sensor, drift coefficients or None) at theta."""
+    row, corr, drift = problem._rows3(theta)
+    d = problem.data
+    f = problem.sim.rollout(d.depth_m, d.velocity_m_s, d.angle_rad, params=row[None, :],
+                            radius_correction=corr[None, :]).force_N
+    return f, (drift if drift.size else None)
+
+
+def _sensor_checks(problem, res) -> dict | None:
+    """What the least-squares residuals say about the sensor, from score tests against the kept parameters'
+    Jacobian: a higher drift order (per-session Legendre term, Bayesian information criterion) or a delay
+    (residuals along the model force's time derivative: a lag tau or averaging window W delays it by tau + W/2).
+    Returns {"set": {sensor changes}, "why": text, ...} or None."""
+    from vascsim.calib import sensor as _sensor
+    from vascsim.calib.backends import make_backend
+
+    sen = getattr(problem, "sensor", None)
+    if sen is None or res.residuals is None:
+        return None
+    r = np.asarray(res.residuals)
+    m = r.size
+    s = float(res.residual_std_N)
+    if not (m > 20 and s > 0):
+        return None
+    kept = [j for j, nm in enumerate(res.names) if nm not in res.held]
+    J = make_backend("torch", problem).jacobian(res.theta)[:m]
+    Q, _ = np.linalg.qr(J[:, kept]) if kept else (np.zeros((m, 0)), None)
+
+    def project(C):
+        return C - Q @ (Q.T @ C)
+
+    # 1. a delay: the model changes by c d(delay), c = d(recorded model force)/d(delay) (-F'(t) at no delay)
+    lag_fixed = "lag_s" in sen.source and not str(sen.source["lag_s"]).startswith("estimated")
+    win_fixed = "window_s" in sen.source and not str(sen.source["window_s"]).startswith("estimated")
+    est_lag = est_win = bool(sen.fitted)   # a fitted lag / window: the fit itself moves the delay
+    raw, drift = _unfiltered_model(problem, res.theta)
+    meas = problem.measured
+
+    def recorded(lag, win):
+        f = problem._filter_rows_with(raw, lag, win)
+        return problem._add_drift(f, drift)[problem.data.mask]
+
+    base = recorded(sen.lag_s, sen.window_s)
+    if est_win and not est_lag:
+        eps = max(1e-5, 0.01 * sen.window_s)
+        c = (recorded(sen.lag_s, sen.window_s + 2 * eps) - recorded(sen.lag_s, max(0.0, sen.window_s - 2 * eps))) / (
+            2 * eps if sen.window_s > 2 * eps else eps + sen.window_s / 2)
+    elif sen.lag_s > 0:
+        eps = max(1e-5, 0.01 * sen.lag_s)
+        c = (recorded(sen.lag_s + eps, sen.window_s) - recorded(max(0.0, sen.lag_s - eps), sen.window_s)) / (
+            eps + min(eps, sen.lag_s))
+    else:
+        c = -_model_force_derivative(problem, base)
+    cp = project(c)
+    nc = float(cp @ cp)
+    out = None
+    if nc > 0 and not sen.fitted:
+        d_hat = -float(cp @ r) / nc
+        se_d = s / math.sqrt(nc)
+        z = d_hat / se_d
+        if z > DELAY_Z and not (lag_fixed and win_fixed):
+            dt = float(np.median(problem.sample_dt[problem.sample_dt > 0])) if np.any(problem.sample_dt > 0) else 0.0
+            # the delay that fits the recording best with the rest of the fit held (the score's linear step
+            # under-shoots a lag comparable to the force's own time scale): a bounded 1-D search for each kind
+            from scipy.optimize import minimize_scalar
+
+            def loss(lag, win):
+                e = recorded(lag, win) - meas
+                e = e - e.mean()            # the offset follows
+                return float(e @ e)
+
+            opts = {}
+            if not lag_fixed:
+                w0 = sen.window_s
+                o = minimize_scalar(lambda x: loss(x, w0), bounds=(0.0, 0.25), method="bounded",
+                                    options={"xatol": 1e-5})
+                opts["sensor lag"] = (float(o.fun), {"lag_s": float(o.x), "window_s": w0})
+            if not win_fixed and dt > 0:
+                l0 = sen.lag_s if lag_fixed else 0.0
+                o = minimize_scalar(lambda x: loss(l0, x), bounds=(0.0, 4 * dt), method="bounded",
+                                    options={"xatol": 1e-6})
+                opts["sample averaging"] = (float(o.fun), {"lag_s": l0, "window_s": float(o.x)})
+            kinds = sorted(opts, key=lambda k: opts[k][0])
+            kind = kinds[0]
+            if len(kinds) == 2:
+                gap = (opts[kinds[1]][0] - opts[kinds[0]][0]) / s ** 2
+                if gap < 10.0:     # the data cannot tell them apart: an ADC averages over at most its period
+                    delay = opts["sensor lag"][1]["lag_s"]
+                    kind = "sample averaging" if delay <= ADC_DELAY_FRACTION * dt else "sensor lag"
+            change = dict(opts[kind][1])
+            change["fit"] = ("lag_s",) if kind == "sensor lag" else ("window_s",)
+            total = change["lag_s"] + change["window_s"] / 2
+            out = {"set": change, "kind": kind, "z": z, "delay_s": total, "delay_se_s": se_d,
+                   "why": f"the residuals follow the model force's time derivative (score z = {z:.1f}): the recording "
+                          f"lags the model by about {total * 1e3:.3g} ms"}
+    # 2. a higher drift order
+    p = sen.drift_order
+    if p < _sensor.MAX_DRIFT_ORDER and out is None and not str(sen.source.get("drift_order", "")).startswith("given"):
+        B = _sensor.drift_basis(problem.data.time_s, problem.data.mask, problem.session_of, p + 1)
+        C = B[problem.data.mask][:, p::p + 1]                      # the order p + 1 column of each session
+        Cp = project(C)
+        coef, *_ = np.linalg.lstsq(Cp, r, rcond=None)
+        gain = float(r @ (Cp @ coef)) / s ** 2
+        pen = DRIFT_BIC * C.shape[1] * math.log(m)
+        if gain > pen:
+            out = {"set": {"drift_order": p + 1}, "kind": "offset drift", "chi2_gain": gain, "penalty": pen,
+                   "why": f"a per-session offset drift of order {p + 1} explains chi^2 {gain:.0f} of the residuals "
+                          f"(information criterion: more than {pen:.0f} for its {C.shape[1]} coefficients)"}
+    return out
+
+
+def _finish(problem, res, found) -> FitResult:
+    """Record the sensor model and what the data said about it; name the causes found."""
+    sen = getattr(problem, "sensor", None)
+    if sen is None:
+        return res
+    info = sen.to_dict()
+    info["found"] = [{k: v for k, v in f.items() if k != "set"} | {"set": {a: b for a, b in f["set"].items()
+                                                                            if a != "fit"}} for f in found]
+    res.diagnostics["sensor"] = info
+    causes = []
+    kinds = {f["kind"] for f in found}
+
+    def fitted(key):
+        st = res.estimates.get("sensor_" + key)
+        if not st:
+            return f"{getattr(sen, key) * 1e3:.3g} ms"
+        if st.get("ci95"):
+            return f"{st['estimate'] * 1e3:.3g} ms (95% interval {st['ci95'][0] * 1e3:.3g} .. {st['ci95'][1] * 1e3:.3g})"
+        return f"{st['estimate'] * 1e3:.3g} ms (held: {st.get('reason', '')})"
+    if "offset drift" in kinds:
+        causes.append(f"offset drift: the sensor offset drifts within each session; a per-session polynomial of "
+                      f"order {sen.drift_order} in time is fitted ({[f['why'] for f in found if f['kind'] == 'offset drift'][-1]}); "
+                      "re-zero the sensor or let it warm up before recording, or keep --drift-order")
+    if "sensor lag" in kinds:
+        causes.append(f"sensor lag: {[f['why'] for f in found if f['kind'] == 'sensor lag'][0]}; a first-order "
+                      f"sensor lag is fitted: {fitted('lag_s')}; declare sensor_lag_s in the session metadata (or "
+                      "--sensor-lag-s) if the sensor's is known")
+    if "sample averaging" in kinds:
+        causes.append(f"sample averaging: {[f['why'] for f in found if f['kind'] == 'sample averaging'][0]}, as an "
+                      f"integrating ADC's (each sample the mean over its last window); the window is fitted: "
+                      f"{fitted('window_s')}; declare sensor_window_s in the session metadata (or --sensor-window-s)")
+    if causes:
+        res.diagnostics["likely_causes"] = causes + [c for c in res.diagnostics.get("likely_causes", [])
+                                                     if not c.startswith("unknown")]
+    pr = getattr(problem, "prior_info", None)
+    if pr is not None:
+        res.diagnostics["prior"] = {"source": pr.source, "parameters": pr.physical(), "skipped": pr.skipped}
     return res
 
 
@@ -684,7 +940,7 @@ def _starts(problem: Problem, x0, starts, seed, free):
     for k, name in enumerate(problem.names):
         if name.startswith("radius["):
             sd[k] = 0.1
-        elif name == "force_offset_N":
+        elif name == "force_offset_N" or name.startswith("drift["):
             sd[k] = 0.1 * float(np.std(meas)) if meas.size else 0.0
         else:
             sd[k] = 0.5     # log parameters: a factor ~1.6
@@ -834,7 +1090,13 @@ def _nuisance_columns(problem, theta, m):
 
 
 def _prior_sd(problem, name, th) -> float:
-    """1-sd prior uncertainty in theta units (radius: 5% of the radius; offset: 10% of the force spread)."""
+    """1-sd prior uncertainty in theta units (radius: 5% of the radius; offset and drift: 10% of the force
+    spread; a parameter with a prior from an earlier fit: that prior's)."""
+    pr = getattr(problem, "prior_info", None)
+    if pr is not None and name in pr.names:
+        return pr.sd(name)
+    if name.startswith("drift["):
+        return 0.1 * float(np.std(problem.measured))
     if name.startswith("radius["):
         i = int(name[7:-1])
         R = problem.a + (problem.R0[i] - problem.a) * math.exp(th)
@@ -953,7 +1215,9 @@ def _below_noise_reason(problem, name, rel_c):
 def _label(name):
     return {"log_viscosity": "viscosity", "force_offset_N": "the sensor offset",
             "log_contact_stiffness": "the contact stiffness", "log_friction_coefficient": "the friction coefficient",
-            "log_shear_coefficient": "the shear coefficient"}.get(name, name.replace("radius[", "the radius of segment ").rstrip("]"))
+            "log_shear_coefficient": "the shear coefficient", "log_sensor_lag_s": "the sensor lag",
+            "log_sensor_window_s": "the sample-averaging window"}.get(
+        name, name.replace("radius[", "the radius of segment ").replace("drift[", "the offset drift [").rstrip("]"))
 
 
 def _rel_se(problem, name, th, se_th) -> float:
@@ -965,7 +1229,7 @@ def _rel_se(problem, name, th, se_th) -> float:
         a, R0 = problem.a, problem.R0[i]
         R = a + (R0 - a) * math.exp(min(th, 50.0))
         return (R - a) * se_th / R
-    if name == "force_offset_N":
+    if name == "force_offset_N" or name.startswith("drift["):
         ref = max(float(np.std(problem.measured)), 1e-300)
         return se_th / ref
     return float(se_th)   # log parameters: the relative error

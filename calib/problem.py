@@ -145,6 +145,8 @@ class Problem:
                 for k in range(1, self.sensor.drift_order + 1):
                     self.drift_names.append(f"drift[{si},{k}]")
             self.names += self.drift_names
+        self.sensor_names = [f"log_sensor_{k}" for k in self.sensor.fitted]
+        self.names += self.sensor_names
         self._drift_basis = _sensor.drift_basis(self.data.time_s, self.data.mask, self.session_of,
                                                 self.sensor.drift_order)
 
@@ -157,7 +159,8 @@ class Problem:
         self.sample_dt = _sensor.sample_interval(d.time_s, d.mask)
         given = self.sensor
         if isinstance(given, _sensor.Sensor):
-            self.sensor = _sensor.Sensor(given.lag_s, given.window_s, given.drift_order, dict(given.source))
+            self.sensor = _sensor.Sensor(given.lag_s, given.window_s, given.drift_order, dict(given.source),
+                                         list(given.fitted))
             return
         given = dict(given or {})
         for k in given:
@@ -185,12 +188,17 @@ class Problem:
             sen.source["drift_order"] = "given (--drift-order)"
         self.sensor = sen
 
-    def set_sensor(self, *, lag_s=None, window_s=None, drift_order=None, source: str = "estimated"):
-        """Change the sensor (the fit's estimates of lag, averaging, drift order); rebuilds the parameter list."""
+    def set_sensor(self, *, lag_s=None, window_s=None, drift_order=None, fit=None, source: str = "estimated"):
+        """Change the sensor (the fit's estimates of lag, averaging, drift order; ``fit``: which of "lag_s",
+        "window_s" to fit from now on, starting at the given values); rebuilds the parameter list."""
         for key, v in (("lag_s", lag_s), ("window_s", window_s), ("drift_order", drift_order)):
             if v is not None:
                 setattr(self.sensor, key, v)
                 self.sensor.source[key] = source
+        if fit is not None:
+            self.sensor.fitted = [k for k in ("lag_s", "window_s") if k in fit]
+            for k in self.sensor.fitted:
+                setattr(self.sensor, k, max(getattr(self.sensor, k), 1e-4))
         self._build_names()
 
     @property
@@ -216,22 +224,45 @@ class Problem:
             return self._filter_rows(full, self.sample_dt)[m]
         raise ValueError(f"sensor_filter: {f.shape[0]} rows is neither the sample count nor B*T")
 
-    def _filter_rows(self, F: np.ndarray, dts: np.ndarray, adjoint: bool = False) -> np.ndarray:
-        """Filter (R, T) or (R, T, k) along T, row r at sample interval dts[r]."""
+    def _filter_rows(self, F: np.ndarray, dts: np.ndarray, adjoint: bool = False, lags=None, wins=None) -> np.ndarray:
+        """Filter (R, T) or (R, T, k) along T, row r at sample interval dts[r] (and lag / window lags[r] /
+        wins[r]; default the sensor's)."""
         if not self.sensor.filters:
             return F
         out = np.empty_like(F, dtype=np.float64)
         fn = _sensor.filter_adjoint if adjoint else _sensor.apply_filter
         for r in range(F.shape[0]):
-            out[r] = fn(F[r], dts[r], self.sensor.lag_s, self.sensor.window_s) if dts[r] > 0 else F[r]
+            lag = self.sensor.lag_s if lags is None else lags[r]
+            win = self.sensor.window_s if wins is None else wins[r]
+            out[r] = fn(F[r], dts[r], lag, win) if dts[r] > 0 else F[r]
+        return out
+
+    def _sensor_values(self, sens) -> tuple[float, float]:
+        """(lag_s, window_s) from a tail of fitted sensor values (None: the sensor's own)."""
+        lag, win = self.sensor.lag_s, self.sensor.window_s
+        if sens is not None:
+            for k, v in zip(self.sensor.fitted, np.asarray(sens).ravel()):
+                if k == "lag_s":
+                    lag = float(v)
+                else:
+                    win = float(v)
+        return lag, win
+
+    def _filter_rows_with(self, F: np.ndarray, lag_s: float, window_s: float) -> np.ndarray:
+        """(B, T) filtered with a trial lag / window (the sensor's own unchanged)."""
+        out = np.empty_like(F, dtype=np.float64)
+        for r in range(F.shape[0]):
+            dt = self.sample_dt[r]
+            out[r] = _sensor.apply_filter(F[r], dt, lag_s, window_s) if dt > 0 else F[r]
         return out
 
     def _split_drift(self, corr: np.ndarray):
-        """(corr (P, N), drift coefficients (P, D) or None) from a correction block that may carry the drift tail."""
-        N = self.vessel.segment_count
+        """(corr (P, N), drift coefficients (P, D) or None, fitted sensor values (P, E) or None) from a
+        correction block that may carry the drift and sensor tail."""
+        N, D, E = self.vessel.segment_count, len(self.drift_names), len(self.sensor_names)
         if corr.shape[-1] > N:
-            return corr[..., :N], corr[..., N:]
-        return corr, None
+            return (corr[..., :N], corr[..., N:N + D] if D else None, corr[..., N + D:N + D + E] if E else None)
+        return corr, None, None
 
     def _add_drift(self, f: np.ndarray, c) -> np.ndarray:
         """f (B, T) plus the drift of coefficients c (D,) (after the filter: an offset in the sensor's output)."""
@@ -338,19 +369,22 @@ class Problem:
         th = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
         P = th.shape[0]
         with np.errstate(over="ignore", invalid="ignore"):
-            rows, corrs, drifts = zip(*(self._rows3(t) for t in th))
-        rows, corrs, drifts = np.stack(rows), np.stack(corrs), np.stack(drifts)
+            rows, corrs, drifts, sens = zip(*(self._rows4(t) for t in th))
+        rows, corrs, drifts, sens = np.stack(rows), np.stack(corrs), np.stack(drifts), np.stack(sens)
         # a point out of range (exp overflow: a radius or a scale at infinity) is not launched: its loss is inf
-        bad = ~(np.isfinite(rows).all(axis=1) & np.isfinite(corrs).all(axis=1) & (corrs > -1).all(axis=1))
+        bad = ~(np.isfinite(rows).all(axis=1) & np.isfinite(corrs).all(axis=1) & (corrs > -1).all(axis=1)
+                & np.isfinite(sens).all(axis=1) & (sens < 10).all(axis=1))
         if bad.any():
             ok = np.flatnonzero(~bad)
             if ok.size == 0:
                 return np.full(P, np.inf)
-            rows[bad], corrs[bad] = rows[ok[0]], corrs[ok[0]]
+            rows[bad], corrs[bad], sens[bad] = rows[ok[0]], corrs[ok[0]], sens[ok[0]]
         d = self.data
         f = self.sim.rollout(np.repeat(d.depth_m, P, 0), np.repeat(d.velocity_m_s, P, 0),
                              np.repeat(d.angle_rad, P, 0), params=rows, radius_correction=corrs).force_N
-        f = self._filter_rows(f, np.repeat(self.sample_dt, P))
+        lw = [self._sensor_values(sens[k] if sens.shape[1] else None) for k in range(P)]
+        f = self._filter_rows(f, np.repeat(self.sample_dt, P), lags=np.tile([x[0] for x in lw], self.B),
+                              wins=np.tile([x[1] for x in lw], self.B))
         if drifts.shape[1]:
             # batch index j P + k: insertion j, parameter set k
             f = f + np.einsum("jtd,kd->jkt", self._drift_basis, drifts).reshape(self.B * P, self.T)
@@ -382,6 +416,8 @@ class Problem:
                 th.append(self.params.force_offset_N)
             elif n.startswith("drift["):
                 th.append(0.0)
+            elif n.startswith("log_sensor_"):
+                th.append(math.log(max(getattr(self.sensor, n[11:]), 1e-6)))
         return np.array(th)
 
     def _layout(self):
@@ -393,11 +429,14 @@ class Problem:
             keep = np.ones(K)
             seg = np.zeros((N, n))            # radius parameters into their segments
             dsel = np.zeros((len(self.drift_names), n))   # drift coefficients (after the radius block)
+            ssel = np.zeros((len(self.sensor_names), n))  # log sensor lag / window (after the drift)
             for k, name in enumerate(self.names):
                 if name.startswith("radius["):
                     seg[int(name[7:-1]), k] = 1.0
                 elif name.startswith("drift["):
                     dsel[self.drift_names.index(name), k] = 1.0
+                elif name.startswith("log_sensor_"):
+                    ssel[self.sensor_names.index(name), k] = 1.0
                 else:
                     col, log = SCALARS[name]
                     place[COL[col], k] = 1.0
@@ -405,14 +444,14 @@ class Problem:
                     is_log[k] = log
             is_radius = seg.sum(axis=0) > 0
             r0 = seg.T @ self.R0 + ~is_radius  # R0 of each radius parameter (1 elsewhere, unused)
-            self._lay = (place, is_log, keep, seg, is_radius, r0, dsel)
+            self._lay = (place, is_log, keep, seg, is_radius, r0, dsel, ssel)
         return self._lay
 
     def rows(self, theta, xp=np):
         """theta -> concatenated (packed parameter row (K,), radius correction row (N,), drift coefficients
         (D,): only with a drift model), written once with array operations only (exp, where, matmul), so that
         numpy, torch and jax evaluate and differentiate the same code: ``xp`` is the array namespace."""
-        place, is_log, keep, seg, is_radius, r0, dsel = (xp.asarray(x) for x in self._layout())
+        place, is_log, keep, seg, is_radius, r0, dsel, ssel = (xp.asarray(x) for x in self._layout())
         base = xp.asarray(self.base_row)
         e = xp.exp(theta)
         scalars = xp.where(is_log, e, theta)
@@ -420,18 +459,18 @@ class Problem:
         row = base * keep + place @ scalars
         rel = (self.a + (r0 - self.a) * e) / r0 - 1.0
         corr = seg @ xp.where(is_radius, rel, 0.0 * theta)
-        if self.drift_names:
-            return xp.concatenate([row, corr, dsel @ theta])
+        if self.drift_names or self.sensor_names:
+            return xp.concatenate([row, corr, dsel @ theta, xp.exp(ssel @ theta)])
         return xp.concatenate([row, corr])
 
     def rows_jacobian(self, theta) -> np.ndarray:
         """d rows(theta) / d theta, (K + N, n), in closed form (the map is elementwise exp and placement)."""
-        place, is_log, keep, seg, is_radius, r0, dsel = self._layout()
+        place, is_log, keep, seg, is_radius, r0, dsel, ssel = self._layout()
         th = np.asarray(theta, dtype=np.float64)
         e = np.exp(th)
         ds = np.where(is_log, e, 1.0) * ~is_radius
         dr = np.where(is_radius, (r0 - self.a) * e / r0, 0.0)
-        return np.concatenate([place * ds[None, :], seg * dr[None, :], dsel], axis=0)
+        return np.concatenate([place * ds[None, :], seg * dr[None, :], dsel, ssel * e[None, :]], axis=0)
 
     def rows_np(self, theta) -> tuple[np.ndarray, np.ndarray]:
         """theta -> (packed parameter row (K,), radius correction row (N,)) (the drift: ``_rows3``)."""
@@ -439,9 +478,14 @@ class Problem:
         return row, corr
 
     def _rows3(self, theta):
+        row, corr, drift, _ = self._rows4(theta)
+        return row, corr, drift
+
+    def _rows4(self, theta):
+        """(row (K,), corr (N,), drift (D,), fitted sensor values (E,), s) at theta."""
         x = self.rows(np.asarray(theta, dtype=np.float64))
-        K, N = len(PARAM_COLUMNS), self.vessel.segment_count
-        return x[:K], x[K:K + N], x[K + N:]
+        K, N, D = len(PARAM_COLUMNS), self.vessel.segment_count, len(self.drift_names)
+        return x[:K], x[K:K + N], x[K + N:K + N + D], x[K + N + D:]
 
     def physical(self, theta) -> dict[str, float]:
         """Fitted values in SI units, by name."""
@@ -453,6 +497,8 @@ class Problem:
                 out[f"radius_m[{i}]"] = self.R0[i] * (1 + corr[i])
             elif name.startswith("drift["):
                 out["drift_N" + name[5:]] = float(np.asarray(theta)[self.names.index(name)])
+            elif name.startswith("log_sensor_"):
+                out["sensor_" + name[11:]] = float(math.exp(np.asarray(theta)[self.names.index(name)]))
             else:
                 col = SCALARS[name][0]
                 out[col] = row[COL[col]]
@@ -463,7 +509,9 @@ class Problem:
         """Forces (B, T) as the sensor records them (filtered, plus the drift where ``corr`` carries its
         coefficients after the N radius corrections) for P parameter rows; P == B*T gives one row per step."""
         d, v, a = self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad
-        corr, drift = self._split_drift(np.asarray(corr))
+        corr, drift, sens = self._split_drift(np.asarray(corr))
+        lag, win = self._sensor_values(None if sens is None else sens[0])
+        lags, wins = np.full(self.B, lag), np.full(self.B, win)
         per_step = rows.shape[0] == self.B * self.T and self.B * self.T > 1
         if per_step and _all_equal(rows, corr) and (drift is None or np.all(drift == drift[:1])):
             rows, corr, per_step = rows[:1], corr[:1], False  # one set copied per step: one row does
@@ -471,12 +519,12 @@ class Problem:
         if per_step:
             tape, pw, cw, out = self.sim.tape_rollout(d, v, a, params=rows, radius_correction=corr,
                                                       param_per_step=True)
-            f = self._filter_rows(out["force_N"].numpy(), self.sample_dt)
+            f = self._filter_rows(out["force_N"].numpy(), self.sample_dt, lags=lags, wins=wins)
             if drift is not None:
                 f = f + np.einsum("btd,btd->bt", self._drift_basis, drift.reshape(self.B, self.T, -1))
             return f
         f = self._filter_rows(self.sim.rollout(d, v, a, params=rows, radius_correction=corr).force_N,
-                              self.sample_dt)
+                              self.sample_dt, lags=lags, wins=wins)
         return self._add_drift(f, None if drift is None else drift[0])
 
     def step_jacobian_np(self, theta) -> np.ndarray:
@@ -489,23 +537,62 @@ class Problem:
                                         geometry=self._geometry)
         M = self.rows_jacobian(theta)
         KN = jp.shape[1] + jc.shape[1]
+        D = len(self.drift_names)
+        _, _, _, sens = self._rows4(theta)
+        lag, win = self._sensor_values(sens if sens.size else None)
+        dts, lags, wins = self.sample_dt, np.full(self.B, lag), np.full(self.B, win)
         J = np.concatenate([jp, jc], axis=1) @ M[:KN]
-        J = self.sensor_filter(J)          # the sensor's lag and averaging act on each column like on the force
-        if self.drift_names:
-            J = J + self._drift_basis.reshape(self.B * self.T, -1) @ M[KN:]
+        # the sensor's lag and averaging act on each column like on the force
+        J = self._filter_rows(J.reshape(self.B, self.T, -1), dts, lags=lags, wins=wins).reshape(J.shape)
+        if D:
+            J = J + self._drift_basis.reshape(self.B * self.T, -1) @ M[KN:KN + D]
+        if self.sensor_names:   # d force / d log(lag or window): central differences of the filter (exact force)
+            d, v, a = self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad
+            F = self.sim.rollout(d, v, a, params=row[None, :], radius_correction=corr[None, :]).force_N
+            eps = 1e-4
+            for key, nm in zip(self.sensor.fitted, self.sensor_names):
+                k = self.names.index(nm)
+                val = lag if key == "lag_s" else win
+                hi = {"lag_s": lag, "window_s": win}
+                lo = dict(hi)
+                hi[key], lo[key] = val * math.exp(eps), val * math.exp(-eps)
+                yh = self._filter_rows(F, dts, lags=np.full(self.B, hi["lag_s"]), wins=np.full(self.B, hi["window_s"]))
+                yl = self._filter_rows(F, dts, lags=np.full(self.B, lo["lag_s"]), wins=np.full(self.B, lo["window_s"]))
+                J[:, k] = ((yh - yl) / (2 * eps)).ravel()
         return J
 
     def vjp_np(self, rows: np.ndarray, corr: np.ndarray, g: np.ndarray):
         """(d<g, F>/d rows, d<g, F>/d corr) through the Warp tape; rows may be one per step."""
-        corr, drift = self._split_drift(np.asarray(corr))
+        corr, drift, sens = self._split_drift(np.asarray(corr))
         g = np.asarray(g, dtype=np.float64)
+        per_step = rows.shape[0] == self.B * self.T
+        tails = []
         if drift is not None:
             gd = self._drift_basis * g.reshape(self.B, self.T, 1)
-            gd = gd.reshape(self.B * self.T, -1) if rows.shape[0] == self.B * self.T else gd.sum(axis=(0, 1))[None]
+            tails.append(gd.reshape(self.B * self.T, -1) if per_step else gd.sum(axis=(0, 1))[None])
+        lag, win = self._sensor_values(None if sens is None else sens[0])
+        lags, wins = np.full(self.B, lag), np.full(self.B, win)
+        if sens is not None:       # <g, d(L F)/d(lag or window)> by central differences of the filter
+            d, v, a = self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad
+            F = self.sim.rollout(d, v, a, params=rows[:1], radius_correction=corr[:1]).force_N
+            gs = []
+            for key in self.sensor.fitted:
+                val = lag if key == "lag_s" else win
+                h = 1e-4 * val
+                hi = {"lag_s": lag, "window_s": win}
+                lo = dict(hi)
+                hi[key], lo[key] = val + h, val - h
+                dy = (self._filter_rows(F, self.sample_dt, lags=np.full(self.B, hi["lag_s"]),
+                                        wins=np.full(self.B, hi["window_s"]))
+                      - self._filter_rows(F, self.sample_dt, lags=np.full(self.B, lo["lag_s"]),
+                                          wins=np.full(self.B, lo["window_s"]))) / (2 * h)
+                gs.append((g.reshape(self.B, self.T) * dy).reshape(-1, 1) if per_step
+                          else np.array([[float(np.sum(g.reshape(self.B, self.T) * dy))]]))
+            tails.append(np.concatenate(gs, axis=1))
         if self.sensor.filters:      # d<g, L F>/dF = L^T g
-            g = self._filter_rows(g.reshape(self.B, self.T), self.sample_dt, adjoint=True)
+            g = self._filter_rows(g.reshape(self.B, self.T), self.sample_dt, adjoint=True, lags=lags, wins=wins)
         gr, gc = self._vjp_kernels(rows, corr, g)
-        return (gr, gc) if drift is None else (gr, np.concatenate([gc, gd], axis=1))
+        return (gr, gc) if not tails else (gr, np.concatenate([gc] + tails, axis=1))
 
     def _vjp_kernels(self, rows, corr, g):
         per_step = rows.shape[0] == self.B * self.T

@@ -27,7 +27,8 @@ def calibrated_model(pb: Problem, res: FitResult) -> CalibratedModel:
     """The model file: parameters the data could not constrain carry their prior value, labelled
     ``identifiable: false, held_at_prior: true`` with the reason."""
     row, corr = pb.rows_np(res.theta)
-    params = pb.params.replace(**{k: float(v["estimate"]) for k, v in res.estimates.items() if "[" not in k})
+    fields = pb.params.to_dict()
+    params = pb.params.replace(**{k: float(v["estimate"]) for k, v in res.estimates.items() if k in fields})
     vessel = pb.vessel.with_radii(pb.R0 * (1 + corr))
     stats = [None] * pb.vessel.segment_count
     for k, st in res.estimates.items():

@@ -27,6 +27,7 @@ class Sensor:
     window_s: float = 0.0       # averaging window of each sample (integrating ADC), s
     drift_order: int = 0        # per-session polynomial order of the offset drift (0: constant offset only)
     source: dict = field(default_factory=dict)   # "lag_s" / "window_s" / "drift_order" -> where it came from
+    fitted: list = field(default_factory=list)   # of "lag_s", "window_s": fitted (log_sensor_<key>) from these starts
 
     @property
     def is_identity(self) -> bool:
@@ -34,11 +35,11 @@ class Sensor:
 
     @property
     def filters(self) -> bool:
-        return self.lag_s > 0 or self.window_s > 0
+        return self.lag_s > 0 or self.window_s > 0 or bool(self.fitted)
 
     def to_dict(self) -> dict:
         return {"lag_s": self.lag_s, "window_s": self.window_s, "drift_order": self.drift_order,
-                "source": dict(self.source)}
+                "source": dict(self.source), "fitted": list(self.fitted)}
 
 
 def lag_coefficients(dt: float, tau: float) -> tuple[float, float, float]:
