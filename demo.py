@@ -117,16 +117,32 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
     from vascsim.cli import forces_npz
 
     np.savez_compressed(out / "forces.npz", **forces_npz(np.arange(T) * 2e-3, d, f))
-    _step("4/5 recording synthetic sessions (vascsim synth defaults: tip contact on, 5% noise, a 3 mN sensor "
-          "offset) and calibrating with the default settings")
+    _step("4/5 the lab protocol, in two stages: (a) contact-free sessions on a straight phantom (the tip clear "
+          "of the wall) identify the viscosity; (b) the patient-vessel sessions (vascsim synth defaults: tip contact "
+          "on, 5% noise, a 3 mN sensor offset) are calibrated with that viscosity carried as a prior")
     truth_params = Params()  # the defaults a new user gets: the tip meets the wall
     import shutil
+    from vascsim.core.vessel import VesselModel
 
-    shutil.rmtree(out / "sessions", ignore_errors=True)  # the demo owns its output folder
+    clear = dict(tip_bend_rad=0.0, tip_radius_m=0.5e-3)
+    phantom = VesselModel.straight(np.full(8, 2.5e-3), 0.04)         # a straight phantom tube, 8 segments
+    shutil.rmtree(out / "phantom_sessions", ignore_errors=True)      # the demo owns its output folder
+    synth_sessions(phantom, truth_params.replace(**clear), out / "phantom_sessions", insertions=4 if quick else 10,
+                   sample_rate_hz=200.0, noise_fraction=0.05, offset_N=3e-3, seed=11,
+                   radius_scale=np.ones(8))
+    pdata = load_sessions(sorted(glob.glob(str(out / "phantom_sessions" / "session_*.csv"))))
+    ppb = Problem(phantom, Params(**clear), pdata, mode="paper")
+    pres = calibrate(ppb, backend="torch", progress=True)
+    stage1 = calibrated_model(ppb, pres)
+    stage1.save(out / "phantom_model.json")
+    vis1 = pres.estimates["viscosity_Pa_s"]
+    shutil.rmtree(out / "sessions", ignore_errors=True)
     truth = synth_sessions(vessel, truth_params, out / "sessions", insertions=4 if quick else 10,
                            sample_rate_hz=200.0, noise_fraction=0.05, offset_N=3e-3, seed=3)
     data = load_sessions(sorted(glob.glob(str(out / "sessions" / "session_*.csv"))))
-    pb = Problem(vessel, Params(), data, mode="paper")  # default fit: auto (offset, and contact when present)
+    # default fit: auto (offset, and contact when present); the phantom's viscosity as a Gaussian prior
+    prior = out / "phantom_model.json" if vis1.get("identifiable") else None
+    pb = Problem(vessel, Params(), data, mode="paper", prior=prior)
     res = calibrate(pb, backend="torch", progress=True)
     model = calibrated_model(pb, res)
     model.save(out / "model.json")
@@ -147,8 +163,12 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
         "simulated_insertion_steps": B * T,
         "simulation_steps_per_s": B * T / sim_s,
         "peak_force_N": float(np.abs(f.force_N).max()),
+        "phantom_fit": {"viscosity_Pa_s": vis1["estimate"], "viscosity_ci95_Pa_s": vis1["ci95"],
+                        "viscosity_identifiable": bool(vis1.get("identifiable")), "seconds": pres.seconds,
+                        "model": str(out / "phantom_model.json")},
         "fit": {"viscosity_true_Pa_s": truth_params.viscosity_Pa_s, "viscosity_fit_Pa_s": vis["estimate"],
                 "viscosity_ci95_Pa_s": vis["ci95"], "viscosity_identifiable": bool(vis.get("identifiable")),
+                "viscosity_prior": vis.get("prior"),
                 "radius_rms_rel_error_calibrated": base["calibrated_rms"],
                 "radius_rms_rel_error_uncalibrated": base["nominal_rms"],
                 "intervals_covering_truth": base["covered"], "intervals": base["intervals"],
@@ -165,9 +185,17 @@ def run_demo(out_dir="out/demo", quick=False) -> int:
           f"{car.route_length_m * 1e3:.1f} mm")
     print(f"  kernels: {B} x {T} insertion steps at {B * T / sim_s:.3g} steps/s on {sim.device} (with transfers); "
           f"peak force {summary['peak_force_N']:.3g} N")
+    if vis1.get("ci95"):
+        print(f"  phantom stage (contact-free, straight tube): viscosity {vis1['estimate'] * 1e3:.4f} mPa s, 95% CI "
+              f"{vis1['ci95'][0] * 1e3:.4f}..{vis1['ci95'][1] * 1e3:.4f} (truth {truth_params.viscosity_Pa_s * 1e3:.2f}); "
+              "carried into the patient-vessel fit as a prior")
+    else:
+        print(f"  phantom stage: viscosity not identified ({pres.not_identifiable.get('log_viscosity', '')}); "
+              "the patient-vessel fit has no prior")
     if vis.get("ci95"):
         vtxt = (f"viscosity {vis['estimate'] * 1e3:.4f} mPa s (truth {truth_params.viscosity_Pa_s * 1e3:.2f}, "
-                f"95% CI {vis['ci95'][0] * 1e3:.4f}..{vis['ci95'][1] * 1e3:.4f})")
+                f"95% CI {vis['ci95'][0] * 1e3:.4f}..{vis['ci95'][1] * 1e3:.4f}"
+                + (", the phantom's prior with the patient data" if vis.get("prior") else "") + ")")
     else:
         vtxt = (f"viscosity held at the prior {vis['estimate'] * 1e3:.2f} mPa s "
                 f"({held.get('log_viscosity', 'not identifiable')})")

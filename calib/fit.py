@@ -698,12 +698,9 @@ def _model_force_derivative(problem, model_force) -> np.ndarray:
 
 
 def _unfiltered_model(problem, theta):
-    """(model force (B, T) before the sensor, drift coefficients or None) at theta."""
+    """(model force (B, T SUBSTEPS) before the sensor, drift coefficients or None) at theta."""
     row, corr, drift = problem._rows3(theta)
-    d = problem.data
-    f = problem.sim.rollout(d.depth_m, d.velocity_m_s, d.angle_rad, params=row[None, :],
-                            radius_correction=corr[None, :]).force_N
-    return f, (drift if drift.size else None)
+    return problem.raw_force(row, corr, U=problem.SUBSTEPS), (drift if drift.size else None)
 
 
 def _sensor_checks(problem, res) -> dict | None:
@@ -732,33 +729,30 @@ def _sensor_checks(problem, res) -> dict | None:
     # 1. a delay: the model changes by c d(delay), c = d(recorded model force)/d(delay) (-F'(t) at no delay)
     lag_fixed = "lag_s" in sen.source and not str(sen.source["lag_s"]).startswith("estimated")
     win_fixed = "window_s" in sen.source and not str(sen.source["window_s"]).startswith("estimated")
-    est_lag = est_win = bool(sen.fitted)   # a fitted lag / window: the fit itself moves the delay
-    raw, drift = _unfiltered_model(problem, res.theta)
-    meas = problem.measured
-
-    def recorded(lag, win):
-        f = problem._filter_rows_with(raw, lag, win)
-        return problem._add_drift(f, drift)[problem.data.mask]
-
-    base = recorded(sen.lag_s, sen.window_s)
-    if est_win and not est_lag:
-        eps = max(1e-5, 0.01 * sen.window_s)
-        c = (recorded(sen.lag_s, sen.window_s + 2 * eps) - recorded(sen.lag_s, max(0.0, sen.window_s - 2 * eps))) / (
-            2 * eps if sen.window_s > 2 * eps else eps + sen.window_s / 2)
-    elif sen.lag_s > 0:
-        eps = max(1e-5, 0.01 * sen.lag_s)
-        c = (recorded(sen.lag_s + eps, sen.window_s) - recorded(max(0.0, sen.lag_s - eps), sen.window_s)) / (
-            eps + min(eps, sen.lag_s))
-    else:
-        c = -_model_force_derivative(problem, base)
-    cp = project(c)
-    nc = float(cp @ cp)
     out = None
-    if nc > 0 and not sen.fitted:
+    nc = 0.0
+    # (a fitted lag / window: the fit itself moves the delay; both declared: nothing to estimate)
+    if not sen.fitted and not (lag_fixed and win_fixed):
+        raw, drift = _unfiltered_model(problem, res.theta)
+        meas = problem.measured
+
+        def recorded(lag, win):
+            f = problem._filter_rows_with(raw, lag, win)
+            return problem._add_drift(f, drift)[problem.data.mask]
+
+        base = recorded(sen.lag_s, sen.window_s)
+        if sen.lag_s > 0:
+            eps = 0.01 * sen.lag_s
+            c = (recorded(sen.lag_s + eps, sen.window_s) - recorded(sen.lag_s - eps, sen.window_s)) / (2 * eps)
+        else:
+            c = -_model_force_derivative(problem, base)
+        cp = project(c)
+        nc = float(cp @ cp)
+    if nc > 0:
         d_hat = -float(cp @ r) / nc
         se_d = s / math.sqrt(nc)
         z = d_hat / se_d
-        if z > DELAY_Z and not (lag_fixed and win_fixed):
+        if z > DELAY_Z:
             dt = float(np.median(problem.sample_dt[problem.sample_dt > 0])) if np.any(problem.sample_dt > 0) else 0.0
             # the delay that fits the recording best with the rest of the fit held (the score's linear step
             # under-shoots a lag comparable to the force's own time scale): a bounded 1-D search for each kind

@@ -195,6 +195,7 @@ class Problem:
             if v is not None:
                 setattr(self.sensor, key, v)
                 self.sensor.source[key] = source
+        self._fine_cache = None
         if fit is not None:
             self.sensor.fitted = [k for k in ("lag_s", "window_s") if k in fit]
             for k in self.sensor.fitted:
@@ -227,7 +228,7 @@ class Problem:
     def _filter_rows(self, F: np.ndarray, dts: np.ndarray, adjoint: bool = False, lags=None, wins=None) -> np.ndarray:
         """Filter (R, T) or (R, T, k) along T, row r at sample interval dts[r] (and lag / window lags[r] /
         wins[r]; default the sensor's)."""
-        if not self.sensor.filters:
+        if lags is None and wins is None and not self.sensor.filters:
             return F
         out = np.empty_like(F, dtype=np.float64)
         fn = _sensor.filter_adjoint if adjoint else _sensor.apply_filter
@@ -249,12 +250,9 @@ class Problem:
         return lag, win
 
     def _filter_rows_with(self, F: np.ndarray, lag_s: float, window_s: float) -> np.ndarray:
-        """(B, T) filtered with a trial lag / window (the sensor's own unchanged)."""
-        out = np.empty_like(F, dtype=np.float64)
-        for r in range(F.shape[0]):
-            dt = self.sample_dt[r]
-            out[r] = _sensor.apply_filter(F[r], dt, lag_s, window_s) if dt > 0 else F[r]
-        return out
+        """What the sensor records (B, T) of the fine model force F (B, T SUBSTEPS) with a trial lag / window
+        (the sensor's own unchanged)."""
+        return self._record(F, np.full(self.B, lag_s), np.full(self.B, window_s), U=self.SUBSTEPS)
 
     def _split_drift(self, corr: np.ndarray):
         """(corr (P, N), drift coefficients (P, D) or None, fitted sensor values (P, E) or None) from a
@@ -380,11 +378,17 @@ class Problem:
                 return np.full(P, np.inf)
             rows[bad], corrs[bad], sens[bad] = rows[ok[0]], corrs[ok[0]], sens[ok[0]]
         d = self.data
-        f = self.sim.rollout(np.repeat(d.depth_m, P, 0), np.repeat(d.velocity_m_s, P, 0),
-                             np.repeat(d.angle_rad, P, 0), params=rows, radius_correction=corrs).force_N
-        lw = [self._sensor_values(sens[k] if sens.shape[1] else None) for k in range(P)]
-        f = self._filter_rows(f, np.repeat(self.sample_dt, P), lags=np.tile([x[0] for x in lw], self.B),
-                              wins=np.tile([x[1] for x in lw], self.B))
+        fd, fv, fa = self._inputs()
+        f = self.sim.rollout(np.repeat(fd, P, 0), np.repeat(fv, P, 0), np.repeat(fa, P, 0), params=rows,
+                             radius_correction=corrs).force_N
+        if self.sensor.filters:
+            lw = [self._sensor_values(sens[k] if sens.shape[1] else None) for k in range(P)]
+            dt0 = self.sample_dt
+            self.sample_dt = np.repeat(dt0, P)      # batch index j P + k: insertion j, parameter set k
+            try:
+                f = self._record(f, lags=np.tile([x[0] for x in lw], self.B), wins=np.tile([x[1] for x in lw], self.B))
+            finally:
+                self.sample_dt = dt0
         if drifts.shape[1]:
             # batch index j P + k: insertion j, parameter set k
             f = f + np.einsum("jtd,kd->jkt", self._drift_basis, drifts).reshape(self.B * P, self.T)
@@ -505,10 +509,68 @@ class Problem:
         return out
 
     # ---- the Warp force function -----------------------------------------------------------------
+    # Between samples the sensor integrates the continuous force (a friction flip or a contact onset inside a
+    # sample interval moves a lagged or averaged sample by a part of the jump): with a lag or averaging, the
+    # model force is evaluated at SUBSTEPS points per sample interval (depth, velocity, angle interpolated
+    # linearly), filtered at that rate and read at the samples.
+    SUBSTEPS = 4
+
+    @property
+    def substeps(self) -> int:
+        return self.SUBSTEPS if self.sensor.filters else 1
+
+    def _inputs(self, U=None):
+        """(depth, velocity, angle) (B, T U) at U points per sample interval, the last one at the sample."""
+        U = self.substeps if U is None else U
+        d = self.data
+        if U == 1:
+            return d.depth_m, d.velocity_m_s, d.angle_rad
+        cache = getattr(self, "_fine_cache", None)
+        if cache is None or cache[0] != U:
+            w = (np.arange(U) + 1.0) / U
+
+            def up(x):
+                prev = np.concatenate([x[:, :1], x[:, :-1]], axis=1)
+                return (prev[..., None] * (1 - w) + x[..., None] * w).reshape(self.B, self.T * U)
+
+            self._fine_cache = cache = (U, up(d.depth_m), up(d.velocity_m_s), up(d.angle_rad), None)
+        return cache[1], cache[2], cache[3]
+
+    def _fine_geometry(self):
+        U = self.substeps
+        if U == 1:
+            if self._geometry is None:
+                self._geometry = self.sim.step_geometry(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad)
+            return self._geometry
+        self._inputs()
+        U_, fd, fv, fa, geo = self._fine_cache
+        if geo is None:
+            geo = self.sim.step_geometry(fd, fv, fa)
+            self._fine_cache = (U_, fd, fv, fa, geo)
+        return geo
+
+    def _record(self, F, lags=None, wins=None, adjoint=False, U=None):
+        """Fine model force (R, T U[, k]) -> what the sensor records at the samples (R, T[, k]); ``adjoint``:
+        the transpose, (R, T[, k]) -> (R, T U[, k])."""
+        U = self.substeps if U is None else U
+        R = F.shape[0]
+        dts = np.resize(self.sample_dt, R) / U
+        if adjoint:
+            G = np.zeros((R, self.T * U) + F.shape[2:])
+            G[:, U - 1::U] = F
+            return self._filter_rows(G, dts, adjoint=True, lags=lags, wins=wins)
+        return self._filter_rows(F, dts, lags=lags, wins=wins)[:, U - 1::U]
+
+    def raw_force(self, row, corr, U=None) -> np.ndarray:
+        """The model force before the sensor (B, T U) at one parameter row."""
+        d, v, a = self._inputs(U)
+        return self.sim.rollout(d, v, a, params=np.atleast_2d(row), radius_correction=np.atleast_2d(corr)).force_N
+
     def forces_np(self, rows: np.ndarray, corr: np.ndarray) -> np.ndarray:
         """Forces (B, T) as the sensor records them (filtered, plus the drift where ``corr`` carries its
         coefficients after the N radius corrections) for P parameter rows; P == B*T gives one row per step."""
-        d, v, a = self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad
+        U = self.substeps
+        d, v, a = self._inputs()
         corr, drift, sens = self._split_drift(np.asarray(corr))
         lag, win = self._sensor_values(None if sens is None else sens[0])
         lags, wins = np.full(self.B, lag), np.full(self.B, win)
@@ -517,96 +579,91 @@ class Problem:
             rows, corr, per_step = rows[:1], corr[:1], False  # one set copied per step: one row does
             drift = None if drift is None else drift[:1]
         if per_step:
-            tape, pw, cw, out = self.sim.tape_rollout(d, v, a, params=rows, radius_correction=corr,
-                                                      param_per_step=True)
-            f = self._filter_rows(out["force_N"].numpy(), self.sample_dt, lags=lags, wins=wins)
+            tape, pw, cw, out = self.sim.tape_rollout(d, v, a, params=np.repeat(rows, U, 0),
+                                                      radius_correction=np.repeat(corr, U, 0), param_per_step=True)
+            f = self._record(out["force_N"].numpy(), lags, wins)
             if drift is not None:
                 f = f + np.einsum("btd,btd->bt", self._drift_basis, drift.reshape(self.B, self.T, -1))
             return f
-        f = self._filter_rows(self.sim.rollout(d, v, a, params=rows, radius_correction=corr).force_N,
-                              self.sample_dt, lags=lags, wins=wins)
+        f = self._record(self.sim.rollout(d, v, a, params=rows, radius_correction=corr).force_N, lags, wins)
         return self._add_drift(f, None if drift is None else drift[0])
+
+    def _sensor_columns(self, row, corr, lag, win, g=None):
+        """d recorded force / d log(lag or window) (B, T) for each fitted sensor value (central differences of
+        the filter on the exact fine force); with ``g`` (B, T): their inner products with g instead."""
+        F = self.raw_force(row, corr)
+        out = []
+        for key in self.sensor.fitted:
+            val = lag if key == "lag_s" else win
+            eps = 1e-4
+            hi = {"lag_s": lag, "window_s": win}
+            lo = dict(hi)
+            hi[key], lo[key] = val * math.exp(eps), val * math.exp(-eps)
+            yh = self._record(F, np.full(self.B, hi["lag_s"]), np.full(self.B, hi["window_s"]))
+            yl = self._record(F, np.full(self.B, lo["lag_s"]), np.full(self.B, lo["window_s"]))
+            col = (yh - yl) / (2 * eps)
+            out.append(col if g is None else col * g)
+        return out
 
     def step_jacobian_np(self, theta) -> np.ndarray:
         """Exact Jacobian d F_s / d theta (B*T, n) of every step at one parameter vector: the kernels' two small
-        reverse passes (Simulator.step_jacobian) chained with the closed-form d rows / d theta."""
+        reverse passes (Simulator.step_jacobian) chained with the closed-form d rows / d theta, then through the
+        sensor (its lag and averaging act on each column like on the force), plus the drift and sensor columns."""
         row, corr = self.rows_np(theta)
-        if self._geometry is None:
-            self._geometry = self.sim.step_geometry(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad)
-        jp, jc = self.sim.step_jacobian(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad, row, corr,
-                                        geometry=self._geometry)
+        d, v, a = self._inputs()
+        U = self.substeps
+        jp, jc = self.sim.step_jacobian(d, v, a, row, corr, geometry=self._fine_geometry())
         M = self.rows_jacobian(theta)
         KN = jp.shape[1] + jc.shape[1]
         D = len(self.drift_names)
         _, _, _, sens = self._rows4(theta)
         lag, win = self._sensor_values(sens if sens.size else None)
-        dts, lags, wins = self.sample_dt, np.full(self.B, lag), np.full(self.B, win)
-        J = np.concatenate([jp, jc], axis=1) @ M[:KN]
-        # the sensor's lag and averaging act on each column like on the force
-        J = self._filter_rows(J.reshape(self.B, self.T, -1), dts, lags=lags, wins=wins).reshape(J.shape)
+        lags, wins = np.full(self.B, lag), np.full(self.B, win)
+        J = (np.concatenate([jp, jc], axis=1) @ M[:KN]).reshape(self.B, self.T * U, -1)
+        J = self._record(J, lags, wins).reshape(self.B * self.T, -1)
         if D:
             J = J + self._drift_basis.reshape(self.B * self.T, -1) @ M[KN:KN + D]
-        if self.sensor_names:   # d force / d log(lag or window): central differences of the filter (exact force)
-            d, v, a = self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad
-            F = self.sim.rollout(d, v, a, params=row[None, :], radius_correction=corr[None, :]).force_N
-            eps = 1e-4
-            for key, nm in zip(self.sensor.fitted, self.sensor_names):
-                k = self.names.index(nm)
-                val = lag if key == "lag_s" else win
-                hi = {"lag_s": lag, "window_s": win}
-                lo = dict(hi)
-                hi[key], lo[key] = val * math.exp(eps), val * math.exp(-eps)
-                yh = self._filter_rows(F, dts, lags=np.full(self.B, hi["lag_s"]), wins=np.full(self.B, hi["window_s"]))
-                yl = self._filter_rows(F, dts, lags=np.full(self.B, lo["lag_s"]), wins=np.full(self.B, lo["window_s"]))
-                J[:, k] = ((yh - yl) / (2 * eps)).ravel()
+        if self.sensor_names:
+            for nm, col in zip(self.sensor_names, self._sensor_columns(row, corr, lag, win)):
+                J[:, self.names.index(nm)] = col.ravel()
         return J
 
     def vjp_np(self, rows: np.ndarray, corr: np.ndarray, g: np.ndarray):
         """(d<g, F>/d rows, d<g, F>/d corr) through the Warp tape; rows may be one per step."""
         corr, drift, sens = self._split_drift(np.asarray(corr))
-        g = np.asarray(g, dtype=np.float64)
+        g = np.asarray(g, dtype=np.float64).reshape(self.B, self.T)
         per_step = rows.shape[0] == self.B * self.T
         tails = []
         if drift is not None:
-            gd = self._drift_basis * g.reshape(self.B, self.T, 1)
+            gd = self._drift_basis * g[..., None]
             tails.append(gd.reshape(self.B * self.T, -1) if per_step else gd.sum(axis=(0, 1))[None])
         lag, win = self._sensor_values(None if sens is None else sens[0])
         lags, wins = np.full(self.B, lag), np.full(self.B, win)
-        if sens is not None:       # <g, d(L F)/d(lag or window)> by central differences of the filter
-            d, v, a = self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad
-            F = self.sim.rollout(d, v, a, params=rows[:1], radius_correction=corr[:1]).force_N
-            gs = []
-            for key in self.sensor.fitted:
-                val = lag if key == "lag_s" else win
-                h = 1e-4 * val
-                hi = {"lag_s": lag, "window_s": win}
-                lo = dict(hi)
-                hi[key], lo[key] = val + h, val - h
-                dy = (self._filter_rows(F, self.sample_dt, lags=np.full(self.B, hi["lag_s"]),
-                                        wins=np.full(self.B, hi["window_s"]))
-                      - self._filter_rows(F, self.sample_dt, lags=np.full(self.B, lo["lag_s"]),
-                                          wins=np.full(self.B, lo["window_s"]))) / (2 * h)
-                gs.append((g.reshape(self.B, self.T) * dy).reshape(-1, 1) if per_step
-                          else np.array([[float(np.sum(g.reshape(self.B, self.T) * dy))]]))
-            tails.append(np.concatenate(gs, axis=1))
-        if self.sensor.filters:      # d<g, L F>/dF = L^T g
-            g = self._filter_rows(g.reshape(self.B, self.T), self.sample_dt, adjoint=True, lags=lags, wins=wins)
-        gr, gc = self._vjp_kernels(rows, corr, g)
+        if sens is not None:       # <g, d(recorded)/d log(lag or window)>
+            gs = self._sensor_columns(rows[0], corr[0], lag, win, g=g)
+            tails.append(np.stack([x.reshape(-1) for x in gs], axis=1) if per_step
+                         else np.array([[float(x.sum()) for x in gs]]))
+        U = self.substeps
+        gf = self._record(g, lags, wins, adjoint=True) if self.sensor.filters else g   # (B, T U)
+        if per_step and U > 1:
+            rows, corr = np.repeat(rows, U, 0), np.repeat(corr, U, 0)
+        gr, gc = self._vjp_kernels(rows, corr, gf)
+        if per_step and U > 1:     # the U sub-steps of a sample share its parameter copy
+            gr = gr.reshape(self.B * self.T, U, -1).sum(axis=1)
+            gc = gc.reshape(self.B * self.T, U, -1).sum(axis=1)
         return (gr, gc) if not tails else (gr, np.concatenate([gc] + tails, axis=1))
 
     def _vjp_kernels(self, rows, corr, g):
-        per_step = rows.shape[0] == self.B * self.T
+        d, v, a = self._inputs()
+        per_step = rows.shape[0] == d.size
         if per_step and _all_equal(rows, corr):
             # every step has the same copy (the Jacobian's case): exact per-step rows from the two small
             # reverse passes of Simulator.step_jacobian, O(S + N^2) instead of O(S N)
-            if self._geometry is None:
-                self._geometry = self.sim.step_geometry(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad)
-            jp, jc = self.sim.step_jacobian(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad, rows[0],
-                                            corr[0], geometry=self._geometry)
+            jp, jc = self.sim.step_jacobian(d, v, a, rows[0], corr[0], geometry=self._fine_geometry())
             gg = np.asarray(g, dtype=np.float64).reshape(-1, 1)
             return jp * gg, jc * gg
-        tape, pw, cw, out = self.sim.tape_rollout(self.data.depth_m, self.data.velocity_m_s, self.data.angle_rad,
-                                                  params=rows, radius_correction=corr, param_per_step=per_step)
+        tape, pw, cw, out = self.sim.tape_rollout(d, v, a, params=rows, radius_correction=corr,
+                                                  param_per_step=per_step)
         # a fresh tape and fresh arrays each call: their gradients start at zero (no tape.zero() needed)
         tape.backward(grads={out["force_N"]: wp.array(np.ascontiguousarray(g, dtype=np.float64),
                                                       dtype=wp.float64, device=self.sim.device)})
