@@ -66,9 +66,10 @@ def simulate(vessel, params=None, *, profile="push", batch=16, steps=2000, dt_s=
     return np.arange(steps) * dt_s, depth, sim.rollout(depth, None, angle, dt_s=dt_s)
 
 
-def load_sessions(paths):
+def load_sessions(paths, force_column=None, force_gain=None):
     """Session files (paths or glob patterns; CSV or Parquet) -> Dataset of padded (B, T) arrays, one row per
-    insertion: depth_m, velocity_m_s, angle_rad, force_N, time_s and mask (a real sample)."""
+    insertion: depth_m, velocity_m_s, angle_rad, force_N, time_s and mask (a real sample); ``force_column``:
+    another column as the force (divided by the haptic gain ``force_gain`` or the recording's)."""
     from vascsim.calib.data import load_sessions as _load
 
     if isinstance(paths, (str, Path)):
@@ -77,7 +78,7 @@ def load_sessions(paths):
     for p in paths:
         hits = sorted(glob.glob(str(p)))
         files += hits if hits else [str(p)]
-    return _load(files)
+    return _load(files, force_column=force_column, force_gain=force_gain)
 
 
 @dataclass
@@ -117,7 +118,8 @@ class Calibration:
 
 def calibrate(vessel, sessions, params=None, *, fit="auto", fix=(), mode="paper", backend="torch", method="lm",
               starts=8, smoothness=0.0, robust="auto", radius_accuracy=0.05, shear_uncertainty=0.0,
-              max_evaluations=200, device="cpu", progress=False, prior=None, sensor=None) -> Calibration:
+              max_evaluations=200, device="cpu", progress=False, prior=None, sensor=None,
+              force_column=None, force_gain=None) -> Calibration:
     """Fit viscosity and per-segment radius corrections (and the sensor offset, contact and more) to recorded
     forces in one call, with the same defaults as `vascsim calibrate` (docs/calibration.md).
 
@@ -128,7 +130,9 @@ def calibrate(vessel, sessions, params=None, *, fit="auto", fix=(), mode="paper"
     (1 sd); ``shear_uncertainty``: relative 1-sd uncertainty of the shear coefficient carried into the intervals;
     ``prior``: an earlier fit (model.json path, dict, CalibratedModel or Calibration) whose identified viscosity,
     shear coefficient, contact stiffness and friction become Gaussian priors; ``sensor``: {"lag_s", "window_s",
-    "drift_order"} of the force sensor (default: the sessions' metadata, else estimated where the data call for it).
+    "drift_order"} of the force sensor (default: the sessions' metadata, else estimated where the data call for it);
+    ``force_column`` / ``force_gain``: fit another column (e.g. a console recording's ``sensor_force_N``) divided
+    by the haptic gain.
     Returns a :class:`Calibration`. A fit that did not converge is returned with ``converged`` False (check it);
     a fit that cannot proceed raises ``vascsim.calib.fit.FitError`` with the reason.
     """
@@ -137,7 +141,8 @@ def calibrate(vessel, sessions, params=None, *, fit="auto", fix=(), mode="paper"
     from vascsim.calib.problem import Problem, parse_groups
     from vascsim.calib.report import calibrated_model
 
-    data = sessions if isinstance(sessions, Dataset) else load_sessions(sessions)
+    data = sessions if isinstance(sessions, Dataset) else load_sessions(sessions, force_column=force_column,
+                                                                        force_gain=force_gain)
     if isinstance(prior, Calibration):
         prior = prior.model
     pb = Problem(_vessel(vessel), _params(params), data, mode=mode, fit=parse_groups(fit), fix=parse_groups(fix),

@@ -274,7 +274,7 @@ def cmd_calibrate(a):
     for pat in a.data:
         hits = sorted(glob.glob(pat))
         files += hits if hits else [pat]
-    data = load_sessions(files)
+    data = load_sessions(files, force_column=a.force_column, force_gain=a.force_gain)
     for w in data.warnings:
         _say(f"note: {w}")
     sensor = {k: v for k, v in (("lag_s", a.sensor_lag_s), ("window_s", a.sensor_window_s),
@@ -551,6 +551,12 @@ def build_parser() -> argparse.ArgumentParser:
     ca.add_argument("--prior", help="an earlier fit's model.json: the viscosity, shear coefficient, contact stiffness "
                                     "and friction it identified become Gaussian priors (estimates and covariance), "
                                     "e.g. viscosity from contact-free phantom sessions")
+    ca.add_argument("--force-column", default=None,
+                    help="the column to fit (default force_N); e.g. sensor_force_N of a console --record file (the "
+                         "handle sensor's reading), divided by the haptic gain")
+    ca.add_argument("--force-gain", type=float, default=None,
+                    help="the haptic gain of --force-column (rendered N per physical N: serve --gain; default: the "
+                         "recording's haptic_gain metadata)")
     ca.add_argument("--sensor-lag-s", type=float, default=None,
                     help="the force sensor's first-order lag (s; default: the sessions' sensor_lag_s, else none, or "
                          "estimated when the residuals call for it)")

@@ -248,7 +248,7 @@ def main():
                 line = (f"{case:8s} seed {seed:2d}: {r['covered']:2d}/{r['identifiable']:2d} held {r['held']:2d} rms "
                         f"{r['radius_rms_calibrated']:.3%} vs {r['radius_rms_nominal']:.3%} refit {r['robust'][:5]} "
                         f"sensor {r['sensor'] and {k: r['sensor'][k] for k in ('lag_s', 'window_s', 'drift_order')}} "
-                        f"{r['seconds']:.0f} s cause {(r['causes'] or ['-'])[0][:50]!r}")
+                        f"{r['seconds']:.0f} s cause {(r['causes'] or ['-'])[0][:50]!r} missed {r['missed']}")
                 if case in COMPARE_LS:
                     q = fit_one(vessel, case, files, truth, "off")
                     ls_rows.append(q)
@@ -257,7 +257,7 @@ def main():
             out["cases"][case] = {"summary": summarise(case, rows, ls_rows or None), "fits": rows,
                                   "least_squares_fits": ls_rows or None}
             print(case, out["cases"][case]["summary"], flush=True)
-    write("calib_imperfect", out, a.out)
+            write("calib_imperfect", out, a.out)     # after every case: a later failure keeps what was measured
 
 
 if __name__ == "__main__":

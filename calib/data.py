@@ -59,9 +59,20 @@ def declared_noise(meta: dict) -> float:
     return math.nan
 
 
-def load_sessions(paths) -> Dataset:
-    """Read session CSVs (each may hold several insertions) into one padded dataset."""
+GAIN_KEYS = ("haptic_gain", "force_gain", "gain")
+
+
+def load_sessions(paths, force_column: str | None = None, force_gain: float | None = None) -> Dataset:
+    """Read session CSVs (each may hold several insertions) into one padded dataset.
+
+    ``force_column``: fit another column than ``force_N`` (e.g. a console recording's ``sensor_force_N``, the
+    handle sensor's reading of the rendered force): divided by the haptic gain (``force_gain``, else the
+    session metadata's ``haptic_gain``; required for a rendered or sensed column), its declared noise too."""
     paths = [str(p) for p in paths]
+    if force_gain is not None and not (isinstance(force_gain, (int, float)) and math.isfinite(force_gain)
+                                       and force_gain > 0):
+        raise InputError(f"must be a positive number (the haptic gain: rendered N per physical N), not "
+                         f"{force_gain!r}", field="--force-gain")
     if not paths:
         raise InputError("no session files given", field="--data")
     rows = []
@@ -80,6 +91,36 @@ def load_sessions(paths) -> Dataset:
             flag = np.nan_to_num(s.extra["contact"]) > 0
         noise = declared_noise(s.metadata)
         sens = declared_sensor(s.metadata)
+        if force_column and force_column != "force_N":
+            if force_column not in s.extra:
+                raise InputError(f"no column {force_column!r} (columns: force_N, {', '.join(s.extra) or 'none other'})",
+                                 file=p, field="--force-column")
+            gain = force_gain
+            for k in GAIN_KEYS:
+                if gain is None and k in s.metadata:
+                    try:
+                        gain = float(s.metadata[k])
+                    except (TypeError, ValueError):
+                        raise InputError(f"metadata {k} must be a number, not {s.metadata[k]!r}", file=p,
+                                         field=k) from None
+            if gain is None:
+                if force_column in ("sensor_force_N", "rendered_force_N"):
+                    raise InputError(f"{force_column} is the rendered force times the haptic gain, and the recording "
+                                     "does not say the gain: pass --force-gain (the host's serve --gain)", file=p,
+                                     field="--force-gain")
+                gain = 1.0
+            if not (math.isfinite(gain) and gain > 0):
+                raise InputError(f"the haptic gain must be positive, not {gain!r}", file=p, field="--force-gain")
+            col = np.asarray(s.extra[force_column], dtype=np.float64)
+            if not np.all(np.isfinite(col)):
+                bad = int(np.flatnonzero(~np.isfinite(col))[0])
+                raise InputError(f"row {bad + 1}: {force_column} is not a number", file=p, field=force_column)
+            s.force_N = col / gain
+            n_decl = s.metadata.get("sensor_force_noise_N")
+            try:
+                noise = float(n_decl) / gain if n_decl is not None and float(n_decl) > 0 else noise / gain
+            except (TypeError, ValueError):
+                noise = noise / gain
         for idx in s.insertions():
             rows.append((s.depth_m[idx], vel[idx], ang[idx], s.force_N[idx], s.time_s[idx],
                          None if flag is None else flag[idx], noise, fi, sens["lag_s"], sens["window_s"]))

@@ -65,6 +65,7 @@ DELAY_Z = 5.0
 # an estimated delay at most this fraction of the sample interval is sample averaging (an integrating ADC
 # averages over at most its own sample period: delay = window / 2); a longer one a first-order lag
 ADC_DELAY_FRACTION = 0.6
+ADC_MAX_WINDOW = 1.05   # sample averaging is searched up to this many sample intervals
 
 
 class FitError(RuntimeError):
@@ -161,10 +162,20 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
             change = _sensor_checks(problem, res)
             if not change:
                 break
-            found.append(change)
             t_prev = res.seconds
+            before = problem.sensor.to_dict()
             problem.set_sensor(**change["set"], source="estimated from the data")
-            res = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, None)
+            try:
+                rres = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, None)
+            except FitError as e:     # keep the fit without it, and say why
+                problem.sensor.source = before["source"]
+                problem.set_sensor(lag_s=before["lag_s"], window_s=before["window_s"],
+                                   drift_order=before["drift_order"], fit=before["fitted"], source="")
+                problem.sensor.source = before["source"]
+                res.diagnostics.setdefault("sensor_refit_failed", []).append(f"{change['kind']}: {e}")
+                break
+            found.append(change)
+            res = rres
             res.seconds += t_prev
         # ---- robust refit: only where the residuals show structure localised in depth, and only there ----
         loc = None
@@ -771,7 +782,8 @@ def _sensor_checks(problem, res) -> dict | None:
                 opts["sensor lag"] = (float(o.fun), {"lag_s": float(o.x), "window_s": w0})
             if not win_fixed and dt > 0:
                 l0 = sen.lag_s if lag_fixed else 0.0
-                o = minimize_scalar(lambda x: loss(l0, x), bounds=(0.0, 4 * dt), method="bounded",
+                # an integrating ADC averages over at most its own sample period
+                o = minimize_scalar(lambda x: loss(l0, x), bounds=(0.0, ADC_MAX_WINDOW * dt), method="bounded",
                                     options={"xatol": 1e-6})
                 opts["sample averaging"] = (float(o.fun), {"lag_s": l0, "window_s": float(o.x)})
             kinds = sorted(opts, key=lambda k: opts[k][0])

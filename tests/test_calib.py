@@ -211,7 +211,8 @@ def test_unmodelled_contact_is_named(tmp_path):
 def test_robust_fit_covers_radii_that_least_squares_biases(tmp_path):
     """The data's bent tip touches the wall softly in the deep segments (peak about 3 noise sd); the fitted
     model's tip is clear. Least squares shrinks/widens the deep radii to mimic the contact force with tight
-    intervals that miss the truth; the Huber fit (what --robust auto chooses here) covers them or holds them."""
+    intervals that miss the truth; the local refit (what --robust auto chooses here: structure in a minority of
+    depth bins, the rest within the noise) leaves out only those bins and covers the radii or holds them."""
     from vascsim.geometry.synth import synth_vessel
 
     sv = synth_vessel("paper")
@@ -233,12 +234,70 @@ def test_robust_fit_covers_radii_that_least_squares_biases(tmp_path):
     assert plain.diagnostics["robust"]["method"] == "off" and plain.weights is None
     bad = missed(plain)
     assert bad and all(i >= 12 for i in bad)           # the deep radii, called identifiable, intervals off
-    rob = calibrate(Problem(v, CLEAR, data))           # auto: the spikes above the model switch Huber on
+    rob = calibrate(Problem(v, CLEAR, data))           # auto: local structure switches the local refit on
     rb = rob.diagnostics["robust"]
-    assert rb["method"] == "huber" and rb["why"].startswith("auto")
+    assert rb["method"] == "local" and rb["why"].startswith("auto")
     assert not set(bad) & set(missed(rob))
-    assert rb["below_half_weight"] > 0 and set(rb["segments"]) <= {12, 13, 14}
-    assert rob.weights.shape == (data.sample_count,) and rob.weights.min() >= 0 and rob.weights.max() == 1.0
+    assert rb["left_out"] > 0 and set(rb["segments"]) <= {11, 12, 13, 14}
+    # local: every sample outside the left-out bins keeps weight 1
+    assert rob.weights.shape == (data.sample_count,) and set(np.unique(rob.weights)) <= {0.0, 1.0}
+
+
+def _t3_sessions(v, tmp_path, seed=2):
+    """Sessions made here with Student-t(3) noise (heavy tails, finite variance)."""
+    from vascsim.core.forcemodel import forces
+    from vascsim.core.motion import motion_profile
+    from vascsim.core.session import write_session
+
+    rng = np.random.default_rng(seed)
+    files = []
+    for k in range(3):
+        dt = 0.01
+        steps = int(1.05 * v.route_length_m / (0.02 * (1 + k) / 4) / dt)
+        d, ang = motion_profile("strokes", steps, dt, v.route_length_m, speed_m_s=0.02 * (1 + k), seed=k)
+        vel = np.gradient(d, dt)
+        f = forces(v, CLEAR, d, vel, ang)["force_N"]
+        sig = 0.02 * float(np.sqrt(np.mean(f ** 2)))
+        p = tmp_path / f"t{k}.csv"
+        write_session(p, {"time_s": np.arange(steps) * dt, "depth_m": d, "angle_rad": ang, "velocity_m_s": vel,
+                          "force_N": f + sig * rng.standard_t(3, steps)}, metadata={"sensor_noise_N": f"{sig:.6g}"})
+        files.append(p)
+    return files
+
+
+def test_heavy_tailed_noise_does_not_fire_the_refit(small_case, tmp_path):
+    """Large residuals spread everywhere (t(3) noise) are the noise's shape, not force the model lacks: least
+    squares stands (no refit), and its intervals cover."""
+    v, truth, files = small_case
+    data = load_sessions(_t3_sessions(v, tmp_path))
+    res = calibrate(Problem(v, CLEAR, data), starts=1)
+    assert res.diagnostics["robust"]["method"].startswith("off") and res.weights is None
+    assert res.diagnostics["noise_shape"]["beyond_2sd_fraction"] > 0.05
+    vis = res.estimates["viscosity_Pa_s"]
+    assert vis["ci95"][0] < CLEAR.viscosity_Pa_s < vis["ci95"][1]
+
+
+def test_protocol_advice_simulates_what_its_labels_say(small_case):
+    """+10 strokes at 3x the speed move at 3x the recorded median speed (strokes move at half their nominal
+    speed_m_s), 1/3 at 1/3, each over the whole route (no step cap cuts it)."""
+    from vascsim.calib.protocol import PROTOCOLS, profile_speed_factor, protocol_gain
+
+    med, adv = profile_speed_factor("strokes", 0.04, 0.005)
+    assert abs(med - 0.5) < 0.02 and abs(adv - 0.25) < 0.02
+    assert profile_speed_factor("push", 0.04, 0.005)[0] == pytest.approx(1.0, rel=0.01)
+    v, truth, files = small_case
+    pb = Problem(v, CLEAR, load_sessions(files))
+    res = calibrate(pb, starts=1)
+    res.held = list(res.held) + ["log_viscosity"]       # ask for the advice on the viscosity
+    out = protocol_gain(pb, res, max_protocol_steps=3000)
+    v_rec = out["recorded_median_speed_m_s"]
+    for p, (label, kind, fac, count) in zip(out["protocols"], PROTOCOLS):
+        if kind is None:
+            continue
+        assert p["simulated_median_speed_m_s"] == pytest.approx(fac * v_rec, rel=0.05), label
+        net = 1.0 if kind == "push" else 0.25 / 0.5           # net advance / median speed
+        assert p["steps_per_insertion"] * 0.01 * p["simulated_median_speed_m_s"] * net >= 0.98 * v.route_length_m
+        assert 1 <= p["simulated"] <= count
 
 
 def test_sandwich_equals_laplace_with_unit_weights(small_case):

@@ -118,7 +118,7 @@ def test_drift_is_found_and_recovered(tmp_path):
 
 
 def test_lag_is_found_fitted_and_named(tmp_path):
-    v, files = _sessions(tmp_path, lag_s=0.03, n=2)
+    v, files = _sessions(tmp_path, lag_s=0.03, n=2, noise=2e-7)
     res = calibrate(Problem(v, CLEAR, load_sessions(files)), starts=1, robust="off")
     st = res.estimates["sensor_lag_s"]
     assert st["identifiable"] and st["ci95"][0] < 0.03 < st["ci95"][1]
