@@ -156,19 +156,56 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
             res.diagnostics["robust"]["why"] = "requested (--robust huber)"
             return _finish(problem, res, [])
         res = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, None)
+        state = {"drop": None, "plain": None, "why": None, "t_plain": 0.0}
+        found: list = []
+
+        def local_refit(res):
+            """Robust refit: least squares without the depth bins whose structure is local (the rest within the
+            noise); more bins while they come out. Returns the fit (the given one where nothing is local)."""
+            from vascsim.calib.diagnostics import local_structure
+
+            if robust != "auto":
+                return res
+            keep = None if state["drop"] is None else ~state["drop"]
+            loc = local_structure(problem, res.residuals, keep=keep)
+            if loc is None or (state["drop"] is not None and not (loc["drop"] & ~state["drop"]).any()):
+                return res
+            if state["plain"] is None:
+                state["plain"] = {"loss_N2": res.loss, "converged": res.converged,
+                                  "estimates": {k: st["estimate"] for k, st in res.estimates.items()}}
+                state["t_plain"] = res.seconds
+                state["why"] = loc["why"]
+            drop = loc["drop"] if state["drop"] is None else state["drop"] | loc["drop"]
+            for _k in range(LOCAL_ROUNDS):
+                rres = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, None, drop=drop)
+                more = local_structure(problem, rres.residuals, keep=~drop)
+                state["drop"] = drop
+                if more is None or not (more["drop"] & ~drop).any():
+                    break
+                drop = drop | more["drop"]
+            rres.seconds += res.seconds
+            return rres
+
+        # ---- robust refit first: force the model does not produce, localised in depth, is left out -------
+        try:
+            res = local_refit(res)
+        except FitError as e:   # keep the least-squares fit, and say why
+            problem.weight = problem.data.mask.astype(np.float64)
+            state.update(drop=None, why=f"{state['why']}; the local refit failed ({e}): least squares kept",
+                         plain=None)
+            res.diagnostics["robust_failed"] = state["why"]
         # ---- the sensor: drift order and a delay (lag / sample averaging) the residuals call for ----------
-        found = []
         for _round in range(SENSOR_ROUNDS):
-            change = _sensor_checks(problem, res)
+            change = _sensor_checks(problem, res, keep=None if state["drop"] is None else ~state["drop"])
             if not change:
                 break
             t_prev = res.seconds
             before = problem.sensor.to_dict()
             problem.set_sensor(**change["set"], source="estimated from the data")
             try:
-                rres = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, None)
+                rres = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, None,
+                                  drop=state["drop"])
             except FitError as e:     # keep the fit without it, and say why
-                problem.sensor.source = before["source"]
                 problem.set_sensor(lag_s=before["lag_s"], window_s=before["window_s"],
                                    drift_order=before["drift_order"], fit=before["fitted"], source="")
                 problem.sensor.source = before["source"]
@@ -177,35 +214,13 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
             found.append(change)
             res = rres
             res.seconds += t_prev
-        # ---- robust refit: only where the residuals show structure localised in depth, and only there ----
-        loc = None
-        if robust == "auto":
-            from vascsim.calib.diagnostics import local_structure
-
-            loc = local_structure(problem, res.residuals)
-        if loc is not None:
-            plain = {"loss_N2": res.loss, "converged": res.converged,
-                     "estimates": {k: st["estimate"] for k, st in res.estimates.items()}}
-            t_plain = res.seconds
-            drop = loc["drop"]
-            rres = None
+        if found:   # the sensor model may uncover local structure it hid
             try:
-                for _k in range(LOCAL_ROUNDS):
-                    rres = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, None,
-                                      drop=drop)
-                    more = local_structure(problem, rres.residuals, keep=~drop)
-                    if more is None or not (more["drop"] & ~drop).any():
-                        break
-                    drop = drop | more["drop"]
-            except FitError as e:   # keep the least-squares fit, and say why
-                problem.weight = problem.data.mask.astype(np.float64)
-                res.diagnostics["robust"] = {"method": "off", "down_weighted": 0,
-                                             "why": f"auto: {loc['why']}; the local refit failed ({e}): least "
-                                                    "squares kept"}
-                return _finish(problem, res, found)
-            res = rres
-            res.diagnostics["robust"].update(why=f"auto: {loc['why']}", least_squares_fit=plain)
-            res.seconds += t_plain
+                res = local_refit(res)
+            except FitError:
+                pass
+        if state["drop"] is not None:
+            res.diagnostics["robust"].update(why=f"auto: {state['why']}", least_squares_fit=state["plain"])
         else:
             res.diagnostics["robust"] = {"method": "off" if robust == "off" else "off (auto: the residuals show no "
                                          "structure localised in depth beyond the noise)", "down_weighted": 0}
@@ -714,7 +729,7 @@ def _unfiltered_model(problem, theta):
     return problem.raw_force(row, corr, U=problem.SUBSTEPS), (drift if drift.size else None)
 
 
-def _sensor_checks(problem, res) -> dict | None:
+def _sensor_checks(problem, res, keep=None) -> dict | None:
     """What the least-squares residuals say about the sensor, from score tests against the kept parameters'
     Jacobian: a higher drift order (per-session Legendre term, Bayesian information criterion) or a delay
     (residuals along the model force's time derivative: a lag tau or averaging window W delays it by tau + W/2).
@@ -725,16 +740,19 @@ def _sensor_checks(problem, res) -> dict | None:
     sen = getattr(problem, "sensor", None)
     if sen is None or res.residuals is None:
         return None
-    r = np.asarray(res.residuals)
-    m = r.size
+    r_all = np.asarray(res.residuals)
+    m = r_all.size
+    keep = np.ones(m, dtype=bool) if keep is None else np.asarray(keep, dtype=bool)
+    r = r_all * keep           # samples a local refit left out count nowhere
     s = float(res.residual_std_N)
     if not (m > 20 and s > 0):
         return None
     kept = [j for j, nm in enumerate(res.names) if nm not in res.held]
-    J = make_backend("torch", problem).jacobian(res.theta)[:m]
+    J = make_backend("torch", problem).jacobian(res.theta)[:m] * keep[:, None]
     Q, _ = np.linalg.qr(J[:, kept]) if kept else (np.zeros((m, 0)), None)
 
     def project(C):
+        C = C * (keep if C.ndim == 1 else keep[:, None])
         return C - Q @ (Q.T @ C)
 
     # 1. a delay: the model changes by c d(delay), c = d(recorded model force)/d(delay) (-F'(t) at no delay)
@@ -770,7 +788,7 @@ def _sensor_checks(problem, res) -> dict | None:
             from scipy.optimize import minimize_scalar
 
             def loss(lag, win):
-                e = recorded(lag, win) - meas
+                e = (recorded(lag, win) - meas)[keep]
                 e = e - e.mean()            # the offset follows
                 return float(e @ e)
 
@@ -807,7 +825,7 @@ def _sensor_checks(problem, res) -> dict | None:
         Cp = project(C)
         coef, *_ = np.linalg.lstsq(Cp, r, rcond=None)
         gain = float(r @ (Cp @ coef)) / s ** 2
-        pen = DRIFT_BIC * C.shape[1] * math.log(m)
+        pen = DRIFT_BIC * C.shape[1] * math.log(int(keep.sum()))
         if gain > pen:
             out = {"set": {"drift_order": p + 1}, "kind": "offset drift", "chi2_gain": gain, "penalty": pen,
                    "why": f"a per-session offset drift of order {p + 1} explains chi^2 {gain:.0f} of the residuals "
