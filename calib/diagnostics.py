@@ -61,22 +61,26 @@ LOCAL_REST_P = 1e-4
 
 
 def local_structure(problem, r, keep=None) -> dict | None:
-    """Force the model does not produce, localised in depth: {"drop": (samples,) bool of the off bins' samples,
-    "bins", "why"} or None when the residuals are within the noise model (white, any tail shape: only the bins'
-    means are tested) or the structure is everywhere (a model-scale or sensor misfit, which leaving data out does
-    not fix). ``keep``: samples still in the fit (the others are not tested again)."""
+    """Force the model does not produce, localised in depth: {"drop": (samples,) bool, "bins", "segments",
+    "why"} or None when the residuals are within the noise model (white, any tail shape: only the bins' means are
+    tested) or the structure is everywhere (a model-scale or sensor misfit, which leaving data out does not fix).
+    A segment with an off bin is left out whole (a bump's shoulders below the threshold still bias its radius);
+    ``keep``: samples still in the fit (the others are not tested again)."""
     r = np.asarray(r, dtype=np.float64)
     keep = np.ones(r.size, dtype=bool) if keep is None else np.asarray(keep, dtype=bool)
     key = depth_bins(problem)
+    seg_of = key // 8
     nbin = int(key.max()) + 1 if key.size else 0
     cnt = np.bincount(key[keep], minlength=nbin)
     use = cnt >= 10
     if use.sum() < 5:
         return None
-    off = np.zeros(nbin, dtype=bool)
+    bin_seg = np.arange(nbin) // 8
+    off_seg = np.zeros(int(bin_seg.max()) + 1 if nbin else 0, dtype=bool)
     rc = r - np.median(r[keep])
+    off = np.zeros(nbin, dtype=bool)
     for _ in range(4):
-        sel = keep & ~off[key]
+        sel = keep & ~off_seg[seg_of]
         s = float(np.sqrt(np.mean(rc[sel] ** 2))) if sel.any() else 0.0
         if not s > 0:
             return None
@@ -85,21 +89,24 @@ def local_structure(problem, r, keep=None) -> dict | None:
         if np.array_equal(new, off):
             break
         off = new
+        off_seg = np.zeros_like(off_seg)
+        off_seg[bin_seg[off]] = True
     nb, nbad = int(use.sum()), int(off.sum())
-    if nbad < 2 or nbad > BIN_MINORITY * nb:
+    gone = use & off_seg[bin_seg]
+    if nbad < 2 or gone.sum() > BIN_MINORITY * nb:
         return None
-    rest = use & ~off
+    rest = use & ~gone
     chi = float(zb[rest] @ zb[rest])
     p_rest = float(stats.chi2.sf(chi, max(1, int(rest.sum()))))
     if p_rest < LOCAL_REST_P:
         return None
-    segs = sorted({int(k) // 8 for k in np.flatnonzero(off)})
-    return {"drop": off[key] & keep, "bins": [int(k) for k in np.flatnonzero(off)], "segments": segs,
+    segs = [int(k) for k in np.flatnonzero(off_seg)]
+    return {"drop": off_seg[seg_of] & keep, "bins": [int(k) for k in np.flatnonzero(off)], "segments": segs,
             "rest_p_value": p_rest,
-            "why": (f"{nbad} of {nb} depth bins (quarter segment x direction; segments "
-                    f"{', '.join(map(str, segs))}) have a mean residual beyond {LOCAL_Z:g} standard errors while the "
-                    f"other bins are within the noise (chi^2 p = {p_rest:.2g}): force the model does not produce, "
-                    "localised in depth; those bins are left out")}
+            "why": (f"{nbad} of {nb} depth bins (quarter segment x direction) have a mean residual beyond "
+                    f"{LOCAL_Z:g} standard errors, in segments {', '.join(map(str, segs))}, while the other segments' "
+                    f"bins are within the noise (chi^2 p = {p_rest:.2g}): force the model does not produce, localised "
+                    "in depth; those segments' samples are left out")}
 
 
 def lag1_autocorrelation(r: np.ndarray) -> float | None:

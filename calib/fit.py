@@ -195,8 +195,16 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
                          plain=None)
             res.diagnostics["robust_failed"] = state["why"]
         # ---- the sensor: drift order and a delay (lag / sample averaging) the residuals call for ----------
+        # (tested away from structure local in depth, which is neither: without the local refit, those bins
+        # are only left out of the tests)
+        ignore = state["drop"]
+        if ignore is None and robust != "auto":
+            from vascsim.calib.diagnostics import local_structure
+
+            loc0 = local_structure(problem, res.residuals)
+            ignore = None if loc0 is None else loc0["drop"]
         for _round in range(SENSOR_ROUNDS):
-            change = _sensor_checks(problem, res, keep=None if state["drop"] is None else ~state["drop"])
+            change = _sensor_checks(problem, res, keep=None if ignore is None else ~ignore)
             if not change:
                 break
             t_prev = res.seconds
@@ -532,6 +540,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             held.append(problem.names[j])
     if progress:
         sys.stderr.write("\n")
+    cov_lap_hac = None
     for _pass in range(3):
         # ---- uncertainty of what is kept -----------------------------------------------------------------
         r = full_res(theta)
@@ -545,6 +554,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         cov_data = np.full((n, n), np.nan)
         se = np.full(n, np.nan)
         cond, eig, wk = math.inf, [], {}
+        hac_used = False
         if kept.size:
             Jk = J[:, kept]
             scale = np.linalg.norm(Jk, axis=0)
@@ -561,6 +571,13 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
                 cov_wls = s2 * Pinv     # the fixed-weight least squares' own: for the profile-path checks
             else:
                 cov_k = s2 * Pinv
+                # residuals correlated in time (a misfit below the flags: sub-sample sensor effects, encoder
+                # velocity) carry less information than white ones: the autocorrelation-consistent sandwich
+                hac = _hac_covariance(problem, Js, r, m, s2, scale)
+                if hac is not None:
+                    cov_wls = cov_k     # the least squares' own: for the profile-path checks
+                    cov_k, cov_lap_hac = hac
+                    hac_used = True
             cov_k_lap = cov_k.copy()
             cov_data[np.ix_(kept, kept)] = cov_k_lap
             # the parameters held at their prior are not known exactly: propagate their prior uncertainty into
@@ -578,7 +595,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
                 extra += rel_sd ** 2 * np.outer(a_, a_)
             cov_k = cov_k + extra
             cov[np.ix_(kept, kept)] = cov_k
-            if robust:
+            if robust or hac_used:
                 cov_chk = np.full((n, n), np.nan)
                 cov_chk[np.ix_(kept, kept)] = cov_wls + extra
             se[kept] = np.sqrt(np.maximum(np.diag(cov_k), 0.0))
@@ -588,9 +605,9 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         with np.errstate(invalid="ignore", divide="ignore"):
             corr = cov / np.outer(se, se)
         # ---- Laplace checked along each parameter's profile path (one batched launch) --------------------
-        if robust:
+        if robust or hac_used:
             # the paths and profiles run on the fixed-weight least-squares objective with its own covariance;
-            # every interval is then widened to the sandwich (Huber) bounds where narrower (below)
+            # every interval is then widened to the sandwich (Huber / Newey-West) bounds where narrower (below)
             se_chk = np.sqrt(np.maximum(np.diag(np.nan_to_num(cov_chk)), 0.0))
             intervals, how = _intervals(problem, theta, cov_chk, se_chk, kept, s2)
         else:
@@ -611,12 +628,13 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             lo_l, hi_l = theta[j] - Z95 * se[j], theta[j] + Z95 * se[j]
             intervals[j] = (lo_l if not plo < lo_l else plo, hi_l if not phi > hi_l else phi)
             how[j] = label
-        if robust:
+        if robust or hac_used:
+            sw_label = "sandwich (Huber)" if robust else "Newey-West sandwich (residuals correlated in time)"
             for j in kept:
                 lo_l, hi_l = theta[j] - Z95 * se[j], theta[j] + Z95 * se[j]
                 lo, hi = intervals[j]
                 intervals[j] = (min(lo, lo_l), max(hi, hi_l))
-                how[j] = "sandwich (Huber)" if how[j] == "laplace" else how[j] + ", at least the sandwich (Huber)"
+                how[j] = sw_label if how[j] == "laplace" else how[j] + ", at least the " + sw_label
         # the final intervals obey the same rule as the Laplace ones: wider than REL_SE_MAX -> held, refit once
         wide = {}
         for j in kept:
@@ -690,6 +708,9 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         setattr(problem.sensor, nm[11:], float(math.exp(theta[problem.names.index(nm)])))
     res.diagnostics = diagnose(problem, res, J)
     res.diagnostics["radius_accuracy"] = getattr(problem, "radius_accuracy", RADIUS_REL_SE_MAX)
+    res.diagnostics["covariance"] = ({"method": "Newey-West (residuals correlated in time)", **cov_lap_hac}
+                                     if cov_lap_hac is not None else {"method": "sandwich (Huber)" if robust else
+                                                                      "Laplace s^2 (J^T J)^-1"})
     if robust:
         res.diagnostics["robust"] = robust_summary(problem, res.weights, huber_c, sig, irls_total[0])
     elif local:
@@ -699,6 +720,51 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
                                          left_out=int(np.count_nonzero(sw == 0)))
     res.seconds = time.perf_counter() - t0
     return res
+
+
+# residuals whose lag-1 autocorrelation has z = rho sqrt(samples) above this get the autocorrelation-consistent
+# (Newey-West) covariance
+HAC_Z = 5.0
+
+
+def _hac_covariance(problem, Js, r, m, s2, scale):
+    """(covariance (p, p), info) of least squares with residuals correlated in time within each insertion:
+    A^-1 B A^-1, A = Js^T Js (column-scaled, all rows), B = the data rows' score covariance with Bartlett
+    weights up to lag L (Newey-West; L from the residuals' autocorrelation) plus s2 times the extra rows' (prior,
+    smoothness) A; None when the residuals' lag-1 autocorrelation is not significant (then s2 A^-1 stands)."""
+    d = problem.data
+    rr = np.asarray(r[:m], dtype=np.float64)
+    ins = np.broadcast_to(np.arange(d.mask.shape[0])[:, None], d.mask.shape)[d.mask]
+    same1 = ins[1:] == ins[:-1]
+    if m < 50 or not np.any(same1):
+        return None
+    den = float(rr @ rr)
+    rho1 = float(rr[1:][same1] @ rr[:-1][same1]) / den if den > 0 else 0.0
+    if not rho1 * math.sqrt(m) > HAC_Z:
+        return None
+    L = int(math.ceil(4 * (m / 100.0) ** (2.0 / 9.0)))
+    for k in range(1, 101):
+        same = ins[k:] == ins[:-k]
+        rk = float(rr[k:][same] @ rr[:-k][same]) / den if same.any() else 0.0
+        if rk < 0.05:
+            L = max(L, k)
+            break
+    else:
+        L = 100
+    G = Js[:m] * rr[:, None]
+    B = G.T @ G
+    for k in range(1, L + 1):
+        same = ins[k:] == ins[:-k]
+        S = G[:-k][same].T @ G[k:][same]
+        B += (1.0 - k / (L + 1.0)) * (S + S.T)
+    Je = Js[m:]
+    if Je.shape[0]:
+        B += s2 * (Je.T @ Je)
+    Ai = np.linalg.pinv(Js.T @ Js)
+    cov_s = Ai @ B @ Ai
+    cov = cov_s / np.outer(scale, scale)
+    ratio = float(np.median(np.diag(cov_s) / np.maximum(s2 * np.diag(Ai), 1e-300)))
+    return cov, {"lag1_autocorrelation": rho1, "bandwidth_samples": L, "median_variance_ratio": ratio}
 
 
 def _information_norm(problem, J, m) -> np.ndarray:

@@ -236,8 +236,25 @@ def write_report(pb: Problem, res: FitResult, model: CalibratedModel, out_dir, t
                      + ", ".join(f"{k} ({v:.0%})" for k, v in rb.get("segments", {}).items())
                      + f", {len(rb.get('insertions', {}))} insertions")
         lines.append(line + "; intervals from the sandwich covariance")
+    elif rb.get("method") == "local":
+        lines.append(f"- robust fit: local ({rb.get('why', '')}); {rb.get('left_out', 0)} of {rb['samples']} samples "
+                     "left out, every other sample at weight 1; intervals from least squares on the samples kept")
     else:
         lines.append(f"- robust fit: {rb.get('method', 'off')}")
+    sen = dg.get("sensor")
+    if sen:
+        lines.append(f"- force sensor: lag {sen['lag_s'] * 1e3:.3g} ms, sample averaging {sen['window_s'] * 1e3:.3g} ms, "
+                     f"drift order {sen['drift_order']} (" + (", ".join(f"{k}: {v}" for k, v in sen['source'].items())
+                                                               or "none declared, none found") + ")")
+    cv = dg.get("covariance", {})
+    if cv.get("method", "").startswith("Newey"):
+        lines.append(f"- covariance: {cv['method']}: lag-1 autocorrelation {cv['lag1_autocorrelation']:.3f}, bandwidth "
+                     f"{cv['bandwidth_samples']} samples, variances {cv['median_variance_ratio']:.2f}x least squares' "
+                     "(median)")
+    if dg.get("prior"):
+        lines.append(f"- prior from {dg['prior']['source']}: " + ", ".join(
+            f"{k} {v['estimate']:.4g} (95% {v['ci95'][0]:.4g} .. {v['ci95'][1]:.4g})"
+            for k, v in dg["prior"]["parameters"].items()))
     if res.start_spread.get("start_losses_N2"):
         lines.append(f"- multi-start: best start losses {', '.join(f'{x:.4g}' for x in res.start_spread['start_losses_N2'])} N^2")
     if base:
