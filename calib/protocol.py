@@ -155,5 +155,6 @@ def _simulated_jacobian(problem, res, kind, speed, count, dt, max_steps):
     else:
         J = be.jacobian(th)[:ds.sample_count]
     J *= math.sqrt(count / sim_count)
-    return J, {"simulated": sim_count, "steps_per_insertion": steps, "simulated_median_speed_m_s":
+    return J, {"simulated": sim_count, "steps_per_insertion": steps, "deepest_m": float(depth.max()),
+               "simulated_median_speed_m_s":
                float(np.median(np.abs(np.diff(depth[0]))[np.abs(np.diff(depth[0])) > 0]) / dt)}

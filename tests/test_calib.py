@@ -295,8 +295,7 @@ def test_protocol_advice_simulates_what_its_labels_say(small_case):
         if kind is None:
             continue
         assert p["simulated_median_speed_m_s"] == pytest.approx(fac * v_rec, rel=0.05), label
-        net = 1.0 if kind == "push" else 0.25 / 0.5           # net advance / median speed
-        assert p["steps_per_insertion"] * 0.01 * p["simulated_median_speed_m_s"] * net >= 0.98 * v.route_length_m
+        assert p["deepest_m"] >= 0.97 * v.route_length_m, label      # the whole route, not cut
         assert 1 <= p["simulated"] <= count
 
 

@@ -82,7 +82,7 @@ def _sessions(tmp_path, *, lag_s=0.0, drift_N=0.0, n=3, rate=100.0, seed=0, stat
 def test_problem_filters_the_model_force_and_jacobian_and_adds_drift_columns(tmp_path):
     from vascsim.calib.backends import make_backend
 
-    v, files = _sessions(tmp_path, n=2)
+    v, files = _sessions(tmp_path, n=2, rate=50.0)
     data = load_sessions(files)
     pb = Problem(v, CLEAR, data, sensor={"lag_s": 0.02, "window_s": 0.01, "drift_order": 1})
     assert not pb.sensor_is_identity and pb.names[-2:] == ["drift[0,1]", "drift[1,1]"]
@@ -97,12 +97,13 @@ def test_problem_filters_the_model_force_and_jacobian_and_adds_drift_columns(tmp
         np.testing.assert_allclose(J[:, k], fd, rtol=1e-4, atol=1e-5 * np.abs(fd).max())
     r = be.residuals(th)
     assert abs(pb.batch_losses(th[None, :])[0] / (r @ r) - 1) < 1e-10
-    # the interface: sensor_filter of the unfiltered model force is what the fit compares with the data
-    raw = Problem(v, CLEAR, data).forces_np(*[x[None, :] for x in Problem(v, CLEAR, data).rows_np(
-        Problem(v, CLEAR, data).theta0())])
-    pb0 = Problem(v, CLEAR, data, sensor={"lag_s": 0.02})
-    np.testing.assert_allclose(pb0.sensor_filter(raw[data.mask]), pb0.sensor_filter(raw)[data.mask], atol=1e-15)
-    assert Problem(v, CLEAR, data).sensor_is_identity
+    # the interface: sensor_filter works per insertion on mask-order samples and (B, T) rows alike
+    pid = Problem(v, CLEAR, data)
+    assert pid.sensor_is_identity
+    raw = pid.forces_np(*[x[None, :] for x in pid.rows_np(pid.theta0())])
+    pid.sensor = S.Sensor(lag_s=0.02)
+    np.testing.assert_allclose(pid.sensor_filter(raw[data.mask]), pid.sensor_filter(raw)[data.mask], atol=1e-15)
+    np.testing.assert_allclose(pid.sensor_filter(raw)[0, :50], S.apply_filter(raw[0], pid.sample_dt[0], 0.02)[:50])
 
 
 def test_drift_is_found_and_recovered(tmp_path):
