@@ -160,3 +160,31 @@ def test_prior_carries_through_with_its_interval(tmp_path):
     assert abs(vis["estimate"] / vis1["estimate"] - 1) < 0.02
     assert 0.8 < vis["std_error"] / vis1["std_error"] < 1.05    # the prior's interval, not narrower
     assert "with the prior" in vis["interval"]
+
+
+def test_bad_prior_and_force_column_are_one_line_errors(tmp_path):
+    import subprocess
+    import sys
+
+    from vascsim.core.errors import InputError
+
+    v, files = _sessions(tmp_path, n=1, rate=50.0)
+    v.save(tmp_path / "v.json")
+    r = subprocess.run([sys.executable, "-m", "vascsim", "calibrate", "--vessel", str(tmp_path / "v.json"), "--data",
+                        str(files[0]), "--out", str(tmp_path / "m.json"), "--prior", str(tmp_path / "none.json")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "none.json" in r.stderr
+    assert not (tmp_path / "m.json").exists()
+    with pytest.raises(InputError, match="no column"):
+        load_sessions(files, force_column="sensor_force_N", force_gain=2.0)
+    # a console-like recording: the sensor reads the rendered force (gain 2) -- fitted divided by the gain
+    d0 = load_sessions(files)
+    n = int(d0.mask[0].sum())
+    cols = {"time_s": d0.time_s[0, :n], "depth_m": d0.depth_m[0, :n], "force_N": d0.force_N[0, :n] * 0,
+            "sensor_force_N": 2.0 * d0.force_N[0, :n]}
+    write_session(tmp_path / "c.csv", cols, metadata={"sensor_force_noise_N": "4e-6"})
+    with pytest.raises(InputError, match="haptic gain"):
+        load_sessions([tmp_path / "c.csv"], force_column="sensor_force_N")
+    d1 = load_sessions([tmp_path / "c.csv"], force_column="sensor_force_N", force_gain=2.0)
+    np.testing.assert_allclose(d1.force_N[d1.mask], d0.force_N[0, :n], rtol=1e-9)
+    assert d1.noise_N[0] == pytest.approx(2e-6)
