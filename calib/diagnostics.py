@@ -306,7 +306,12 @@ def diagnose(problem, res, J) -> dict:
         sp = lambda x: float(np.percentile(x, 99) - np.percentile(x, 1))  # noqa: E731
         ratio = sp(meas) / max(sp(nom), 1e-300)
         out["recorded_over_nominal_spread"] = ratio
-        if ratio > 10 or ratio < 0.1:
+        ro = getattr(problem, "other_mode_scale_ratio", None)
+        if ro is not None and 1 / 2 < ro < 2 and not 1 / 2 < ratio < 2 and flags:
+            causes.insert(0, f"wrong --mode: the recorded force spans {ratio:.3g} times the nominal {problem.mode}-mode "
+                             f"model's but {ro:.3g} times the {problem.other_mode}-mode model's: fit with --mode "
+                             f"{problem.other_mode}")
+        elif ratio > 10 or ratio < 0.1:
             causes.insert(0, f"force scale: the recorded force spans {ratio:.3g} times the nominal model's; is force_N "
                              "the physical force in N? (a recording of the rendered force, with a haptic gain, is not)")
             if not flags:

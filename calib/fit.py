@@ -235,6 +235,11 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
         return _finish(problem, res, found)
     except FitError as e:
         r = getattr(problem, "force_scale_ratio", 1.0)
+        ro = getattr(problem, "other_mode_scale_ratio", None)
+        if ro is not None and 1 / 2 < ro < 2 and not 1 / 2 < r < 2:
+            raise FitError(f"{e} (note: the recorded force spans {r:.3g} times the nominal {problem.mode}-mode model's "
+                           f"but {ro:.3g} times the {problem.other_mode}-mode model's: wrong --mode? fit with --mode "
+                           f"{problem.other_mode})") from None
         if r > 10 or r < 0.1:
             raise FitError(f"{e} (note: the recorded force spans {r:.3g} times the nominal model's: is force_N "
                            "the physical force?)") from None

@@ -351,6 +351,18 @@ class Problem:
         nom = f.force_N[m]
         sp = lambda x: float(np.percentile(x, 99) - np.percentile(x, 1)) if x.size else 0.0  # noqa: E731
         self.force_scale_ratio = sp(meas) / max(sp(nom), 1e-300)
+        self.other_mode, self.other_mode_scale_ratio = ("physical" if self.mode == "paper" else "paper"), None
+        if self.force_scale_ratio > 3 or self.force_scale_ratio < 1 / 3:
+            try:     # does the other --mode's nominal force have the recording's scale?
+                fo = Simulator(self.vessel, self.params, self.other_mode, device=self.device,
+                               dtype=np.float64).rollout(d.depth_m, d.velocity_m_s, d.angle_rad).force_N[m]
+                self.other_mode_scale_ratio = sp(meas) / max(sp(fo), 1e-300)
+            except Exception:   # the other mode cannot run these parameters: no hint
+                self.other_mode_scale_ratio = None
+            if self.other_mode_scale_ratio is not None and 1 / 2 < self.other_mode_scale_ratio < 2:
+                self.notes.append(f"the recorded force spans {self.force_scale_ratio:.3g} times what the nominal "
+                                  f"{self.mode}-mode model predicts but {self.other_mode_scale_ratio:.3g} times the "
+                                  f"{self.other_mode}-mode model's: wrong --mode? (fit with --mode {self.other_mode})")
         if self.force_scale_ratio > 10 or self.force_scale_ratio < 0.1:
             self.notes.append(f"the recorded force spans {self.force_scale_ratio:.3g} times what the nominal model "
                               "predicts: is force_N the physical force in N? (a recording of the rendered force, "

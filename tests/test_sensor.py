@@ -188,3 +188,23 @@ def test_bad_prior_and_force_column_are_one_line_errors(tmp_path):
     d1 = load_sessions([tmp_path / "c.csv"], force_column="sensor_force_N", force_gain=2.0)
     np.testing.assert_allclose(d1.force_N[d1.mask], d0.force_N[0, :n], rtol=1e-9)
     assert d1.noise_N[0] == pytest.approx(2e-6)
+
+
+def test_wrong_mode_is_named(tmp_path):
+    from vascsim.calib.synth import synth_sessions
+
+    v = VesselModel.straight(np.linspace(3e-3, 2.2e-3, 8), 12e-3)
+    synth_sessions(v, CLEAR, tmp_path, mode="physical", insertions=2, sample_rate_hz=100.0, noise_fraction=0.02,
+                   seed=3)
+    data = load_sessions(sorted(tmp_path.glob("session_*.csv")))
+    pb = Problem(v, CLEAR, data, mode="paper")
+    assert any("wrong --mode?" in n for n in pb.notes), pb.notes
+    from vascsim.calib.fit import FitError
+
+    try:
+        res = calibrate(pb, starts=1, robust="off")
+    except FitError as e:        # a fit that cannot follow the data still names the mode
+        assert "wrong --mode" in str(e) and "--mode physical" in str(e)
+    else:
+        causes = res.diagnostics["likely_causes"]
+        assert causes and causes[0].startswith("wrong --mode"), causes
