@@ -58,6 +58,7 @@ def depth_bins(problem) -> np.ndarray:
 # the noise model everywhere else, and there its estimates stand
 LOCAL_Z = 5.0
 LOCAL_REST_P = 1e-4
+LOCAL_SHARE = 0.9     # ... or the off segments hold at least this share of the excess chi^2
 
 
 def local_structure(problem, r, keep=None) -> dict | None:
@@ -98,15 +99,28 @@ def local_structure(problem, r, keep=None) -> dict | None:
     rest = use & ~gone
     chi = float(zb[rest] @ zb[rest])
     p_rest = float(stats.chi2.sf(chi, max(1, int(rest.sum()))))
-    if p_rest < LOCAL_REST_P:
+    # local: the other bins are within the noise, or nearly all the excess chi^2 sits in the off segments
+    ex_off = float(zb[gone] @ zb[gone]) - float(gone.sum())
+    ex_rest = max(0.0, chi - float(rest.sum()))
+    if p_rest < LOCAL_REST_P and not ex_off > LOCAL_SHARE / (1 - LOCAL_SHARE) * ex_rest:
         return None
-    segs = [int(k) for k in np.flatnonzero(off_seg)]
-    return {"drop": off_seg[seg_of] & keep, "bins": [int(k) for k in np.flatnonzero(off)], "segments": segs,
-            "rest_p_value": p_rest,
+    # leave out the contiguous run of off segments around the worst bin first (the others may be the fit bending
+    # to it; the caller refits and tests again)
+    worst = int(bin_seg[np.argmax(np.where(off, np.abs(zb), -np.inf))])
+    lo = hi = worst
+    while lo - 1 >= 0 and off_seg[lo - 1]:
+        lo -= 1
+    while hi + 1 < off_seg.size and off_seg[hi + 1]:
+        hi += 1
+    run = np.zeros_like(off_seg)
+    run[lo:hi + 1] = True
+    segs = [int(k) for k in np.flatnonzero(run)]
+    return {"drop": run[seg_of] & keep, "off_segments": [int(k) for k in np.flatnonzero(off_seg)], "bins": [int(k) for k in np.flatnonzero(off)], "segments": segs,
+            "rest_p_value": p_rest, "excess_chi2_share": ex_off / max(ex_off + ex_rest, 1e-300),
             "why": (f"{nbad} of {nb} depth bins (quarter segment x direction) have a mean residual beyond "
-                    f"{LOCAL_Z:g} standard errors, in segments {', '.join(map(str, segs))}, while the other segments' "
-                    f"bins are within the noise (chi^2 p = {p_rest:.2g}): force the model does not produce, localised "
-                    "in depth; those segments' samples are left out")}
+                    f"{LOCAL_Z:g} standard errors, in segments {', '.join(map(str, np.flatnonzero(off_seg)))}, holding "
+                    f"{ex_off / max(ex_off + ex_rest, 1e-300):.0%} of the excess chi^2: force the model does not "
+                    f"produce, localised in depth; segments {', '.join(map(str, segs))} are left out")}
 
 
 def lag1_autocorrelation(r: np.ndarray) -> float | None:
