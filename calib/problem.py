@@ -460,14 +460,21 @@ class Problem:
                     is_log[k] = log
             is_radius = seg.sum(axis=0) > 0
             r0 = seg.T @ self.R0 + ~is_radius  # R0 of each radius parameter (1 elsewhere, unused)
-            self._lay = (place, is_log, keep, seg, is_radius, r0, dsel, ssel)
+            self._lay = (place, is_log, keep, seg, is_radius, r0)
+            self._lay_tail = (dsel, ssel)
         return self._lay
+
+    def _layout_tail(self):
+        """(drift selection (D, n), sensor selection (E, n)): the tail of rows() beyond the correction row."""
+        self._layout()
+        return self._lay_tail
 
     def rows(self, theta, xp=np):
         """theta -> concatenated (packed parameter row (K,), radius correction row (N,), drift coefficients
         (D,): only with a drift model), written once with array operations only (exp, where, matmul), so that
         numpy, torch and jax evaluate and differentiate the same code: ``xp`` is the array namespace."""
-        place, is_log, keep, seg, is_radius, r0, dsel, ssel = (xp.asarray(x) for x in self._layout())
+        place, is_log, keep, seg, is_radius, r0 = (xp.asarray(x) for x in self._layout())
+        dsel, ssel = (xp.asarray(x) for x in self._layout_tail())
         base = xp.asarray(self.base_row)
         e = xp.exp(theta)
         scalars = xp.where(is_log, e, theta)
@@ -481,7 +488,8 @@ class Problem:
 
     def rows_jacobian(self, theta) -> np.ndarray:
         """d rows(theta) / d theta, (K + N, n), in closed form (the map is elementwise exp and placement)."""
-        place, is_log, keep, seg, is_radius, r0, dsel, ssel = self._layout()
+        place, is_log, keep, seg, is_radius, r0 = self._layout()
+        dsel, ssel = self._layout_tail()
         th = np.asarray(theta, dtype=np.float64)
         e = np.exp(th)
         ds = np.where(is_log, e, 1.0) * ~is_radius
