@@ -81,7 +81,7 @@ def local_structure(problem, r, keep=None) -> dict | None:
     rc = r - np.median(r[keep])
     off = np.zeros(nbin, dtype=bool)
     for _ in range(4):
-        sel = keep & ~off_seg[seg_of]
+        sel = keep & ~off[key]          # the scale from the samples outside the off bins
         s = float(np.sqrt(np.mean(rc[sel] ** 2))) if sel.any() else 0.0
         if not s > 0:
             return None
@@ -94,7 +94,7 @@ def local_structure(problem, r, keep=None) -> dict | None:
         off_seg[bin_seg[off]] = True
     nb, nbad = int(use.sum()), int(off.sum())
     gone = use & off_seg[bin_seg]
-    if nbad < 2 or gone.sum() > BIN_MINORITY * nb:
+    if nbad < 2 or nbad > BIN_MINORITY * nb or gone.sum() > 2 * BIN_MINORITY * nb:
         return None
     rest = use & ~gone
     chi = float(zb[rest] @ zb[rest])
