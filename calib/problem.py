@@ -632,7 +632,7 @@ class Problem:
         row, corr = self.rows_np(theta)
         d, v, a = self._inputs()
         U = self.substeps
-        jp, jc = self.sim.step_jacobian(d, v, a, row, corr, geometry=self._fine_geometry())
+        jp, jc = self._kernel_jacobian(d, v, a, row, corr)
         M = self.rows_jacobian(theta)
         KN = jp.shape[1] + jc.shape[1]
         D = len(self.drift_names)
@@ -673,13 +673,35 @@ class Problem:
             gc = gc.reshape(self.B * self.T, U, -1).sum(axis=1)
         return (gr, gc) if not tails else (gr, np.concatenate([gc] + tails, axis=1))
 
+    def _kernel_jacobian(self, d, v, a, row, corr):
+        """(d F / d row (S, K), d F / d corr (S, N)) of every step of (d, v, a) at one parameter row, from the
+        simulator's per-step Jacobian (``step_jacobian``, or ``jacobian`` (B, T, K + N) where that is its API)."""
+        if hasattr(self.sim, "step_jacobian"):
+            return self.sim.step_jacobian(d, v, a, row, corr, geometry=self._fine_geometry())
+        J = self.sim.jacobian(d, v, a, params=np.atleast_2d(row), radius_correction=np.atleast_2d(corr))
+        J = J.reshape(-1, J.shape[-1])
+        K = len(PARAM_COLUMNS)
+        return J[:, :K], J[:, K:]
+
+    def recorded(self, theta) -> np.ndarray:
+        """What the sensor records at theta, (samples,) in the mask's order: the model force through the
+        sensor's lag and averaging (evaluated between samples), plus the drift. For a fit backend whose own
+        force path does not know the sensor (``sensor_is_identity`` False)."""
+        x = self.rows(np.asarray(theta, dtype=np.float64))
+        K = len(PARAM_COLUMNS)
+        return self.forces_np(x[None, :K], x[None, K:])[self.data.mask]
+
+    def recorded_jacobian(self, theta) -> np.ndarray:
+        """d recorded / d theta (samples, n) in the mask's order (drift and fitted sensor columns included)."""
+        return self.step_jacobian_np(theta)[self.data.mask.ravel()]
+
     def _vjp_kernels(self, rows, corr, g):
         d, v, a = self._inputs()
         per_step = rows.shape[0] == d.size
         if per_step and _all_equal(rows, corr):
             # every step has the same copy (the Jacobian's case): exact per-step rows from the two small
             # reverse passes of Simulator.step_jacobian, O(S + N^2) instead of O(S N)
-            jp, jc = self.sim.step_jacobian(d, v, a, rows[0], corr[0], geometry=self._fine_geometry())
+            jp, jc = self._kernel_jacobian(d, v, a, rows[0], corr[0])
             gg = np.asarray(g, dtype=np.float64).reshape(-1, 1)
             return jp * gg, jc * gg
         tape, pw, cw, out = self.sim.tape_rollout(d, v, a, params=rows, radius_correction=corr,
