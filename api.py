@@ -254,12 +254,13 @@ def session_files(paths) -> list[str]:
     return files
 
 
-def load_sessions(paths):
+def load_sessions(paths, force_column=None, force_gain=None):
     """Session files (paths or glob patterns; CSV or Parquet) -> Dataset of padded (B, T) arrays, one row per
-    insertion: depth_m, velocity_m_s, angle_rad, force_N, time_s and mask (a real sample)."""
+    insertion: depth_m, velocity_m_s, angle_rad, force_N, time_s and mask (a real sample); ``force_column``:
+    another column as the force (divided by the haptic gain ``force_gain`` or the recording's)."""
     from vascsim.calib.data import load_sessions as _load
 
-    return _load(session_files(paths))
+    return _load(session_files(paths), force_column=force_column, force_gain=force_gain)
 
 
 def build_vessel(mesh, *, units=None, segment_count=30, segment_length_m=None, start=None, end=None,
@@ -509,7 +510,8 @@ class Calibration:
         for key, st in self.result.estimates.items():
             scale, name = (1e3, f"radius_mm[{key[9:-1]}]") if key.startswith("radius_m[") else (1.0, key)
             ci = st.get("ci95") or [None, None]
-            status = "fitted" if st.get("identifiable") else f"held: {st.get('reason') or 'not identifiable'}"
+            status = ("fitted" if st.get("identifiable")
+                      else f"HELD AT THE PRIOR (not fitted): {st.get('reason') or 'not identifiable'}")
             rows.append(f"{name:<22} {g(st['estimate'], scale):>12} {g(st.get('std_error'), scale):>12} "
                         f"{g(ci[0], scale):>12} {g(ci[1], scale):>12}  {status}")
         res = self.result
@@ -528,7 +530,8 @@ def _truth(truth):
 
 def run_calibration(vessel, sessions, params=None, *, fit="auto", fix=(), mode="paper", backend="torch",
                     method="lm", starts=8, smoothness=0.0, robust="auto", radius_accuracy=0.05,
-                    shear_uncertainty=0.0, max_evaluations=200, device="cpu", progress=True) -> Calibration:
+                    shear_uncertainty=0.0, max_evaluations=200, device="cpu", progress=True, prior=None,
+                    sensor=None, force_column=None, force_gain=None) -> Calibration:
     """:func:`calibrate` with the CLI's flag names in its errors (what ``vascsim calibrate`` calls)."""
     from vascsim.calib.data import Dataset
     from vascsim.calib.problem import Problem, parse_groups
@@ -554,12 +557,14 @@ def run_calibration(vessel, sessions, params=None, *, fit="auto", fix=(), mode="
         with prog.phase(f"reading {len(files)} session files"):
             from vascsim.calib.data import load_sessions as _load
 
-            data = _load(files)
+            data = _load(files, force_column=force_column, force_gain=force_gain)
     notes = list(data.warnings)
     for w in data.warnings:
         prog.say(f"note: {w}")
+    if isinstance(prior, Calibration):
+        prior = prior.model
     pb = Problem(_vessel(vessel), _params(params), data, mode=mode, fit=parse_groups(fit), fix=parse_groups(fix),
-                 smoothness=smoothness, device=device)
+                 smoothness=smoothness, device=device, prior=prior, sensor=sensor)
     for note in pb.notes:
         prog.say(f"note: {note}")
     notes += list(pb.notes)
@@ -585,7 +590,8 @@ def run_calibration(vessel, sessions, params=None, *, fit="auto", fix=(), mode="
 
 def calibrate(vessel, sessions, params=None, *, fit="auto", fix=(), mode="paper", backend="torch", method="lm",
               starts=8, smoothness=0.0, robust="auto", radius_accuracy=0.05, shear_uncertainty=0.0,
-              max_evaluations=200, device="cpu", progress=True) -> Calibration:
+              max_evaluations=200, device="cpu", progress=True, prior=None, sensor=None,
+              force_column=None, force_gain=None) -> Calibration:
     """Fit viscosity and per-segment radius corrections (and the sensor offset, contact and more) to recorded
     forces in one call, with the same defaults as `vascsim calibrate` (docs/calibration.md).
 
@@ -595,6 +601,11 @@ def calibrate(vessel, sessions, params=None, *, fit="auto", fix=(), mode="paper"
     hold contact); ``robust``: "auto" | "huber" | "off"; ``radius_accuracy``: the mesh's relative radius accuracy
     (1 sd); ``shear_uncertainty``: relative 1-sd uncertainty of the shear coefficient carried into the intervals;
     ``progress``: True (stderr), False or a callable(str). Too little data raises InputError before fitting.
+    ``prior``: an earlier fit (model.json path, dict, CalibratedModel or Calibration) whose identified viscosity,
+    shear coefficient, contact stiffness and friction become Gaussian priors; ``sensor``: {"lag_s", "window_s",
+    "drift_order"} of the force sensor (default: the sessions' metadata, else estimated where the data call for it);
+    ``force_column`` / ``force_gain``: fit another column (e.g. a console recording's ``sensor_force_N``) divided
+    by the haptic gain.
     Returns a :class:`Calibration`. A fit that did not converge is returned with ``converged`` False (check it,
     and ``hint``); a fit that cannot proceed raises ``vascsim.calib.fit.FitError`` with the reason.
     """
@@ -602,7 +613,8 @@ def calibrate(vessel, sessions, params=None, *, fit="auto", fix=(), mode="paper"
         return run_calibration(vessel, sessions, params, fit=fit, fix=fix, mode=mode, backend=backend, method=method,
                                starts=starts, smoothness=smoothness, robust=robust, radius_accuracy=radius_accuracy,
                                shear_uncertainty=shear_uncertainty, max_evaluations=max_evaluations, device=device,
-                               progress=progress)
+                               progress=progress, prior=prior, sensor=sensor, force_column=force_column,
+                               force_gain=force_gain)
 
 
 def calibrate_many(datasets, vessel, params=None, *, fit="auto", fix=(), mode="paper", backend="torch", method="lm",

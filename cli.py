@@ -427,11 +427,15 @@ def cmd_calibrate(a):
     if a.report:
         _check_writable(a.report, a.overwrite, "--report", folder=True)
     vessel, params = _load_vp(a)
+    sensor = {k: v for k, v in (("lag_s", a.sensor_lag_s), ("window_s", a.sensor_window_s),
+                                ("drift_order", a.drift_order)) if v is not None}
     try:
         cal = api.run_calibration(vessel, a.data, params, fit=a.fit, fix=a.fix, mode=a.mode, backend=a.backend,
                                   method=a.method, starts=a.starts, smoothness=a.smoothness, robust=a.robust,
                                   radius_accuracy=a.radius_accuracy, shear_uncertainty=a.shear_uncertainty,
-                                  max_evaluations=a.max_evaluations, device=a.device, progress=_progress())
+                                  max_evaluations=a.max_evaluations, device=a.device, progress=_progress(),
+                                  prior=a.prior, sensor=sensor, force_column=a.force_column,
+                                  force_gain=a.force_gain)
     except FitError as e:
         _warn(f"vascsim: fit failed: {_one_line(e)}")
         return 3
@@ -720,6 +724,24 @@ def build_parser() -> argparse.ArgumentParser:
                     help="residual evaluations of each local polish (default 200)")
     ca.add_argument("--smoothness", type=float, default=0.0, help="weight of the radius smoothness penalty")
     ca.add_argument("--device", default="cpu", help="Warp device of the force kernels: cpu or cuda (same estimates)")
+    ca.add_argument("--prior", help="an earlier fit's model.json: the viscosity, shear coefficient, contact stiffness "
+                                    "and friction it identified become Gaussian priors (estimates and covariance), "
+                                    "e.g. viscosity from contact-free phantom sessions")
+    ca.add_argument("--force-column", default=None,
+                    help="the column to fit (default force_N); e.g. sensor_force_N of a console --record file (the "
+                         "handle sensor's reading), divided by the haptic gain")
+    ca.add_argument("--force-gain", type=float, default=None,
+                    help="the haptic gain of --force-column (rendered N per physical N: serve --gain; default: the "
+                         "recording's haptic_gain metadata)")
+    ca.add_argument("--sensor-lag-s", type=float, default=None,
+                    help="the force sensor's first-order lag (s; default: the sessions' sensor_lag_s, else none, or "
+                         "estimated when the residuals call for it)")
+    ca.add_argument("--sensor-window-s", type=float, default=None,
+                    help="each sample is the mean of the last this many s (an integrating ADC; default: the sessions' "
+                         "sensor_window_s, else none, or estimated)")
+    ca.add_argument("--drift-order", type=int, default=None,
+                    help="per-session polynomial order of the sensor offset drift (default: 0, raised when an "
+                         "information criterion says the data call for it)")
     ca.add_argument("--out", required=True, help="model.json to write (with --batch: a folder)")
     ca.add_argument("--report", help="folder for report.md, report.json and plots")
     ca.add_argument("--overwrite", action="store_true", help="replace an existing --out file and --report folder")

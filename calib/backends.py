@@ -43,6 +43,10 @@ class Backend:
     def residuals(self, theta) -> np.ndarray:
         self.evaluations += 1
         th = np.asarray(theta, dtype=np.float64)
+        if not identity_sensor(self.pb) and hasattr(self.pb, "recorded"):
+            # the sensor model (lag, averaging at sub-sample resolution, drift): the Problem's own recorded force
+            r = self.pb.recorded(th) - self.pb.measured
+            return np.concatenate([r, self.pb.smooth_rows(th)])
         f = self.batcher.forces(self.pb, th) if self.batcher else forces_at(self.pb, th)
         r = _sensor(self.pb, f[self.pb.data.mask]) - self.pb.measured
         return np.concatenate([r, self.pb.smooth_rows(th)])
@@ -140,6 +144,8 @@ def row_jacobian(problem, row, corr) -> np.ndarray:
 
 def sample_jacobian(problem, theta) -> np.ndarray:
     """Per-sample d residual / d theta (samples, n), through the sensor filter when there is one."""
+    if not identity_sensor(problem) and hasattr(problem, "recorded_jacobian"):
+        return problem.recorded_jacobian(theta)      # drift and fitted sensor columns included
     row, corr = problem.rows_np(theta)
     return _sensor(problem, row_jacobian(problem, row, corr) @ problem.rows_jacobian(theta))
 

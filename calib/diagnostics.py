@@ -52,6 +52,77 @@ def depth_bins(problem) -> np.ndarray:
     return (np.maximum(seg, 0) * 4 + q) * 2 + sgn
 
 
+# the local refit: a depth bin is "off" when its mean residual is beyond LOCAL_Z standard errors (of the residual
+# sd outside the off bins); the structure is local when 2 or more, and at most BIN_MINORITY, of the bins are off
+# and the other bins' chi^2 is what the noise gives (p above LOCAL_REST_P): least squares' residuals are within
+# the noise model everywhere else, and there its estimates stand
+LOCAL_Z = 5.0
+LOCAL_REST_P = 1e-4
+LOCAL_SHARE = 0.9     # ... or the off segments hold at least this share of the excess chi^2
+
+
+def local_structure(problem, r, keep=None) -> dict | None:
+    """Force the model does not produce, localised in depth: {"drop": (samples,) bool, "bins", "segments",
+    "why"} or None when the residuals are within the noise model (white, any tail shape: only the bins' means are
+    tested) or the structure is everywhere (a model-scale or sensor misfit, which leaving data out does not fix).
+    A segment with an off bin is left out whole (a bump's shoulders below the threshold still bias its radius);
+    ``keep``: samples still in the fit (the others are not tested again)."""
+    r = np.asarray(r, dtype=np.float64)
+    keep = np.ones(r.size, dtype=bool) if keep is None else np.asarray(keep, dtype=bool)
+    key = depth_bins(problem)
+    seg_of = key // 8
+    nbin = int(key.max()) + 1 if key.size else 0
+    cnt = np.bincount(key[keep], minlength=nbin)
+    use = cnt >= 10
+    if use.sum() < 5:
+        return None
+    bin_seg = np.arange(nbin) // 8
+    off_seg = np.zeros(int(bin_seg.max()) + 1 if nbin else 0, dtype=bool)
+    rc = r - np.median(r[keep])
+    off = np.zeros(nbin, dtype=bool)
+    for _ in range(4):
+        sel = keep & ~off[key]          # the scale from the samples outside the off bins
+        s = float(np.sqrt(np.mean(rc[sel] ** 2))) if sel.any() else 0.0
+        if not s > 0:
+            return None
+        zb = np.bincount(key[keep], weights=rc[keep], minlength=nbin) / (s * np.sqrt(np.maximum(cnt, 1)))
+        new = use & (np.abs(zb) > LOCAL_Z)
+        if np.array_equal(new, off):
+            break
+        off = new
+        off_seg = np.zeros_like(off_seg)
+        off_seg[bin_seg[off]] = True
+    nb, nbad = int(use.sum()), int(off.sum())
+    gone = use & off_seg[bin_seg]
+    if nbad < 2 or nbad > BIN_MINORITY * nb or gone.sum() > 2 * BIN_MINORITY * nb:
+        return None
+    rest = use & ~gone
+    chi = float(zb[rest] @ zb[rest])
+    p_rest = float(stats.chi2.sf(chi, max(1, int(rest.sum()))))
+    # local: the other bins are within the noise, or nearly all the excess chi^2 sits in the off segments
+    ex_off = float(zb[gone] @ zb[gone]) - float(gone.sum())
+    ex_rest = max(0.0, chi - float(rest.sum()))
+    if p_rest < LOCAL_REST_P and not ex_off > LOCAL_SHARE / (1 - LOCAL_SHARE) * ex_rest:
+        return None
+    # leave out the contiguous run of off segments around the worst bin first (the others may be the fit bending
+    # to it; the caller refits and tests again)
+    worst = int(bin_seg[np.argmax(np.where(off, np.abs(zb), -np.inf))])
+    lo = hi = worst
+    while lo - 1 >= 0 and off_seg[lo - 1]:
+        lo -= 1
+    while hi + 1 < off_seg.size and off_seg[hi + 1]:
+        hi += 1
+    run = np.zeros_like(off_seg)
+    run[lo:hi + 1] = True
+    segs = [int(k) for k in np.flatnonzero(run)]
+    return {"drop": run[seg_of] & keep, "off_segments": [int(k) for k in np.flatnonzero(off_seg)], "bins": [int(k) for k in np.flatnonzero(off)], "segments": segs,
+            "rest_p_value": p_rest, "excess_chi2_share": ex_off / max(ex_off + ex_rest, 1e-300),
+            "why": (f"{nbad} of {nb} depth bins (quarter segment x direction) have a mean residual beyond "
+                    f"{LOCAL_Z:g} standard errors, in segments {', '.join(map(str, np.flatnonzero(off_seg)))}, holding "
+                    f"{ex_off / max(ex_off + ex_rest, 1e-300):.0%} of the excess chi^2: force the model does not "
+                    f"produce, localised in depth; segments {', '.join(map(str, segs))} are left out")}
+
+
 def lag1_autocorrelation(r: np.ndarray) -> float | None:
     """Lag-1 autocorrelation of the residuals; None where it does not exist (fewer than 4, or constant)."""
     r = np.asarray(r)
@@ -218,6 +289,30 @@ def diagnose(problem, res, J) -> dict:
             flags.append(f"adding the {name} would explain the residuals (score test z = {z:.1f})")
             causes.insert(0, SCORE_CAUSES[name])
             break
+    # 7c. the other --mode: the residuals along (its force - this mode's force) at the fit, after the kept
+    # parameters re-adjust; named when a coefficient near 1 explains most of the misfit
+    mt = _mode_test(problem, res, J)
+    out["other_mode_test"] = mt
+    excess = (out.get("chi2_per_dof", 1.0) - 1.0) * res.dof
+    if mt and abs(mt["z"]) > Z_FLAG and 0.3 < mt["coefficient"] < 3.0 and mt["z"] ** 2 > 0.5 * excess and flags:
+        causes.insert(0, f"wrong --mode: the residuals are {mt['coefficient']:.2f} times the difference between the "
+                         f"{mt['mode']}-mode and the {problem.mode}-mode force (score z = {mt['z']:.1f}; it explains "
+                         f"{min(1.0, mt['z'] ** 2 / max(excess, 1e-300)):.0%} of the excess chi^2): fit with --mode "
+                         f"{mt['mode']}")
+    # 7d. the noise's shape: heavy tails (kurtosis) and quantisation (a lattice of values), which least squares
+    # handles (its estimates stand; no refit), named so that the flags above are not misread
+    ns = noise_shape(problem, r)
+    out["noise_shape"] = ns
+    if ns.get("beyond_2sd_z", 0) > Z_FLAG and ns["beyond_2sd_fraction"] > 1.5 * ns["beyond_2sd_gaussian"]:
+        causes.append(f"heavy-tailed noise: {ns['beyond_2sd_fraction']:.1%} of the residuals lie beyond 2 robust sd "
+                      f"(Gaussian: {ns['beyond_2sd_gaussian']:.1%}; z = {ns['beyond_2sd_z']:.1f}; excess kurtosis "
+                      f"{ns.get('excess_kurtosis', math.nan):.3g}) throughout, not in a few places: the noise's shape, "
+                      "not force the model lacks; least squares' estimates and intervals stand (the noise has a "
+                      "finite variance)")
+    if ns.get("quantum_N") and sigma > 0 and ns["quantum_N"] > 0.1 * sigma:
+        causes.append(f"quantisation: force_N takes values on a lattice of {ns['quantum_N']:.3g} N "
+                      f"({ns['quantum_N'] / sigma:.2f} noise sd): it adds q^2/12 to the noise variance; the estimates "
+                      "stand")
     # 8. force scale: recorded against the nominal model's (a rendered force with a haptic gain?)
     nom = problem.nominal_force[m]
     meas = d.force_N[m]
@@ -225,7 +320,12 @@ def diagnose(problem, res, J) -> dict:
         sp = lambda x: float(np.percentile(x, 99) - np.percentile(x, 1))  # noqa: E731
         ratio = sp(meas) / max(sp(nom), 1e-300)
         out["recorded_over_nominal_spread"] = ratio
-        if ratio > 10 or ratio < 0.1:
+        ro = getattr(problem, "other_mode_scale_ratio", None)
+        if ro is not None and 1 / 2 < ro < 2 and not 1 / 2 < ratio < 2 and flags:
+            causes.insert(0, f"wrong --mode: the recorded force spans {ratio:.3g} times the nominal {problem.mode}-mode "
+                             f"model's but {ro:.3g} times the {problem.other_mode}-mode model's: fit with --mode "
+                             f"{problem.other_mode}")
+        elif ratio > 10 or ratio < 0.1:
             causes.insert(0, f"force scale: the recorded force spans {ratio:.3g} times the nominal model's; is force_N "
                              "the physical force in N? (a recording of the rendered force, with a haptic gain, is not)")
             if not flags:
@@ -249,6 +349,76 @@ def diagnose(problem, res, J) -> dict:
     out["likely_causes"] = causes
     out["misfit"] = bool(flags)
     return out
+
+
+def noise_shape(problem, r) -> dict:
+    """Excess kurtosis of the residuals (with its z under Gaussian noise) and the lattice step of the recorded
+    force, if its values lie on one (quantisation)."""
+    r = np.asarray(r, dtype=np.float64)
+    out = {}
+    if r.size > 30:
+        rc = r - r.mean()
+        v = float(np.mean(rc ** 2))
+        if v > 0:
+            k = float(np.mean(rc ** 4) / v ** 2 - 3.0)
+            out["excess_kurtosis"] = k
+            out["excess_kurtosis_z"] = k / math.sqrt(24.0 / r.size)
+        # a broad tail (t-like noise) moves the fraction beyond 2 robust sd; a few outliers do not
+        sr = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        if sr > 0:
+            g = float(2 * stats.norm.sf(2.0))
+            f2 = float(np.mean(np.abs(r - np.median(r)) > 2 * sr))
+            out.update(beyond_2sd_fraction=f2, beyond_2sd_gaussian=g,
+                       beyond_2sd_z=(f2 - g) / math.sqrt(g * (1 - g) / r.size))
+    q = lattice_step(problem.measured)
+    if q:
+        out["quantum_N"] = q
+    return out
+
+
+def lattice_step(x) -> float | None:
+    """The step q of a lattice the values x lie on (|x / q - round(x / q)| < 1e-3 for 99.5%), or None."""
+    x = np.asarray(x, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    if x.size < 50:
+        return None
+    u = np.unique(x)
+    if u.size < 3 or u.size > 0.5 * x.size:
+        return None
+    dif = np.diff(u)
+    q = float(np.min(dif[dif > 1e-12 * max(float(np.max(np.abs(u))), 1e-300)]))
+    frac = x / q - np.round(x / q)
+    return q if np.mean(np.abs(frac) < 1e-3) > 0.995 else None
+
+
+def _mode_test(problem, res, J) -> dict | None:
+    """Score of the residuals along the other mode's force minus this mode's at the fit (the kept parameters'
+    columns projected out): z, the coefficient that explains them (1: the other mode exactly)."""
+    from vascsim.kernels.simulator import Simulator
+
+    other = "physical" if problem.mode == "paper" else "paper"
+    r = np.asarray(res.residuals)
+    kept = [j for j in range(len(res.names)) if res.names[j] not in res.held]
+    s = res.residual_std_N
+    if not kept or r.size == 0 or not s > 0:
+        return None
+    try:
+        row, corr = problem.rows_np(res.theta)
+        d = problem.data
+        sim = Simulator(problem.vessel, problem.params, other, device=problem.device, dtype=np.float64)
+        fo = sim.rollout(d.depth_m, d.velocity_m_s, d.angle_rad, params=row[None, :],
+                         radius_correction=corr[None, :]).force_N
+        ft = problem.sim.rollout(d.depth_m, d.velocity_m_s, d.angle_rad, params=row[None, :],
+                                 radius_correction=corr[None, :]).force_N
+    except Exception:       # the other mode cannot run these parameters: no test
+        return None
+    c = problem.sensor_filter(fo - ft)[d.mask] if hasattr(problem, "sensor_filter") else (fo - ft)[d.mask]
+    Q, _ = np.linalg.qr(J[:r.size][:, kept])
+    cp = c - Q @ (Q.T @ c)
+    nc = float(cp @ cp)
+    if not nc > 0:
+        return None
+    return {"mode": other, "z": float(cp @ r) / (s * math.sqrt(nc)), "coefficient": -float(cp @ r) / nc}
 
 
 def robust_summary(problem, w, c, sigma, rounds) -> dict:

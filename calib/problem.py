@@ -8,6 +8,13 @@ Fitted vector theta (names in ``Problem.names``):
 
 ``fit=("auto",)`` (the default) fits viscosity, radii and the sensor offset, plus the contact stiffness and
 friction when the data hold contact (see ``Problem.contact``); ``fix`` removes groups from that list.
+
+The force sensor (calib/sensor.py) sits between the model force and the data: ``sensor`` (a Sensor or a dict
+with ``lag_s``, ``window_s``, ``drift_order``; default: what the sessions' metadata declare, else none) filters
+the model force and its Jacobian columns per insertion (``sensor_filter``), and a drift of order p adds the
+nuisance parameters ``drift[s,k]`` (N, per session s and Legendre order k = 1..p, added after the filter,
+outside the kernels). ``prior`` (a model.json path, dict or calib.prior.Prior) adds Gaussian prior rows for the
+blood and catheter properties an earlier fit identified (calib/prior.py).
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vascsim.calib.data import Dataset
+from vascsim.calib import sensor as _sensor
 from vascsim.core.errors import InputError
 from vascsim.core.forcemodel import COL, PARAM_COLUMNS, pack_params
 from vascsim.core.params import Params
@@ -58,6 +66,8 @@ class Problem:
     smoothness: float = 0.0
     device: str = "cpu"
     fix: tuple[str, ...] = ()
+    sensor: object = None
+    prior: object = None
     names: list[str] = field(init=False)
     not_identifiable: dict[str, str] = field(init=False)
 
@@ -68,8 +78,9 @@ class Problem:
             if f not in FITTABLE + ("auto",):
                 raise InputError(f"cannot fit {f!r}; choose from auto, {', '.join(FITTABLE)}",
                                  field="--fix" if f in self.fix else "--fit")
-        self.sim = Simulator(self.vessel, self.params, self.mode, device=self.device, dtype=np.float64)
         self.notes: list[str] = []
+        self._setup_prior()
+        self.sim = Simulator(self.vessel, self.params, self.mode, device=self.device, dtype=np.float64)
         self.contact = self._detect_contact()
         fit = []
         for f in self.fit:
@@ -92,6 +103,16 @@ class Problem:
         seg = self.vessel.segment_index(np.where(d.mask, d.depth_m, -1.0))
         counts = np.bincount(seg[seg >= 0], minlength=self.vessel.segment_count)
         self.segment_samples = counts
+        self.B, self.T = d.depth_m.shape
+        self._geometry = None
+        self.measured = d.force_N[d.mask]
+        self.weight = d.mask.astype(np.float64)
+        self._setup_sensor()
+        self._build_names()
+
+    def _build_names(self):
+        counts = self.segment_samples
+        self._lay = None
         self.names, self.not_identifiable = [], {}
         self.radius_index = []
         if "viscosity" in self.fit:
@@ -117,10 +138,191 @@ class Problem:
                     self.names.append(nm)
         if not self.names:
             raise InputError("nothing left to fit (check --fit and --fix)", field="--fit")
-        self.B, self.T = d.depth_m.shape
-        self._geometry = None
-        self.measured = d.force_N[d.mask]
-        self.weight = d.mask.astype(np.float64)
+        self.drift_names = []
+        if self.sensor.drift_order > 0:
+            for si in range(self.sessions.size):
+                for k in range(1, self.sensor.drift_order + 1):
+                    self.drift_names.append(f"drift[{si},{k}]")
+            self.names += self.drift_names
+        self.sensor_names = [f"log_sensor_{k}" for k in self.sensor.fitted]
+        self.names += self.sensor_names
+        self._drift_basis = _sensor.drift_basis(self.data.time_s, self.data.mask, self.session_of,
+                                                self.sensor.drift_order)
+
+    # ---- the force sensor -----------------------------------------------------------------------------
+    def _setup_sensor(self):
+        d = self.data
+        self.session_of = (np.asarray(d.session) if getattr(d, "session", None) is not None
+                           else np.zeros(self.B, dtype=int))
+        self.sessions = np.unique(self.session_of)
+        self.sample_dt = _sensor.sample_interval(d.time_s, d.mask)
+        given = self.sensor
+        if isinstance(given, _sensor.Sensor):
+            self.sensor = _sensor.Sensor(given.lag_s, given.window_s, given.drift_order, dict(given.source),
+                                         list(given.fitted))
+            return
+        given = dict(given or {})
+        for k in given:
+            if k not in ("lag_s", "window_s", "drift_order"):
+                raise InputError(f"unknown sensor setting {k!r}; choose lag_s, window_s, drift_order", field="sensor")
+        sen = _sensor.Sensor()
+        for key, flag in (("lag_s", "--sensor-lag-s"), ("window_s", "--sensor-window-s")):
+            v = given.get(key)
+            decl = getattr(d, key, None)
+            decl = decl[np.isfinite(decl)] if decl is not None else np.zeros(0)
+            if v is not None:
+                if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v < 10):
+                    raise InputError(f"must be a time in s (0 <= x < 10), not {v!r}", field=flag)
+                setattr(sen, key, float(v))
+                sen.source[key] = f"given ({flag})"
+            elif decl.size:
+                setattr(sen, key, float(np.median(decl)))
+                sen.source[key] = "declared in the session metadata"
+        order = given.get("drift_order")
+        if order is not None:
+            if not (isinstance(order, int) and 0 <= order <= _sensor.MAX_DRIFT_ORDER):
+                raise InputError(f"must be an integer 0..{_sensor.MAX_DRIFT_ORDER}, not {order!r}",
+                                 field="--drift-order")
+            sen.drift_order = int(order)
+            sen.source["drift_order"] = "given (--drift-order)"
+        self.sensor = sen
+
+    def set_sensor(self, *, lag_s=None, window_s=None, drift_order=None, fit=None, source: str = "estimated"):
+        """Change the sensor (the fit's estimates of lag, averaging, drift order; ``fit``: which of "lag_s",
+        "window_s" to fit from now on, starting at the given values); rebuilds the parameter list."""
+        for key, v in (("lag_s", lag_s), ("window_s", window_s), ("drift_order", drift_order)):
+            if v is not None:
+                setattr(self.sensor, key, v)
+                self.sensor.source[key] = source
+        self._fine_cache = None
+        if fit is not None:
+            self.sensor.fitted = [k for k in ("lag_s", "window_s") if k in fit]
+            for k in self.sensor.fitted:
+                setattr(self.sensor, k, max(getattr(self.sensor, k), 1e-4))
+        self._build_names()
+
+    @property
+    def sensor_is_identity(self) -> bool:
+        """No lag, no averaging, no drift terms: the model force is what the sensor records."""
+        return self.sensor.is_identity
+
+    def sensor_filter(self, force: np.ndarray) -> np.ndarray:
+        """The sensor's lag and averaging applied per insertion to model force samples: (B, T), (B*T,) or
+        (B*T, k) in row order, or (samples,) / (samples, k) in mask order. Linear and causal."""
+        f = np.asarray(force, dtype=np.float64)
+        if not self.sensor.filters:
+            return f
+        m = self.data.mask
+        S = self.B * self.T
+        if f.shape[:2] == (self.B, self.T):
+            return self._filter_rows(f, self.sample_dt)
+        if f.shape[0] == S:
+            return self._filter_rows(f.reshape((self.B, self.T) + f.shape[1:]), self.sample_dt).reshape(f.shape)
+        if f.shape[0] == int(m.sum()):
+            full = np.zeros((self.B, self.T) + f.shape[1:])
+            full[m] = f
+            return self._filter_rows(full, self.sample_dt)[m]
+        raise ValueError(f"sensor_filter: {f.shape[0]} rows is neither the sample count nor B*T")
+
+    def _filter_rows(self, F: np.ndarray, dts: np.ndarray, adjoint: bool = False, lags=None, wins=None) -> np.ndarray:
+        """Filter (R, T) or (R, T, k) along T, row r at sample interval dts[r] (and lag / window lags[r] /
+        wins[r]; default the sensor's)."""
+        if lags is None and wins is None and not self.sensor.filters:
+            return F
+        out = np.empty_like(F, dtype=np.float64)
+        fn = _sensor.filter_adjoint if adjoint else _sensor.apply_filter
+        for r in range(F.shape[0]):
+            lag = self.sensor.lag_s if lags is None else lags[r]
+            win = self.sensor.window_s if wins is None else wins[r]
+            out[r] = fn(F[r], dts[r], lag, win) if dts[r] > 0 else F[r]
+        return out
+
+    def _sensor_values(self, sens) -> tuple[float, float]:
+        """(lag_s, window_s) from a tail of fitted sensor values (None: the sensor's own)."""
+        lag, win = self.sensor.lag_s, self.sensor.window_s
+        if sens is not None:
+            for k, v in zip(self.sensor.fitted, np.asarray(sens).ravel()):
+                if k == "lag_s":
+                    lag = float(v)
+                else:
+                    win = float(v)
+        return lag, win
+
+    def _filter_rows_with(self, F: np.ndarray, lag_s: float, window_s: float) -> np.ndarray:
+        """What the sensor records (B, T) of the fine model force F (B, T SUBSTEPS) with a trial lag / window
+        (the sensor's own unchanged)."""
+        return self._record(F, np.full(self.B, lag_s), np.full(self.B, window_s), U=self.SUBSTEPS)
+
+    def _split_drift(self, corr: np.ndarray):
+        """(corr (P, N), drift coefficients (P, D) or None, fitted sensor values (P, E) or None) from a
+        correction block that may carry the drift and sensor tail."""
+        N, D, E = self.vessel.segment_count, len(self.drift_names), len(self.sensor_names)
+        if corr.shape[-1] > N:
+            return (corr[..., :N], corr[..., N:N + D] if D else None, corr[..., N + D:N + D + E] if E else None)
+        return corr, None, None
+
+    def _add_drift(self, f: np.ndarray, c) -> np.ndarray:
+        """f (B, T) plus the drift of coefficients c (D,) (after the filter: an offset in the sensor's output)."""
+        if c is None or self._drift_basis.shape[-1] == 0:
+            return f
+        return f + self._drift_basis @ np.asarray(c, dtype=np.float64)
+
+    # ---- priors from an earlier fit -------------------------------------------------------------------
+    def _setup_prior(self):
+        from vascsim.calib.prior import CARRIED, Prior, load_prior
+
+        self.prior_info = None
+        if self.prior is None:
+            return
+        pr = self.prior if isinstance(self.prior, Prior) else load_prior(self.prior)
+        self.prior_info = pr
+        self.params = self.params.replace(**{CARRIED[nm]: float(math.exp(mu)) for nm, mu in zip(pr.names, pr.mean)})
+        if pr.mode and pr.mode != self.mode:
+            self.notes.append(f"the prior ({pr.source}) was fitted in {pr.mode} mode, this fit is in {self.mode} mode: "
+                              "the parameters mean the same physics only if both modes model it alike")
+        for k, why in pr.skipped.items():
+            self.notes.append(f"prior: {k} not carried: {why}")
+
+    def _prior_rows_layout(self):
+        """(mu (n,), L (q, n)) of the prior rows on the fitted names, L^T L = C^-1 on those carried and fitted."""
+        pr = self.prior_info
+        if pr is None:
+            return None
+        idx = [(a, self.names.index(nm)) for a, nm in enumerate(pr.names) if nm in self.names]
+        if not idx:
+            return None
+        a_, j_ = zip(*idx)
+        C = pr.cov[np.ix_(a_, a_)]
+        L = np.linalg.cholesky(np.linalg.inv(C)).T        # L^T L = C^-1
+        Lf = np.zeros((len(a_), len(self.names)))
+        Lf[:, list(j_)] = L
+        mu = np.zeros(len(self.names))
+        mu[list(j_)] = pr.mean[list(a_)]
+        return mu, Lf
+
+    def prior_sigma(self) -> float:
+        """The noise level (N) that scales the prior rows: the declared noise, else the data's estimate."""
+        if getattr(self, "_prior_sigma", None) is None:
+            from vascsim.calib.diagnostics import noise_estimate
+
+            d = self.data
+            decl = d.noise_N[np.isfinite(d.noise_N)] if getattr(d, "noise_N", None) is not None else np.zeros(0)
+            s = float(np.median(decl)) if decl.size else float(noise_estimate(self))
+            self._prior_sigma = s if math.isfinite(s) and s > 0 else 1.0
+        return self._prior_sigma
+
+    def prior_rows(self, theta) -> np.ndarray:
+        lay = self._prior_rows_layout()
+        if lay is None:
+            return np.zeros(0)
+        mu, L = lay
+        return self.prior_sigma() * (L @ (np.asarray(theta, dtype=np.float64) - mu))
+
+    def prior_jac(self) -> np.ndarray:
+        lay = self._prior_rows_layout()
+        if lay is None:
+            return np.zeros((0, len(self.names)))
+        return self.prior_sigma() * lay[1]
 
     def _detect_contact(self) -> dict:
         """Does the recording hold tip-wall contact? From a flags/contact column (bit 1 = touching), from the
@@ -148,6 +350,18 @@ class Problem:
         nom = f.force_N[m]
         sp = lambda x: float(np.percentile(x, 99) - np.percentile(x, 1)) if x.size else 0.0  # noqa: E731
         self.force_scale_ratio = sp(meas) / max(sp(nom), 1e-300)
+        self.other_mode, self.other_mode_scale_ratio = ("physical" if self.mode == "paper" else "paper"), None
+        if self.force_scale_ratio > 3 or self.force_scale_ratio < 1 / 3:
+            try:     # does the other --mode's nominal force have the recording's scale?
+                fo = Simulator(self.vessel, self.params, self.other_mode, device=self.device,
+                               dtype=np.float64).rollout(d.depth_m, d.velocity_m_s, d.angle_rad).force_N[m]
+                self.other_mode_scale_ratio = sp(meas) / max(sp(fo), 1e-300)
+            except Exception:   # the other mode cannot run these parameters: no hint
+                self.other_mode_scale_ratio = None
+            if self.other_mode_scale_ratio is not None and 1 / 2 < self.other_mode_scale_ratio < 2:
+                self.notes.append(f"the recorded force spans {self.force_scale_ratio:.3g} times what the nominal "
+                                  f"{self.mode}-mode model predicts but {self.other_mode_scale_ratio:.3g} times the "
+                                  f"{self.other_mode}-mode model's: wrong --mode? (fit with --mode {self.other_mode})")
         if self.force_scale_ratio > 10 or self.force_scale_ratio < 0.1:
             self.notes.append(f"the recorded force spans {self.force_scale_ratio:.3g} times what the nominal model "
                               "predicts: is force_N the physical force in N? (a recording of the rendered force, "
@@ -163,20 +377,37 @@ class Problem:
         th = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
         P = th.shape[0]
         with np.errstate(over="ignore", invalid="ignore"):
-            rows, corrs = zip(*(self.rows_np(t) for t in th))
-        rows, corrs = np.stack(rows), np.stack(corrs)
+            rows, corrs, drifts, sens = zip(*(self._rows4(t) for t in th))
+        rows, corrs, drifts, sens = np.stack(rows), np.stack(corrs), np.stack(drifts), np.stack(sens)
         # a point out of range (exp overflow: a radius or a scale at infinity) is not launched: its loss is inf
-        bad = ~(np.isfinite(rows).all(axis=1) & np.isfinite(corrs).all(axis=1) & (corrs > -1).all(axis=1))
+        bad = ~(np.isfinite(rows).all(axis=1) & np.isfinite(corrs).all(axis=1) & (corrs > -1).all(axis=1)
+                & np.isfinite(sens).all(axis=1) & (sens < 10).all(axis=1))
         if bad.any():
             ok = np.flatnonzero(~bad)
             if ok.size == 0:
                 return np.full(P, np.inf)
-            rows[bad], corrs[bad] = rows[ok[0]], corrs[ok[0]]
+            rows[bad], corrs[bad], sens[bad] = rows[ok[0]], corrs[ok[0]], sens[ok[0]]
         d = self.data
-        if getattr(self, "_batcher", None) is not None:   # many fits at once (calib/batched.py): one launch for all
-            f = self._batcher.forces_of_sets(self, rows, corrs)
-        else:   # P sets over the one copy of the data: one walking launch
-            f = self.sim.force_of(self.sim.records(rows, corrs), self.fit_steps(P)).numpy().T.reshape(P, self.B, self.T)
+        if self.sensor_is_identity:
+            if getattr(self, "_batcher", None) is not None:   # many fits at once (calib/batched.py): one launch for all
+                f = self._batcher.forces_of_sets(self, rows, corrs)
+            else:   # P sets over the one copy of the data: one walking launch
+                f = self.sim.force_of(self.sim.records(rows, corrs), self.fit_steps(P)).numpy().T.reshape(P, self.B, self.T)
+        else:   # the sensor's lag, averaging and drift act on the force at sub-sample resolution
+            fd, fv, fa = self._inputs()
+            f = self.sim.rollout(np.repeat(fd, P, 0), np.repeat(fv, P, 0), np.repeat(fa, P, 0), params=rows,
+                                 radius_correction=corrs).force_N
+            if self.sensor.filters:
+                lw = [self._sensor_values(sens[k] if sens.shape[1] else None) for k in range(P)]
+                dt0 = self.sample_dt
+                self.sample_dt = np.repeat(dt0, P)      # batch index j P + k: insertion j, parameter set k
+                try:
+                    f = self._record(f, lags=np.tile([x[0] for x in lw], self.B), wins=np.tile([x[1] for x in lw], self.B))
+                finally:
+                    self.sample_dt = dt0
+            if drifts.shape[1]:
+                # batch index j P + k: insertion j, parameter set k
+                f = f + np.einsum("jtd,kd->jkt", self._drift_basis, drifts).reshape(self.B * P, self.T)
         w = self.weight if getattr(self, "weight", None) is not None else d.mask
         with np.errstate(over="ignore", invalid="ignore"):
             err = np.where(d.mask[None], (f - np.where(d.mask, d.force_N, 0.0)[None]) ** 2 * w[None], 0.0)
@@ -204,6 +435,10 @@ class Problem:
                 th.append(math.log(max(self.params.shear_coefficient, 1e-9)))
             elif n == "force_offset_N":
                 th.append(self.params.force_offset_N)
+            elif n.startswith("drift["):
+                th.append(0.0)
+            elif n.startswith("log_sensor_"):
+                th.append(math.log(max(getattr(self.sensor, n[11:]), 1e-6)))
         return np.array(th)
 
     def _layout(self):
@@ -214,9 +449,15 @@ class Problem:
             is_log = np.zeros(n, dtype=bool)
             keep = np.ones(K)
             seg = np.zeros((N, n))            # radius parameters into their segments
+            dsel = np.zeros((len(self.drift_names), n))   # drift coefficients (after the radius block)
+            ssel = np.zeros((len(self.sensor_names), n))  # log sensor lag / window (after the drift)
             for k, name in enumerate(self.names):
                 if name.startswith("radius["):
                     seg[int(name[7:-1]), k] = 1.0
+                elif name.startswith("drift["):
+                    dsel[self.drift_names.index(name), k] = 1.0
+                elif name.startswith("log_sensor_"):
+                    ssel[self.sensor_names.index(name), k] = 1.0
                 else:
                     col, log = SCALARS[name]
                     place[COL[col], k] = 1.0
@@ -225,13 +466,20 @@ class Problem:
             is_radius = seg.sum(axis=0) > 0
             r0 = seg.T @ self.R0 + ~is_radius  # R0 of each radius parameter (1 elsewhere, unused)
             self._lay = (place, is_log, keep, seg, is_radius, r0)
+            self._lay_tail = (dsel, ssel)
         return self._lay
 
+    def _layout_tail(self):
+        """(drift selection (D, n), sensor selection (E, n)): the tail of rows() beyond the correction row."""
+        self._layout()
+        return self._lay_tail
+
     def rows(self, theta, xp=np):
-        """theta -> concatenated (packed parameter row (K,), radius correction row (N,)), written once with
-        array operations only (exp, where, matmul), so that numpy, torch and jax evaluate and differentiate
-        the same code: ``xp`` is the array namespace."""
+        """theta -> concatenated (packed parameter row (K,), radius correction row (N,), drift coefficients
+        (D,): only with a drift model), written once with array operations only (exp, where, matmul), so that
+        numpy, torch and jax evaluate and differentiate the same code: ``xp`` is the array namespace."""
         place, is_log, keep, seg, is_radius, r0 = (xp.asarray(x) for x in self._layout())
+        dsel, ssel = (xp.asarray(x) for x in self._layout_tail())
         base = xp.asarray(self.base_row)
         e = xp.exp(theta)
         scalars = xp.where(is_log, e, theta)
@@ -239,21 +487,34 @@ class Problem:
         row = base * keep + place @ scalars
         rel = (self.a + (r0 - self.a) * e) / r0 - 1.0
         corr = seg @ xp.where(is_radius, rel, 0.0 * theta)
+        if self.drift_names or self.sensor_names:
+            return xp.concatenate([row, corr, dsel @ theta, xp.exp(ssel @ theta)])
         return xp.concatenate([row, corr])
 
     def rows_jacobian(self, theta) -> np.ndarray:
         """d rows(theta) / d theta, (K + N, n), in closed form (the map is elementwise exp and placement)."""
         place, is_log, keep, seg, is_radius, r0 = self._layout()
+        dsel, ssel = self._layout_tail()
         th = np.asarray(theta, dtype=np.float64)
         e = np.exp(th)
         ds = np.where(is_log, e, 1.0) * ~is_radius
         dr = np.where(is_radius, (r0 - self.a) * e / r0, 0.0)
-        return np.concatenate([place * ds[None, :], seg * dr[None, :]], axis=0)
+        return np.concatenate([place * ds[None, :], seg * dr[None, :], dsel, ssel * e[None, :]], axis=0)
 
     def rows_np(self, theta) -> tuple[np.ndarray, np.ndarray]:
-        """theta -> (packed parameter row (K,), radius correction row (N,))."""
+        """theta -> (packed parameter row (K,), radius correction row (N,)) (the drift: ``_rows3``)."""
+        row, corr, _ = self._rows3(theta)
+        return row, corr
+
+    def _rows3(self, theta):
+        row, corr, drift, _ = self._rows4(theta)
+        return row, corr, drift
+
+    def _rows4(self, theta):
+        """(row (K,), corr (N,), drift (D,), fitted sensor values (E,), s) at theta."""
         x = self.rows(np.asarray(theta, dtype=np.float64))
-        return x[:len(PARAM_COLUMNS)], x[len(PARAM_COLUMNS):]
+        K, N, D = len(PARAM_COLUMNS), self.vessel.segment_count, len(self.drift_names)
+        return x[:K], x[K:K + N], x[K + N:K + N + D], x[K + N + D:]
 
     def physical(self, theta) -> dict[str, float]:
         """Fitted values in SI units, by name."""
@@ -263,19 +524,85 @@ class Problem:
             if name.startswith("radius["):
                 i = int(name[7:-1])
                 out[f"radius_m[{i}]"] = self.R0[i] * (1 + corr[i])
+            elif name.startswith("drift["):
+                out["drift_N" + name[5:]] = float(np.asarray(theta)[self.names.index(name)])
+            elif name.startswith("log_sensor_"):
+                out["sensor_" + name[11:]] = float(math.exp(np.asarray(theta)[self.names.index(name)]))
             else:
                 col = SCALARS[name][0]
                 out[col] = row[COL[col]]
         return out
 
     # ---- the Warp force function -----------------------------------------------------------------
-    def forces_np(self, rows: np.ndarray, corr: np.ndarray) -> np.ndarray:
-        """Model forces (B, T) for P parameter rows (insertion b uses row b % P); one row: the fused force
-        kernel on the cached data (0 outside the mask)."""
-        if rows.shape[0] == 1 and corr.shape[0] == 1:
-            return self.sim.force_of(self.sim.records(rows, corr), self.fit_steps(1)).numpy().T.copy()
+    # Between samples the sensor integrates the continuous force (a friction flip or a contact onset inside a
+    # sample interval moves a lagged or averaged sample by a part of the jump): with a lag or averaging, the
+    # model force is evaluated at SUBSTEPS points per sample interval (depth, velocity, angle interpolated
+    # linearly), filtered at that rate and read at the samples.
+    SUBSTEPS = 4
+
+    @property
+    def substeps(self) -> int:
+        return self.SUBSTEPS if self.sensor.filters else 1
+
+    def _inputs(self, U=None):
+        """(depth, velocity, angle) (B, T U) at U points per sample interval, the last one at the sample."""
+        U = self.substeps if U is None else U
         d = self.data
-        return self.sim.rollout(d.depth_m, d.velocity_m_s, d.angle_rad, params=rows, radius_correction=corr).force_N
+        if U == 1:
+            return d.depth_m, d.velocity_m_s, d.angle_rad
+        cache = getattr(self, "_fine_cache", None)
+        if cache is None or cache[0] != U:
+            w = (np.arange(U) + 1.0) / U
+
+            def up(x):
+                prev = np.concatenate([x[:, :1], x[:, :-1]], axis=1)
+                return (prev[..., None] * (1 - w) + x[..., None] * w).reshape(self.B, self.T * U)
+
+            self._fine_cache = cache = (U, up(d.depth_m), up(d.velocity_m_s), up(d.angle_rad), None)
+        return cache[1], cache[2], cache[3]
+
+    def _record(self, F, lags=None, wins=None, adjoint=False, U=None):
+        """Fine model force (R, T U[, k]) -> what the sensor records at the samples (R, T[, k]); ``adjoint``:
+        the transpose, (R, T[, k]) -> (R, T U[, k])."""
+        U = self.substeps if U is None else U
+        R = F.shape[0]
+        dts = np.resize(self.sample_dt, R) / U
+        if adjoint:
+            G = np.zeros((R, self.T * U) + F.shape[2:])
+            G[:, U - 1::U] = F
+            return self._filter_rows(G, dts, adjoint=True, lags=lags, wins=wins)
+        return self._filter_rows(F, dts, lags=lags, wins=wins)[:, U - 1::U]
+
+    def raw_force(self, row, corr, U=None) -> np.ndarray:
+        """The model force before the sensor (B, T U) at one parameter row."""
+        d, v, a = self._inputs(U)
+        return self.sim.rollout(d, v, a, params=np.atleast_2d(row), radius_correction=np.atleast_2d(corr)).force_N
+
+    def forces_np(self, rows: np.ndarray, corr: np.ndarray) -> np.ndarray:
+        """Model forces (B, T) as the sensor records them, for P parameter rows (insertion b uses row b % P):
+        without sensor dynamics the fused force kernel on the cached data (0 outside the mask); with them the
+        force at sub-sample resolution through the lag and averaging, plus the drift where ``corr`` carries its
+        coefficients after the N radius corrections."""
+        if self.sensor_is_identity:
+            if rows.shape[0] == 1 and corr.shape[0] == 1:
+                return self.sim.force_of(self.sim.records(rows, corr), self.fit_steps(1)).numpy().T.copy()
+            d = self.data
+            return self.sim.rollout(d.depth_m, d.velocity_m_s, d.angle_rad, params=rows, radius_correction=corr).force_N
+        U = self.substeps
+        d, v, a = self._inputs()
+        corr, drift, sens = self._split_drift(np.asarray(corr))
+        lag, win = self._sensor_values(None if sens is None else sens[0])
+        lags, wins = np.full(self.B, lag), np.full(self.B, win)
+        per_step = rows.shape[0] == self.B * self.T and self.B * self.T > 1
+        if per_step and _all_equal(rows, corr) and (drift is None or np.all(drift == drift[:1])):
+            rows, corr, per_step = rows[:1], corr[:1], False  # one set copied per step: one row does
+            drift = None if drift is None else drift[:1]
+        if per_step:
+            raise ValueError("forces_np: one parameter row per step is not supported (the per-sample Jacobian is "
+                             "recorded_jacobian)")
+        f = self._record(self.sim.rollout(d, v, a, params=rows, radius_correction=corr).force_N, lags, wins)
+        return self._add_drift(f, None if drift is None else drift[0])
+
 
     # ---- the data on the device, for the walking kernels (time-major [T, B]) --------------------------
     def _host_steps(self):
@@ -312,15 +639,83 @@ class Problem:
             return self.sim.steps(dw, vw, aw, fw, ww, per_set=self.B)
         return self.sim.steps(dw, vw, aw, fw, ww, per_set=self.B, block=np.zeros(copies) if copies > 1 else None)
 
+    def _sensor_columns(self, row, corr, lag, win, g=None):
+        """d recorded force / d log(lag or window) (B, T) for each fitted sensor value (central differences of
+        the filter on the exact fine force); with ``g`` (B, T): their inner products with g instead."""
+        F = self.raw_force(row, corr)
+        out = []
+        for key in self.sensor.fitted:
+            val = lag if key == "lag_s" else win
+            eps = 1e-4
+            hi = {"lag_s": lag, "window_s": win}
+            lo = dict(hi)
+            hi[key], lo[key] = val * math.exp(eps), val * math.exp(-eps)
+            yh = self._record(F, np.full(self.B, hi["lag_s"]), np.full(self.B, hi["window_s"]))
+            yl = self._record(F, np.full(self.B, lo["lag_s"]), np.full(self.B, lo["window_s"]))
+            col = (yh - yl) / (2 * eps)
+            out.append(col if g is None else col * g)
+        return out
+
+    def step_jacobian_np(self, theta) -> np.ndarray:
+        """Exact Jacobian d F_s / d theta (B*T, n) of every step at one parameter vector: the kernels' two small
+        reverse passes (Simulator.step_jacobian) chained with the closed-form d rows / d theta, then through the
+        sensor (its lag and averaging act on each column like on the force), plus the drift and sensor columns."""
+        row, corr = self.rows_np(theta)
+        d, v, a = self._inputs()
+        U = self.substeps
+        jp, jc = self._kernel_jacobian(d, v, a, row, corr)
+        M = self.rows_jacobian(theta)
+        KN = jp.shape[1] + jc.shape[1]
+        D = len(self.drift_names)
+        _, _, _, sens = self._rows4(theta)
+        lag, win = self._sensor_values(sens if sens.size else None)
+        lags, wins = np.full(self.B, lag), np.full(self.B, win)
+        J = (np.concatenate([jp, jc], axis=1) @ M[:KN]).reshape(self.B, self.T * U, -1)
+        J = self._record(J, lags, wins).reshape(self.B * self.T, -1)
+        if D:
+            J = J + self._drift_basis.reshape(self.B * self.T, -1) @ M[KN:KN + D]
+        if self.sensor_names:
+            for nm, col in zip(self.sensor_names, self._sensor_columns(row, corr, lag, win)):
+                J[:, self.names.index(nm)] = col.ravel()
+        return J
+
+    def _kernel_jacobian(self, d, v, a, row, corr):
+        """(d F / d row (S, K), d F / d corr (S, N)) of every step of (d, v, a) at one parameter row, from the
+        simulator's per-sample Jacobian (``Simulator.jacobian``, (B, T, K + N))."""
+        J = self.sim.jacobian(d, v, a, params=np.atleast_2d(row), radius_correction=np.atleast_2d(corr))
+        J = J.reshape(-1, J.shape[-1])
+        K = len(PARAM_COLUMNS)
+        return J[:, :K], J[:, K:]
+
+    def recorded(self, theta) -> np.ndarray:
+        """What the sensor records at theta, (samples,) in the mask's order: the model force through the
+        sensor's lag and averaging (evaluated between samples), plus the drift. For a fit backend whose own
+        force path does not know the sensor (``sensor_is_identity`` False)."""
+        x = self.rows(np.asarray(theta, dtype=np.float64))
+        K = len(PARAM_COLUMNS)
+        return self.forces_np(x[None, :K], x[None, K:])[self.data.mask]
+
+    def recorded_jacobian(self, theta) -> np.ndarray:
+        """d recorded / d theta (samples, n) in the mask's order (drift and fitted sensor columns included)."""
+        return self.step_jacobian_np(theta)[self.data.mask.ravel()]
+
+
     def smooth_rows(self, theta) -> np.ndarray:
-        """Smoothness penalty residuals sqrt(lambda) (theta_{i+1} - theta_i) between adjacent fitted segments."""
+        """Extra residual rows after the data's: the smoothness penalty sqrt(lambda) (theta_{i+1} - theta_i)
+        between adjacent fitted segments, then the prior rows (``prior_rows``)."""
+        return np.concatenate([self._smooth_rows(theta), self.prior_rows(theta)])
+
+    def smooth_jac(self) -> np.ndarray:
+        return np.concatenate([self._smooth_jac(), self.prior_jac()], axis=0)
+
+    def _smooth_rows(self, theta) -> np.ndarray:
         if self.smoothness <= 0 or len(self.radius_index) < 2:
             return np.zeros(0)
         k0 = self.names.index(f"radius[{self.radius_index[0]}]")
         r = theta[k0:k0 + len(self.radius_index)]
         return math.sqrt(self.smoothness) * np.diff(r)
 
-    def smooth_jac(self) -> np.ndarray:
+    def _smooth_jac(self) -> np.ndarray:
         m = len(self.radius_index)
         if self.smoothness <= 0 or m < 2:
             return np.zeros((0, len(self.names)))
