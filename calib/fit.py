@@ -968,8 +968,11 @@ def _finish(problem, res, found) -> FitResult:
                       f"integrating ADC's (each sample the mean over its last window); the window is fitted: "
                       f"{fitted('window_s')}; declare sensor_window_s in the session metadata (or --sensor-window-s)")
     if causes:
-        res.diagnostics["likely_causes"] = causes + [c for c in res.diagnostics.get("likely_causes", [])
-                                                     if not c.startswith("unknown")]
+        rest = [c for c in res.diagnostics.get("likely_causes", []) if not c.startswith("unknown")]
+        # a force scale from the other --mode explains structured residuals first (a drift or lag fitted on
+        # top of the wrong model only soaks some of them up)
+        mode = [c for c in rest if c.startswith("wrong --mode")]
+        res.diagnostics["likely_causes"] = mode + causes + [c for c in rest if c not in mode]
     pr = getattr(problem, "prior_info", None)
     if pr is not None:
         res.diagnostics["prior"] = {"source": pr.source, "parameters": pr.physical(), "skipped": pr.skipped}

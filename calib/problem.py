@@ -408,6 +408,7 @@ class Problem:
             if drifts.shape[1]:
                 # batch index j P + k: insertion j, parameter set k
                 f = f + np.einsum("jtd,kd->jkt", self._drift_basis, drifts).reshape(self.B * P, self.T)
+            f = f.reshape(self.B, P, self.T).transpose(1, 0, 2)    # (P, B, T), as the fused path's
         w = self.weight if getattr(self, "weight", None) is not None else d.mask
         with np.errstate(over="ignore", invalid="ignore"):
             err = np.where(d.mask[None], (f - np.where(d.mask, d.force_N, 0.0)[None]) ** 2 * w[None], 0.0)
