@@ -108,6 +108,10 @@ def cmd_vessel_build(a):
 
     if a.segments is not None and a.segment_length_m is not None:
         raise InputError("give --segments or --segment-length-m, not both", field="--segments")
+    if a.segments is not None and a.segments < 2:    # before reading the mesh
+        raise InputError(f"need at least 2 segments, got {a.segments}", field="--segments")
+    if a.segment_length_m is not None and not a.segment_length_m > 0:
+        raise InputError(f"must be positive, got {a.segment_length_m}", field="--segment-length-m")
     from vascsim.geometry.readers import is_vmtk_centreline, vessel_from_centreline
 
     _check_writable(a.output, a.overwrite, "--output")

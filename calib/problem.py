@@ -382,6 +382,9 @@ class Problem:
         # a point out of range (exp overflow: a radius or a scale at infinity) is not launched: its loss is inf
         bad = ~(np.isfinite(rows).all(axis=1) & np.isfinite(corrs).all(axis=1) & (corrs > -1).all(axis=1)
                 & np.isfinite(sens).all(axis=1) & (sens < 10).all(axis=1))
+        if "window_s" in self.sensor.fitted and np.any(self.sample_dt > 0):   # a window beyond any sensor's
+            dt_fine = float(np.min(self.sample_dt[self.sample_dt > 0])) / max(self.substeps, 1)
+            bad |= ~(sens[:, self.sensor.fitted.index("window_s")] <= _sensor.MAX_WINDOW_SAMPLES * dt_fine)
         if bad.any():
             ok = np.flatnonzero(~bad)
             if ok.size == 0:

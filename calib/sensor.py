@@ -55,10 +55,18 @@ def _hat_integral(u):
     return np.where(u < -1, 0.0, np.where(u < 0, (u + 1) ** 2 / 2, np.where(u < 1, 1 - (1 - u) ** 2 / 2, 1.0)))
 
 
+MAX_WINDOW_SAMPLES = 1.0e4   # an averaging window longer than this many sample intervals is refused
+
+
 def window_taps(dt: float, window: float) -> np.ndarray:
     """FIR taps h_k (k = 0..K) with y_n = sum_k h_k x_{n-k}: the mean over [t_n - window, t_n] of the linear
     interpolation of the samples. Sums to 1."""
     q = window / dt
+    if not q <= MAX_WINDOW_SAMPLES:   # a trial step of the fit far out (or a window declared in ms as s)
+        from vascsim.core.errors import InputError
+
+        raise InputError(f"a sample-averaging window of {window:.3g} s is {q:.3g} sample intervals: beyond any "
+                         "sensor's", field="sensor_window_s")
     K = int(math.ceil(q)) + 1
     k = np.arange(K + 1)
     # x(t_n - s) = sum_k x_{n-k} hat(s/dt - k); mean over s in [0, window]
