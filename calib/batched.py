@@ -2,9 +2,9 @@
 damping, convergence, holds, intervals and diagnostics), and their kernel work is served together.
 
 ``calibrate_many(problems, ...)`` runs each fit in a thread of its own. A fit's residual and Gauss-Newton
-requests (calib/backends.py) go to a ``Batcher``, which waits until every running fit has asked, then serves
-all residual requests in ONE walking launch and all Gauss-Newton requests in ONE launch (K parameter sets,
-each on its own dataset's insertions; sets with no request are left out). Every fit sees exactly the numbers
+requests (calib/backends.py) go to a ``Batcher``, whose server thread serves all requests pending at once (it
+waits for no straggler): all residual requests in ONE walking launch and all Gauss-Newton requests in ONE
+launch (K parameter sets, each on its own dataset's insertions; sets with no request are left out). Every fit sees exactly the numbers
 it would see alone, so each result equals its fit alone. Requests that are rare (multi-start losses, the
 per-sample Jacobian of the diagnostics) run on the fit's own problem.
 
@@ -47,9 +47,13 @@ def check_batch(problems) -> None:
 
 
 class Batcher:
-    """Serves the residual and Gauss-Newton requests of K fits running in K threads, one launch per kind.
+    """Serves the residual and Gauss-Newton requests of K fits running in K threads.
 
-    The data of all K problems sit on the device once, padded to the longest: [T, K * B] time-major."""
+    A server thread takes whatever requests are pending (it waits for no straggler) and serves them with one
+    launch per kind; the fits whose requests were not yet in go on computing meanwhile (a CPU kernel runs
+    without the GIL) and are served by the next launch. So a batch is never a barrier of all fits: a fit waits
+    only for the launch that carries its request. The data of all K problems sit on the device once, padded to
+    the longest: [T, K * B] time-major."""
 
     def __init__(self, problems):
         check_batch(problems)
@@ -69,10 +73,14 @@ class Batcher:
         # on a CPU the device array's numpy view is its memory: weights are written in place
         self.host_weight = self.weight.numpy() if not self.sim.device.is_cuda else np.zeros(self.weight.shape)
         self.cv = threading.Condition()
-        self.running: set[int] = set()
+        self.events = [threading.Event() for _ in problems]
         self.pending: dict[int, tuple] = {}
         self.results: dict[int, object] = {}
         self.launches = {"forces": 0, "normal": 0, "sets": 0}
+        self.served = 0          # requests served (launches * their sizes: launches / served is the batching)
+        self.running: set[int] = set()
+        self.stopped = False
+        self.server = None
 
     # ---- what the fits ask (backends.Backend with problem._batcher set) --------------------------------
     def forces(self, pb, theta):
@@ -85,35 +93,62 @@ class Batcher:
         """Forces (P, B, T) of P parameter rows on pb's data (Problem.batch_losses: starts, profile paths)."""
         return self._ask(pb, ("sets", rows, corrs))
 
-    # ---- the lockstep -------------------------------------------------------------------------------
+    # ---- the server ---------------------------------------------------------------------------------
+    def start_server(self):
+        self.server = threading.Thread(target=self._loop, daemon=True, name="vascsim-batcher")
+        self.server.start()
+
     def start(self, k):
         with self.cv:
             self.running.add(k)
 
     def finish(self, k):
+        """Fit k is done: the server no longer waits for its requests."""
         with self.cv:
             self.running.discard(k)
+            self.cv.notify()
+
+    def stop_server(self):
+        with self.cv:
+            self.stopped = True
             self.cv.notify_all()
+        if self.server is not None:
+            self.server.join()
 
     def _ask(self, pb, request):
         k = self.index[id(pb)]
+        ev = self.events[k]
         with self.cv:
+            if self.stopped:
+                raise RuntimeError("the batch's server has stopped")
             self.pending[k] = request
-            self.cv.notify_all()
-            while k not in self.results:
-                if self.pending and set(self.pending) >= self.running:
-                    self._serve()        # every running fit waits: this thread launches for all of them
-                    self.cv.notify_all()
-                else:
-                    self.cv.wait()
-            out = self.results.pop(k)
+            self.cv.notify()
+        ev.wait()
+        ev.clear()
+        out = self.results.pop(k)
         if isinstance(out, BaseException):
             raise out
         return out
 
-    def _serve(self):
-        """One launch per kind of request (called with the lock held)."""
-        todo, self.pending = self.pending, {}
+    def _loop(self):
+        while True:
+            with self.cv:
+                # serve once every running fit has asked (its next step needs the answer; under the GIL no fit
+                # computes while another does, so a wait here costs nothing and the launch carries them all)
+                while not self.stopped and not (self.pending and set(self.pending) >= self.running):
+                    self.cv.wait()
+                if not self.pending:
+                    return
+                todo, self.pending = self.pending, {}
+            out = self._serve(todo)
+            self.served += len(todo)
+            for k in todo:
+                self.results[k] = out.get(k, RuntimeError("request not served"))
+                self.events[k].set()
+
+    def _serve(self, todo):
+        """One launch per kind of request; every asking fit gets its result or its exception."""
+        results = {}
         for kind, serve in (("forces", self._forces), ("normal", self._normal), ("sets", self._sets)):
             ks = sorted(k for k, r in todo.items() if r[0] == kind)
             if not ks:
@@ -123,44 +158,41 @@ class Batcher:
                 self.launches[kind] += 1
             except BaseException as e:   # noqa: BLE001 - given to the fits that asked
                 out = {k: e for k in ks}
-            self.results.update(out)
+            results.update(out)
+        return results
 
     def _rows(self, ks, todo):
-        """Parameter rows and corrections of all K sets (the asking ones at their theta) and the active mask."""
-        K = len(self.problems)
-        rows, corrs, bad = [], [], {}
-        for k, pb in enumerate(self.problems):
-            th = todo[k][1] if k in ks else pb.theta0()
+        """(asking sets whose parameters are valid, their rows, corrections, {k: error} of the others)."""
+        sel, rows, corrs, bad = [], [], [], {}
+        for k in ks:
             with np.errstate(over="ignore", invalid="ignore"):
-                r, c = pb.rows_np(th)
+                r, c = self.problems[k].rows_np(todo[k][1])
             if not (np.isfinite(r).all() and np.isfinite(c).all() and (c > -1).all()):
                 bad[k] = InputError("radius corrections must be finite and > -1 (a positive radius)",
                                     field="radius_correction")
-                r, c = self.problems[k].rows_np(self.problems[k].theta0())
+                continue
+            sel.append(k)
             rows.append(r)
             corrs.append(c)
-        active = np.zeros(K, np.int32)
-        active[ks] = 1
-        for k in bad:
-            active[k] = 0
-        return np.stack(rows), np.stack(corrs), active, bad
+        return sel, (np.stack(rows) if rows else None), (np.stack(corrs) if corrs else None), bad
 
-    def _steps(self, active, weight=None):
-        st = self.sim.steps(self.d, self.v, self.a, self.f, weight, per_set=self.Bm)
-        st.active = self.sim.array(active, dtype=np.int32)
-        return st
+    def _steps(self, sel, weight=None):
+        """Steps of the sets ``sel`` alone, each on its own problem's data block (Steps.block): a launch
+        carries only the sets that asked."""
+        return self.sim.steps(self.d, self.v, self.a, self.f, weight, per_set=self.Bm,
+                              block=np.asarray(sel, dtype=np.int32))
 
     def _block(self, x, k, pb):
         """Problem k's (B, T) block of a [T, K * B] array."""
         return x[:pb.T, k * self.Bm:k * self.Bm + pb.B].T
 
     def _forces(self, ks, todo):
-        rows, corrs, active, bad = self._rows(ks, todo)
-        f = self.sim.force_of(self.sim.records(rows, corrs), self._steps(active)).numpy()
+        sel, rows, corrs, bad = self._rows(ks, todo)
         out = dict(bad)
-        for k in ks:
-            if k not in bad:
-                out[k] = np.ascontiguousarray(self._block(f, k, self.problems[k]))
+        if sel:
+            f = self.sim.force_of(self.sim.records(rows, corrs), self._steps(sel)).numpy()
+            for a, k in enumerate(sel):
+                out[k] = np.ascontiguousarray(self._block(f, a, self.problems[k]))
         return out
 
     def _sets(self, ks, todo):
@@ -178,19 +210,19 @@ class Batcher:
         return out
 
     def _normal(self, ks, todo):
-        rows, corrs, active, bad = self._rows(ks, todo)
+        sel, rows, corrs, bad = self._rows(ks, todo)
+        out = dict(bad)
+        if not sel:
+            return out
         w = self.host_weight
-        for k in ks:   # the weights of the sets in this launch (the others are left out: theirs do not matter)
+        for k in sel:   # the weights of the sets in this launch (the others' do not matter)
             pb = self.problems[k]
             w[:pb.T, k * self.Bm:k * self.Bm + pb.B] = pb.weight_tb(todo[k][2])
         if self.sim.device.is_cuda:
             self.weight.assign(w)
-        st = self._steps(active, self.weight)
-        sel = [k for k in ks if k not in bad]
         groups = default_groups(self.Bm, self.sim.device)
-        loss, A, h, D = self.sim.normal_of(rows, corrs, st, groups, sets=sel)
+        loss, A, h, D = self.sim.normal_of(rows, corrs, self._steps(sel, self.weight), groups)
         jtj, jtr = chain_normal(D, A, h)
-        out = dict(bad)
         for a, k in enumerate(sel):
             M = self.problems[k].rows_jacobian(todo[k][1])
             out[k] = (float(loss[a]), M.T @ jtj[a] @ M, M.T @ jtr[a])
@@ -198,8 +230,8 @@ class Batcher:
 
 
 def run_all(problems, fn, threads=True):
-    """fn(k, problem) for every problem, in lockstep threads sharing one Batcher; returns the results (an
-    exception raised by fn is returned in its place)."""
+    """fn(k, problem) for every problem, in threads sharing one Batcher (and its server thread); returns the
+    results (an exception raised by fn is returned in its place) and the Batcher."""
     batcher = Batcher(problems)
     _warm_up(problems[0])
     results: list = [None] * len(problems)
@@ -215,6 +247,7 @@ def run_all(problems, fn, threads=True):
     for k, pb in enumerate(problems):
         pb._batcher = batcher
         batcher.start(k)
+    batcher.start_server()
     try:
         ts = [threading.Thread(target=work, args=(k,), daemon=True) for k in range(len(problems))]
         for t in ts:
@@ -222,6 +255,7 @@ def run_all(problems, fn, threads=True):
         for t in ts:
             t.join()
     finally:
+        batcher.stop_server()
         for pb in problems:
             pb._batcher = None
     return results, batcher
@@ -237,14 +271,33 @@ def _warm_up(pb):
     pb.sim.rollout(pb.data.depth_m[:1, :2], np.zeros((1, 2)))
 
 
-def calibrate_many(problems, **kwargs) -> list:
-    """calib.fit.calibrate(problem, **kwargs) of every problem, all at once (see the module docstring).
-    Returns the FitResults in order; a fit that failed gives its exception (FitError, InputError) in its place."""
+def calibrate_many(problems, batch: bool | None = None, **kwargs) -> list:
+    """calib.fit.calibrate(problem, **kwargs) of every problem (see the module docstring).
+    Returns the FitResults in order; a fit that failed gives its exception (FitError, InputError) in its place.
+
+    ``batch``: True serves the fits' kernel work together (a Batcher: one launch per round for all of them),
+    False runs the fits one after another; None (default) batches on a GPU and not on a CPU, where Warp runs a
+    launch on one thread: there the kernels' arithmetic of K fits is K times one fit's either way, and the
+    per-launch overhead a batch saves is less than what its threads cost (bench/calib_speed.py --sequential,
+    docs/scaling.md). Either way each result equals its fit alone."""
     from vascsim.calib.backends import single_threaded_blas
     from vascsim.calib.fit import calibrate
 
-    fit = single_threaded_blas(lambda: run_all(problems, lambda k, pb: calibrate(pb, **kwargs))[0])
-    return fit()
+    check_batch(problems)
+    if batch is None:
+        batch = bool(problems[0].sim.device.is_cuda) and len(problems) > 1
+    if batch:
+        return single_threaded_blas(lambda: run_all(problems, lambda k, pb: calibrate(pb, **kwargs))[0])()
+
+    def one_by_one():
+        out = []
+        for pb in problems:
+            try:
+                out.append(calibrate(pb, **kwargs))
+            except Exception as e:   # noqa: BLE001 - one fit's failure is its result, not the batch's
+                out.append(e)
+        return out
+    return single_threaded_blas(one_by_one)()
 
 
 # ---- the plain least-squares form --------------------------------------------------------------------------

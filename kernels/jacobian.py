@@ -14,10 +14,10 @@ so a fit never needs a per-step Jacobian; ``per_sample`` builds one where a call
 from __future__ import annotations
 
 import numpy as np
-import warp as wp
 
 from vascsim.core.forcemodel import COL, PARAM_COLUMNS
 from vascsim.kernels.tables import TABLE_NAMES, launch_tables, segment_tables_kernel
+from vascsim.kernels.launch import launch
 from vascsim.kernels.types import LOCAL, LOCAL_DIRECT, LOCAL_RECORD
 
 # the tables the record values are entries of (LOCAL_RECORD order; the radii at i-1, i, i+1 from "radius")
@@ -44,7 +44,7 @@ def local_jacobian(sim, rows: np.ndarray, corr: np.ndarray) -> np.ndarray:
     # the adjoint launch itself (no wp.Tape: a tape would record launches of other threads, calib/batched.py)
     gp, gc = sim.array(np.zeros(prow.shape)), sim.array(np.zeros(pcor.shape))
     m = sim.model
-    wp.launch(segment_tables_kernel, dim=prow.shape[0],
+    launch(segment_tables_kernel, dim=prow.shape[0],
               inputs=[m.seg_length, m.radius0, m.mode, m.carreau, prow, pcor], outputs=[tabs[k] for k in TABLE_NAMES],
               adj_inputs=[None, None, 0, 0, gp, gc], adj_outputs=seeds, adjoint=True, device=prow.device)
     g = np.concatenate([gp.numpy(), gc.numpy()], axis=1).reshape(P, len(REC_TABLES), n, K + n)
@@ -83,7 +83,7 @@ def local_vjp(sim, rows: np.ndarray, corr: np.ndarray, h: np.ndarray) -> np.ndar
     np.add.at(rad, (slice(None), np.minimum(i + 1, n - 1)), h[:, :, LOCAL_RECORD.index("radius_next_m")])
     gp, gc = sim.array(np.zeros(prow.shape)), sim.array(np.zeros(pcor.shape))
     m = sim.model
-    wp.launch(segment_tables_kernel, dim=P, inputs=[m.seg_length, m.radius0, m.mode, m.carreau, prow, pcor],
+    launch(segment_tables_kernel, dim=P, inputs=[m.seg_length, m.radius0, m.mode, m.carreau, prow, pcor],
               outputs=[tabs[k] for k in TABLE_NAMES], adj_inputs=[None, None, 0, 0, gp, gc],
               adj_outputs=[sim.array(seed[k]) for k in TABLE_NAMES], adjoint=True, device=prow.device)
     g = np.concatenate([gp.numpy(), gc.numpy()], axis=1)

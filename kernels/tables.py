@@ -14,6 +14,7 @@ import warp as wp
 wp.config.log_level = wp.LOG_WARNING  # no banner or module-load lines on stdout (vascsim._env: quiet init)
 
 from vascsim.core.forcemodel import COL  # noqa: E402
+from vascsim.kernels.launch import launch  # noqa: E402
 
 wp.set_module_options({"enable_backward": True})
 
@@ -144,7 +145,7 @@ def launch_tables(model, params, correction, requires_grad=False) -> dict:
         width = n + 1 if name.startswith("cum_") else n
         # every entry is written by the kernel (their gradients start at 0)
         tabs[name] = wp.empty((P, width), dtype=params.dtype, device=params.device, requires_grad=requires_grad)
-    wp.launch(segment_tables_kernel, dim=P,
+    launch(segment_tables_kernel, dim=P,
               inputs=[model.seg_length, model.radius0, model.mode, model.carreau, params, correction],
               outputs=[tabs[k] for k in TABLE_NAMES], device=params.device)
     return tabs
@@ -195,7 +196,7 @@ def launch_pack_records(model, tabs, types):
     """(P, N) SegmentRecords of the tables."""
     P, n = tabs["radius"].shape
     rec = wp.empty((P, n), dtype=types.SegmentRecord, device=tabs["radius"].device)
-    wp.launch(pack_records_kernel, dim=(P, n), inputs=[model.seg_edges, model.seg_mid] + [tabs[k] for k in TABLE_NAMES],
+    launch(pack_records_kernel, dim=(P, n), inputs=[model.seg_edges, model.seg_mid] + [tabs[k] for k in TABLE_NAMES],
               outputs=[rec], device=rec.device)
     return rec
 
@@ -225,5 +226,5 @@ def pack_params_kernel(
 def launch_pack_params(params, types):
     """(P,) ParamSets of P packed rows."""
     ps = wp.empty(params.shape[0], dtype=types.ParamSet, device=params.device)
-    wp.launch(pack_params_kernel, dim=params.shape[0], inputs=[params], outputs=[ps], device=params.device)
+    launch(pack_params_kernel, dim=params.shape[0], inputs=[params], outputs=[ps], device=params.device)
     return ps

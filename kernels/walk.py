@@ -24,6 +24,7 @@ import warp as wp
 wp.config.log_level = wp.LOG_WARNING  # no banner or module-load lines on stdout
 
 from vascsim.kernels.forcelaw import curvature_cell, force_law, force_law_grad, in_route, walk_segment  # noqa: E402
+from vascsim.kernels.launch import launch  # noqa: E402
 from vascsim.kernels.types import FLAG_OUT_OF_VESSEL, LOCAL  # noqa: E402
 
 wp.set_module_options({"enable_backward": False})
@@ -123,7 +124,7 @@ def walk_forces_kernel(
 
 def launch_walk_forces(m, ps, rec, steps, out, threads):
     """Every output into the StepOutputs ``out`` (arrays [T, B], zeroed) over ``threads`` = (chunks, B)."""
-    wp.launch(walk_forces_kernel, dim=threads, inputs=[m, ps, rec, steps], outputs=[out], device=ps.device)
+    launch(walk_forces_kernel, dim=threads, inputs=[m, ps, rec, steps], outputs=[out], device=ps.device)
 
 
 def launch_walk_force(m, ps, rec, steps, force, threads, types):
@@ -226,7 +227,7 @@ def _fit_launch(m, ps, rec, steps, threads, groups, types, normal, per_step):
     loss = wp.empty(threads, dtype=types.scalar, device=dev)
     g = wp.zeros((T, B) if per_step else (0, B), dtype=types.local_vec, device=dev)
     seg = wp.empty((T, B) if per_step else (0, B), dtype=wp.int32, device=dev)
-    wp.launch(walk_fit_kernel, dim=threads, inputs=[m, groups, ps, rec, steps], outputs=[jtj, jtr, loss, g, seg],
+    launch(walk_fit_kernel, dim=threads, inputs=[m, groups, ps, rec, steps], outputs=[jtj, jtr, loss, g, seg],
               device=dev)
     return jtj, jtr, loss, g, seg
 

@@ -35,7 +35,7 @@ def _problems(datasets, device):
 
 
 def test_calibrate_many_equals_each_fit_alone(datasets, device):
-    together = calibrate_many(_problems(datasets, device))
+    together = calibrate_many(_problems(datasets, device), batch=True)
     alone = [calibrate(pb) for pb in _problems(datasets, device)]
     for a, t in zip(alone, together):
         assert t.converged == a.converged and t.held == a.held
@@ -60,10 +60,11 @@ def test_batched_least_squares_equals_separate_fits(datasets, device):
         np.testing.assert_allclose(together.theta[1], lm.theta, rtol=1e-6, atol=1e-9)
 
 
-def test_a_failing_fit_does_not_stop_the_others(datasets):
+@pytest.mark.parametrize("batch", [True, False])
+def test_a_failing_fit_does_not_stop_the_others(datasets, batch):
     pbs = _problems(datasets, "cpu")
     pbs[0].measured = pbs[0].measured * np.nan   # the model cannot meet NaN forces: that fit fails alone
-    out = calibrate_many(pbs)
+    out = calibrate_many(pbs, batch=batch)
     assert isinstance(out[0], Exception) and "Traceback" not in str(out[0])
     assert out[1].converged and out[2].converged
 
