@@ -607,15 +607,17 @@ def calibrate(vessel, sessions, params=None, *, fit="auto", fix=(), mode="paper"
 
 def calibrate_many(datasets, vessel, params=None, *, fit="auto", fix=(), mode="paper", backend="torch", method="lm",
                    starts=8, smoothness=0.0, robust="auto", radius_accuracy=0.05, shear_uncertainty=0.0,
-                   max_evaluations=200, device="cpu", progress=False) -> list:
+                   max_evaluations=200, device="cpu", progress=False, batch=None) -> list:
     """Many independent calibrations at once, each as :func:`calibrate` would give it alone (its own starts,
-    damping, convergence, holds and report), their kernel work in one launch per iteration for all of them.
+    damping, convergence, holds and report); on a GPU their kernel work in one launch per round for all of them.
 
     ``datasets``: a list whose items are each a Dataset or session file paths/globs (one calibration each);
     ``vessel``: the one vessel they share (a batch shares the kernels' model: group datasets by vessel);
     ``params``: one starting parameter set for all, or a list with one per dataset; the other options as in
-    :func:`calibrate`, for every fit. Returns a list of :class:`Calibration` in order; a fit that cannot
-    proceed gives its ``FitError`` (or ``InputError``) in its place.
+    :func:`calibrate`, for every fit; ``batch``: None batches the kernel work on a GPU and runs the fits one
+    after another on a CPU (calib.batched.calibrate_many), True or False force either. Returns a list of
+    :class:`Calibration` in order; a fit that cannot proceed gives its ``FitError`` (or ``InputError``) in its
+    place.
     """
     from vascsim.calib.batched import calibrate_many as _many
     from vascsim.calib.data import Dataset
@@ -636,7 +638,7 @@ def calibrate_many(datasets, vessel, params=None, *, fit="auto", fix=(), mode="p
                                 smoothness=smoothness, device=device))
     results = _many(problems, backend=backend, method=method, starts=starts, max_iterations=max_evaluations,
                     progress=progress, shear_uncertainty=shear_uncertainty, robust=robust,
-                    radius_accuracy=radius_accuracy)
+                    radius_accuracy=radius_accuracy, batch=batch)
     return [r if isinstance(r, BaseException) else Calibration(pb, r, calibrated_model(pb, r))
             for pb, r in zip(problems, results)]
 

@@ -35,3 +35,15 @@ def launch(kernel, dim, inputs, outputs=(), device=None, **kwargs):
     inputs, outputs = list(inputs), list(outputs)
     return wp.launch(resolve(kernel, inputs + outputs), dim=dim, inputs=inputs, outputs=outputs, device=device,
                      **kwargs)
+
+
+_EMPTY: dict = {}
+
+
+def nothing(shape, dtype, device):
+    """A shared empty array (a kernel argument the launch leaves out: its shape[0] is 0); never written."""
+    key = (tuple(shape) if isinstance(shape, (tuple, list)) else (shape,), dtype, str(device))
+    a = _EMPTY.get(key)
+    if a is None:
+        a = _EMPTY[key] = wp.empty(shape, dtype=dtype, device=device)
+    return a

@@ -17,6 +17,7 @@ from vascsim.core.params import Params
 from vascsim.core.vessel import VesselModel
 from vascsim.kernels import jacobian as JC
 from vascsim.kernels import walk as W
+from vascsim.kernels.launch import nothing
 from vascsim.kernels.tables import launch_pack_params, launch_pack_records, launch_tables
 from vascsim.kernels.types import LOCAL, TYPES
 
@@ -175,10 +176,10 @@ class Simulator:
         T, B = depth_tb.shape
         s = self.types.Steps()
         s.depth_m, s.velocity_m_s, s.angle_rad = depth_tb, velocity_tb, angle_tb
-        s.force_N = measured_tb if measured_tb is not None else wp.empty((0, B), dtype=self.wp_dtype, device=self.device)
-        s.weight = weight_tb if weight_tb is not None else wp.empty((0, B), dtype=self.wp_dtype, device=self.device)
-        s.active = wp.empty(0, dtype=wp.int32, device=self.device)
-        s.block = (wp.empty(0, dtype=wp.int32, device=self.device) if block is None
+        s.force_N = measured_tb if measured_tb is not None else nothing((0, B), self.wp_dtype, self.device)
+        s.weight = weight_tb if weight_tb is not None else nothing((0, B), self.wp_dtype, self.device)
+        s.active = nothing(0, wp.int32, self.device)
+        s.block = (nothing(0, wp.int32, self.device) if block is None
                    else self.array(np.asarray(block), dtype=np.int32))
         s.per_set = int(per_set)
         s.chunk = int(chunk or W.default_chunk(T, self.device))

@@ -24,7 +24,7 @@ import warp as wp
 wp.config.log_level = wp.LOG_WARNING  # no banner or module-load lines on stdout
 
 from vascsim.kernels.forcelaw import curvature_cell, force_law, force_law_grad, in_route, walk_segment  # noqa: E402
-from vascsim.kernels.launch import launch  # noqa: E402
+from vascsim.kernels.launch import launch, nothing  # noqa: E402
 from vascsim.kernels.types import FLAG_OUT_OF_VESSEL, LOCAL  # noqa: E402
 
 wp.set_module_options({"enable_backward": False})
@@ -132,10 +132,10 @@ def launch_walk_force(m, ps, rec, steps, force, threads, types):
     out = types.StepOutputs()
     B = force.shape[1]
     for name in ("segment", "flags"):
-        setattr(out, name, wp.empty((0, B), dtype=wp.int32, device=force.device))
+        setattr(out, name, nothing((0, B), wp.int32, force.device))
     for name in ("resistance_Pa_s_m3", "total_resistance_Pa_s_m3", "blood_velocity_m_s", "relative_velocity_m_s",
                  "drag_N", "shear_N", "contact_N", "contact_normal_N"):
-        setattr(out, name, wp.empty((0, B), dtype=types.scalar, device=force.device))
+        setattr(out, name, nothing((0, B), types.scalar, force.device))
     out.force_N = force
     launch_walk_forces(m, ps, rec, steps, out, threads)
 
@@ -222,11 +222,12 @@ def _fit_launch(m, ps, rec, steps, threads, groups, types, normal, per_step):
     P, n = rec.shape
     dev = ps.device
     T, B = steps.depth_m.shape[0], threads[1]
-    jtj = wp.zeros((P * groups, n) if normal else (0, n), dtype=types.local_mat, device=dev)
+    jtj = (wp.zeros((P * groups, n), dtype=types.local_mat, device=dev) if normal
+           else nothing((0, n), types.local_mat, dev))
     jtr = wp.zeros((P * groups, n), dtype=types.local_vec, device=dev)
     loss = wp.empty(threads, dtype=types.scalar, device=dev)
-    g = wp.zeros((T, B) if per_step else (0, B), dtype=types.local_vec, device=dev)
-    seg = wp.empty((T, B) if per_step else (0, B), dtype=wp.int32, device=dev)
+    g = wp.zeros((T, B), dtype=types.local_vec, device=dev) if per_step else nothing((0, B), types.local_vec, dev)
+    seg = wp.empty((T, B), dtype=wp.int32, device=dev) if per_step else nothing((0, B), wp.int32, dev)
     launch(walk_fit_kernel, dim=threads, inputs=[m, groups, ps, rec, steps], outputs=[jtj, jtr, loss, g, seg],
               device=dev)
     return jtj, jtr, loss, g, seg
