@@ -3,8 +3,10 @@
 Scenarios (paper vessel of 30 segments, default `calibrate` settings: --fit auto, 8 starts, robust auto):
   synth     `vascsim synth` defaults (10 insertions at 200 Hz, seed 0, noise 5% of the RMS force)
   long      10 sessions x 4,000 samples at 1 kHz (random-depth insertions, noise 5% of the RMS force)
-  many      64 `synth` data sets (seeds 1..64) through vascsim.calibrate_many, against one of them alone
-            (--sequential: and against the same fits one after the other, with the largest difference)
+  many      64 `synth` data sets (seeds 1..64) through vascsim.calibrate_many, against one of them alone (best
+            of --repeats); --batch auto|on|off: calibrate_many's batch (auto: batched on a GPU, one after another
+            on a CPU); --sequential: and against the same fits one after the other (vascsim.calibrate each),
+            with the largest difference and each fit's own time (the spread of the fits' costs)
 
 Wall times are the best of --repeats runs (the machine is shared); ratios come from the same run
 (``--baseline /path/with/main`` times main's code on the same data first, in a subprocess).
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import glob
 import json
+import os
 import sys
 import tempfile
 import time
@@ -95,6 +98,7 @@ def main():
     ap.add_argument("--scenarios", nargs="+", default=["synth", "long", "many"])
     ap.add_argument("--many", type=int, default=64)
     ap.add_argument("--sequential", action="store_true", help="also fit the --many data sets one after the other")
+    ap.add_argument("--batch", choices=["auto", "on", "off"], default="auto", help="calibrate_many's batch")
     ap.add_argument("--record", help="write the estimates of synth and long to this JSON file")
     ap.add_argument("--check", help="compare the estimates with this recorded JSON file")
     ap.add_argument("--baseline", help="a PYTHONPATH holding another vascsim (e.g. main's): its synth and long "
@@ -103,7 +107,6 @@ def main():
     a = ap.parse_args()
     baseline = None
     if a.baseline:
-        import os
         import subprocess
 
         with tempfile.TemporaryDirectory() as tmp:
@@ -112,7 +115,8 @@ def main():
                             "--out", f"{tmp}/b.json"], env=env, check=True, capture_output=True, text=True)
             baseline = json.loads(Path(f"{tmp}/b.json").read_text())["scenarios"]
     vessel = paper_vessel()
-    out = {"repeats": a.repeats, "scenarios": {}}
+    batch = {"auto": None, "on": True, "off": False}[a.batch]
+    out = {"repeats": a.repeats, "load_average_at_start": list(os.getloadavg()), "scenarios": {}}
     est = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name in a.scenarios:
@@ -133,26 +137,33 @@ def main():
                 one = []
                 for _ in range(a.repeats):
                     t0 = time.perf_counter()
-                    calibrate_many([sets[0]], vessel=vessel)
+                    calibrate_many([sets[0]], vessel=vessel, batch=batch)
                     one.append(time.perf_counter() - t0)
                 t0 = time.perf_counter()
-                many = calibrate_many(sets, vessel=vessel)
+                many = calibrate_many(sets, vessel=vessel, batch=batch)
                 t_many = time.perf_counter() - t0
-                out["scenarios"]["many"] = {"K": a.many, "one_best_s": min(one), "one_runs_s": one,
+                out["scenarios"]["many"] = {"K": a.many, "batch": a.batch, "one_best_s": min(one), "one_runs_s": one,
                                             "many_s": t_many, "ratio": t_many / min(one),
-                                            "converged": int(sum(c.converged for c in many))}
+                                            "converged": int(sum(c.converged for c in many)),
+                                            "load_average": list(os.getloadavg())}
                 if a.sequential:   # the same fits one after the other (vascsim.calibrate each)
                     from vascsim import calibrate as calibrate_one
 
                     t0 = time.perf_counter()
-                    alone = [calibrate_one(vessel, ds) for ds in sets]
+                    alone, each = [], []
+                    for ds in sets:
+                        t1 = time.perf_counter()
+                        alone.append(calibrate_one(vessel, ds))
+                        each.append(time.perf_counter() - t1)
                     t_seq = time.perf_counter() - t0
                     worst = max(abs(c.estimates[k]["estimate"] - a_.estimates[k]["estimate"])
                                 / max(abs(a_.estimates[k]["estimate"]), a_.estimates[k]["std_error"] or 0.0, 1e-300)
                                 for c, a_ in zip(many, alone) for k in a_.estimates)
                     out["scenarios"]["many"].update(sequential_s=t_seq, many_over_sequential=t_many / t_seq,
+                                                    sequential_each_s=each,
                                                     max_rel_difference_batch_vs_alone=worst)
                 print("many", out["scenarios"]["many"], flush=True)
+    out["load_average_at_end"] = list(os.getloadavg())
     if baseline:
         out["baseline"] = {"pythonpath": a.baseline, "scenarios": baseline}
         for name, b in baseline.items():
