@@ -155,7 +155,7 @@ class Batcher:
                 continue
             try:
                 out = serve(ks, todo)
-                self.launches[kind] += 1
+                self.launches[kind] += any(not isinstance(v, BaseException) for v in out.values())
             except BaseException as e:   # noqa: BLE001 - given to the fits that asked
                 out = {k: e for k in ks}
             results.update(out)

@@ -143,3 +143,51 @@ def test_sensor_dynamics_fall_back_to_the_filtered_per_sample_jacobian(datasets)
     pb.__class__ = type("Plain", (base,), {"sensor_is_identity": True})   # the fused pieces, unfiltered
     J0 = be.jacobian(th)[:J.shape[0]]
     np.testing.assert_allclose(be.normal(th, w)[1], J0.T @ (J0 * w[:, None]), rtol=1e-10)
+
+
+def test_a_launch_carries_only_the_asking_fits_and_each_gets_its_own_numbers(datasets):
+    """The Batcher's compact launches (Steps.block: set a reads fit k's data block) give a fit that asks alone
+    (here the last of three, with the others done) exactly the forces and Gauss-Newton pieces of its own problem."""
+    from vascsim.calib.backends import forces_at, normal_at
+    from vascsim.calib.batched import Batcher
+
+    pbs = _problems(datasets, "cpu")
+    b = Batcher(pbs)
+    b.start(2)
+    b.start_server()
+    try:
+        pb = pbs[2]
+        th = pb.theta0() + 0.02
+        np.testing.assert_array_equal(b.forces(pb, th), forces_at(pb, th))
+        w = np.linspace(0.5, 1.5, pb.data.sample_count)
+        got, want = b.normal(pb, th, w), normal_at(pb, th[None, :], [w])[0]
+        assert got[0] == want[0]
+        np.testing.assert_array_equal(got[1], want[1])
+        np.testing.assert_array_equal(got[2], want[2])
+        rows, corrs = (np.stack(x) for x in zip(*(pb.rows_np(pb.theta0() + e) for e in (0.0, 0.01))))
+        f = b.forces_of_sets(pb, rows, corrs)
+        np.testing.assert_array_equal(f[1], forces_at(pb, pb.theta0() + 0.01))
+        with pytest.raises(InputError, match="radius corrections"):
+            b.forces(pb, th + 1e3)   # exp overflow: refused, the server goes on
+        np.testing.assert_array_equal(b.forces(pb, th), forces_at(pb, th))
+        assert b.launches["forces"] == 2 and b.launches["normal"] == 1
+    finally:
+        b.finish(2)
+        b.stop_server()
+
+
+def test_launch_resolves_each_overload_once():
+    from vascsim.kernels import launch as L
+    from vascsim.kernels.simulator import Simulator
+
+    f = {}
+    for dt in (np.float32, np.float64):
+        sim = Simulator(VESSEL, CLEAR, dtype=dt)
+        d = np.linspace(0.0, 10e-3, 50)[None, :]
+        f[dt] = sim.fused_forces(d, np.full_like(d, 0.01))
+    assert f[np.float64].dtype == np.float64 and f[np.float32].dtype == np.float32
+    np.testing.assert_allclose(f[np.float32], f[np.float64], rtol=1e-4, atol=1e-9)
+    n = len(L._OVERLOADS)
+    Simulator(VESSEL, CLEAR, dtype=np.float64).fused_forces(d, np.full_like(d, 0.01))
+    assert len(L._OVERLOADS) == n   # the same argument types: no new entry
+    assert L.nothing((0, 3), float, "cpu") is L.nothing((0, 3), float, "cpu")
