@@ -1,12 +1,15 @@
 """Many independent calibrations at once: each fit runs the whole of calib.fit.calibrate (its own starts,
 damping, convergence, holds, intervals and diagnostics), and their kernel work is served together.
 
-``calibrate_many(problems, ...)`` runs each fit in a thread of its own. A fit's residual and Gauss-Newton
-requests (calib/backends.py) go to a ``Batcher``, whose server thread serves all requests pending at once (it
-waits for no straggler): all residual requests in ONE walking launch and all Gauss-Newton requests in ONE
-launch (K parameter sets, each on its own dataset's insertions; sets with no request are left out). Every fit sees exactly the numbers
-it would see alone, so each result equals its fit alone. Requests that are rare (multi-start losses, the
-per-sample Jacobian of the diagnostics) run on the fit's own problem.
+``calibrate_many(problems, batch=True, ...)`` runs each fit in a thread of its own. A fit's residual,
+Gauss-Newton and parameter-set (multi-start, profile path) requests (calib/backends.py, Problem.batch_losses)
+go to a ``Batcher``, whose server thread serves the pending requests once every running fit has asked (a fit
+that is done no longer counts): all residual requests in ONE walking launch, all Gauss-Newton requests in ONE
+launch and all parameter sets in ONE launch, each carrying only the fits that asked (Steps.block maps each set
+to its fit's data block); each fit is woken alone when its answer is in. Every fit sees exactly the numbers it
+would see alone, so each result equals its fit alone. The per-sample Jacobian of the diagnostics (rare) runs
+on the fit's own problem. ``batch=None`` (default) batches on a GPU only: on a CPU the fits run one after
+another (a CPU launch's arithmetic is the same either way; docs/scaling.md).
 
 The datasets must share one vessel and mode (the kernels' static model); their parameters, fitted groups,
 insertion counts and lengths may differ (shorter ones are padded with samples outside the route, weight 0).
@@ -47,13 +50,13 @@ def check_batch(problems) -> None:
 
 
 class Batcher:
-    """Serves the residual and Gauss-Newton requests of K fits running in K threads.
+    """Serves the requests of K fits running in K threads (see the module docstring), one launch per kind.
 
-    A server thread takes whatever requests are pending (it waits for no straggler) and serves them with one
-    launch per kind; the fits whose requests were not yet in go on computing meanwhile (a CPU kernel runs
-    without the GIL) and are served by the next launch. So a batch is never a barrier of all fits: a fit waits
-    only for the launch that carries its request. The data of all K problems sit on the device once, padded to
-    the longest: [T, K * B] time-major."""
+    The server waits until every running fit has asked: under the GIL no fit computes while another does, so
+    the wait costs nothing (NumPy work that releases the GIL aside), and the launch then carries them all. A
+    fit that is done no longer counts, so one that asks far more than the others (a robust refit, profile
+    intervals) is carried alone, at one fit's launch cost, once they are done. The data of all K problems sit
+    on the device once, padded to the longest: [T, K * B] time-major."""
 
     def __init__(self, problems):
         check_batch(problems)
