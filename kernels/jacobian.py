@@ -14,6 +14,7 @@ so a fit never needs a per-step Jacobian; ``per_sample`` builds one where a call
 from __future__ import annotations
 
 import numpy as np
+import warp as wp
 
 from vascsim.core.forcemodel import COL, PARAM_COLUMNS
 from vascsim.kernels.tables import TABLE_NAMES, launch_tables, segment_tables_kernel
@@ -32,21 +33,12 @@ def local_jacobian(sim, rows: np.ndarray, corr: np.ndarray) -> np.ndarray:
     E = len(REC_TABLES) * n
     prow = sim.array(np.repeat(rows, E, 0))
     pcor = sim.array(np.repeat(corr, E, 0))
-    tabs = launch_tables(sim.model, prow, pcor)
-    seeds = []
-    base = np.arange(P)[:, None] * E
-    for name in TABLE_NAMES:
-        sd = np.zeros(tabs[name].shape)
-        if name in REC_TABLES:
-            k = REC_TABLES.index(name)
-            sd[(base + k * n + np.arange(n)).ravel(), np.tile(np.arange(n), P)] = 1.0
-        seeds.append(sim.array(sd))
+    outs, seeds = _seeds(sim, P)
     # the adjoint launch itself (no wp.Tape: a tape would record launches of other threads, calib/batched.py)
     gp, gc = sim.array(np.zeros(prow.shape)), sim.array(np.zeros(pcor.shape))
     m = sim.model
-    launch(segment_tables_kernel, dim=prow.shape[0],
-              inputs=[m.seg_length, m.radius0, m.mode, m.carreau, prow, pcor], outputs=[tabs[k] for k in TABLE_NAMES],
-              adj_inputs=[None, None, 0, 0, gp, gc], adj_outputs=seeds, adjoint=True, device=prow.device)
+    launch(segment_tables_kernel, dim=prow.shape[0], inputs=[m.seg_length, m.radius0, m.mode, m.carreau, prow, pcor],
+           outputs=outs, adj_inputs=[None, None, 0, 0, gp, gc], adj_outputs=seeds, adjoint=True, device=prow.device)
     g = np.concatenate([gp.numpy(), gc.numpy()], axis=1).reshape(P, len(REC_TABLES), n, K + n)
     D = np.zeros((P, n, LOCAL, K + n))
     i = np.arange(n)
@@ -63,6 +55,28 @@ def local_jacobian(sim, rows: np.ndarray, corr: np.ndarray) -> np.ndarray:
         else:
             D[:, :, slot, COL[name]] = 1.0
     return D
+
+
+def _seeds(sim, P: int):
+    """(table arrays the adjoint launch replays its forward pass into, their seeds: entry (k, i) of table k of
+    copy (p, k, i) set to 1) for P parameter sets, kept on the simulator: the seeds depend only on P and N and are
+    only read; the tables' values are never read (every entry is written by the replay)."""
+    cache = sim.__dict__.setdefault("_jacobian_seeds", {})
+    if P not in cache:
+        n = sim.vessel.segment_count
+        E = len(REC_TABLES) * n
+        outs, seeds = [], []
+        base = np.arange(P)[:, None] * E
+        for name in TABLE_NAMES:
+            shape = (P * E, n + 1 if name.startswith("cum_") else n)
+            outs.append(wp.empty(shape, dtype=sim.wp_dtype, device=sim.device))
+            sd = np.zeros(shape)
+            if name in REC_TABLES:
+                k = REC_TABLES.index(name)
+                sd[(base + k * n + np.arange(n)).ravel(), np.tile(np.arange(n), P)] = 1.0
+            seeds.append(sim.array(sd))
+        cache[P] = (outs, seeds)
+    return cache[P]
 
 
 def local_vjp(sim, rows: np.ndarray, corr: np.ndarray, h: np.ndarray) -> np.ndarray:
@@ -84,8 +98,8 @@ def local_vjp(sim, rows: np.ndarray, corr: np.ndarray, h: np.ndarray) -> np.ndar
     gp, gc = sim.array(np.zeros(prow.shape)), sim.array(np.zeros(pcor.shape))
     m = sim.model
     launch(segment_tables_kernel, dim=P, inputs=[m.seg_length, m.radius0, m.mode, m.carreau, prow, pcor],
-              outputs=[tabs[k] for k in TABLE_NAMES], adj_inputs=[None, None, 0, 0, gp, gc],
-              adj_outputs=[sim.array(seed[k]) for k in TABLE_NAMES], adjoint=True, device=prow.device)
+           outputs=[tabs[k] for k in TABLE_NAMES], adj_inputs=[None, None, 0, 0, gp, gc],
+           adj_outputs=[sim.array(seed[k]) for k in TABLE_NAMES], adjoint=True, device=prow.device)
     g = np.concatenate([gp.numpy(), gc.numpy()], axis=1)
     hd = h[:, :, len(LOCAL_RECORD):].sum(axis=1)
     for j, name in enumerate(LOCAL_DIRECT):
