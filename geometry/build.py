@@ -24,6 +24,12 @@ MESH_SUFFIXES = (".stl", ".obj", ".ply")
 SIBLING_FACTOR = 1.5
 RECENTRE_CUT = False     # re-centre the route on branch-cut sections too (they move with mesh noise)
 ZONE_BRIDGE = True       # branch zones: the route's radius in the owner rule at least bridged across
+# branch zones: in the owner rule, the route's centreline from ZONE_BEFORE junction radii before each junction on
+# the route to ZONE_AFTER past it is a cubic Hermite curve between the route's ends of that stretch, and a sibling's
+# centreline starts no nearer than SIBLING_JUNCTION_REACH junction radii to the junction: both medial paths wander
+# by up to 1 mm inside a wide junction under 0.3 mm of vertex noise (docs/geometry.md, "Noise")
+ZONE_BEFORE, ZONE_AFTER = 1.0, 3.0
+SIBLING_JUNCTION_REACH = 2.0
 RADIUS_WINDOW = 1.0    # robust_radius: median window, in lumen radii of arc length
 MAX_VOXELS_RETRY = 3.2e7   # the finer grid's budget when the first finds no path
 MIN_EXTENT_M, MAX_EXTENT_M = 1.0e-3, 1.0   # plausible vessel mesh sizes
@@ -663,6 +669,7 @@ def _other_branches(tree, route_pts: np.ndarray, lumen) -> tuple[np.ndarray, np.
         return empty
     dense = resample_uniform(route_pts, max(50, int(arc_length(route_pts)[-1] / (0.25 * lumen.pitch))))[1]
     kd = cKDTree(dense)
+    on_route = _route_junctions(dense, tree)
     A, B, R = [], [], []
     for br in tree.branches:
         p = br["points_m"]
@@ -676,6 +683,8 @@ def _other_branches(tree, route_pts: np.ndarray, lumen) -> tuple[np.ndarray, np.
         d, _ = kd.query(p)
         rq = np.maximum(robust_radius(p, lumen), 0.5 * lumen.pitch)
         other = d > np.maximum(2.5 * lumen.pitch, SIBLING_FACTOR * rq)
+        for pj, rj in on_route:
+            other &= np.linalg.norm(p - pj, axis=1) > SIBLING_JUNCTION_REACH * rj
         ok = other[:-1] & other[1:]
         A.append(p[:-1][ok])
         B.append(p[1:][ok])
@@ -702,6 +711,47 @@ def robust_radius(pts: np.ndarray, lumen) -> np.ndarray:
     return median_filter(r, size=k, mode="nearest")
 
 
+def _hermite(pa, ta, pb, tb, u):
+    """Cubic Hermite curve from pa (tangent ta) to pb (tangent tb) at parameters u (k,) in [0, 1]: (k, 3)."""
+    u = u[:, None]
+    return ((2 * u**3 - 3 * u**2 + 1) * pa + (u**3 - 2 * u**2 + u) * ta + (-2 * u**3 + 3 * u**2) * pb
+            + (u**3 - u**2) * tb)
+
+
+def _route_junctions(dense: np.ndarray, tree) -> list[tuple[np.ndarray, float]]:
+    """(point, radius) of the tree's junctions within 1.5 junction radii of the route ``dense`` (K, 3)."""
+    out = []
+    for j in (tree.junctions if tree is not None else []):
+        if np.min(np.linalg.norm(dense - j["point_m"], axis=1)) <= 1.5 * j["radius_m"]:
+            out.append((np.asarray(j["point_m"], dtype=np.float64), float(j["radius_m"])))
+    return out
+
+
+def _bridge_line(dense: np.ndarray, tree) -> np.ndarray:
+    """The route (K, 3) as the owner rule sees it: around each junction on it, from ZONE_BEFORE junction radii
+    before to ZONE_AFTER past the route's nearest point, the cubic Hermite curve between the ends of that stretch
+    (the route's own tangents there, scaled by the stretch's length). Outside the zones the route itself."""
+    sd = arc_length(dense)
+    line = dense.copy()
+
+    def at(x):
+        return np.array([np.interp(x, sd, dense[:, j]) for j in range(3)])
+
+    for pj, rj in _route_junctions(dense, tree):
+        i = int(np.argmin(np.linalg.norm(dense - pj, axis=1)))
+        a, b = max(sd[i] - ZONE_BEFORE * rj, 0.0), min(sd[i] + ZONE_AFTER * rj, sd[-1])
+        inside = (sd > a) & (sd < b)
+        if b - a <= 0 or inside.sum() < 2:
+            continue
+        h, L = 0.25 * rj, b - a
+        ta, tb = at(a) - at(a - h), at(b + h) - at(b)
+        if not (np.linalg.norm(ta) > 0 and np.linalg.norm(tb) > 0):
+            continue          # a zone at the route's very end: keep the route
+        ta, tb = ta / np.linalg.norm(ta) * L, tb / np.linalg.norm(tb) * L
+        line[inside] = _hermite(at(a), ta, at(b), tb, (sd[inside] - a) / L)
+    return line
+
+
 class _BranchSlicer:
     """Sections of the route's own lumen (Slicer.section with an owner rule).
 
@@ -709,10 +759,10 @@ class _BranchSlicer:
     d / r (the tube function by which VMTK groups a surface into branches): the route's centreline or one of
     the other branches' (``others``: segments A, B and radii R from ``_other_branches``)."""
 
-    def __init__(self, slicer: Slicer, others, lumen, route_pts=None):
+    def __init__(self, slicer: Slicer, others, lumen, route_pts=None, tree=None):
         from scipy.spatial import cKDTree
 
-        self.slicer, self.lumen = slicer, lumen
+        self.slicer, self.lumen, self.tree = slicer, lumen, tree
         self.active = lumen is not None and len(others[0]) > 0 and route_pts is not None
         if self.active:
             A, B, R = others
@@ -745,8 +795,8 @@ class _BranchSlicer:
             return
         dense = resample_uniform(route_pts, max(50, int(arc_length(route_pts)[-1] / (0.5 * lumen.pitch))))[1]
         self.route_r = np.maximum(robust_radius(dense, lumen), 0.5 * lumen.pitch)
-        self.kd_route = cKDTree(dense)
         self.dense = dense
+        self.kd_route = cKDTree(_bridge_line(dense, self.tree))
 
     def owner(self, x):
         d_own, i = self.kd_route.query(x)
@@ -1026,7 +1076,7 @@ def build_vessel(mesh_path: str | Path, *, units: str | None = None, segment_cou
             loaded.repairs.append("normals pointed inward: flipped them")
     slicer = Slicer(mesh.vertices, mesh.faces, mesh.face_normals, mesh.face_adjacency)
     others = _other_branches(tree, pts, lumen) if lumen is not None else (np.zeros((0, 3)),) * 2 + (np.zeros(0),)
-    bslicer = _BranchSlicer(slicer, others, lumen, pts)
+    bslicer = _BranchSlicer(slicer, others, lumen, pts, tree)
     reach = 6.0 * max(o.radius_m for o in loaded.openings)
     for _ in range(refine_iterations):
         t = _tangents(pts)
