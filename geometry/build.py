@@ -24,12 +24,13 @@ MESH_SUFFIXES = (".stl", ".obj", ".ply")
 SIBLING_FACTOR = 1.5
 RECENTRE_CUT = False     # re-centre the route on branch-cut sections too (they move with mesh noise)
 ZONE_BRIDGE = True       # branch zones: the route's radius in the owner rule at least bridged across
-# branch zones: in the owner rule, the route's centreline from ZONE_BEFORE junction radii before each junction on
-# the route to ZONE_AFTER past it is a cubic Hermite curve between the route's ends of that stretch, and a sibling's
-# centreline starts no nearer than SIBLING_JUNCTION_REACH junction radii to the junction: both medial paths wander
-# by up to 1 mm inside a wide junction under 0.3 mm of vertex noise (docs/geometry.md, "Noise")
+# a sibling's centreline starts only where it is also farther than SIBLING_FACTOR x this x the route's own lumen
+# radius from the route: in a wide junction the medial paths run apart slowly and wander with mesh noise there
+SIBLING_OWN_FACTOR = 1.3
+# branch zones: in the owner rule the route's centreline from ZONE_BEFORE junction radii before each junction on
+# the route to ZONE_AFTER past it is the cubic Hermite curve between the ends of that stretch (the medial path in
+# a wide junction wanders by up to 1 mm under 0.3 mm of vertex noise; docs/geometry.md, "Noise")
 ZONE_BEFORE, ZONE_AFTER = 1.0, 3.0
-SIBLING_JUNCTION_REACH = 2.0
 RADIUS_WINDOW = 1.0    # robust_radius: median window, in lumen radii of arc length
 MAX_VOXELS_RETRY = 3.2e7   # the finer grid's budget when the first finds no path
 MIN_EXTENT_M, MAX_EXTENT_M = 1.0e-3, 1.0   # plausible vessel mesh sizes
@@ -661,7 +662,8 @@ def _other_branches(tree, route_pts: np.ndarray, lumen) -> tuple[np.ndarray, np.
     """Segments (A, B) of the tree's centrelines that the route does not follow, and their lumen radii.
 
     Medial paths through one lumen run together (within a few voxels); a tree point farther from the route's
-    centreline than SIBLING_FACTOR times its own lumen radius lies on another branch."""
+    centreline than SIBLING_FACTOR times the larger of its own lumen radius and SIBLING_OWN_FACTOR x the route's
+    (at the nearest route point) lies on another branch."""
     from scipy.spatial import cKDTree
 
     empty = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
@@ -669,7 +671,7 @@ def _other_branches(tree, route_pts: np.ndarray, lumen) -> tuple[np.ndarray, np.
         return empty
     dense = resample_uniform(route_pts, max(50, int(arc_length(route_pts)[-1] / (0.25 * lumen.pitch))))[1]
     kd = cKDTree(dense)
-    on_route = _route_junctions(dense, tree)
+    route_r = robust_radius(dense, lumen)
     A, B, R = [], [], []
     for br in tree.branches:
         p = br["points_m"]
@@ -680,11 +682,9 @@ def _other_branches(tree, route_pts: np.ndarray, lumen) -> tuple[np.ndarray, np.
                            for j in range(3)], 1)
             sm[0], sm[-1] = p[0], p[-1]
             p = sm
-        d, _ = kd.query(p)
         rq = np.maximum(robust_radius(p, lumen), 0.5 * lumen.pitch)
-        other = d > np.maximum(2.5 * lumen.pitch, SIBLING_FACTOR * rq)
-        for pj, rj in on_route:
-            other &= np.linalg.norm(p - pj, axis=1) > SIBLING_JUNCTION_REACH * rj
+        d, ii = kd.query(p)
+        other = d > np.maximum(2.5 * lumen.pitch, SIBLING_FACTOR * np.maximum(rq, SIBLING_OWN_FACTOR * route_r[ii]))
         ok = other[:-1] & other[1:]
         A.append(p[:-1][ok])
         B.append(p[1:][ok])

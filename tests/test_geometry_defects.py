@@ -208,3 +208,18 @@ def test_vertex_noise_keeps_the_route_and_the_tube_radii(carotid, tmp_path):
     assert m.route_length_m == pytest.approx(base.route_length_m, rel=0.01)
     z = _branch_zone(base)
     np.testing.assert_allclose(m.segment_radius_m[~z], base.segment_radius_m[~z], rtol=0.06)
+
+
+@pytest.mark.parametrize("seed", [100, 102, 103])
+def test_vertex_noise_barely_moves_the_branch_zone(carotid, tmp_path, seed):
+    # issue 22 item 6: under 0.3 mm vertex noise the carotid's branch-zone segments (12-15) moved 18.3%, 10.1% and
+    # 12.0% on these seeds (the owner rule followed the medial paths, which wander by up to 1 mm in the wide
+    # junction); with the Hermite-bridged route and the siblings starting outside 1.3 x the route's lumen: 6.1%,
+    # 4.4%, 4.7% (bench/geometry_defects.py: at most 6.4% over 6 seeds, 4.8% over 6 more; outside the zone 4.9%).
+    # 8% fails the old owner rule on every one of these seeds
+    v0, f0, base = carotid
+    v, f = vertex_noise(v0, f0, 0.3e-3, seed=seed)
+    m = build_vessel(_save(tmp_path, "noisy.stl", v * 1e3, f), units="mm")
+    z = _branch_zone(base)
+    assert list(np.flatnonzero(z)) == [12, 13, 14, 15]
+    np.testing.assert_allclose(m.segment_radius_m[z], base.segment_radius_m[z], rtol=0.08)
