@@ -110,10 +110,13 @@ def main():
         trimesh.Trimesh(v * 1e3, f, process=False).export(p)
         c = _case(p, "mm", base)
         res["noise"][f"seed {100 + seed}"] = c
-        zmax.append(c.get("max_abs_radius_rel_diff_in_zone"))
-        omax.append(c.get("max_abs_radius_rel_diff_outside_zone"))
-    res["noise_summary"] = {"vertex_noise_sd_m": 0.3e-3, "seeds": a.seeds, "max_abs_in_zone": max(zmax),
-                            "max_abs_outside_zone": max(omax), "target_in_zone": 0.05}
+        if c["outcome"] != "refused":
+            zmax.append(c["max_abs_radius_rel_diff_in_zone"])
+            omax.append(c["max_abs_radius_rel_diff_outside_zone"])
+    refused = [k for k, c in res["noise"].items() if c["outcome"] == "refused"]
+    res["noise_summary"] = {"vertex_noise_sd_m": 0.3e-3, "seeds": a.seeds, "built": len(zmax), "refused": refused,
+                            "max_abs_in_zone": max(zmax), "max_abs_outside_zone": max(omax),
+                            "in_zone_per_seed": zmax, "target_in_zone": 0.05}
     if ARCH.exists():
         m = build_vessel(ARCH, units="m")
         res["cathsim_arch"] = {"route_length_m": m.route_length_m, "method": m.build["method"],
@@ -124,7 +127,9 @@ def main():
               f"{v['max_abs_radius_rel_diff_outside_zone']:.2%}" + ("" if zin is None else f", in zone {zin:.2%}")
               if v["outcome"] != "refused" else v["message"][:110]))
     s = res["noise_summary"]
-    print(f"noise 0.3 mm, {a.seeds} seeds: branch zone max {s['max_abs_in_zone']:.1%}, outside {s['max_abs_outside_zone']:.1%}")
+    print(f"noise 0.3 mm, {s['built']} of {a.seeds} seeds built: branch zone max {s['max_abs_in_zone']:.1%} ("
+          + ", ".join(f"{x:.1%}" for x in s["in_zone_per_seed"]) + f"), outside {s['max_abs_outside_zone']:.1%}"
+          + (f"; refused: {', '.join(s['refused'])}" if s["refused"] else ""))
     write("geometry_defects", res, a.out)
 
 
