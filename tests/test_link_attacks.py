@@ -64,7 +64,10 @@ def test_second_peer_hello_does_not_take_the_session(served):
         con.send(State(CLUTCH, k, k * 1000, 4000, 0))
     after = _collect(con, 20)
     assert len(after) == 20
-    assert after[-1].force_N == pytest.approx(base[-1].force_N, rel=1e-6, abs=1e-9)
+    # the forged HELLOs changed nothing: the host still maps 4000 counts through the bound console's profile (the
+    # rendered force itself ramps on the host's clock, so it depends on how fast the frames came)
+    assert srv.latest[1] == pytest.approx(4000 / ConsoleProfile().counts_per_m, rel=1e-12)
+    assert all(abs(f.force_N) <= ConsoleProfile().max_force_N for f in base + after)
     assert srv.profile.counts_per_m == ConsoleProfile().counts_per_m
     assert srv.stats.foreign == 2 and srv.peer == con.address
     con.close()
