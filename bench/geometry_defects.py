@@ -19,7 +19,7 @@ from _common import write  # noqa: E402
 from vascsim.core.errors import InputError  # noqa: E402
 from vascsim.data import MESH_DIR  # noqa: E402
 from vascsim.geometry.build import build_vessel  # noqa: E402
-from vascsim.geometry.synth import punch_hole, synth_vessel, vertex_noise  # noqa: E402
+from vascsim.geometry.synth import punch_hole, synth_vessel, vertex_noise, wall_point  # noqa: E402
 
 ARCH = next((p / "aortic_arch_lowtort_cathsim.stl" for p in (Path(__file__).resolve().parents[2] / "shared" / "data"
                                                               / "vessels", Path("/work/shared/data/vessels"))
@@ -35,14 +35,6 @@ def _zone(model):
     return z
 
 
-def _wall_point(model, segment, vertices):
-    s = model.segment_start_m[segment] + 0.5 * model.segment_length_m[segment]
-    c = np.array([np.interp(s, model.centreline_s_m, model.centreline_m[:, j]) for j in range(3)])
-    n = np.array([np.interp(s, model.centreline_s_m, model.normal[:, j]) for j in range(3)])
-    d = vertices - c
-    along = d @ n
-    perp = np.linalg.norm(d - along[:, None] * n, axis=1)
-    return vertices[np.argmin(np.where(along > 0, perp, np.inf))]
 
 
 def _case(path, units, base, segments=30):
@@ -83,7 +75,7 @@ def main():
     base = build_vessel(MESH_DIR / "carotids_beamadapter.stl", units="mm")
     res["carotid_zone_segments"] = np.flatnonzero(_zone(base)).tolist()
     for seg in (6, 21):
-        w = _wall_point(base, seg, v0)
+        w = wall_point(base, seg, v0)
         for rad in (2, 4, 8):
             v, f = punch_hole(v0, f0, w, rad * 1e-3)
             p = tmp / f"carotid_hole_{seg}_{rad}.stl"

@@ -307,3 +307,15 @@ def vertex_noise(vertices_m: np.ndarray, faces: np.ndarray, sd_m: float, seed: i
     m.merge_vertices()
     v = np.asarray(m.vertices) + np.random.default_rng(seed).normal(0.0, sd_m, (len(m.vertices), 3))
     return v, np.asarray(m.faces, dtype=np.int64)
+
+
+def wall_point(model, segment: int, vertices_m: np.ndarray) -> np.ndarray:
+    """The mesh vertex (3,) on the wall beside the middle of route segment ``segment`` of a VesselModel, along the
+    centreline's normal (where `punch_hole` makes a hole in a test)."""
+    s = model.segment_start_m[segment] + 0.5 * model.segment_length_m[segment]
+    c = np.array([np.interp(s, model.centreline_s_m, model.centreline_m[:, j]) for j in range(3)])
+    n = np.array([np.interp(s, model.centreline_s_m, model.normal[:, j]) for j in range(3)])
+    d = vertices_m - c
+    along = d @ n
+    perp = np.linalg.norm(d - along[:, None] * n, axis=1)
+    return vertices_m[np.argmin(np.where(along > 0, perp, np.inf))]

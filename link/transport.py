@@ -138,16 +138,21 @@ class UdpTransport:
         except OSError:
             pass  # a full buffer or an absent peer loses the frame; the watchdog deals with it
 
+    def _readable(self, timeout_s: float) -> bool:
+        """Wait up to timeout_s for a datagram (no wait at 0: the receive loop below reads what is there)."""
+        if timeout_s <= 0:
+            return True
+        try:
+            r, _, _ = select.select([self.sock], [], [], timeout_s)
+        except (OSError, ValueError):   # a closed socket
+            return False
+        return bool(r)
+
     def recv(self, timeout_s: float = 0.0) -> list:
         """[(frame, address)] of every datagram waiting (waits up to timeout_s for the first)."""
         out = []
-        if timeout_s > 0:
-            try:
-                r, _, _ = select.select([self.sock], [], [], timeout_s)
-            except (OSError, ValueError):
-                return out
-            if not r:
-                return out
+        if not self._readable(timeout_s):
+            return out
         dec = self.decoder
         while True:
             try:
@@ -173,13 +178,8 @@ class UdpTransport:
         decoded: the host's session checks the source before any decoding. Datagrams over MAX_WIRE bytes are
         dropped unread (counted as oversize)."""
         out = []
-        if timeout_s > 0:
-            try:
-                r, _, _ = select.select([self.sock], [], [], timeout_s)
-            except (OSError, ValueError):
-                return out
-            if not r:
-                return out
+        if not self._readable(timeout_s):
+            return out
         buf = self._buf
         while True:
             try:

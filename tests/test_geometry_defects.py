@@ -9,7 +9,7 @@ import pytest
 from vascsim.core.errors import InputError
 from vascsim.data import MESH_DIR
 from vascsim.geometry.build import build_vessel, load_mesh
-from vascsim.geometry.synth import punch_hole, synth_vessel, vertex_noise
+from vascsim.geometry.synth import punch_hole, synth_vessel, vertex_noise, wall_point
 
 CAROTID = MESH_DIR / "carotids_beamadapter.stl"
 ARCH = next((p for p in (Path(__file__).resolve().parents[2] / "shared" / "data" / "vessels",
@@ -25,15 +25,6 @@ def _save(tmp_path, name, v, f):
     return p
 
 
-def _wall_point(model, segment, vertices):
-    """The mesh vertex on the wall beside the middle of a route segment (along the centreline's normal)."""
-    s = model.segment_start_m[segment] + 0.5 * model.segment_length_m[segment]
-    c = np.array([np.interp(s, model.centreline_s_m, model.centreline_m[:, j]) for j in range(3)])
-    n = np.array([np.interp(s, model.centreline_s_m, model.normal[:, j]) for j in range(3)])
-    d = vertices - c
-    along = d @ n
-    perp = np.linalg.norm(d - along[:, None] * n, axis=1)
-    return vertices[np.argmin(np.where(along > 0, perp, np.inf))]
 
 
 def _branch_zone(model):
@@ -98,7 +89,7 @@ def carotid():
 def test_holes_in_the_carotid_wall_do_not_change_the_route(carotid, tmp_path, segment, radius_mm):
     # issue 22: a 2 mm hole became opening 3 and a junction; a 4 mm hole became the inlet (route 72 mm, radii 49%)
     v0, f0, base = carotid
-    w = _wall_point(base, segment, v0)
+    w = wall_point(base, segment, v0)
     v, f = punch_hole(v0, f0, w, radius_mm * 1e-3)
     m = build_vessel(_save(tmp_path, "hole.stl", v * 1e3, f), units="mm")
     _same_vessel(m, base, w)
@@ -108,7 +99,7 @@ def test_a_hole_too_large_to_fill_is_refused_at_the_cli(carotid, tmp_path, capsy
     from vascsim.cli import main
 
     v0, f0, base = carotid
-    w = _wall_point(base, 6, v0)
+    w = wall_point(base, 6, v0)
     v, f = punch_hole(v0, f0, w, 8e-3)
     p = _save(tmp_path, "hole8.stl", v * 1e3, f)
     assert main(["vessel", "build", str(p), "--units", "mm", "-o", str(tmp_path / "v.json")]) == 2
