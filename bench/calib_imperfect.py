@@ -213,15 +213,15 @@ def summarise(case, rows, ls_rows=None):
         if case == "contact":
             worst, ok, n = [], 0, 0
             for r, q in zip(rows, ls_rows):
-                touch = set(r["model_contact_segments"]) | set(q["model_contact_segments"]) | set(BUMP_SEGMENTS)
+                touch = set(BUMP_SEGMENTS)      # where the data hold force the model does not produce
                 for i, (ea, eb) in enumerate(zip(r["radius_rel_error"], q["radius_rel_error"])):
                     if i in touch:
                         continue
                     n += 1
                     ok += abs(ea) <= 2 * max(abs(eb), 1e-4)
                     worst.append(abs(ea) / max(abs(eb), 1e-4))
-            s["contact_free_radii_within_2x_least_squares_error"] = f"{ok} of {n}"
-            s["contact_free_worst_ratio"] = float(max(worst)) if worst else None
+            s["radii_outside_the_mismatch_within_2x_least_squares_error"] = f"{ok} of {n}"
+            s["outside_the_mismatch_worst_error_ratio"] = float(max(worst)) if worst else None
     return s
 
 
