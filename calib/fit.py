@@ -157,7 +157,6 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
             return _finish(problem, res, [])
         res = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, None)
         state = {"drop": None, "plain": None, "why": None, "t_plain": 0.0}
-        found: list = []
 
         def local_refit(res):
             """Robust refit: least squares without the depth bins whose structure is local (the rest within the
@@ -186,7 +185,33 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
             rres.seconds += res.seconds
             return rres
 
-        # ---- robust refit first: force the model does not produce, localised in depth, is left out -------
+        found: list = []
+
+        def sensor_rounds(res, ignore, drift=True):
+            for _round in range(SENSOR_ROUNDS):
+                change = _sensor_checks(problem, res, keep=None if ignore is None else ~ignore, drift=drift)
+                if not change:
+                    break
+                t_prev = res.seconds
+                before = problem.sensor.to_dict()
+                problem.set_sensor(**change["set"], source="estimated from the data")
+                try:
+                    rres = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, None,
+                                      drop=state["drop"])
+                except FitError as e:     # keep the fit without it, and say why
+                    problem.set_sensor(lag_s=before["lag_s"], window_s=before["window_s"],
+                                       drift_order=before["drift_order"], fit=before["fitted"], source="")
+                    problem.sensor.source = before["source"]
+                    res.diagnostics.setdefault("sensor_refit_failed", []).append(f"{change['kind']}: {e}")
+                    break
+                found.append(change)
+                res = rres
+                res.seconds += t_prev
+            return res
+
+        # ---- a sensor delay first (structure along the force's time derivative, everywhere: not local) --
+        res = sensor_rounds(res, None, drift=False)
+        # ---- robust refit: force the model does not produce, localised in depth, is left out -------------
         try:
             res = local_refit(res)
         except FitError as e:   # keep the least-squares fit, and say why
@@ -203,26 +228,9 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
 
             loc0 = local_structure(problem, res.residuals)
             ignore = None if loc0 is None else loc0["drop"]
-        for _round in range(SENSOR_ROUNDS):
-            change = _sensor_checks(problem, res, keep=None if ignore is None else ~ignore)
-            if not change:
-                break
-            t_prev = res.seconds
-            before = problem.sensor.to_dict()
-            problem.set_sensor(**change["set"], source="estimated from the data")
-            try:
-                rres = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, None,
-                                  drop=state["drop"])
-            except FitError as e:     # keep the fit without it, and say why
-                problem.set_sensor(lag_s=before["lag_s"], window_s=before["window_s"],
-                                   drift_order=before["drift_order"], fit=before["fitted"], source="")
-                problem.sensor.source = before["source"]
-                res.diagnostics.setdefault("sensor_refit_failed", []).append(f"{change['kind']}: {e}")
-                break
-            found.append(change)
-            res = rres
-            res.seconds += t_prev
-        if found:   # the sensor model may uncover local structure it hid
+        n_found = len(found)
+        res = sensor_rounds(res, ignore)
+        if len(found) > n_found:   # the sensor model may uncover local structure it hid
             try:
                 res = local_refit(res)
             except FitError:
@@ -800,7 +808,7 @@ def _unfiltered_model(problem, theta):
     return problem.raw_force(row, corr, U=problem.SUBSTEPS), (drift if drift.size else None)
 
 
-def _sensor_checks(problem, res, keep=None) -> dict | None:
+def _sensor_checks(problem, res, keep=None, drift=True) -> dict | None:
     """What the least-squares residuals say about the sensor, from score tests against the kept parameters'
     Jacobian: a higher drift order (per-session Legendre term, Bayesian information criterion) or a delay
     (residuals along the model force's time derivative: a lag tau or averaging window W delays it by tau + W/2).
@@ -890,7 +898,8 @@ def _sensor_checks(problem, res, keep=None) -> dict | None:
                           f"lags the model by about {total * 1e3:.3g} ms"}
     # 2. a higher drift order
     p = sen.drift_order
-    if p < _sensor.MAX_DRIFT_ORDER and out is None and not str(sen.source.get("drift_order", "")).startswith("given"):
+    if drift and p < _sensor.MAX_DRIFT_ORDER and out is None and \
+            not str(sen.source.get("drift_order", "")).startswith("given"):
         B = _sensor.drift_basis(problem.data.time_s, problem.data.mask, problem.session_of, p + 1)
         C = B[problem.data.mask][:, p::p + 1]                      # the order p + 1 column of each session
         Cp = project(C)
