@@ -841,12 +841,12 @@ def _sensor_checks(problem, res, keep=None, drift=True) -> dict | None:
     nc = 0.0
     # (a fitted lag / window: the fit itself moves the delay; both declared: nothing to estimate)
     if not sen.fitted and not (lag_fixed and win_fixed):
-        raw, drift = _unfiltered_model(problem, res.theta)
+        raw, drift_c = _unfiltered_model(problem, res.theta)
         meas = problem.measured
 
         def recorded(lag, win):
             f = problem._filter_rows_with(raw, lag, win)
-            return problem._add_drift(f, drift)[problem.data.mask]
+            return problem._add_drift(f, drift_c)[problem.data.mask]
 
         base = recorded(sen.lag_s, sen.window_s)
         if sen.lag_s > 0:
