@@ -7,9 +7,10 @@
                             needs one (robust sandwich, score tests, sensor filters)
   batch_losses(thetas)      the weighted losses of many parameter vectors in one launch (multi-start, paths)
 
-With sensor dynamics (``problem.sensor_is_identity`` False) the model force and every Jacobian column pass
-through ``problem.sensor_filter`` (samples in the mask's order: (samples,) or (samples, k)), and ``normal`` is
-built from the filtered per-sample Jacobian (the interface agreed with calib/problem.py's sensor model).
+With sensor dynamics (``problem.sensor_is_identity`` False: a lag, sample averaging or drift terms) the
+residuals are the Problem's own recorded force (``Problem.recorded``: the force at sub-sample resolution through
+the sensor, plus the drift) and the Jacobian its ``recorded_jacobian``; ``normal`` is then built from that
+per-sample Jacobian.
 
 The backend names ("torch", "jax") choose the autodiff bridge ``forces_function()`` offers for user code: a
 differentiable function theta -> forces of that framework whose backward pass is J^T g from the same kernels
@@ -43,12 +44,11 @@ class Backend:
     def residuals(self, theta) -> np.ndarray:
         self.evaluations += 1
         th = np.asarray(theta, dtype=np.float64)
-        if not identity_sensor(self.pb) and hasattr(self.pb, "recorded"):
-            # the sensor model (lag, averaging at sub-sample resolution, drift): the Problem's own recorded force
+        if not identity_sensor(self.pb):
             r = self.pb.recorded(th) - self.pb.measured
-            return np.concatenate([r, self.pb.smooth_rows(th)])
-        f = self.batcher.forces(self.pb, th) if self.batcher else forces_at(self.pb, th)
-        r = _sensor(self.pb, f[self.pb.data.mask]) - self.pb.measured
+        else:
+            f = self.batcher.forces(self.pb, th) if self.batcher else forces_at(self.pb, th)
+            r = f[self.pb.data.mask] - self.pb.measured
         return np.concatenate([r, self.pb.smooth_rows(th)])
 
     def normal(self, theta, weight=None):
@@ -101,14 +101,6 @@ def identity_sensor(problem) -> bool:
     return bool(getattr(problem, "sensor_is_identity", True))
 
 
-def _sensor(problem, x):
-    """The sensor filter over each insertion's samples, x (samples,) or (samples, k) in the mask's order
-    (identity without sensor dynamics)."""
-    if identity_sensor(problem):
-        return x
-    return problem.sensor_filter(x)
-
-
 def forces_at(problem, theta) -> np.ndarray:
     """Model force (B, T) at theta (zero outside the mask); a theta out of range (exp overflow) is refused by
     the simulator's check of the corrections (InputError), without a warning on the way."""
@@ -143,11 +135,11 @@ def row_jacobian(problem, row, corr) -> np.ndarray:
 
 
 def sample_jacobian(problem, theta) -> np.ndarray:
-    """Per-sample d residual / d theta (samples, n), through the sensor filter when there is one."""
-    if not identity_sensor(problem) and hasattr(problem, "recorded_jacobian"):
+    """Per-sample d residual / d theta (samples, n), through the sensor when it is not the identity."""
+    if not identity_sensor(problem):
         return problem.recorded_jacobian(theta)      # drift and fitted sensor columns included
     row, corr = problem.rows_np(theta)
-    return _sensor(problem, row_jacobian(problem, row, corr) @ problem.rows_jacobian(theta))
+    return row_jacobian(problem, row, corr) @ problem.rows_jacobian(theta)
 
 
 # ----------------------------------------------------------------------------------------------------

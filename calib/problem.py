@@ -592,18 +592,10 @@ class Problem:
                 return self.sim.force_of(self.sim.records(rows, corr), self.fit_steps(1)).numpy().T.copy()
             d = self.data
             return self.sim.rollout(d.depth_m, d.velocity_m_s, d.angle_rad, params=rows, radius_correction=corr).force_N
-        U = self.substeps
         d, v, a = self._inputs()
         corr, drift, sens = self._split_drift(np.asarray(corr))
         lag, win = self._sensor_values(None if sens is None else sens[0])
         lags, wins = np.full(self.B, lag), np.full(self.B, win)
-        per_step = rows.shape[0] == self.B * self.T and self.B * self.T > 1
-        if per_step and _all_equal(rows, corr) and (drift is None or np.all(drift == drift[:1])):
-            rows, corr, per_step = rows[:1], corr[:1], False  # one set copied per step: one row does
-            drift = None if drift is None else drift[:1]
-        if per_step:
-            raise ValueError("forces_np: one parameter row per step is not supported (the per-sample Jacobian is "
-                             "recorded_jacobian)")
         f = self._record(self.sim.rollout(d, v, a, params=rows, radius_correction=corr).force_N, lags, wins)
         return self._add_drift(f, None if drift is None else drift[0])
 

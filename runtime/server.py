@@ -145,7 +145,6 @@ class Server:
                                  overwrite=overwrite, log=self.log) if record else None
         self._pending = None
         self._swapping = False
-        self._last_row_time_s = 0.0
         self.latest = None  # (time_s, depth_m, drag_N, shear_N, contact_N, rendered_N), for a live view
         self.link_lost: str | None = None   # why the loop ended early (a serial line that did not come back)
 
@@ -230,7 +229,8 @@ class Server:
             self._pending = None
             self.stats.swaps += 1
             if self.recorder is not None:
-                self.recorder.swap(self._last_row_time_s, old_model, self.evaluator.model)
+                # the event names the last row of the old model
+                self.recorder.swap(self.latest[0] if self.latest else 0.0, old_model, self.evaluator.model)
         s = self.stats
         st = tick.state
         addr = tick.source
@@ -270,7 +270,6 @@ class Server:
         s.frames += 1
         s.latency_us.add((time.perf_counter() - t_recv) * 1e6)
         self.latest = (tick.time_s, depth, drag, shear, contact, out)  # one tuple store: no locking needed
-        self._last_row_time_s = tick.time_s   # a swap event names the last row of the old model
         if self.recorder is not None:
             self.recorder.put((tick.time_s, depth, angle, v, phys, out, drag, shear, contact, seg, flags))
 
