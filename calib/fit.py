@@ -156,6 +156,12 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
             res.diagnostics["robust"]["why"] = "requested (--robust huber)"
             return _finish(problem, res, [])
         res = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, None)
+        if res.diagnostics.get("round_off_fit"):
+            # the data are a model's own output (`serve --record`): structure at round-off is arithmetic, not a
+            # sensor or force the model lacks; neither the sensor checks nor the local refit apply
+            res.diagnostics["robust"] = {"method": "off (the fit is at round-off: the data are a model's output)",
+                                         "down_weighted": 0}
+            return _finish(problem, res, [])
         state = {"drop": None, "plain": None, "why": None, "t_plain": 0.0}
 
         def local_refit(res):
@@ -198,11 +204,15 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
                 try:
                     rres = _calibrate(problem, backend, method, starts, seed, max_iterations, progress, None,
                                       drop=state["drop"])
-                except FitError as e:     # keep the fit without it, and say why
+                    why = None if rres.loss < res.loss else (
+                        f"the refit with it did not lower the misfit ({rres.loss:.4g} N^2 against {res.loss:.4g})")
+                except FitError as e:
+                    why = str(e)
+                if why is not None:       # keep the fit without it, and say why
                     problem.set_sensor(lag_s=before["lag_s"], window_s=before["window_s"],
                                        drift_order=before["drift_order"], fit=before["fitted"], source="")
                     problem.sensor.source = before["source"]
-                    res.diagnostics.setdefault("sensor_refit_failed", []).append(f"{change['kind']}: {e}")
+                    res.diagnostics.setdefault("sensor_refit_failed", []).append(f"{change['kind']}: {why}")
                     break
                 found.append(change)
                 res = rres
@@ -655,9 +665,10 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             if name == "force_offset_N" or name.startswith("drift[") or _pass == 2:
                 continue
             plo, phi = _to_phys(problem, name, lo), _to_phys(problem, name, hi)
-            rel = math.log(phi / plo) / (2 * Z95) if plo > 0 and math.isfinite(phi) else math.inf
+            span = phi / plo if plo > 0 and math.isfinite(phi) else math.inf
+            rel = math.log(span) / (2 * Z95)
             if rel > _limit(name, problem):
-                wide[j] = (f"its 95% interval ({how[j]}) {plo:.4g} .. {phi:.4g} spans a factor {phi / plo:.3g} "
+                wide[j] = (f"its 95% interval ({how[j]}) {plo:.4g} .. {phi:.4g} spans a factor {span:.3g} "
                            f"(relative standard error {rel:.3g} > {_limit(name, problem):g}); held at the prior")
         if not wide:
             break
