@@ -464,11 +464,16 @@ def cmd_calibrate(a):
     else:
         lines = [cal.table()]
         nrad = sum(1 for k in res.estimates if k.startswith("radius_m["))
-        held_r = [k for k, st in res.estimates.items() if k.startswith("radius_m[") and not st["identifiable"]]
+        held_r = [k for k, st in res.estimates.items() if k.startswith("radius_m[") and not st["identifiable"]
+                  and not st.get("ci95")]
+        wide_r = [k for k, st in res.estimates.items() if k.startswith("radius_m[") and not st["identifiable"]
+                  and st.get("ci95")]
         if nrad:
-            lines.append(f"radii: {nrad - len(held_r)} of {nrad} segments identifiable" +
+            lines.append(f"radii: {nrad - len(held_r) - len(wide_r)} of {nrad} segments identifiable" +
                          (f"; held at the nominal radius: {', '.join(k[9:-1] for k in held_r)} (reasons in the "
-                          "report and model.json)" if held_r else ""))
+                          "report and model.json)" if held_r else "") +
+                         (f"; fitted with wide intervals (the data reject the nominal): "
+                          f"{', '.join(k[9:-1] for k in wide_r)}" if wide_r else ""))
         for k, v in pb.not_identifiable.items():
             lines.append(f"not identifiable: {k}: {v}")
         cn = res.condition_number

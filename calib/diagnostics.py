@@ -11,6 +11,12 @@ from scipy import stats
 
 from vascsim.core.forcemodel import COL
 
+# residuals below this fraction of the RMS recorded force are arithmetic, not noise: no force sensor resolves a
+# part per million of its signal. A fit there (data that are a model's own output, e.g. `serve --record`) takes
+# this as its noise floor for every identifiability test and interval (calib/fit.py), so that round-off is
+# never read as information (or its lack)
+ROUND_OFF_REL = 1e-6
+
 # the mesh's radii are trusted to this relative accuracy as a group: a common shift of the fitted radii
 # beyond it (and significant) says the model's force scale is off, not the mesh
 MESH_SHIFT_TOL = 0.05
@@ -334,7 +340,7 @@ def diagnose(problem, res, J) -> dict:
     # wire: force_N is the model force) fits to round-off: structure at that level is arithmetic, not misfit. No
     # force sensor resolves a part per million of its signal's RMS.
     rms = float(np.sqrt(np.mean(problem.measured ** 2))) if problem.measured.size else 0.0
-    if rms > 0 and res.residual_std_N < 1e-6 * rms:
+    if rms > 0 and res.residual_std_N < ROUND_OFF_REL * rms:
         out["round_off_fit"] = True
         out["note"] = (f"the residuals are at round-off ({res.residual_std_N / rms:.1e} of the RMS force): the data "
                        "are a model's own output (e.g. `serve --record`), not a measurement; the estimates "

@@ -18,6 +18,7 @@ import numpy as np
 from scipy.stats import chi2 as chi2_dist
 
 from vascsim.calib.backends import make_backend, single_threaded_blas
+from vascsim.calib.diagnostics import ROUND_OFF_REL
 from vascsim.calib.problem import Problem
 from vascsim.core.errors import InputError
 
@@ -368,18 +369,23 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         problem.weight[problem.data.mask] = w
         return float(np.mean(np.abs(w - w_old) > IRLS_TOL)) if m else 0.0
 
-    def s2_of(r_w, p, truncated=False):
+    floor2 = s2_floor(problem)
+
+    def s2_of(r_w, p, truncated=False, raw=False):
         """Residual variance: least squares s^2 = sum r^2 / (m - p); robust: the inliers' (weight 1) mean square
         over the dof, divided by the Gaussian truncation factor tau(c) (a consistent noise variance) unless
-        ``truncated`` (the sandwich's B wants the inliers' own mean square)."""
+        ``truncated`` (the sandwich's B wants the inliers' own mean square); ``raw``: without the round-off
+        floor (the residual sd reported)."""
         if local:
-            return float(r_w[:m] @ r_w[:m]) / max(1, int(np.count_nonzero(sw > 0)) - p)
-        if not robust:
-            return float(r_w[:m] @ r_w[:m]) / max(1, m - p)
-        inl = sw >= 1.0
-        rr = r_w[:m][inl]
-        s2i = float(rr @ rr) / max(1, int(inl.sum()) - p)
-        return s2i if truncated else s2i / huber_tau(huber_c)
+            v = float(r_w[:m] @ r_w[:m]) / max(1, int(np.count_nonzero(sw > 0)) - p)
+        elif not robust:
+            v = float(r_w[:m] @ r_w[:m]) / max(1, m - p)
+        else:
+            inl = sw >= 1.0
+            rr = r_w[:m][inl]
+            s2i = float(rr @ rr) / max(1, int(inl.sum()) - p)
+            v = s2i if truncated else s2i / huber_tau(huber_c)
+        return v if raw else max(v, floor2)
 
     @_last_point
     def raw_jac(th):
@@ -563,6 +569,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
     if progress:
         sys.stderr.write("\n")
     cov_lap_hac = None
+    wide_kept: dict[int, str] = {}    # wide intervals whose prior value the data reject: fitted, said so
     for _pass in range(3):
         # ---- uncertainty of what is kept -----------------------------------------------------------------
         r = full_res(theta)
@@ -595,7 +602,8 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
                 cov_k = s2 * Pinv
                 # residuals correlated in time (a misfit below the flags: sub-sample sensor effects, encoder
                 # velocity) carry less information than white ones: the autocorrelation-consistent sandwich
-                hac = _hac_covariance(problem, lambda: full_jac(theta)[:, kept] / scale, r, m, s2, scale)
+                hac = (None if s2_of(r, len(kept), raw=True) < floor2 else   # round-off: no time structure
+                       _hac_covariance(problem, lambda: full_jac(theta)[:, kept] / scale, r, m, s2, scale))
                 if hac is not None:
                     cov_wls = cov_k     # the least squares' own: for the profile-path checks
                     cov_k, cov_lap_hac = hac
@@ -662,7 +670,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         for j in kept:
             name = problem.names[j]
             lo, hi = intervals[j]
-            if name == "force_offset_N" or name.startswith("drift[") or _pass == 2:
+            if name == "force_offset_N" or name.startswith("drift[") or _pass == 2 or j in wide_kept:
                 continue
             plo, phi = _to_phys(problem, name, lo), _to_phys(problem, name, hi)
             span = phi / plo if plo > 0 and math.isfinite(phi) else math.inf
@@ -670,6 +678,24 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             if rel > _limit(name, problem):
                 wide[j] = (f"its 95% interval ({how[j]}) {plo:.4g} .. {phi:.4g} spans a factor {span:.3g} "
                            f"(relative standard error {rel:.3g} > {_limit(name, problem):g}); held at the prior")
+        # ... unless the data reject the prior value: holding it there would bias every other estimate. Such a
+        # parameter stays fitted, its wide interval stated (a short trial refit decides, as for the holds above)
+        for j in list(wide):
+            trial_free = free.copy()
+            trial_free[j] = False
+            trial = theta.copy()
+            trial[j] = prior[j]
+            if not trial_free.any():
+                continue
+            _t, _c, _m, nit2, loss2 = _local(full_res, full_normal, trial, trial_free, method,
+                                             min(25, max_iterations), be, show, tol=1e-8)
+            nit += nit2
+            rise = (loss2 - loss) / s2
+            if rise > chi2_dist.ppf(0.99, 1):
+                wide_kept[j] = (wide.pop(j).replace("; held at the prior", "") +
+                                f"; not held: the data reject the prior value {_to_phys(problem, problem.names[j], prior[j]):.4g} "
+                                f"(chi^2 rise {rise:.3g} when held there), so it stays fitted: read its interval, not the "
+                                "estimate")
         if not wide:
             break
         for j, reason in wide.items():
@@ -700,6 +726,8 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         sd = _phys_se(problem, name, val, theta[j], se[j])
         estimates[key] = {"estimate": val, "std_error": float(sd), "ci95": [float(ci[0]), float(ci[1])],
                           "identifiable": True, "interval": how[j]}
+        if j in wide_kept:     # fitted (the prior value is rejected) but not known to the identifiability rule
+            estimates[key].update(identifiable=False, held_at_prior=False, reason=wide_kept[j])
     pr = getattr(problem, "prior_info", None)
     for j, name in enumerate(problem.names):
         if pr is not None and name in pr.names:
@@ -715,7 +743,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         hint = ""
     res = FitResult(
         names=problem.names, theta=theta, std_error=se, covariance=cov, correlation=corr, estimates=estimates,
-        not_identifiable=not_id, loss=loss, residual_std_N=math.sqrt(s2), dof=dof,
+        not_identifiable=not_id, loss=loss, residual_std_N=math.sqrt(s2_of(r, len(kept), raw=True)), dof=dof,
         iterations=nit, evaluations=be.evaluations, jacobians=be.jacobians, converged=bool(converged),
         message=str(msg), seconds=0.0, backend=be.name, method=method,
         condition_number=cond, eigenvalues=eig, weakest_direction=wk, residuals=r[:m], starts=starts,
@@ -1167,6 +1195,7 @@ def _weak_parameters(problem, theta, r, J, free, m, s2=None) -> dict[int, str]:
     n_k = kept.size
     if s2 is None:
         s2 = float(r[:m] @ r[:m]) / max(1, m - n_k)
+    s2 = max(s2, s2_floor(problem))
     Jk = J[:, kept]
     scale = np.linalg.norm(Jk, axis=0)
     zero = scale == 0
@@ -1221,9 +1250,17 @@ def _weak_parameters(problem, theta, r, J, free, m, s2=None) -> dict[int, str]:
     return out
 
 
+def s2_floor(problem) -> float:
+    """The residual variance (N^2) of round-off: (ROUND_OFF_REL x the RMS recorded force)^2."""
+    meas = getattr(problem, "measured", None)
+    if meas is None or not np.size(meas):
+        return 0.0
+    return float((ROUND_OFF_REL * np.sqrt(np.mean(np.square(meas)))) ** 2)
+
+
 def _laplace(problem, theta, r, J, free, m):
     kept = np.flatnonzero(free)
-    s2 = float(r[:m] @ r[:m]) / max(1, m - kept.size)
+    s2 = max(float(r[:m] @ r[:m]) / max(1, m - kept.size), s2_floor(problem))
     Jk = J[:, kept]
     scale = np.linalg.norm(Jk, axis=0)
     scale[scale == 0] = 1.0

@@ -40,3 +40,25 @@ def test_noise_free_model_output_fits_to_round_off_and_writes_valid_json(tmp_pat
     doc = json.loads((tmp_path / "r0" / "report.json").read_text())
     assert doc["residual_lag1_autocorrelation"] is None
     assert "lag-1 autocorrelation n/a" in (tmp_path / "r0" / "report.md").read_text()
+
+
+def test_noise_free_data_of_a_changed_model_give_back_every_parameter(tmp_path):
+    """Noise-free data of a model whose radii differ from the nominal (as `serve --record` of a calibrated
+    model): the fit must reproduce that model -- no parameter held at the prior because round-off looks like a
+    flat or non-quadratic loss (arithmetic noise is not a noise level)."""
+    v = VesselModel.straight(np.linspace(3e-3, 2.4e-3, 5), 8e-3)
+    p = Params(tip_bend_rad=0.0, tip_radius_m=0.5e-3)
+    scale = np.array([1.03, 0.97, 1.02, 0.98, 1.01])
+    truth = synth_sessions(v, p, tmp_path / "s", insertions=2, sample_rate_hz=60.0, seed=3, noise_fraction=0.0,
+                           radius_scale=scale)
+    pb = Problem(v, p, load_sessions(truth["files"]))
+    res = calibrate(pb)
+    assert res.diagnostics.get("round_off_fit") is True and res.converged
+    assert not res.held, res.held
+    for i, st in enumerate(k for k in res.estimates if k.startswith("radius_m[")):
+        e = res.estimates[st]
+        if e["identifiable"]:
+            assert abs(e["estimate"] / (v.segment_radius_m[i] * scale[i]) - 1) < 1e-6, (st, e)
+            assert e["ci95"][0] <= v.segment_radius_m[i] * scale[i] <= e["ci95"][1] or e["std_error"] < 1e-9, (st, e)
+    vis = res.estimates["viscosity_Pa_s"]
+    assert vis["identifiable"] and abs(vis["estimate"] / p.viscosity_Pa_s - 1) < 1e-6, vis

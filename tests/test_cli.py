@@ -227,11 +227,11 @@ def test_readme_command_list_end_to_end(tmp_path):
         r = vascsim_run(*rest, cwd=tmp_path)
         if rest[0] == "calibrate" and r.returncode == 0 and "--json" not in rest:
             assert r.stdout.splitlines()[0].split()[:2] == ["parameter", "estimate"], r.stdout  # the table
-        if rest[0] == "calibrate" and r.returncode == 3 and "served.csv" in rest:
-            # KNOWN (reported to the lead, issue 19/20): the noise-free `serve --record` of the calibrated model
-            # (27 parameters, contact in the data) ends "fit failed: the model gave non-finite forces" when an
-            # LM trial step leaves the valid range; exit 3 with that one line, nothing written
-            assert "fit failed" in r.stderr or "did not meet its tolerance" in r.stderr, r.stderr
+        if rest[0] == "calibrate" and ("served.csv" in rest or "session.csv" in rest):
+            # the loop's own recordings of the calibrated model fit at round-off: every parameter the tip saw
+            # comes back identifiable, nothing held at the prior, and the note says what such data are
+            assert r.returncode == 0, (line, r.stdout, r.stderr)
+            assert "HELD AT THE PRIOR" not in r.stdout and "round-off" in r.stdout + r.stderr, r.stdout
         elif rest[0] == "calibrate" and r.returncode == 3:
             # exit 3: the solver honestly did not meet its tolerance; the model is still written
             assert "did not meet its tolerance" in r.stderr and "--max-evaluations" in r.stderr, r.stderr
