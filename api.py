@@ -583,7 +583,13 @@ def run_calibration(vessel, sessions, params=None, *, fit="auto", fix=(), mode="
         res.converged = True
         res.hint = ""
     _scrub(res.diagnostics)
-    model = calibrated_model(pb, res)
+    try:
+        model = calibrated_model(pb, res)
+    except InputError as e:   # an estimate outside the plausible bounds (core/bounds.py): the fit's, not the input's
+        from vascsim.calib.fit import FitError
+
+        raise FitError(f"the fit ended outside the plausible range ({e.field}: {e.message}); fit fewer parameters "
+                       "(--fit, --fix), start nearer (--params) or check the recording's units") from None
     if model.fit:
         _scrub(model.fit)
     return Calibration(pb, res, model, files, notes)
