@@ -486,14 +486,14 @@ class Calibration:
                "robust": {k: rb.get(k) for k in ("method", "why", "down_weighted", "samples") if k in rb},
                "flags": list(dg.get("flags", [])), "likely_causes": list(dg.get("likely_causes", [])),
                "notes": list(self.notes)}
-        for key, st in res.estimates.items():
+        for p, st in res.by_param():
             row = {"estimate": st["estimate"], "std_error": st.get("std_error"), "ci95": st.get("ci95"),
                    "identifiable": bool(st.get("identifiable")), "held_at_prior": bool(st.get("held_at_prior")),
                    "reason": st.get("reason", "")}
-            if key.startswith("radius_m["):
-                doc["radii"][key[len("radius_m["):-1]] = row
+            if p.kind == "radius":
+                doc["radii"][str(p.segment)] = row
             else:
-                doc["parameters"][key] = row
+                doc["parameters"][p.key] = row
         t = _truth(truth)
         if t is not None:
             be = baseline_errors(pb, res, t)
@@ -507,8 +507,8 @@ class Calibration:
             return f"{x * scale:.6g}" if isinstance(x, (int, float)) and math.isfinite(x) else "-"
 
         rows = [f"{'parameter':<22} {'estimate':>12} {'std_error':>12} {'ci95_low':>12} {'ci95_high':>12}  status"]
-        for key, st in self.result.estimates.items():
-            scale, name = (1e3, f"radius_mm[{key[9:-1]}]") if key.startswith("radius_m[") else (1.0, key)
+        for p, st in self.result.by_param():
+            scale, name = (1e3, f"radius_mm[{p.segment}]") if p.kind == "radius" else (1.0, p.key)
             ci = st.get("ci95") or [None, None]
             status = ("fitted" if st.get("identifiable")
                       else f"HELD AT THE PRIOR (not fitted): {st.get('reason') or 'not identifiable'}")

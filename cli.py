@@ -463,11 +463,11 @@ def cmd_calibrate(a):
         _emit_json(doc)
     else:
         lines = [cal.table()]
-        nrad = sum(1 for k in res.estimates if k.startswith("radius_m["))
-        held_r = [k for k, st in res.estimates.items() if k.startswith("radius_m[") and not st["identifiable"]]
+        nrad = sum(1 for p in res.spec if p.kind == "radius")
+        held_r = [p for p, st in res.by_param() if p.kind == "radius" and not st["identifiable"]]
         if nrad:
             lines.append(f"radii: {nrad - len(held_r)} of {nrad} segments identifiable" +
-                         (f"; held at the nominal radius: {', '.join(k[9:-1] for k in held_r)} (reasons in the "
+                         (f"; held at the nominal radius: {', '.join(str(p.segment) for p in held_r)} (reasons in the "
                           "report and model.json)" if held_r else ""))
         for k, v in pb.not_identifiable.items():
             lines.append(f"not identifiable: {k}: {v}")

@@ -63,12 +63,13 @@ SCENARIOS = {
 }
 
 
-def true_value(key, truth):
-    if key == "force_offset_N":
+def true_value(p, truth):
+    """The truth of fitted parameter ``p`` (calib.params.Param)."""
+    if p.kind == "offset":
         return truth["sensor"]["offset_N"]
-    if key.startswith("radius_m["):
-        return truth["radius_m"][int(key[9:-1])]
-    return truth["parameters"].get(key)
+    if p.kind == "radius":
+        return truth["radius_m"][p.segment]
+    return truth["parameters"].get(p.key)
 
 
 def run_case(vessel, name, sc, seed, tmp):
@@ -81,17 +82,17 @@ def run_case(vessel, name, sc, seed, tmp):
                     radius_accuracy=sc.get("radius_accuracy", 0.05))
     sec, cpu = time.perf_counter() - t0, time.process_time() - c0
     pairs, wide = [], []
-    for k, st in res.estimates.items():
+    for p, st in res.by_param():
         if st["ci95"] is None:
             continue
-        tv = true_value(k, truth)
+        tv = true_value(p, truth)
         lo, hi = st["ci95"]
-        pairs.append((k, bool(lo <= tv <= hi)))
-        if k != "force_offset_N" and (lo <= 0 or hi / lo > 10):
-            wide.append(k)
+        pairs.append((p.key, bool(lo <= tv <= hi)))
+        if p.kind != "offset" and (lo <= 0 or hi / lo > 10):
+            wide.append(p.key)
     be = baseline_errors(pb, res, truth)
-    rel = {k: st["estimate"] / true_value(k, truth) - 1 for k, st in res.estimates.items()
-           if st["identifiable"] and k != "force_offset_N"}
+    rel = {p.key: st["estimate"] / true_value(p, truth) - 1 for p, st in res.by_param()
+           if st["identifiable"] and p.kind != "offset"}
     worst = max(rel, key=lambda k: abs(rel[k]), default=None)
     rb = res.diagnostics.get("robust", {})
     return {"seed": seed, "converged": res.converged, "seconds": sec, "cpu_seconds": cpu, "identifiable": len(pairs),

@@ -142,14 +142,15 @@ def make_sessions(vessel, case, seed, out_dir, mode="paper", insertions=10):
     return files, truth
 
 
-def true_value(key, truth):
-    if key == "force_offset_N":
+def true_value(p, truth):
+    """The truth of fitted parameter ``p`` (calib.params.Param); None where the generator has none (drift)."""
+    if p.kind == "offset":
         return truth["offset_N"]
-    if key.startswith("radius_m["):
-        return truth["radius_m"][int(key[9:-1])]
-    if key.startswith("drift_N["):
+    if p.kind == "radius":
+        return truth["radius_m"][p.segment]
+    if p.kind == "drift":
         return None
-    return truth["params"].get(key)
+    return truth["params"].get(p.key)
 
 
 def fit_one(vessel, case, files, truth, robust):
@@ -160,11 +161,11 @@ def fit_one(vessel, case, files, truth, robust):
     res = calibrate(pb, robust=robust)
     sec = time.perf_counter() - t0
     pairs = []
-    for k, st in res.estimates.items():
-        tv = true_value(k, truth)
+    for p, st in res.by_param():
+        tv = true_value(p, truth)
         if st["ci95"] is None or tv is None:
             continue
-        pairs.append((k, bool(st["ci95"][0] <= tv <= st["ci95"][1])))
+        pairs.append((p.key, bool(st["ci95"][0] <= tv <= st["ci95"][1])))
     R0 = vessel.segment_radius_m
     Rt = np.array(truth["radius_m"])
     Rc = np.array([res.estimates.get(f"radius_m[{i}]", {"estimate": R0[i]})["estimate"] for i in range(R0.size)])

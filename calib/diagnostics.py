@@ -9,6 +9,7 @@ import math
 import numpy as np
 from scipy import stats
 
+from vascsim.calib import params as P
 from vascsim.core.forcemodel import COL
 
 # the mesh's radii are trusted to this relative accuracy as a group: a common shift of the fitted radii
@@ -240,18 +241,18 @@ def diagnose(problem, res, J) -> dict:
                           "(force spikes above the fit); set tip_radius_m / tip_bend_rad / tip_bend_length_m to the "
                           "catheter's, or remove the contact samples")
     # 5. offset: if it was not fitted, a mean residual beyond the noise says so
-    if "force_offset_N" not in problem.names:
+    if P.find(problem.spec, "offset") is None:
         zm = float(np.mean(r) / (s_ref / math.sqrt(max(n, 1)))) if n else 0.0
         out["mean_residual_z"] = zm
         if abs(zm) > Z_FLAG:
             causes.append(f"offset: the residuals average {-np.mean(r):+.3g} N (z = {zm:.1f}); fit the sensor offset "
                           "(drop --fix offset)")
     # 6. coherent shift of the identifiable radii from the mesh
-    rad = [(j, nm) for j, nm in enumerate(problem.names) if nm.startswith("radius[") and nm not in res.held
+    rad = [(j, p) for j, p in enumerate(problem.spec) if p.kind == "radius" and p.name not in res.held
            and np.isfinite(res.std_error[j])]
     if len(rad) >= 3:
         idx = [j for j, _ in rad]
-        segs = [int(nm[7:-1]) for _, nm in rad]
+        segs = [p.segment for _, p in rad]
         R0 = problem.R0[segs]
         a = problem.a
         R = a + (R0 - a) * np.exp(res.theta[idx])
@@ -269,7 +270,7 @@ def diagnose(problem, res, J) -> dict:
                           "absorb it (in paper mode the force sees k*eta and k*dp*(R^2-a^2)): check shear_coefficient, "
                           "segment_pressure_drop_Pa / flow_m3_s (--fit flow), or the --mode (paper vs physical)")
     # 7. viscosity against blood's range, and the k*eta confounding
-    if "log_viscosity" in problem.names and "log_viscosity" not in res.held:
+    if P.find(problem.spec, "viscosity") is not None and P.scalar("viscosity").name not in res.held:
         eta = float(res.estimates["viscosity_Pa_s"]["estimate"])
         lo, hi = BLOOD_VISCOSITY_RANGE
         if not lo <= eta <= hi:
@@ -473,12 +474,12 @@ def _score_tests(problem, res, J, dk) -> dict:
     s = res.residual_std_N
     cols = {}
     # only for what the user fixed: a held parameter was held because the data cannot determine it
-    if "force_offset_N" not in problem.names:
+    if P.find(problem.spec, "offset") is None:
         cols["sensor offset"] = np.ones(r.size)
-    if dk is not None and "log_shear_coefficient" not in problem.names:
+    if dk is not None and P.find(problem.spec, "shear") is None:
         cols["shear coefficient"] = dk
     key = "segment_pressure_drop_Pa" if problem.mode == "paper" else "flow_m3_s"
-    if not any(n in problem.names for n in ("log_pressure_drop", "log_flow")):
+    if not any(p.group == "flow" for p in problem.spec):
         row, corr = problem.rows_np(res.theta)
         rows = np.stack([row, row])
         rows[1, COL[key]] *= math.exp(1e-4)

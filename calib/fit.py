@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.stats import chi2 as chi2_dist
 
+from vascsim.calib import params as P
 from vascsim.calib.backends import make_backend, single_threaded_blas
 from vascsim.calib.problem import Problem
 from vascsim.core.errors import InputError
@@ -30,8 +31,9 @@ REL_SE_MAX = 0.25
 RADIUS_REL_SE_MAX = 0.05
 
 
-def _limit(name: str, problem=None) -> float:
-    if name.startswith("radius["):
+def _limit(p, problem=None) -> float:
+    """The largest relative standard error at which parameter ``p`` (a calib.params.Param or its name) is fitted."""
+    if P.as_param(p).kind == "radius":
         return getattr(problem, "radius_accuracy", RADIUS_REL_SE_MAX)
     return REL_SE_MAX
 # a direction of the column-scaled Jacobian with a singular value below this fraction of the largest is null
@@ -105,6 +107,11 @@ class FitResult:
     hint: str = ""                                     # what to change when the fit did not converge
     covariance_data: np.ndarray | None = None          # from the data alone (no prior propagation)
     weights: np.ndarray | None = None                  # (samples,) robust weights of the residuals (None: all 1)
+    spec: tuple = ()                                   # calib.params.Param of each name (theta's order)
+
+    def by_param(self) -> list:
+        """(Param, its entry of ``estimates``) for every fitted parameter, in theta's order."""
+        return [(p, self.estimates[p.key]) for p in self.spec]
 
 
 def _progress(enabled):
@@ -142,7 +149,7 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
         raise InputError(f"the Huber threshold must be positive, got {huber_c!r}", field="--robust")
     problem._nuisance = {"shear_coefficient": float(shear_uncertainty)} if shear_uncertainty > 0 else {}
     pr = getattr(problem, "prior_info", None)
-    if pr is not None and "log_shear_coefficient" in pr.names and "log_shear_coefficient" not in problem.names:
+    if pr is not None and "log_shear_coefficient" in pr.names and P.find(problem.spec, "shear") is None:
         # a shear coefficient an earlier fit identified, not fitted here: its uncertainty is carried
         problem._nuisance["shear_coefficient"] = max(problem._nuisance.get("shear_coefficient", 0.0),
                                                      pr.sd("log_shear_coefficient"))
@@ -392,8 +399,8 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
     if not np.all(np.isfinite(r0)):
         raise InputError("the model gives non-finite forces at the starting parameters; check params.json",
                          field="params")
-    if "force_offset_N" in problem.names:
-        k = problem.names.index("force_offset_N")
+    k = P.find(problem.spec, "offset")
+    if k is not None:
         prior_off = prior.copy()
         # median misfit where the nominal model has no wall contact (contact misfits are not an offset)
         free_of_contact = ~problem.nominal_contact[problem.data.mask]
@@ -424,22 +431,22 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
 
         seg_s = depth_bins(problem) // 8
         gone = np.bincount(seg_s, weights=(sw == 0).astype(float)) / np.maximum(np.bincount(seg_s), 1)
-        for j, name in enumerate(problem.names):
-            i_seg = int(name[7:-1]) if name.startswith("radius[") else -1
+        for j, p in enumerate(problem.spec):
+            i_seg = p.segment if p.kind == "radius" else -1
             if 0 <= i_seg < gone.size and gone[i_seg] > ROBUST_SEGMENT_LOW:
                 free[j] = False
-                not_id[name] = (f"the local refit left out {gone[i_seg]:.0%} of its segment's samples (force the "
+                not_id[p.name] = (f"the local refit left out {gone[i_seg]:.0%} of its segment's samples (force the "
                                 "model does not produce there, beyond the noise): what is left does not fix the "
                                 "radius; held at the nominal radius")
-                held.append(name)
-    for j, name in enumerate(problem.names):
+                held.append(p.name)
+    for j, p in enumerate(problem.spec):
         if not free[j]:
             continue
-        rel_c = _rel_se(problem, name, x0[j], sig / cn0[j] if cn0[j] > 0 else math.inf)
-        if not rel_c <= _limit(name, problem):
+        rel_c = _rel_se(problem, p, x0[j], sig / cn0[j] if cn0[j] > 0 else math.inf)
+        if not rel_c <= _limit(p, problem):
             free[j] = False
-            not_id[name] = _below_noise_reason(problem, name, rel_c)
-            held.append(name)
+            not_id[p.name] = _below_noise_reason(problem, p, rel_c)
+            held.append(p.name)
     # ... and those confounded at the start (joint standard errors from the Jacobian at the start and the
     # noise level), the weakest of a group first: the local fit then has no near-flat direction to crawl along
     for _ in range(n):
@@ -489,10 +496,11 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             seg_s = bin_key // 8
             low = np.bincount(seg_s, weights=(sw ** 2 < 0.5).astype(float)) / np.maximum(np.bincount(seg_s), 1)
             for j in np.flatnonzero(free):
-                name = problem.names[j]
-                rel_c = _rel_se(problem, name, prior[j], sig / cn_w[j] if cn_w[j] > 0 else math.inf)
-                i_seg = int(name[7:-1]) if name.startswith("radius[") else -1
-                if 0 <= i_seg < low.size and low[i_seg] > ROBUST_SEGMENT_LOW and rel_c <= _limit(name, problem):
+                p = problem.spec[j]
+                name = p.name
+                rel_c = _rel_se(problem, p, prior[j], sig / cn_w[j] if cn_w[j] > 0 else math.inf)
+                i_seg = p.segment if p.kind == "radius" else -1
+                if 0 <= i_seg < low.size and low[i_seg] > ROBUST_SEGMENT_LOW and rel_c <= _limit(p, problem):
                     free[j] = False
                     theta = theta.copy()
                     theta[j] = prior[j]
@@ -500,12 +508,12 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
                                     "half weight (force the model does not produce there): what is left does not "
                                     "fix the radius; held at the nominal radius")
                     held.append(name)
-                elif not rel_c <= _limit(name, problem):
+                elif not rel_c <= _limit(p, problem):
                     free[j] = False
                     theta = theta.copy()
                     theta[j] = prior[j]
                     not_id[name] = (f"the robust fit down-weighted its data (force the model does not produce): "
-                                    f"relative standard error {rel_c:.3g} > {_limit(name, problem):g} even with every other "
+                                    f"relative standard error {rel_c:.3g} > {_limit(p, problem):g} even with every other "
                                     "parameter known; held at the prior")
                     held.append(name)
             if not free.any():
@@ -608,7 +616,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             extra = np.zeros_like(cov_k)
             if hi_.size:
                 A = -Pinv @ (Jk.T @ J[:, hi_])
-                sp = np.array([_prior_sd(problem, problem.names[h], prior[h]) for h in hi_])
+                sp = np.array([_prior_sd(problem, problem.spec[h], prior[h]) for h in hi_])
                 extra += (A * sp ** 2) @ A.T
             # model constants the fit does not free, with a stated uncertainty (--shear-uncertainty): propagated
             # the same way
@@ -660,16 +668,16 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         # the final intervals obey the same rule as the Laplace ones: wider than REL_SE_MAX -> held, refit once
         wide = {}
         for j in kept:
-            name = problem.names[j]
+            p = problem.spec[j]
             lo, hi = intervals[j]
-            if name == "force_offset_N" or name.startswith("drift[") or _pass == 2:
+            if p.is_offset_like or _pass == 2:
                 continue
-            plo, phi = _to_phys(problem, name, lo), _to_phys(problem, name, hi)
+            plo, phi = _to_phys(problem, p, lo), _to_phys(problem, p, hi)
             span = phi / plo if plo > 0 and math.isfinite(phi) else math.inf
             rel = math.log(span) / (2 * Z95)
-            if rel > _limit(name, problem):
+            if rel > _limit(p, problem):
                 wide[j] = (f"its 95% interval ({how[j]}) {plo:.4g} .. {phi:.4g} spans a factor {span:.3g} "
-                           f"(relative standard error {rel:.3g} > {_limit(name, problem):g}); held at the prior")
+                           f"(relative standard error {rel:.3g} > {_limit(p, problem):g}); held at the prior")
         if not wide:
             break
         for j, reason in wide.items():
@@ -688,16 +696,16 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
     phys_prior = problem.physical(prior)
     keys = list(phys)
     estimates = {}
-    for j, name in enumerate(problem.names):
+    for j, p in enumerate(problem.spec):
         key = keys[j]
         val = phys[key]
         if not free[j]:
             estimates[key] = {"estimate": val, "std_error": None, "ci95": None, "identifiable": False,
-                              "held_at_prior": name in held, "reason": not_id.get(name, "")}
+                              "held_at_prior": p.name in held, "reason": not_id.get(p.name, "")}
             continue
         lo, hi = intervals[j]
-        ci = [_to_phys(problem, name, lo), _to_phys(problem, name, hi)]
-        sd = _phys_se(problem, name, val, theta[j], se[j])
+        ci = [_to_phys(problem, p, lo), _to_phys(problem, p, hi)]
+        sd = _phys_se(problem, p, val, theta[j], se[j])
         estimates[key] = {"estimate": val, "std_error": float(sd), "ci95": [float(ci[0]), float(ci[1])],
                           "identifiable": True, "interval": how[j]}
     pr = getattr(problem, "prior_info", None)
@@ -714,7 +722,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
     else:
         hint = ""
     res = FitResult(
-        names=problem.names, theta=theta, std_error=se, covariance=cov, correlation=corr, estimates=estimates,
+        names=problem.names, spec=tuple(problem.spec), theta=theta, std_error=se, covariance=cov, correlation=corr, estimates=estimates,
         not_identifiable=not_id, loss=loss, residual_std_N=math.sqrt(s2), dof=dof,
         iterations=nit, evaluations=be.evaluations, jacobians=be.jacobians, converged=bool(converged),
         message=str(msg), seconds=0.0, backend=be.name, method=method,
@@ -727,8 +735,9 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         res.weights = sw ** 2
     from vascsim.calib.diagnostics import diagnose, robust_summary
 
-    for nm in getattr(problem, "sensor_names", []):     # the fitted lag / window: the sensor's values now
-        setattr(problem.sensor, nm[11:], float(math.exp(theta[problem.names.index(nm)])))
+    for j, p in enumerate(problem.spec):     # the fitted lag / window: the sensor's values now
+        if p.sensor_key:
+            setattr(problem.sensor, p.sensor_key, float(math.exp(theta[j])))
     res.diagnostics = diagnose(problem, res, full_jac(theta))
     res.diagnostics["radius_accuracy"] = getattr(problem, "radius_accuracy", RADIUS_REL_SE_MAX)
     res.diagnostics["covariance"] = ({"method": "Newey-West (residuals correlated in time)", **cov_lap_hac}
@@ -1147,10 +1156,10 @@ def _starts(problem: Problem, x0, starts, seed, free):
     n = len(x0)
     sd = np.zeros(n)
     meas = problem.measured
-    for k, name in enumerate(problem.names):
-        if name.startswith("radius["):
+    for k, p in enumerate(problem.spec):
+        if p.kind == "radius":
             sd[k] = 0.1
-        elif name == "force_offset_N" or name.startswith("drift["):
+        elif p.is_offset_like:
             sd[k] = 0.1 * float(np.std(meas)) if meas.size else 0.0
         else:
             sd[k] = 0.5     # log parameters: a factor ~1.6
@@ -1252,14 +1261,14 @@ def _edge_pinned(problem, theta, prior, free) -> dict[int, str]:
     """Radii the fit moved onto the edge of wall contact: no contact in their segment at the prior, some at
     the fit (the data would push them further, the wall stops them: the Laplace interval would be one-sided
     and false), or the reverse (contact at the prior, the radius grown until it is gone)."""
-    idx = [j for j, nm in enumerate(problem.names) if nm.startswith("radius[") and free[j]]
+    idx = [j for j, p in enumerate(problem.spec) if p.kind == "radius" and free[j]]
     if not idx:
         return {}
     c_fit = _segment_contact(problem, theta)
     c_pri = _segment_contact(problem, prior)
     out = {}
     for j in idx:
-        i = int(problem.names[j][7:-1])
+        i = problem.spec[j].segment
         if c_pri[i] == 0 and c_fit[i] > 0:
             out[j] = ("the fit shrank it onto the edge of wall contact (no contact at the nominal radius, "
                       f"{c_fit[i]:.1%} of the segment's samples touching at the fit): the blood-flow data push it "
@@ -1270,9 +1279,10 @@ def _edge_pinned(problem, theta, prior, free) -> dict[int, str]:
     return out
 
 
-# prior uncertainty of a parameter held at its prior value (1 sd, relative), propagated into the others
-PRIOR_REL_SD = {"radius": 0.05, "log_viscosity": 0.2, "log_contact_stiffness": 0.5, "log_friction_coefficient": 0.5,
-                "log_shear_coefficient": 0.2, "log_pressure_drop": 0.3, "log_flow": 0.3}
+# prior uncertainty of a parameter held at its prior value (1 sd, relative; by calib.params kind), propagated
+# into the others
+PRIOR_REL_SD = {"radius": 0.05, "viscosity": 0.2, "contact_stiffness": 0.5, "friction": 0.5, "shear": 0.2,
+                "pressure_drop": 0.3, "flow": 0.3}
 
 
 
@@ -1286,7 +1296,7 @@ def _nuisance_columns(problem, theta, m):
     row, corr = problem.rows_np(theta)
     f0 = None
     for key, sd in getattr(problem, "_nuisance", {}).items():
-        if key == "shear_coefficient" and "log_shear_coefficient" in problem.names:
+        if key == "shear_coefficient" and P.find(problem.spec, "shear") is not None:
             continue
         if row[COL[key]] == 0:
             continue
@@ -1299,21 +1309,20 @@ def _nuisance_columns(problem, theta, m):
     return out
 
 
-def _prior_sd(problem, name, th) -> float:
-    """1-sd prior uncertainty in theta units (radius: 5% of the radius; offset and drift: 10% of the force
-    spread; a parameter with a prior from an earlier fit: that prior's)."""
+def _prior_sd(problem, p, th) -> float:
+    """1-sd prior uncertainty in theta units of parameter ``p`` (a calib.params.Param or its name; radius: 5%
+    of the radius; offset and drift: 10% of the force spread; a parameter with a prior from an earlier fit:
+    that prior's)."""
+    p = P.as_param(p)
     pr = getattr(problem, "prior_info", None)
-    if pr is not None and name in pr.names:
-        return pr.sd(name)
-    if name.startswith("drift["):
-        return 0.1 * float(np.std(problem.measured))
-    if name.startswith("radius["):
-        i = int(name[7:-1])
-        R = problem.a + (problem.R0[i] - problem.a) * math.exp(th)
+    if pr is not None and p.name in pr.names:
+        return pr.sd(p.name)
+    if p.kind == "radius":
+        R = problem.a + (problem.R0[p.segment] - problem.a) * math.exp(th)
         return PRIOR_REL_SD["radius"] * R / (R - problem.a)
-    if name == "force_offset_N":
+    if p.is_offset_like:
         return 0.1 * float(np.std(problem.measured))
-    return PRIOR_REL_SD.get(name, 0.3)
+    return PRIOR_REL_SD.get(p.kind, 0.3)
 
 
 def _mask(n, idx) -> np.ndarray:
@@ -1410,58 +1419,60 @@ def _open_intervals(problem, theta, r, J, free, m, exempt=()) -> dict[int, str]:
     return out
 
 
-def _below_noise_reason(problem, name, rel_c):
-    if name == "log_viscosity":
+def _below_noise_reason(problem, p, rel_c):
+    p = P.as_param(p)
+    if p.kind == "viscosity":
         return (f"blood-flow force below the noise: even with every other parameter known its relative standard "
                 f"error would be {rel_c:.3g} (> {REL_SE_MAX:g}); held at the prior")
-    if name.startswith("radius["):
+    if p.kind == "radius":
         return (f"its force (blood flow only, no wall contact in this segment) is too small against the noise: "
                 f"relative standard error {rel_c:.3g} even with every other parameter known, more than the mesh's "
                 f"own {getattr(problem, 'radius_accuracy', RADIUS_REL_SE_MAX):.3g} (--radius-accuracy); held at "
                 f"the nominal radius")
-    if name in ("log_contact_stiffness", "log_friction_coefficient"):
+    if p.kind in ("contact_stiffness", "friction"):
         return (f"too little wall contact in the data: relative standard error {rel_c:.3g} even with every other "
                 "parameter known; held at the prior")
     return f"the data hardly see it: relative standard error {rel_c:.3g} even with every other parameter known"
 
 
-def _label(name):
-    return {"log_viscosity": "viscosity", "force_offset_N": "the sensor offset",
-            "log_contact_stiffness": "the contact stiffness", "log_friction_coefficient": "the friction coefficient",
-            "log_shear_coefficient": "the shear coefficient", "log_sensor_lag_s": "the sensor lag",
-            "log_sensor_window_s": "the sample-averaging window"}.get(
-        name, name.replace("radius[", "the radius of segment ").replace("drift[", "the offset drift [").rstrip("]"))
+def _label(p):
+    """Parameter ``p`` (a calib.params.Param or its name) for messages: "viscosity", "the radius of segment 3"."""
+    return P.as_param(p).label
 
 
-def _rel_se(problem, name, th, se_th) -> float:
-    """Relative standard error of the physical value (offset: relative to the residual noise scale)."""
+def _rel_se(problem, p, th, se_th) -> float:
+    """Relative standard error of the physical value of ``p`` (a calib.params.Param or its name; offset and
+    drift: relative to the recorded force's spread)."""
     if not np.isfinite(se_th):
         return math.inf
-    if name.startswith("radius["):
-        i = int(name[7:-1])
-        a, R0 = problem.a, problem.R0[i]
+    p = P.as_param(p)
+    if p.kind == "radius":
+        a, R0 = problem.a, problem.R0[p.segment]
         R = a + (R0 - a) * math.exp(min(th, 50.0))
         return (R - a) * se_th / R
-    if name == "force_offset_N" or name.startswith("drift["):
+    if p.is_offset_like:
         ref = max(float(np.std(problem.measured)), 1e-300)
         return se_th / ref
     return float(se_th)   # log parameters: the relative error
 
 
-def _phys_se(problem, name, val, th, se_th):
-    if name.startswith("log_"):
+def _phys_se(problem, p, val, th, se_th):
+    """Standard error of the physical value ``val`` from theta's ``se_th`` (``p``: a Param or its name)."""
+    p = P.as_param(p)
+    if p.transform == "log":
         return val * se_th
-    if name.startswith("radius["):
+    if p.transform == "radius":
         return (val - problem.a) * se_th
     return se_th
 
 
-def _to_phys(problem, name, t):
-    if name.startswith("log_"):
+def _to_phys(problem, p, t):
+    """Theta value ``t`` of ``p`` (a calib.params.Param or its name) -> its physical value (SI)."""
+    p = P.as_param(p)
+    if p.transform == "log":
         return math.exp(min(t, 700.0))
-    if name.startswith("radius["):
-        i = int(name[7:-1])
-        return problem.a + (problem.R0[i] - problem.a) * math.exp(min(t, 700.0))
+    if p.transform == "radius":
+        return problem.a + (problem.R0[p.segment] - problem.a) * math.exp(min(t, 700.0))
     return t
 
 

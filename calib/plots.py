@@ -38,9 +38,9 @@ def calibrated_radii(problem, result):
     n = problem.vessel.segment_count
     est = problem.vessel.segment_radius_m.astype(float).copy()
     lo, hi = np.full(n, np.nan), np.full(n, np.nan)
-    for k, st in result.estimates.items():
-        if k.startswith("radius_m["):
-            i = int(k[len("radius_m["):-1])
+    for p, st in result.by_param():
+        if p.kind == "radius":
+            i = p.segment
             est[i] = st["estimate"]
             if st.get("ci95"):
                 lo[i], hi[i] = st["ci95"]
@@ -48,7 +48,7 @@ def calibrated_radii(problem, result):
 
 
 def _calibrated_params(problem, result):
-    fitted = {k: float(v["estimate"]) for k, v in result.estimates.items() if "[" not in k}
+    fitted = {p.key: float(v["estimate"]) for p, v in result.by_param() if p.kind not in ("radius", "drift")}
     return problem.params.replace(**{k: v for k, v in fitted.items() if hasattr(problem.params, k)})
 
 

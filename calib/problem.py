@@ -1,6 +1,6 @@
 """The least-squares problem: parameterisation, residuals, and the Warp force function with its VJP.
 
-Fitted vector theta (names in ``Problem.names``):
+Fitted vector theta (``Problem.spec``: a calib.params.Param per entry; their names in ``Problem.names``):
   log_viscosity          viscosity_Pa_s = exp(theta)                  (always positive)
   radius[i]              R_i = a + (R0_i - a) exp(theta_i)            (always wider than the catheter a)
   log_pressure_drop / log_flow, log_contact_stiffness, log_friction_coefficient, log_shear_coefficient,
@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vascsim.calib.data import Dataset
+from vascsim.calib import params as P
 from vascsim.calib import sensor as _sensor
 from vascsim.core.errors import InputError
 from vascsim.core.forcemodel import COL, PARAM_COLUMNS, pack_params
@@ -40,19 +41,12 @@ def parse_groups(x) -> tuple[str, ...]:
     if x is None or isinstance(x, str):
         return tuple(y.strip() for y in (x or "").split(",") if y.strip())
     return tuple(x)
-# groups of --fit -> parameter names (radius expands per segment)
-GROUPS = {"viscosity": ("log_viscosity",), "flow": None, "contact": ("log_contact_stiffness", "log_friction_coefficient"),
-          "stiffness": ("log_contact_stiffness",), "friction": ("log_friction_coefficient",),
-          "shear": ("log_shear_coefficient",), "offset": ("force_offset_N",)}
+# groups of --fit -> parameter kinds (calib.params; radius expands per segment)
+GROUPS = {"viscosity": ("viscosity",), "flow": None, "contact": ("contact_stiffness", "friction"),
+          "stiffness": ("contact_stiffness",), "friction": ("friction",), "shear": ("shear",), "offset": ("offset",)}
 # the recorded force is "far above the blood-flow scale" when its spread exceeds this many times the largest
 # blood-flow force the nominal model predicts
 CONTACT_SCALE_FACTOR = 20.0
-# scalar parameters of theta: (column in the packed row, fitted as a logarithm)
-SCALARS = {"log_viscosity": ("viscosity_Pa_s", True), "log_pressure_drop": ("segment_pressure_drop_Pa", True),
-           "log_flow": ("flow_m3_s", True), "log_contact_stiffness": ("contact_stiffness_N_m", True),
-           "log_friction_coefficient": ("friction_coefficient", True),
-           "log_shear_coefficient": ("shear_coefficient", True),
-           "force_offset_N": ("force_offset_N", False)}
 MIN_SAMPLES_PER_SEGMENT = 5
 
 
@@ -68,7 +62,7 @@ class Problem:
     fix: tuple[str, ...] = ()
     sensor: object = None
     prior: object = None
-    names: list[str] = field(init=False)
+    spec: tuple = field(init=False)          # of calib.params.Param: what each entry of theta is
     not_identifiable: dict[str, str] = field(init=False)
 
     def __post_init__(self):
@@ -111,43 +105,55 @@ class Problem:
         self._build_names()
 
     def _build_names(self):
+        """The fitted parameters ``spec`` (calib.params.Param, theta's order), built here only; ``names``,
+        ``radius_index``, ``drift_names`` and ``sensor_names`` follow from it."""
         counts = self.segment_samples
         self._lay = None
-        self.names, self.not_identifiable = [], {}
-        self.radius_index = []
+        spec, self.not_identifiable = [], {}
         if "viscosity" in self.fit:
-            self.names.append("log_viscosity")
+            spec.append(P.scalar("viscosity"))
         if "radius" in self.fit:
             for i, c in enumerate(counts):
                 if c >= MIN_SAMPLES_PER_SEGMENT:
-                    self.names.append(f"radius[{i}]")
-                    self.radius_index.append(i)
+                    spec.append(P.radius(i))
                 else:
-                    self.not_identifiable[f"radius[{i}]"] = (f"the tip spent {c} samples in segment {i} "
-                                                            f"(needs {MIN_SAMPLES_PER_SEGMENT}): kept at nominal")
+                    self.not_identifiable[P.radius(i).name] = (f"the tip spent {c} samples in segment {i} "
+                                                              f"(needs {MIN_SAMPLES_PER_SEGMENT}): kept at nominal")
         for g in ("flow", "contact", "stiffness", "friction", "shear", "offset"):
             if g not in self.fit:
                 continue
-            names = (("log_pressure_drop" if self.mode == "paper" else "log_flow"),) if g == "flow" else GROUPS[g]
-            for nm in names:
-                if g == "contact" and nm.endswith("stiffness") and "stiffness" in self.fix:
+            kinds = (("pressure_drop" if self.mode == "paper" else "flow"),) if g == "flow" else GROUPS[g]
+            for kind in kinds:
+                if g == "contact" and kind == "contact_stiffness" and "stiffness" in self.fix:
                     continue
-                if g == "contact" and nm.endswith("friction_coefficient") and "friction" in self.fix:
+                if g == "contact" and kind == "friction" and "friction" in self.fix:
                     continue
-                if nm not in self.names:
-                    self.names.append(nm)
-        if not self.names:
+                if P.scalar(kind) not in spec:
+                    spec.append(P.scalar(kind))
+        if not spec:
             raise InputError("nothing left to fit (check --fit and --fix)", field="--fit")
-        self.drift_names = []
         if self.sensor.drift_order > 0:
             for si in range(self.sessions.size):
                 for k in range(1, self.sensor.drift_order + 1):
-                    self.drift_names.append(f"drift[{si},{k}]")
-            self.names += self.drift_names
-        self.sensor_names = [f"log_sensor_{k}" for k in self.sensor.fitted]
-        self.names += self.sensor_names
+                    spec.append(P.drift(si, k))
+        spec += [P.sensor(k) for k in self.sensor.fitted]
+        self.spec = tuple(spec)
+        self._derive_names()
         self._drift_basis = _sensor.drift_basis(self.data.time_s, self.data.mask, self.session_of,
                                                 self.sensor.drift_order)
+
+    def _derive_names(self):
+        self.radius_index = [p.segment for p in self.spec if p.kind == "radius"]
+        self.drift_names = [p.name for p in self.spec if p.kind == "drift"]
+        self.sensor_names = [p.name for p in self.spec if p.sensor_key]
+
+    @property
+    def names(self) -> list[str]:
+        """theta's names ("log_viscosity", "radius[3]", ...: the on-disk strings), from ``spec``."""
+        cache = self.__dict__.get("_names")
+        if cache is None or cache[0] is not self.spec:
+            cache = self._names = (self.spec, [p.name for p in self.spec])
+        return cache[1]
 
     # ---- the force sensor -----------------------------------------------------------------------------
     def _setup_sensor(self):
@@ -422,51 +428,50 @@ class Problem:
     # ---- parameterisation (numpy version; the backends have their own differentiable copies) --------
     def theta0(self) -> np.ndarray:
         th = []
-        for n in self.names:
-            if n == "log_viscosity":
+        for p in self.spec:
+            if p.kind == "viscosity":
                 th.append(math.log(self.params.viscosity_Pa_s))
-            elif n.startswith("radius["):
+            elif p.kind == "radius":
                 th.append(0.0)
-            elif n == "log_pressure_drop":
+            elif p.kind == "pressure_drop":
                 th.append(math.log(self.params.segment_pressure_drop_Pa))
-            elif n == "log_flow":
+            elif p.kind == "flow":
                 th.append(math.log(self.params.flow_m3_s))
-            elif n == "log_contact_stiffness":
+            elif p.kind == "contact_stiffness":
                 th.append(math.log(max(self.params.contact_stiffness_N_m, 1e-9)))
-            elif n == "log_friction_coefficient":
+            elif p.kind == "friction":
                 th.append(math.log(max(self.params.friction_coefficient, 1e-6)))
-            elif n == "log_shear_coefficient":
+            elif p.kind == "shear":
                 th.append(math.log(max(self.params.shear_coefficient, 1e-9)))
-            elif n == "force_offset_N":
+            elif p.kind == "offset":
                 th.append(self.params.force_offset_N)
-            elif n.startswith("drift["):
+            elif p.kind == "drift":
                 th.append(0.0)
-            elif n.startswith("log_sensor_"):
-                th.append(math.log(max(getattr(self.sensor, n[11:]), 1e-6)))
+            elif p.sensor_key:
+                th.append(math.log(max(getattr(self.sensor, p.sensor_key), 1e-6)))
         return np.array(th)
 
     def _layout(self):
         """Constant matrices of the map theta -> (row, corr), shared by every backend."""
         if getattr(self, "_lay", None) is None:
-            K, N, n = len(PARAM_COLUMNS), self.vessel.segment_count, len(self.names)
+            K, N, n = len(PARAM_COLUMNS), self.vessel.segment_count, len(self.spec)
             place = np.zeros((K, n))          # scalar parameters into their columns
             is_log = np.zeros(n, dtype=bool)
             keep = np.ones(K)
             seg = np.zeros((N, n))            # radius parameters into their segments
             dsel = np.zeros((len(self.drift_names), n))   # drift coefficients (after the radius block)
             ssel = np.zeros((len(self.sensor_names), n))  # log sensor lag / window (after the drift)
-            for k, name in enumerate(self.names):
-                if name.startswith("radius["):
-                    seg[int(name[7:-1]), k] = 1.0
-                elif name.startswith("drift["):
-                    dsel[self.drift_names.index(name), k] = 1.0
-                elif name.startswith("log_sensor_"):
-                    ssel[self.sensor_names.index(name), k] = 1.0
+            for k, p in enumerate(self.spec):
+                if p.kind == "radius":
+                    seg[p.segment, k] = 1.0
+                elif p.kind == "drift":
+                    dsel[self.drift_names.index(p.name), k] = 1.0
+                elif p.sensor_key:
+                    ssel[self.sensor_names.index(p.name), k] = 1.0
                 else:
-                    col, log = SCALARS[name]
-                    place[COL[col], k] = 1.0
-                    keep[COL[col]] = 0.0
-                    is_log[k] = log
+                    place[COL[p.column], k] = 1.0
+                    keep[COL[p.column]] = 0.0
+                    is_log[k] = p.is_log
             is_radius = seg.sum(axis=0) > 0
             r0 = seg.T @ self.R0 + ~is_radius  # R0 of each radius parameter (1 elsewhere, unused)
             self._lay = (place, is_log, keep, seg, is_radius, r0)
@@ -524,17 +529,15 @@ class Problem:
         """Fitted values in SI units, by name."""
         row, corr = self.rows_np(theta)
         out = {}
-        for name in self.names:
-            if name.startswith("radius["):
-                i = int(name[7:-1])
-                out[f"radius_m[{i}]"] = self.R0[i] * (1 + corr[i])
-            elif name.startswith("drift["):
-                out["drift_N" + name[5:]] = float(np.asarray(theta)[self.names.index(name)])
-            elif name.startswith("log_sensor_"):
-                out["sensor_" + name[11:]] = float(math.exp(np.asarray(theta)[self.names.index(name)]))
+        for j, p in enumerate(self.spec):
+            if p.kind == "radius":
+                out[p.key] = self.R0[p.segment] * (1 + corr[p.segment])
+            elif p.kind == "drift":
+                out[p.key] = float(np.asarray(theta)[j])
+            elif p.sensor_key:
+                out[p.key] = float(math.exp(np.asarray(theta)[j]))
             else:
-                col = SCALARS[name][0]
-                out[col] = row[COL[col]]
+                out[p.key] = row[COL[p.column]]
         return out
 
     # ---- the Warp force function -----------------------------------------------------------------
@@ -707,7 +710,7 @@ class Problem:
     def _smooth_rows(self, theta) -> np.ndarray:
         if self.smoothness <= 0 or len(self.radius_index) < 2:
             return np.zeros(0)
-        k0 = self.names.index(f"radius[{self.radius_index[0]}]")
+        k0 = P.find(self.spec, "radius")
         r = theta[k0:k0 + len(self.radius_index)]
         return math.sqrt(self.smoothness) * np.diff(r)
 
@@ -715,7 +718,7 @@ class Problem:
         m = len(self.radius_index)
         if self.smoothness <= 0 or m < 2:
             return np.zeros((0, len(self.names)))
-        k0 = self.names.index(f"radius[{self.radius_index[0]}]")
+        k0 = P.find(self.spec, "radius")
         J = np.zeros((m - 1, len(self.names)))
         for j in range(m - 1):
             J[j, k0 + j], J[j, k0 + j + 1] = -1.0, 1.0

@@ -27,10 +27,10 @@ PROTOCOLS = (
 WEAK_REL_SE = 0.1   # parameters with a relative standard error above this (or held) are "weak"
 
 
-def _rel(problem, name, th, se):
+def _rel(problem, p, th, se):
     from vascsim.calib.fit import _rel_se
 
-    return _rel_se(problem, name, th, se)
+    return _rel_se(problem, p, th, se)
 
 
 def protocol_gain(problem, res, J=None, max_protocol_steps: int = 40000) -> dict | None:
@@ -45,7 +45,7 @@ def protocol_gain(problem, res, J=None, max_protocol_steps: int = 40000) -> dict
     names = problem.names
     kept = [j for j, nm in enumerate(names) if nm not in res.held]
     weak = [j for j, nm in enumerate(names) if nm in res.held or
-            (np.isfinite(res.std_error[j]) and _rel(problem, nm, res.theta[j], res.std_error[j]) > WEAK_REL_SE)]
+            (np.isfinite(res.std_error[j]) and _rel(problem, problem.spec[j], res.theta[j], res.std_error[j]) > WEAK_REL_SE)]
     if not weak or not s > 0:
         return None
     d = problem.data
@@ -74,7 +74,7 @@ def protocol_gain(problem, res, J=None, max_protocol_steps: int = 40000) -> dict
                          for p in PROTOCOLS]}
     for j in weak:
         nm = names[j]
-        out["now"][nm] = _rel(problem, nm, res.theta[j], se_of(F0, j))
+        out["now"][nm] = _rel(problem, problem.spec[j], res.theta[j], se_of(F0, j))
         for p, (label, kind, fac, count) in zip(out["protocols"], PROTOCOLS):
             if kind is None:
                 F = 2.0 * F0
@@ -84,7 +84,7 @@ def protocol_gain(problem, res, J=None, max_protocol_steps: int = 40000) -> dict
                     p["rel_se"][nm] = None
                     continue
                 F = F0 + Je.T @ Je
-            p["rel_se"][nm] = _rel(problem, nm, res.theta[j], se_of(F, j))
+            p["rel_se"][nm] = _rel(problem, problem.spec[j], res.theta[j], se_of(F, j))
     return out
 
 
@@ -146,8 +146,8 @@ def _simulated_jacobian(problem, res, kind, speed, count, dt, max_steps):
     be = make_backend("torch", sim_pb)   # the closed-form kernel Jacobian (no jit to rebuild)
     th = np.asarray(res.theta)
     if hasattr(problem, "drift_names") and problem.drift_names:
-        keep = [j for j, nm in enumerate(problem.names) if not nm.startswith("drift[")]
-        sim_pb.names = [problem.names[j] for j in keep]
+        keep = [j for j, p in enumerate(problem.spec) if p.kind != "drift"]
+        sim_pb.spec = tuple(problem.spec[j] for j in keep)
         sim_pb._lay = None
         Jk = be.jacobian(th[keep])[:ds.sample_count]
         J = np.zeros((Jk.shape[0], len(problem.names)))

@@ -31,9 +31,9 @@ def calibrated_model(pb: Problem, res: FitResult) -> CalibratedModel:
     params = pb.params.replace(**{k: float(v["estimate"]) for k, v in res.estimates.items() if k in fields})
     vessel = pb.vessel.with_radii(pb.R0 * (1 + corr))
     stats = [None] * pb.vessel.segment_count
-    for k, st in res.estimates.items():
-        if k.startswith("radius_m["):
-            stats[int(k[9:-1])] = _stat(st)
+    for p, st in res.by_param():
+        if p.kind == "radius":
+            stats[p.segment] = _stat(st)
     vis = res.estimates.get("viscosity_Pa_s")
     fit = {
         "backend": res.backend, "method": res.method, "loss_N2": res.loss, "residual_std_N": res.residual_std_N,
@@ -74,18 +74,18 @@ def baseline_errors(pb: Problem, res: FitResult, truth: dict) -> dict | None:
         return None
     est = pb.R0.copy()
     covered, total = 0, 0
-    for k, st in res.estimates.items():
-        if k.startswith("radius_m["):
-            i = int(k[9:-1])
+    for p, st in res.by_param():
+        if p.kind == "radius":
+            i = p.segment
             est[i] = st["estimate"]
             if st["ci95"]:
                 total += 1
                 covered += st["ci95"][0] <= tr[i] <= st["ci95"][1]
     true_p = truth.get("parameters", {})
-    for k, st in res.estimates.items():
-        if "[" in k or not st["ci95"]:
+    for p, st in res.by_param():
+        if p.kind in ("radius", "drift") or not st["ci95"]:
             continue
-        tv = truth.get("sensor", {}).get("offset_N", 0.0) if k == "force_offset_N" else true_p.get(k)
+        tv = truth.get("sensor", {}).get("offset_N", 0.0) if p.kind == "offset" else true_p.get(p.key)
         if tv is not None:
             total += 1
             covered += st["ci95"][0] <= tv <= st["ci95"][1]
