@@ -14,11 +14,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vascsim.calib import params as P
 from vascsim.core.errors import InputError
 
-# theta name -> the SI key of model.json's fit.estimates (all fitted as logarithms)
-CARRIED = {"log_viscosity": "viscosity_Pa_s", "log_shear_coefficient": "shear_coefficient",
-           "log_contact_stiffness": "contact_stiffness_N_m", "log_friction_coefficient": "friction_coefficient"}
+# the parameter kinds carried (calib.params; all fitted as logarithms)
+CARRIED_KINDS = ("viscosity", "shear", "contact_stiffness", "friction")
+# theta name -> the SI key of model.json's fit.estimates
+CARRIED = {P.scalar(k).name: P.scalar(k).key for k in CARRIED_KINDS}
 
 
 @dataclass
