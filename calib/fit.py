@@ -283,25 +283,82 @@ def calibrate(problem: Problem, backend: str = "torch", method: str = "lm", star
                        "(--fit, --fix)") from None
 
 
-def _calibrate(problem, backend, method, starts, seed, max_iterations, progress, huber_c=None, drop=None):
-    """One fit; ``huber_c`` not None: the Huber M-estimate (IRLS with weights min(1, c sigma / |r|));
-    ``drop`` (samples,) bool: least squares without those samples (the local refit)."""
-    t0 = time.perf_counter()
-    robust = huber_c is not None
-    local = drop is not None and not robust
-    weighted = robust or local
-    problem.weight = problem.data.mask.astype(np.float64)   # batch_losses' per-sample weights
-    if method not in ("lm", "adam"):
-        raise InputError(f"unknown method {method!r}; choose lm or adam", field="--method")
-    be = make_backend(backend, problem)
-    prior = problem.theta0()
-    n = len(prior)
-    if n == 0:
-        raise InputError("nothing to fit", field="--fit")
-    show = _progress(progress)
-    trace: list[dict] = []
+@dataclass
+class FitState:
+    """What the steps of one fit (``_calibrate``) share, explicitly: the problem, its backend and the options;
+    the robust weights ``sw`` (sqrt, (samples,); the smoothness rows keep weight 1) and the noise level ``sig``
+    (N); what is held so far (``free`` (n,) bool, ``held`` names, ``not_id`` name -> reason) and the current
+    fit (``theta``, ``converged``, ``msg``, ``nit``). The uncertainty step adds its results (``r`` .. ``how``).
+    The (weighted) residual and Jacobian functions are its methods, the last point of each memoised."""
 
-    def guarded(fn, th):
+    problem: Problem
+    be: object
+    method: str
+    starts: int
+    seed: int
+    max_iterations: int
+    progress: bool
+    huber_c: float | None
+    drop: np.ndarray | None
+    t0: float
+    prior: np.ndarray                        # theta at the problem's params (the prior)
+    show: object = None
+    trace: list = field(default_factory=list)    # one {"evaluation", "cost"} per residual evaluation
+    sw: np.ndarray | None = None
+    sig: float = math.nan
+    bin_key: np.ndarray | None = None        # depth bins of the samples (robust fits)
+    x0: np.ndarray | None = None             # the start (the prior, the offset at the median misfit)
+    r0: np.ndarray | None = None
+    free: np.ndarray | None = None
+    held: list = field(default_factory=list)
+    not_id: dict = field(default_factory=dict)
+    spread: dict = field(default_factory=dict)
+    theta: np.ndarray | None = None
+    converged: bool = False
+    msg: str = ""
+    nit: int = 0
+    irls_total: int = 0                      # reweighting rounds (robust fits)
+    exempt: set = field(default_factory=set)  # held once, but the data reject the prior: profiled instead
+    # ---- the uncertainty step's results
+    r: np.ndarray | None = None
+    kept: np.ndarray | None = None
+    dof: int = 0
+    loss: float = math.nan
+    s2: float = math.nan
+    cov: np.ndarray | None = None
+    cov_data: np.ndarray | None = None
+    se: np.ndarray | None = None
+    corr: np.ndarray | None = None
+    cond: float = math.inf
+    eig: list = field(default_factory=list)
+    wk: dict = field(default_factory=dict)
+    intervals: list = field(default_factory=list)
+    how: list = field(default_factory=list)
+    cov_lap_hac: dict | None = None
+
+    def __post_init__(self):
+        self.m = self.problem.data.sample_count
+        self.n = len(self.prior)
+        self.sw = np.ones(self.m)
+        self.raw_res = _last_point(self._raw_res)
+        self.full_normal = _last_point(self._full_normal)
+        self.raw_jac = _last_point(self._raw_jac)
+
+    @property
+    def robust(self) -> bool:
+        """The Huber M-estimate (IRLS)."""
+        return self.huber_c is not None
+
+    @property
+    def local(self) -> bool:
+        """Least squares without the samples ``drop`` (the local refit)."""
+        return self.drop is not None and not self.robust
+
+    @property
+    def weighted(self) -> bool:
+        return self.robust or self.local
+
+    def guarded(self, fn, th):
         if not np.all(np.isfinite(th)):
             raise FitError("the solver produced non-finite parameters (the loss is too flat or too steep to "
                            "follow); check that force_N is the physical force in N, or fit fewer parameters "
@@ -312,57 +369,50 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             raise FitError(f"the fit ran into invalid parameters ({e.message}); fit fewer parameters "
                            "(--fit, --fix) or start nearer (--params)") from None
 
-    m = problem.data.sample_count
-    sw = np.ones(m)       # sqrt of the robust weights of the data rows (the smoothness rows keep weight 1)
-    if local:
-        sw[np.asarray(drop, dtype=bool)] = 0.0
-        problem.weight[problem.data.mask] = sw ** 2
-
-    @_last_point
-    def raw_res(th):
-        r = guarded(be.residuals, th)
+    def _raw_res(self, th):
+        r = self.guarded(self.be.residuals, th)
         if not np.all(np.isfinite(r)):
             raise FitError("the model gave non-finite forces during the fit (a radius or parameter ran "
                            "out of range); try --fix for the contact parameters or fewer parameters")
         rw = r.copy()
-        rw[:m] *= sw
+        rw[:self.m] *= self.sw
         cost = float(rw @ rw)
-        trace.append({"evaluation": len(trace) + 1, "cost": cost})
-        show(be.evaluations, cost)
+        self.trace.append({"evaluation": len(self.trace) + 1, "cost": cost})
+        self.show(self.be.evaluations, cost)
         return r
 
-    def full_res(th):
-        return _data_rows_scaled(raw_res(th), sw) if weighted else raw_res(th)
+    def full_res(self, th):
+        return _data_rows_scaled(self.raw_res(th), self.sw) if self.weighted else self.raw_res(th)
 
-    def full_jac(th):
-        return _data_rows_scaled(raw_jac(th), sw) if weighted else raw_jac(th)
+    def full_jac(self, th):
+        return _data_rows_scaled(self.raw_jac(th), self.sw) if self.weighted else self.raw_jac(th)
 
-    @_last_point
-    def full_normal(th):
+    def _full_normal(self, th):
         """Gauss-Newton pieces of the (robust-)weighted residuals, smoothness rows included, from one fused
         pass: (J^T W J (n, n), J^T W r (n,), the data rows' J^T W J (n, n))."""
-        r = raw_res(th)
-        _, A, g = guarded(lambda t: be.normal(t, sw ** 2), th)
-        _finite_jacobian(problem, th, np.concatenate([A, g[None, :]]))
-        S = problem.smooth_jac()
-        return A + S.T @ S, g + S.T @ r[m:], A
+        r = self.raw_res(th)
+        _, A, g = self.guarded(lambda t: self.be.normal(t, self.sw ** 2), th)
+        _finite_jacobian(self.problem, th, np.concatenate([A, g[None, :]]))
+        S = self.problem.smooth_jac()
+        return A + S.T @ S, g + S.T @ r[self.m:], A
 
-    def sqrt_jac(th):
+    def sqrt_jac(self, th):
         """R (n, n) with R^T R = J^T W J (smoothness rows included): in place of the weighted Jacobian wherever
         only products of its columns are used (column norms, singular values, J_a^T J_b)."""
-        return gram_root(full_normal(th)[0])
+        return gram_root(self.full_normal(th)[0])
 
-    def data_norms(th):
+    def data_norms(self, th):
         """Column norms of the weighted Jacobian's data rows."""
-        return np.sqrt(np.maximum(np.diag(full_normal(th)[2]), 0.0))
+        return np.sqrt(np.maximum(np.diag(self.full_normal(th)[2]), 0.0))
 
-    def set_weights(r_raw, bins=True):
+    def set_weights(self, r_raw, bins=True):
         """Huber weights at the raw residuals: per sample min(1, c sigma / |r|), times per depth bin (quarter
         segment x direction, >= 10 samples) min(1, c / |z_b|), z_b = sum r / (sigma sqrt(n_b)) the bin's
         standardised mean (a coherent bump of a few sd, e.g. soft contact, is not a per-sample outlier), and 0
         beyond |z_b| > BIN_REJECT_Z (such a bin still pulls by c standard errors each under Huber; many of them
         in a row bias the parameters that reach them). Returns the fraction of weights that changed."""
-        w_old = sw ** 2
+        m, sig, huber_c, bin_key = self.m, self.sig, self.huber_c, self.bin_key
+        w_old = self.sw ** 2
         w = np.minimum(1.0, huber_c * sig / np.maximum(np.abs(r_raw[:m]), 1e-300))
         if bins:
             cnt = np.bincount(bin_key)
@@ -370,32 +420,78 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             wb = np.where(cnt >= 10, np.minimum(1.0, huber_c / np.maximum(np.abs(zb), 1e-300)), 1.0)
             wb[(cnt >= 10) & (np.abs(zb) > BIN_REJECT_Z)] = 0.0
             w = w * wb[bin_key]
-        sw[:] = np.sqrt(w)
-        full_normal.forget()
-        problem.weight[problem.data.mask] = w
+        self.sw[:] = np.sqrt(w)
+        self.full_normal.forget()
+        self.problem.weight[self.problem.data.mask] = w
         return float(np.mean(np.abs(w - w_old) > IRLS_TOL)) if m else 0.0
 
-    def s2_of(r_w, p, truncated=False):
+    def s2_of(self, r_w, p, truncated=False):
         """Residual variance: least squares s^2 = sum r^2 / (m - p); robust: the inliers' (weight 1) mean square
         over the dof, divided by the Gaussian truncation factor tau(c) (a consistent noise variance) unless
         ``truncated`` (the sandwich's B wants the inliers' own mean square)."""
-        if local:
-            return float(r_w[:m] @ r_w[:m]) / max(1, int(np.count_nonzero(sw > 0)) - p)
-        if not robust:
+        m = self.m
+        if self.local:
+            return float(r_w[:m] @ r_w[:m]) / max(1, int(np.count_nonzero(self.sw > 0)) - p)
+        if not self.robust:
             return float(r_w[:m] @ r_w[:m]) / max(1, m - p)
-        inl = sw >= 1.0
+        inl = self.sw >= 1.0
         rr = r_w[:m][inl]
         s2i = float(rr @ rr) / max(1, int(inl.sum()) - p)
-        return s2i if truncated else s2i / huber_tau(huber_c)
+        return s2i if truncated else s2i / huber_tau(self.huber_c)
 
-    @_last_point
-    def raw_jac(th):
-        J = guarded(be.jacobian, th)
-        _finite_jacobian(problem, th, J)
+    def _raw_jac(self, th):
+        J = self.guarded(self.be.jacobian, th)
+        _finite_jacobian(self.problem, th, J)
         return J
 
-    # ---- starting point: the prior, with the offset started at the median misfit of the prior --------
-    r0 = be.residuals(prior)
+    def polish(self, x, free, iters=None, tol=1e-10):
+        """The local fit (_local) from x over the ``free`` parameters: (theta, converged, msg, nit, loss)."""
+        return _local(self.full_res, self.full_normal, x, free, self.method,
+                      self.max_iterations if iters is None else iters, self.be, self.show, tol=tol)
+
+    def hold(self, j, reason):
+        """Hold parameter j at the prior from now on, with the reason."""
+        self.free[j] = False
+        self.not_id[self.problem.names[j]] = reason
+        self.held.append(self.problem.names[j])
+
+
+def _calibrate(problem, backend, method, starts, seed, max_iterations, progress, huber_c=None, drop=None):
+    """One fit; ``huber_c`` not None: the Huber M-estimate (IRLS with weights min(1, c sigma / |r|));
+    ``drop`` (samples,) bool: least squares without those samples (the local refit). The steps below share
+    one FitState."""
+    st = _fit_begin(problem, backend, method, starts, seed, max_iterations, progress, huber_c, drop)
+    _fit_start(st)
+    _fit_screen(st)
+    _fit_global(st)
+    _fit_identify(st)
+    _fit_uncertainty(st)
+    return _fit_result(st)
+
+
+def _fit_begin(problem, backend, method, starts, seed, max_iterations, progress, huber_c, drop) -> FitState:
+    """The state of a new fit: the backend, the prior, the weights (the local refit's dropped samples at 0)."""
+    t0 = time.perf_counter()
+    problem.weight = problem.data.mask.astype(np.float64)   # batch_losses' per-sample weights
+    if method not in ("lm", "adam"):
+        raise InputError(f"unknown method {method!r}; choose lm or adam", field="--method")
+    be = make_backend(backend, problem)
+    prior = problem.theta0()
+    if len(prior) == 0:
+        raise InputError("nothing to fit", field="--fit")
+    st = FitState(problem, be, method, starts, seed, max_iterations, progress, huber_c, drop, t0, prior,
+                  show=_progress(progress))
+    if st.local:
+        st.sw[np.asarray(drop, dtype=bool)] = 0.0
+        problem.weight[problem.data.mask] = st.sw ** 2
+    return st
+
+
+def _fit_start(st: FitState) -> None:
+    """The starting point: the prior, with the offset started at the median misfit of the prior; the noise
+    level; a robust fit's first weights."""
+    problem, prior, m = st.problem, st.prior, st.m
+    st.r0 = r0 = st.be.residuals(prior)
     if not np.all(np.isfinite(r0)):
         raise InputError("the model gives non-finite forces at the starting parameters; check params.json",
                          field="params")
@@ -406,142 +502,145 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         free_of_contact = ~problem.nominal_contact[problem.data.mask]
         rr = r0[:m][free_of_contact] if free_of_contact.sum() >= 10 else r0[:m]
         prior_off[k] = prior[k] - float(np.median(rr))
-        x0 = prior_off
+        st.x0 = prior_off
     else:
-        x0 = prior.copy()
+        st.x0 = prior.copy()
     from vascsim.calib.diagnostics import noise_estimate
 
-    sig = _noise_level(problem, noise_estimate(problem))
-    if robust:    # the first weights from the start: the samples the model cannot produce stand out there
+    st.sig = _noise_level(problem, noise_estimate(problem))
+    if st.robust:    # the first weights from the start: the samples the model cannot produce stand out there
         from vascsim.calib.diagnostics import depth_bins
 
-        bin_key = depth_bins(problem)
-        set_weights(raw_res(x0), bins=False)   # (at the start every bin is off by the radii's own errors)
-        r0 = full_res(x0)
-    # ---- screen: parameters the data cannot see even alone are held at the prior before any step ------
-    # (a step along a direction the data hardly see is huge and lands anywhere, e.g. a radius shrunk until
-    # the model's own wall contact switches on)
-    not_id = dict(problem.not_identifiable)
-    held: list[str] = []
-    free = np.ones(n, dtype=bool)
-    J0 = sqrt_jac(x0)
-    cn0 = _information_norm(problem, data_norms(x0))
-    if local:   # a radius whose segment's samples the local refit mostly left out has no data left to fit it
+        st.bin_key = depth_bins(problem)
+        st.set_weights(st.raw_res(st.x0), bins=False)   # (at the start every bin is off by the radii's own errors)
+        st.r0 = st.full_res(st.x0)
+
+
+def _fit_screen(st: FitState) -> None:
+    """Parameters the data cannot see even alone are held at the prior before any step (a step along a
+    direction the data hardly see is huge and lands anywhere, e.g. a radius shrunk until the model's own wall
+    contact switches on); so are those confounded at the start."""
+    problem, x0, sig = st.problem, st.x0, st.sig
+    st.not_id = dict(problem.not_identifiable)
+    st.held = []
+    st.free = free = np.ones(st.n, dtype=bool)
+    J0 = st.sqrt_jac(x0)
+    cn0 = _information_norm(problem, st.data_norms(x0))
+    if st.local:   # a radius whose segment's samples the local refit mostly left out has no data left to fit it
         from vascsim.calib.diagnostics import depth_bins
 
         seg_s = depth_bins(problem) // 8
-        gone = np.bincount(seg_s, weights=(sw == 0).astype(float)) / np.maximum(np.bincount(seg_s), 1)
+        gone = np.bincount(seg_s, weights=(st.sw == 0).astype(float)) / np.maximum(np.bincount(seg_s), 1)
         for j, p in enumerate(problem.spec):
             i_seg = p.segment if p.kind == "radius" else -1
             if 0 <= i_seg < gone.size and gone[i_seg] > ROBUST_SEGMENT_LOW:
-                free[j] = False
-                not_id[p.name] = (f"the local refit left out {gone[i_seg]:.0%} of its segment's samples (force the "
-                                "model does not produce there, beyond the noise): what is left does not fix the "
-                                "radius; held at the nominal radius")
-                held.append(p.name)
+                st.hold(j, f"the local refit left out {gone[i_seg]:.0%} of its segment's samples (force the "
+                           "model does not produce there, beyond the noise): what is left does not fix the "
+                           "radius; held at the nominal radius")
     for j, p in enumerate(problem.spec):
         if not free[j]:
             continue
         rel_c = _rel_se(problem, p, x0[j], sig / cn0[j] if cn0[j] > 0 else math.inf)
         if not rel_c <= _limit(p, problem):
-            free[j] = False
-            not_id[p.name] = _below_noise_reason(problem, p, rel_c)
-            held.append(p.name)
+            st.hold(j, _below_noise_reason(problem, p, rel_c))
     # ... and those confounded at the start (joint standard errors from the Jacobian at the start and the
     # noise level), the weakest of a group first: the local fit then has no near-flat direction to crawl along
-    for _ in range(n):
+    for _ in range(st.n):
         if not free.any():
             break
-        weak = _weak_parameters(problem, x0, r0, J0, free, m, s2=sig ** 2)
+        weak = _weak_parameters(problem, x0, st.r0, J0, free, st.m, s2=sig ** 2)
         if not weak:
             break
         for j, reason in weak.items():
-            free[j] = False
-            not_id[problem.names[j]] = reason
-            held.append(problem.names[j])
+            st.hold(j, reason)
     if not free.any():
         raise FitError("the data constrain none of the fitted parameters (each one's force is below the noise "
                        f"of {sig:.3g} N); record with less noise or fit other parameters (--fit)")
-    # ---- global: multi-start in one launch -------------------------------------------------------------
-    spread = {}
+
+
+def _fit_global(st: FitState) -> None:
+    """Multi-start in one launch, the local polish of the best start; a robust fit's reweighting."""
+    problem, x0, free = st.problem, st.x0, st.free
+    st.spread = spread = {}
     candidates = [x0]
-    if starts > 1:
-        cands, losses = _starts(problem, x0, starts, seed, free)
+    if st.starts > 1:
+        cands, losses = _starts(problem, x0, st.starts, st.seed, free)
         order = np.argsort(losses)
         candidates = [cands[i] for i in order[:1]]
         spread["start_losses_N2"] = [float(losses[i]) for i in order[:min(5, len(order))]]
-        spread["starts"] = starts
+        spread["starts"] = st.starts
         best = [cands[i] for i in order[:min(3, len(order))]]
         spread["best_starts_theta_range"] = {problem.names[j]: [float(min(b[j] for b in best)),
                                                                  float(max(b[j] for b in best))]
                                              for j in np.flatnonzero(free)[:8]}
     polish = []
     for c in candidates:
-        polish.append(_local(full_res, full_normal, c, free, method, max_iterations, be, show))
+        polish.append(st.polish(c, free))
     polish.sort(key=lambda p: p[4])
-    theta, converged, msg, nit, best_loss = polish[0]
-    irls_total = [0]
+    st.theta, st.converged, st.msg, st.nit, _best_loss = polish[0]
+    st.irls_total = 0
+    if st.robust:
+        _fit_reweight(st)
 
-    def reweight(theta, free, converged, nit):
-        """IRLS: new weights at the fit, polish again, until the weights settle (robust fits; after every
-        hold too: a held parameter moves the residuals, and the old weights would let its data pull the rest)."""
-        for _k in range(IRLS_ROUNDS):
-            if set_weights(raw_res(theta)) <= IRLS_SETTLED:
-                break
-            irls_total[0] += 1
-            # a parameter whose data the weights took away (e.g. a segment whose every bin is left out) is held;
-            # so is a radius most of whose segment's samples are below half weight (what is left of it is a
-            # subset the fit can match by moving the radius far: the contact samples it turns into "inliers")
-            cn_w = data_norms(theta)
-            seg_s = bin_key // 8
-            low = np.bincount(seg_s, weights=(sw ** 2 < 0.5).astype(float)) / np.maximum(np.bincount(seg_s), 1)
-            for j in np.flatnonzero(free):
-                p = problem.spec[j]
-                name = p.name
-                rel_c = _rel_se(problem, p, prior[j], sig / cn_w[j] if cn_w[j] > 0 else math.inf)
-                i_seg = p.segment if p.kind == "radius" else -1
-                if 0 <= i_seg < low.size and low[i_seg] > ROBUST_SEGMENT_LOW and rel_c <= _limit(p, problem):
-                    free[j] = False
-                    theta = theta.copy()
-                    theta[j] = prior[j]
-                    not_id[name] = (f"the robust fit down-weighted {low[i_seg]:.0%} of its segment's samples below "
-                                    "half weight (force the model does not produce there): what is left does not "
-                                    "fix the radius; held at the nominal radius")
-                    held.append(name)
-                elif not rel_c <= _limit(p, problem):
-                    free[j] = False
-                    theta = theta.copy()
-                    theta[j] = prior[j]
-                    not_id[name] = (f"the robust fit down-weighted its data (force the model does not produce): "
-                                    f"relative standard error {rel_c:.3g} > {_limit(p, problem):g} even with every other "
-                                    "parameter known; held at the prior")
-                    held.append(name)
-            if not free.any():
-                raise FitError("the robust fit down-weighted the data of every parameter: the model does not "
-                               "describe these recordings; check the tip geometry and the mode, or use --robust off")
-            theta, c2, msg_, nit2, _ = _local(full_res, full_normal, theta, free, method, max_iterations, be, show,
-                                              tol=1e-8)
-            converged, nit = converged and c2, nit + nit2
-        return theta, converged, nit
 
-    if robust:
-        theta, converged, nit = reweight(theta, free, converged, nit)
-    # ---- identifiability: hold what the data cannot constrain at the prior, refit the rest ------------
-    exempt: set[int] = set()     # held once, but the data reject the prior: profiled instead
+def _fit_reweight(st: FitState) -> None:
+    """IRLS: new weights at the fit, polish again, until the weights settle (robust fits; after every hold
+    too: a held parameter moves the residuals, and the old weights would let its data pull the rest)."""
+    problem, prior, sig, free = st.problem, st.prior, st.sig, st.free
+    for _k in range(IRLS_ROUNDS):
+        if st.set_weights(st.raw_res(st.theta)) <= IRLS_SETTLED:
+            break
+        st.irls_total += 1
+        # a parameter whose data the weights took away (e.g. a segment whose every bin is left out) is held;
+        # so is a radius most of whose segment's samples are below half weight (what is left of it is a
+        # subset the fit can match by moving the radius far: the contact samples it turns into "inliers")
+        cn_w = st.data_norms(st.theta)
+        seg_s = st.bin_key // 8
+        low = np.bincount(seg_s, weights=(st.sw ** 2 < 0.5).astype(float)) / np.maximum(np.bincount(seg_s), 1)
+        for j in np.flatnonzero(free):
+            p = problem.spec[j]
+            rel_c = _rel_se(problem, p, prior[j], sig / cn_w[j] if cn_w[j] > 0 else math.inf)
+            i_seg = p.segment if p.kind == "radius" else -1
+            if 0 <= i_seg < low.size and low[i_seg] > ROBUST_SEGMENT_LOW and rel_c <= _limit(p, problem):
+                st.theta = st.theta.copy()
+                st.theta[j] = prior[j]
+                st.hold(j, f"the robust fit down-weighted {low[i_seg]:.0%} of its segment's samples below "
+                           "half weight (force the model does not produce there): what is left does not "
+                           "fix the radius; held at the nominal radius")
+            elif not rel_c <= _limit(p, problem):
+                st.theta = st.theta.copy()
+                st.theta[j] = prior[j]
+                st.hold(j, f"the robust fit down-weighted its data (force the model does not produce): "
+                           f"relative standard error {rel_c:.3g} > {_limit(p, problem):g} even with every other "
+                           "parameter known; held at the prior")
+        if not free.any():
+            raise FitError("the robust fit down-weighted the data of every parameter: the model does not "
+                           "describe these recordings; check the tip geometry and the mode, or use --robust off")
+        st.theta, c2, _msg, nit2, _ = st.polish(st.theta, free, tol=1e-8)
+        st.converged, st.nit = st.converged and c2, st.nit + nit2
+
+
+def _fit_identify(st: FitState) -> None:
+    """Identifiability: hold what the data cannot constrain at the prior (radii pinned at the edge of wall
+    contact, weak or confounded parameters, open profile paths), refit the rest; rounds until none is left."""
+    problem, prior, n, m = st.problem, st.prior, st.n, st.m
+    st.exempt = exempt = set()     # held once, but the data reject the prior: profiled instead
     for _ in range(MAX_ROUNDS):
-        r = full_res(theta)
-        J = sqrt_jac(theta)
+        theta, free = st.theta, st.free
+        r = st.full_res(theta)
+        J = st.sqrt_jac(theta)
         nonlinear = True
         weak = _edge_pinned(problem, theta, prior, free & ~_mask(n, exempt))
         if not weak:
-            weak = _weak_parameters(problem, theta, r, J, free, m, s2=s2_of(r, int(free.sum())) if weighted else None)
+            weak = _weak_parameters(problem, theta, r, J, free, m,
+                                    s2=st.s2_of(r, int(free.sum())) if st.weighted else None)
             nonlinear = False
         if not weak and CHECK_PROFILE:
             weak = _open_intervals(problem, theta, r, J, free, m, exempt)
             nonlinear = True
         if not weak:
             break
-        loss_before, s2_before = float(r @ r), s2_of(r, int(free.sum()))
+        loss_before, s2_before = float(r @ r), st.s2_of(r, int(free.sum()))
         trial_free = free.copy()
         trial = theta.copy()
         for j in weak:
@@ -550,35 +649,43 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         if not trial_free.any():
             break
         # a short trial refit decides a hold for non-linearity; an accepted hold is then polished in full
-        t2, c2, msg2, nit2, loss2 = _local(full_res, full_normal, trial, trial_free, method,
-                                           min(25, max_iterations) if nonlinear else max_iterations, be, show, tol=1e-8)
-        nit += nit2
+        t2, c2, msg2, nit2, loss2 = st.polish(trial, trial_free, min(25, st.max_iterations) if nonlinear else None,
+                                              tol=1e-8)
+        st.nit += nit2
         # a hold for non-linearity stands only if the data do not reject the prior value
         if nonlinear and (loss2 - loss_before) / s2_before > chi2_dist.ppf(0.99, len(weak)):
             exempt |= set(weak)
             continue
         if nonlinear and not c2:
-            t2, c2, msg2, nit3, loss2 = _local(full_res, full_normal, t2, trial_free, method, max_iterations, be, show,
-                                               tol=1e-8)
-            nit += nit3
-        free, theta = trial_free, t2
-        converged, msg = converged and c2, msg2
-        if robust:
-            theta, converged, nit = reweight(theta, free, converged, nit)
+            t2, c2, msg2, nit3, loss2 = st.polish(t2, trial_free, tol=1e-8)
+            st.nit += nit3
+        st.free, st.theta = trial_free, t2
+        st.converged, st.msg = st.converged and c2, msg2
+        if st.robust:
+            _fit_reweight(st)
         for j, reason in weak.items():
-            not_id[problem.names[j]] = reason
-            held.append(problem.names[j])
-    if progress:
+            st.not_id[problem.names[j]] = reason
+            st.held.append(problem.names[j])
+    if st.progress:
         sys.stderr.write("\n")
-    cov_lap_hac = None
+
+
+def _fit_uncertainty(st: FitState) -> None:
+    """Uncertainty of what is kept: Laplace (robust: sandwich; residuals correlated in time: Newey-West) with
+    the held parameters' prior uncertainty propagated, checked along each parameter's profile path; a final
+    interval wider than the identifiability limit holds its parameter and refits (three passes at most)."""
+    problem, prior, n, m, robust = st.problem, st.prior, st.n, st.m, st.robust
+    st.cov_lap_hac = None
     for _pass in range(3):
+        theta, free = st.theta, st.free
         # ---- uncertainty of what is kept -----------------------------------------------------------------
-        r = full_res(theta)
-        J = sqrt_jac(theta)
+        r = st.full_res(theta)
+        J = st.sqrt_jac(theta)
         kept = np.flatnonzero(free)
-        dof = max(1, m - len(kept))
-        loss = float(r @ r)
-        s2 = s2_of(r, len(kept))
+        st.r, st.kept = r, kept
+        st.dof = max(1, m - len(kept))
+        st.loss = float(r @ r)
+        st.s2 = s2 = st.s2_of(r, len(kept))
         cov = np.full((n, n), np.nan)
         cov_chk = None
         cov_data = np.full((n, n), np.nan)
@@ -596,17 +703,18 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             JtJs = Js.T @ Js
             Pinv = np.linalg.pinv(JtJs) / np.outer(scale, scale)    # (J^T W J)^-1 of the kept parameters
             if robust:
-                cov_k = sandwich_covariance(raw_jac(theta)[:, kept], sw ** 2, s2_of(r, len(kept), truncated=True),
-                                            huber_c * sig, m, psi2=(sw * r[:m]) ** 2)
+                cov_k = sandwich_covariance(st.raw_jac(theta)[:, kept], st.sw ** 2,
+                                            st.s2_of(r, len(kept), truncated=True), st.huber_c * st.sig, m,
+                                            psi2=(st.sw * r[:m]) ** 2)
                 cov_wls = s2 * Pinv     # the fixed-weight least squares' own: for the profile-path checks
             else:
                 cov_k = s2 * Pinv
                 # residuals correlated in time (a misfit below the flags: sub-sample sensor effects, encoder
                 # velocity) carry less information than white ones: the autocorrelation-consistent sandwich
-                hac = _hac_covariance(problem, lambda: full_jac(theta)[:, kept] / scale, r, m, s2, scale)
+                hac = _hac_covariance(problem, lambda: st.full_jac(theta)[:, kept] / scale, r, m, s2, scale)
                 if hac is not None:
                     cov_wls = cov_k     # the least squares' own: for the profile-path checks
-                    cov_k, cov_lap_hac = hac
+                    cov_k, st.cov_lap_hac = hac
                     hac_used = True
             cov_k_lap = cov_k.copy()
             cov_data[np.ix_(kept, kept)] = cov_k_lap
@@ -621,7 +729,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             # model constants the fit does not free, with a stated uncertainty (--shear-uncertainty): propagated
             # the same way
             for col, rel_sd in _nuisance_columns(problem, theta, m):
-                a_ = -Pinv @ (full_jac(theta)[:m][:, kept].T @ (col * sw))
+                a_ = -Pinv @ (st.full_jac(theta)[:m][:, kept].T @ (col * st.sw))
                 extra += rel_sd ** 2 * np.outer(a_, a_)
             cov_k = cov_k + extra
             cov[np.ix_(kept, kept)] = cov_k
@@ -634,6 +742,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
             wk = {problem.names[kept[j]]: float(vk[j]) for j in np.argsort(-np.abs(vk))[:5]}
         with np.errstate(invalid="ignore", divide="ignore"):
             corr = cov / np.outer(se, se)
+        st.cov, st.cov_data, st.se, st.corr, st.cond, st.eig, st.wk = cov, cov_data, se, corr, cond, eig, wk
         # ---- Laplace checked along each parameter's profile path (one batched launch) --------------------
         if robust or hac_used:
             # the paths and profiles run on the fixed-weight least-squares objective with its own covariance;
@@ -643,12 +752,13 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         else:
             se_chk = se
             intervals, how = _intervals(problem, theta, cov, se, kept, s2)
-        profiled = [j for j in kept if j in exempt or how[j] != "laplace"]
+        st.intervals, st.how = intervals, how
+        profiled = [j for j in kept if j in st.exempt or how[j] != "laplace"]
         # the worst first: the largest path/Laplace disagreement gets the refit profile
         for k, j in enumerate(profiled):
             if k < MAX_PROFILES:
-                (plo, phi), _ = _profile(full_res, full_jac, theta, free, j, cov if cov_chk is None else cov_chk,
-                                         se_chk[j], s2, method, be, show)
+                (plo, phi), _ = _profile(st.full_res, st.full_jac, theta, free, j, cov if cov_chk is None else cov_chk,
+                                         se_chk[j], s2, st.method, st.be, st.show)
                 label = "profile likelihood (widened to Laplace where narrower)"
             else:
                 (plo, phi) = intervals[j]
@@ -681,17 +791,21 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         if not wide:
             break
         for j, reason in wide.items():
-            free[j] = False
-            theta = theta.copy()
-            theta[j] = prior[j]
-            not_id[problem.names[j]] = reason
-            held.append(problem.names[j])
-        if not free.any():
+            st.theta = st.theta.copy()
+            st.theta[j] = prior[j]
+            st.hold(j, reason)
+        if not st.free.any():
             break
-        theta, c2, msg2, nit2, _ = _local(full_res, full_normal, theta, free, method, max_iterations, be, show, tol=1e-8)
-        converged, msg, nit = converged and c2, msg2, nit + nit2
+        st.theta, c2, msg2, nit2, _ = st.polish(st.theta, st.free, tol=1e-8)
+        st.converged, st.msg, st.nit = st.converged and c2, msg2, st.nit + nit2
         if robust:
-            theta, converged, nit = reweight(theta, free, converged, nit)
+            _fit_reweight(st)
+
+
+def _fit_result(st: FitState) -> FitResult:
+    """The FitResult: estimates in SI with their intervals (or why each is held), the hint, the diagnostics."""
+    problem, prior, n, m, theta, free = st.problem, st.prior, st.n, st.m, st.theta, st.free
+    se, intervals, how, kept = st.se, st.intervals, st.how, st.kept
     phys = problem.physical(theta)
     phys_prior = problem.physical(prior)
     keys = list(phys)
@@ -701,7 +815,7 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
         val = phys[key]
         if not free[j]:
             estimates[key] = {"estimate": val, "std_error": None, "ci95": None, "identifiable": False,
-                              "held_at_prior": p.name in held, "reason": not_id.get(p.name, "")}
+                              "held_at_prior": p.name in st.held, "reason": st.not_id.get(p.name, "")}
             continue
         lo, hi = intervals[j]
         ci = [_to_phys(problem, p, lo), _to_phys(problem, p, hi)]
@@ -711,46 +825,47 @@ def _calibrate(problem, backend, method, starts, seed, max_iterations, progress,
     pr = getattr(problem, "prior_info", None)
     for j, name in enumerate(problem.names):
         if pr is not None and name in pr.names:
-            st = estimates[keys[j]]
-            st["prior"] = pr.physical()[keys[j]]
-            if st["identifiable"]:
-                st["interval"] = st["interval"] + ", with the prior from " + pr.source
-    if not converged:
-        hint = (f"the local fit stopped after {nit} evaluations ({msg}): raise the limit "
-                f"(max_iterations, now {max_iterations}), use more starts (--starts), or fit fewer parameters "
+            est = estimates[keys[j]]
+            est["prior"] = pr.physical()[keys[j]]
+            if est["identifiable"]:
+                est["interval"] = est["interval"] + ", with the prior from " + pr.source
+    if not st.converged:
+        hint = (f"the local fit stopped after {st.nit} evaluations ({st.msg}): raise the limit "
+                f"(max_iterations, now {st.max_iterations}), use more starts (--starts), or fit fewer parameters "
                 "(--fix contact / --fit viscosity,radius,offset)")
     else:
         hint = ""
     res = FitResult(
-        names=problem.names, spec=tuple(problem.spec), theta=theta, std_error=se, covariance=cov, correlation=corr, estimates=estimates,
-        not_identifiable=not_id, loss=loss, residual_std_N=math.sqrt(s2), dof=dof,
-        iterations=nit, evaluations=be.evaluations, jacobians=be.jacobians, converged=bool(converged),
-        message=str(msg), seconds=0.0, backend=be.name, method=method,
-        condition_number=cond, eigenvalues=eig, weakest_direction=wk, residuals=r[:m], starts=starts,
-        trace=trace, start_spread=spread, interval_method={keys[j]: how[j] for j in kept},
-        prior={keys[j]: phys_prior[keys[j]] for j in range(n)}, held=held, hint=hint, covariance_data=cov_data)
-    if weighted:
-        r_raw = raw_res(theta)
+        names=problem.names, spec=tuple(problem.spec), theta=theta, std_error=se, covariance=st.cov,
+        correlation=st.corr, estimates=estimates, not_identifiable=st.not_id, loss=st.loss,
+        residual_std_N=math.sqrt(st.s2), dof=st.dof, iterations=st.nit, evaluations=st.be.evaluations,
+        jacobians=st.be.jacobians, converged=bool(st.converged), message=str(st.msg), seconds=0.0,
+        backend=st.be.name, method=st.method, condition_number=st.cond, eigenvalues=st.eig,
+        weakest_direction=st.wk, residuals=st.r[:m], starts=st.starts, trace=st.trace, start_spread=st.spread,
+        interval_method={keys[j]: how[j] for j in kept}, prior={keys[j]: phys_prior[keys[j]] for j in range(n)},
+        held=st.held, hint=hint, covariance_data=st.cov_data)
+    if st.weighted:
+        r_raw = st.raw_res(theta)
         res.residuals = r_raw[:m]
-        res.weights = sw ** 2
+        res.weights = st.sw ** 2
     from vascsim.calib.diagnostics import diagnose, robust_summary
 
     for j, p in enumerate(problem.spec):     # the fitted lag / window: the sensor's values now
         if p.sensor_key:
             setattr(problem.sensor, p.sensor_key, float(math.exp(theta[j])))
-    res.diagnostics = diagnose(problem, res, full_jac(theta))
+    res.diagnostics = diagnose(problem, res, st.full_jac(theta))
     res.diagnostics["radius_accuracy"] = getattr(problem, "radius_accuracy", RADIUS_REL_SE_MAX)
-    res.diagnostics["covariance"] = ({"method": "Newey-West (residuals correlated in time)", **cov_lap_hac}
-                                     if cov_lap_hac is not None else {"method": "sandwich (Huber)" if robust else
-                                                                      "Laplace s^2 (J^T J)^-1"})
-    if robust:
-        res.diagnostics["robust"] = robust_summary(problem, res.weights, huber_c, sig, irls_total[0])
-    elif local:
-        res.diagnostics["robust"] = robust_summary(problem, res.weights, math.inf, sig, 0)
+    res.diagnostics["covariance"] = ({"method": "Newey-West (residuals correlated in time)", **st.cov_lap_hac}
+                                     if st.cov_lap_hac is not None else {"method": "sandwich (Huber)" if st.robust
+                                                                         else "Laplace s^2 (J^T J)^-1"})
+    if st.robust:
+        res.diagnostics["robust"] = robust_summary(problem, res.weights, st.huber_c, st.sig, st.irls_total)
+    elif st.local:
+        res.diagnostics["robust"] = robust_summary(problem, res.weights, math.inf, st.sig, 0)
         res.diagnostics["robust"].update(method="local", threshold_sd=None, threshold_N=None,
                                          covariance="least squares on the samples kept",
-                                         left_out=int(np.count_nonzero(sw == 0)))
-    res.seconds = time.perf_counter() - t0
+                                         left_out=int(np.count_nonzero(st.sw == 0)))
+    res.seconds = time.perf_counter() - st.t0
     return res
 
 
