@@ -111,6 +111,8 @@ class FitResult:
 
     def by_param(self) -> list:
         """(Param, its entry of ``estimates``) for every fitted parameter, in theta's order."""
+        if [p.name for p in self.spec] != list(self.names):
+            raise ValueError("FitResult.spec does not describe its names (a FitResult built without its spec)")
         return [(p, self.estimates[p.key]) for p in self.spec]
 
 

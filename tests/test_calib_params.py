@@ -97,3 +97,17 @@ def test_problem_spec_orders_theta_and_maps_it_to_physical_values():
     pb.set_sensor(lag_s=0.01, fit=("lag_s",))
     assert pb.spec[-1] == P.sensor("lag_s") and pb.names[-1] == "log_sensor_lag_s"
     assert pb.physical(pb.theta0())["sensor_lag_s"] == pytest.approx(0.01)
+
+
+def test_fit_result_pairs_each_param_with_its_estimate_and_refuses_a_missing_spec():
+    from vascsim.calib.fit import FitResult
+
+    spec = (P.scalar("viscosity"), P.radius(2))
+    est = {"viscosity_Pa_s": {"estimate": 3.5e-3}, "radius_m[2]": {"estimate": 2e-3}}
+    kw = dict(theta=np.zeros(2), std_error=np.zeros(2), covariance=np.eye(2), correlation=np.eye(2), estimates=est,
+              not_identifiable={}, loss=0.0, residual_std_N=1.0, dof=1, iterations=1, evaluations=1, jacobians=1,
+              converged=True, message="", seconds=0.0, backend="torch", method="lm", condition_number=1.0)
+    res = FitResult(names=[p.name for p in spec], spec=spec, **kw)
+    assert [(p.segment, st["estimate"]) for p, st in res.by_param()] == [(None, 3.5e-3), (2, 2e-3)]
+    with pytest.raises(ValueError, match="spec does not describe its names"):
+        FitResult(names=[p.name for p in spec], **kw).by_param()
