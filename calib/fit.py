@@ -3,6 +3,13 @@ Jacobian (or Adam), then honest uncertainty: Laplace (Gauss-Newton) intervals ch
 along each parameter's profile path, parameters the data cannot constrain held at their prior with the
 reason, and misfit diagnostics (calib/diagnostics.py).
 
+One fit (``_calibrate``) is a sequence of steps over one explicit ``FitState``: ``_fit_begin`` (backend,
+prior, weights), ``_fit_start`` (starting point, noise level), ``_fit_screen`` (holds before any step),
+``_fit_global`` (multi-start, polish; ``_fit_reweight``: IRLS), ``_fit_identify`` (holds and refits),
+``_fit_uncertainty`` (covariance, intervals), ``_fit_result`` (FitResult, diagnostics). ``calibrate`` runs it,
+then the sensor checks and the local refit around it. Parameters are typed (calib/params.py:
+``Problem.spec``); their names are only the strings written out.
+
 Every failure inside a fit raises ``FitError`` (the CLI prints one line and exits 3); bad starting
 parameters raise ``InputError`` (exit 2).
 """
