@@ -38,7 +38,8 @@ UNIT_SCALE = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}   # --units choices, metres per 
 MIN_LUMEN_RADIUS_M, MAX_LUMEN_RADIUS_M = 0.5e-3, 30e-3   # human vessels (radius of the openings)
 # openings and holes (docs/geometry.md, "Openings and holes")
 RIM_PLANARITY = 0.2       # an opening's rim: RMS distance from its best-fit plane / its radius, at most
-LUMEN_FIT = (0.7, 1.4)    # an opening's rim: the lumen just inside it (equal-area radius) / the rim radius
+LUMEN_FIT = (0.7, 1.4)    # an opening's rim: the lumen just inside it (equal-area radius) / the rim's equal-area radius
+RIM_ROUNDNESS = 1.6       # an opening's rim: perimeter radius / equal-area radius (in its plane), at most
 HOLE_FIT_RESIDUAL = 0.1   # the quadric fitted around a hole: median distance of the wall from it / rim radius, at most
 BLIND_REACH = 2.0         # a closed side end: farther than this x the lumen radius from the paths found so far
 WIDENING_FACTOR = 1.6    # a segment is flagged where the wall lies farther than this x its equal-area radius
@@ -205,20 +206,28 @@ def _fill_small_holes(loaded: LoadedMesh) -> None:
 
 def _rim(mesh, vids: np.ndarray, e: np.ndarray, slicer: Slicer) -> dict:
     """A boundary loop's centre, radius (perimeter / 2 pi), planarity (RMS distance from its best-fit plane /
-    radius) and lumen fit (equal-area radius of the section half a radius inside it, parallel to the rim,
-    over the rim radius; NaN where that section is no closed loop: a hole in the side of a tube)."""
+    radius), equal-area radius (the loop projected on that plane), roundness (radius / equal-area radius: 1 for
+    a circle) and lumen fit (equal-area radius of the section half an equal-area radius inside it, parallel to
+    the rim, over the rim's equal-area radius; NaN where that section is no closed loop: a hole in the side of
+    a tube). Vertex noise lengthens a rim's perimeter (0.3 mm: by up to 36% on the carotid's ends), not its
+    area, so the fit is judged on the area."""
     v = mesh.vertices
     p = v[vids]
     c = p.mean(axis=0)
     r = float(np.linalg.norm(v[e[:, 1]] - v[e[:, 0]], axis=1).sum()) / (2 * math.pi)
-    n = np.linalg.svd(p - c, full_matrices=False)[2][-1]
+    basis = np.linalg.svd(p - c, full_matrices=False)[2]
+    n = basis[-1]
     planarity = float(np.sqrt(np.mean(((p - c) @ n) ** 2))) / max(r, 1e-300)
+    a, b = v[e[:, 0]] - c, v[e[:, 1]] - c
+    xa, ya, xb, yb = a @ basis[0], a @ basis[1], b @ basis[0], b @ basis[1]
+    r_area = math.sqrt(abs(0.5 * float(np.sum(xa * yb - ya * xb))) / math.pi)
     near = v[np.linalg.norm(v - c, axis=1) < 3 * r]
     if (near - c).mean(axis=0) @ n < 0:
         n = -n
-    sec = slicer.section(c + 0.5 * r * n, n, 3.0 * r)
-    fit = math.sqrt(sec.area_m2 / math.pi) / r if sec.valid else float("nan")
-    return {"centre": c, "radius": r, "normal_in": n, "planarity": planarity, "lumen_fit": fit}
+    sec = slicer.section(c + 0.5 * r_area * n, n, 3.0 * r)
+    fit = math.sqrt(sec.area_m2 / math.pi) / r_area if sec.valid and r_area > 0 else float("nan")
+    return {"centre": c, "radius": r, "normal_in": n, "planarity": planarity, "area_radius": r_area,
+            "roundness": r / max(r_area, 1e-300), "lumen_fit": fit}
 
 
 def _tell_holes_from_openings(loaded: LoadedMesh) -> None:
@@ -234,13 +243,16 @@ def _tell_holes_from_openings(loaded: LoadedMesh) -> None:
         return
     slicer = Slicer(mesh.vertices, mesh.faces, mesh.face_normals, mesh.face_adjacency)
     rims = [_rim(mesh, vids, e, slicer) for e, vids in loops]
-    ok = [x["planarity"] <= RIM_PLANARITY and LUMEN_FIT[0] <= x["lumen_fit"] <= LUMEN_FIT[1] for x in rims]
+    ok = [x["planarity"] <= RIM_PLANARITY and x["roundness"] <= RIM_ROUNDNESS
+          and LUMEN_FIT[0] <= x["lumen_fit"] <= LUMEN_FIT[1] for x in rims]
     if not any(ok):
         return      # nothing looks like a vessel end: leave the loops to the route's own checks and messages
     why = {}
     for i, x in enumerate(rims):
         if not ok[i]:
             why[i] = (f"not planar: {x['planarity']:.2f} radii off its plane" if x["planarity"] > RIM_PLANARITY
+                      else f"not round: its perimeter is {x['roundness']:.2f} x a circle's of its area"
+                      if x["roundness"] > RIM_ROUNDNESS
                       else "no lumen behind it" if not np.isfinite(x["lumen_fit"])
                       else f"the lumen behind it is {x['lumen_fit']:.2f} x its size")
     # two rims facing each other across a short gap: the vessel is cut through (a missing stretch of wall)
