@@ -785,17 +785,29 @@ class _BranchSlicer:
 
     def bridge(self, zones, s_route) -> bool:
         """Raise the route's radius inside each zone [start, end] (depths, m) to at least the straight line between
-        the radii one lumen radius before and after it. False if nothing changed."""
+        the radii one lumen radius before and after it and, past each junction on the route inside the zone, to
+        at least the smooth step (cubic, level at both ends) from the route's radius at the junction down to the
+        radius after the zone: there the route leaves the junction near the carina, where D falls steeply and
+        both mesh noise and the medial path's wander take it down (docs/geometry.md, "Noise"). False if nothing
+        changed."""
         if not self.active:
             return False
         sd = arc_length(self.dense)
         r = self.route_r.copy()
+        js = [float(sd[int(np.argmin(np.linalg.norm(self.dense - pj, axis=1)))])
+              for pj, _ in _route_junctions(self.dense, self.tree)]
         for z0, z1 in zones:
             r0 = float(np.interp(z0, sd, self.route_r))
             a, b = z0 - r0, z1 + float(np.interp(z1, sd, self.route_r))
             ra, rb = float(np.interp(a, sd, self.route_r)), float(np.interp(b, sd, self.route_r))
             inside = (sd > a) & (sd < b)
             r[inside] = np.maximum(r[inside], ra + (rb - ra) * (sd[inside] - a) / max(b - a, 1e-12))
+            for sj in js:
+                if a < sj < b:
+                    rj = float(np.interp(sj, sd, self.route_r))
+                    past = (sd > sj) & (sd < b)
+                    u = (sd[past] - sj) / (b - sj)
+                    r[past] = np.maximum(r[past], rj + (rb - rj) * (3 * u ** 2 - 2 * u ** 3))
         changed = not np.array_equal(r, self.route_r)
         self.route_r = r
         return changed
