@@ -251,10 +251,10 @@ def _tell_holes_from_openings(loaded: LoadedMesh) -> None:
     for i, x in enumerate(rims):
         if not ok[i]:
             why[i] = (f"not planar: {x['planarity']:.2f} radii off its plane" if x["planarity"] > RIM_PLANARITY
-                      else f"not round: its perimeter is {x['roundness']:.2f} x a circle's of its area"
-                      if x["roundness"] > RIM_ROUNDNESS
                       else "no lumen behind it" if not np.isfinite(x["lumen_fit"])
-                      else f"the lumen behind it is {x['lumen_fit']:.2f} x its size")
+                      else f"the lumen behind it is {x['lumen_fit']:.2f} x its size"
+                      if not LUMEN_FIT[0] <= x["lumen_fit"] <= LUMEN_FIT[1]
+                      else f"not round: its perimeter is {x['roundness']:.2f} x a circle's of its area")
     # two rims facing each other across a short gap: the vessel is cut through (a missing stretch of wall)
     for i in range(len(rims)):
         for j in range(i + 1, len(rims)):

@@ -201,16 +201,32 @@ def test_vertex_noise_keeps_the_route_and_the_tube_radii(carotid, tmp_path):
     np.testing.assert_allclose(m.segment_radius_m[~z], base.segment_radius_m[~z], rtol=0.06)
 
 
-@pytest.mark.parametrize("seed", [100, 102, 103])
+@pytest.mark.parametrize("seed", [100, 102, 104])
 def test_vertex_noise_barely_moves_the_branch_zone(carotid, tmp_path, seed):
     # issue 22 item 6: under 0.3 mm vertex noise the carotid's branch-zone segments (12-15) moved 18.3%, 10.1% and
-    # 12.0% on these seeds (the owner rule followed the medial paths, which wander by up to 1 mm in the wide
-    # junction); with the Hermite-bridged route and the siblings starting outside 1.3 x the route's lumen: 6.1%,
-    # 4.4%, 4.7% (bench/geometry_defects.py: at most 6.4% over 6 seeds, 4.8% over 6 more; outside the zone 4.9%).
-    # 8% fails the old owner rule on every one of these seeds
+    # 8.5% on these seeds (the owner rule followed the medial paths, which wander by up to 1 mm in the wide
+    # junction); with the Hermite-bridged route and the siblings starting outside 1.3 x the route's lumen 6.1%,
+    # 4.4%, 6.4%; with the route's radius past the junction at least the smooth step down to the daughter's
+    # 4.0%, 4.0%, 4.3% (bench/geometry_defects.py: at most 5.4% over 13 seeds). 5% fails the step-less rule on
+    # seeds 100 and 104 (segment 14)
     v0, f0, base = carotid
     v, f = vertex_noise(v0, f0, 0.3e-3, seed=seed)
     m = build_vessel(_save(tmp_path, "noisy.stl", v * 1e3, f), units="mm")
     z = _branch_zone(base)
     assert list(np.flatnonzero(z)) == [12, 13, 14, 15]
-    np.testing.assert_allclose(m.segment_radius_m[z], base.segment_radius_m[z], rtol=0.08)
+    np.testing.assert_allclose(m.segment_radius_m[z], base.segment_radius_m[z], rtol=0.05)
+
+
+def test_vertex_noise_does_not_turn_an_opening_into_a_hole(carotid, tmp_path):
+    # seed 106: the noise lengthens the internal carotid's rim (perimeter radius 4.40 mm, equal-area radius
+    # 3.37 mm), so against its perimeter the lumen behind it was 0.70 x its size, the opening test's limit, and
+    # the mesh was refused as a hole that cannot be filled. Judged on the rim's area: 0.91
+    v0, f0, base = carotid
+    v, f = vertex_noise(v0, f0, 0.3e-3, seed=106)
+    p = _save(tmp_path, "noisy106.stl", v * 1e3, f)
+    loaded = load_mesh(p, units="mm")
+    assert len(loaded.openings) == 3 and loaded.holes == []
+    m = build_vessel(p, units="mm", loaded=loaded)
+    assert (m.route["from_opening"], m.route["to_opening"], m.route["inlet_opening"]) == (0, 2, 0)
+    z = _branch_zone(base)
+    np.testing.assert_allclose(m.segment_radius_m[z], base.segment_radius_m[z], rtol=0.06)   # 5.4%
