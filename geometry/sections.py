@@ -16,7 +16,6 @@ class Section:
     max_radius_m: float = float("nan")
     clipped: int = 0          # how many other branches' lumens were cut off this section
     max_wall_distance_m: float = float("nan")   # farthest wall point of the loop from the origin, in its plane
-    loop_xy_m: np.ndarray | None = None   # (k, 2, 2): the loop's pieces (start, end) in the plane, about the origin
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -177,8 +176,7 @@ class Slicer:
         cy = np.sum((y1[:, 1] + y2[:, 1]) * crs) / (6.0 * a)
         centroid = o + cx * u + cy * w
         rmax = float(np.sqrt(((y1 - [cx, cy]) ** 2).sum(1)).max())
-        return Section(True, float(abs(a)), centroid, rmax, clipped, float(np.sqrt((y1 ** 2).sum(1)).max()),
-                       np.stack([y1, y2], 1))
+        return Section(True, float(abs(a)), centroid, rmax, clipped, float(np.sqrt((y1 ** 2).sum(1)).max()))
 
 
 def _close_loop(y1: np.ndarray, y2: np.ndarray):
