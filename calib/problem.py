@@ -224,17 +224,29 @@ class Problem:
             return self._filter_rows(full, self.sample_dt)[m]
         raise ValueError(f"sensor_filter: {f.shape[0]} rows is neither the sample count nor B*T")
 
-    def _filter_rows(self, F: np.ndarray, dts: np.ndarray, adjoint: bool = False, lags=None, wins=None) -> np.ndarray:
+    def _filter_rows(self, F: np.ndarray, dts: np.ndarray, adjoint: bool = False, lags=None, wins=None,
+                     every: int = 1) -> np.ndarray:
         """Filter (R, T) or (R, T, k) along T, row r at sample interval dts[r] (and lag / window lags[r] /
-        wins[r]; default the sensor's)."""
+        wins[r]; default the sensor's); ``every`` > 1: only every ``every``-th output, from every - 1 (not with
+        ``adjoint``). Rows with the same interval, lag and window are filtered together, in one call along the
+        time axis of all of them (the same per-row arithmetic)."""
         if lags is None and wins is None and not self.sensor.filters:
-            return F
-        out = np.empty_like(F, dtype=np.float64)
-        fn = _sensor.filter_adjoint if adjoint else _sensor.apply_filter
-        for r in range(F.shape[0]):
-            lag = self.sensor.lag_s if lags is None else lags[r]
-            win = self.sensor.window_s if wins is None else wins[r]
-            out[r] = fn(F[r], dts[r], lag, win) if dts[r] > 0 else F[r]
+            return F if every == 1 else F[:, every - 1::every]
+        R = F.shape[0]
+        lag_r = np.full(R, self.sensor.lag_s) if lags is None else np.asarray(lags, dtype=np.float64)
+        win_r = np.full(R, self.sensor.window_s) if wins is None else np.asarray(wins, dtype=np.float64)
+        if adjoint:
+            out = np.empty_like(F, dtype=np.float64)
+            for r in range(R):
+                out[r] = _sensor.filter_adjoint(F[r], dts[r], lag_r[r], win_r[r]) if dts[r] > 0 else F[r]
+            return out
+        out = np.empty((R, len(range(every - 1, F.shape[1], every))) + F.shape[2:])
+        groups: dict = {}
+        for r in range(R):
+            groups.setdefault((float(dts[r]), float(lag_r[r]), float(win_r[r])), []).append(r)
+        for (dt, lag, win), idx in groups.items():
+            sel = slice(idx[0], idx[-1] + 1) if idx[-1] - idx[0] == len(idx) - 1 else np.asarray(idx)
+            out[sel] = _sensor.apply_filter(F[sel], dt, lag, win, axis=1, every=every)
         return out
 
     def _sensor_values(self, sens) -> tuple[float, float]:
@@ -397,21 +409,14 @@ class Problem:
             else:   # P sets over the one copy of the data: one walking launch
                 f = self.sim.force_of(self.sim.records(rows, corrs), self.fit_steps(P)).numpy().T.reshape(P, self.B, self.T)
         else:   # the sensor's lag, averaging and drift act on the force at sub-sample resolution
-            fd, fv, fa = self._inputs()
-            f = self.sim.rollout(np.repeat(fd, P, 0), np.repeat(fv, P, 0), np.repeat(fa, P, 0), params=rows,
-                                 radius_correction=corrs).force_N
+            f = self.fine_forces(rows, corrs).reshape(P * self.B, -1)     # row k B + j: set k, insertion j
             if self.sensor.filters:
                 lw = [self._sensor_values(sens[k] if sens.shape[1] else None) for k in range(P)]
-                dt0 = self.sample_dt
-                self.sample_dt = np.repeat(dt0, P)      # batch index j P + k: insertion j, parameter set k
-                try:
-                    f = self._record(f, lags=np.tile([x[0] for x in lw], self.B), wins=np.tile([x[1] for x in lw], self.B))
-                finally:
-                    self.sample_dt = dt0
+                f = self._record(f, lags=np.repeat([x[0] for x in lw], self.B),
+                                 wins=np.repeat([x[1] for x in lw], self.B))
+            f = f.reshape(P, self.B, self.T)
             if drifts.shape[1]:
-                # batch index j P + k: insertion j, parameter set k
-                f = f + np.einsum("jtd,kd->jkt", self._drift_basis, drifts).reshape(self.B * P, self.T)
-            f = f.reshape(self.B, P, self.T).transpose(1, 0, 2)    # (P, B, T), as the fused path's
+                f = f + np.einsum("jtd,kd->kjt", self._drift_basis, drifts)
         w = self.weight if getattr(self, "weight", None) is not None else d.mask
         with np.errstate(over="ignore", invalid="ignore"):
             err = np.where(d.mask[None], (f - np.where(d.mask, d.force_N, 0.0)[None]) ** 2 * w[None], 0.0)
@@ -575,12 +580,36 @@ class Problem:
             G = np.zeros((R, self.T * U) + F.shape[2:])
             G[:, U - 1::U] = F
             return self._filter_rows(G, dts, adjoint=True, lags=lags, wins=wins)
-        return self._filter_rows(F, dts, lags=lags, wins=wins)[:, U - 1::U]
+        return self._filter_rows(F, dts, lags=lags, wins=wins, every=U)
+
+    def _fine_steps(self, copies: int = 1, U=None):
+        """kernels.types.Steps over the inputs at U points per sample interval (``_inputs``; uploaded once per
+        U), ``copies`` parameter sets reading the one copy (Steps.block)."""
+        U = self.substeps if U is None else U
+        cache = getattr(self, "_fine_device", None)
+        if cache is None or cache[0] is not self.data:
+            self._fine_device = cache = (self.data, {})
+        if U not in cache[1]:
+            cache[1][U] = tuple(self.sim.time_major(x) for x in self._inputs(U))
+        dw, vw, aw = cache[1][U]
+        return self.sim.steps(dw, vw, aw, per_set=self.B, block=np.zeros(copies) if copies > 1 else None)
+
+    def fine_forces(self, rows: np.ndarray, corr: np.ndarray, U=None) -> np.ndarray:
+        """The model force before the sensor (P, B, T U) of P parameter sets (rows (P, K), corrections (P or 1,
+        N)) at U points per sample interval: ONE force-only walking launch, the sets sharing one copy of the
+        inputs (the values of ``Simulator.rollout(...).force_N``)."""
+        rows = np.atleast_2d(np.asarray(rows, dtype=np.float64))
+        corr = np.atleast_2d(np.asarray(corr, dtype=np.float64))
+        P = max(rows.shape[0], corr.shape[0])
+        rows = np.broadcast_to(rows, (P, rows.shape[1])) if rows.shape[0] == 1 else rows
+        corr = self.sim.correction(corr, P)
+        st = self._fine_steps(P, U)
+        f = self.sim.force_of(self.sim.records(rows, corr), st).numpy()      # [T U, P B]
+        return np.ascontiguousarray(f.T.reshape(P, self.B, -1), dtype=np.float64)
 
     def raw_force(self, row, corr, U=None) -> np.ndarray:
         """The model force before the sensor (B, T U) at one parameter row."""
-        d, v, a = self._inputs(U)
-        return self.sim.rollout(d, v, a, params=np.atleast_2d(row), radius_correction=np.atleast_2d(corr)).force_N
+        return self.fine_forces(row, corr, U)[0]
 
     def forces_np(self, rows: np.ndarray, corr: np.ndarray) -> np.ndarray:
         """Model forces (B, T) as the sensor records them, for P parameter rows (insertion b uses row b % P):
@@ -592,11 +621,15 @@ class Problem:
                 return self.sim.force_of(self.sim.records(rows, corr), self.fit_steps(1)).numpy().T.copy()
             d = self.data
             return self.sim.rollout(d.depth_m, d.velocity_m_s, d.angle_rad, params=rows, radius_correction=corr).force_N
-        d, v, a = self._inputs()
         corr, drift, sens = self._split_drift(np.asarray(corr))
         lag, win = self._sensor_values(None if sens is None else sens[0])
         lags, wins = np.full(self.B, lag), np.full(self.B, win)
-        f = self._record(self.sim.rollout(d, v, a, params=rows, radius_correction=corr).force_N, lags, wins)
+        if np.atleast_2d(rows).shape[0] == 1 and np.atleast_2d(corr).shape[0] == 1:
+            F = self.raw_force(rows, corr)
+        else:    # insertion b with row b % P
+            d, v, a = self._inputs()
+            F = self.sim.rollout(d, v, a, params=rows, radius_correction=corr).force_N
+        f = self._record(F, lags, wins)
         return self._add_drift(f, None if drift is None else drift[0])
 
 
@@ -657,16 +690,16 @@ class Problem:
         reverse passes (Simulator.step_jacobian) chained with the closed-form d rows / d theta, then through the
         sensor (its lag and averaging act on each column like on the force), plus the drift and sensor columns."""
         row, corr = self.rows_np(theta)
-        d, v, a = self._inputs()
         U = self.substeps
-        jp, jc = self._kernel_jacobian(d, v, a, row, corr)
         M = self.rows_jacobian(theta)
-        KN = jp.shape[1] + jc.shape[1]
+        KN = len(PARAM_COLUMNS) + self.vessel.segment_count
         D = len(self.drift_names)
         _, _, _, sens = self._rows4(theta)
         lag, win = self._sensor_values(sens if sens.size else None)
         lags, wins = np.full(self.B, lag), np.full(self.B, win)
-        J = (np.concatenate([jp, jc], axis=1) @ M[:KN]).reshape(self.B, self.T * U, -1)
+        # the steps' local gradients chained per segment straight to theta (D_i M, not per step), on the inputs
+        # already on the device
+        J = self.sim.jacobian_of(np.atleast_2d(row), np.atleast_2d(corr), self._fine_steps(1), chain=M[:KN])
         J = self._record(J, lags, wins).reshape(self.B * self.T, -1)
         if D:
             J = J + self._drift_basis.reshape(self.B * self.T, -1) @ M[KN:KN + D]

@@ -74,23 +74,30 @@ def window_taps(dt: float, window: float) -> np.ndarray:
     return h / h.sum()
 
 
-def apply_filter(x: np.ndarray, dt: float, lag_s: float = 0.0, window_s: float = 0.0) -> np.ndarray:
-    """The sensor's lag and averaging applied along axis 0 of x (T,) or (T, k); causal, settled at x[0]."""
-    y = np.asarray(x, dtype=np.float64)
+def apply_filter(x: np.ndarray, dt: float, lag_s: float = 0.0, window_s: float = 0.0, axis: int = 0,
+                 every: int = 1) -> np.ndarray:
+    """The sensor's lag and averaging applied along ``axis`` (default 0) of x; causal, settled at the first
+    value. ``every`` > 1: only the outputs at indices every - 1, 2 every - 1, ... (the samples of a signal given
+    at ``every`` points per sample interval; dt is then the fine interval)."""
+    y = np.moveaxis(np.asarray(x, dtype=np.float64), axis, 0)
     if y.shape[0] == 0 or not dt > 0:
-        return y.copy()
+        return np.moveaxis(y[every - 1::every].copy(), 0, axis)
     if lag_s > 0:
         b0, b1, a = lag_coefficients(dt, lag_s)
         b, aa = np.array([b0, b1]), np.array([1.0, -a])
         zi = lfilter_zi(b, aa)
         zi = zi.reshape((1,) + (1,) * (y.ndim - 1)) * y[:1]
         y, _ = lfilter(b, aa, y, axis=0, zi=zi)
-    if window_s > 0:
+    if window_s > 0:     # the FIR at the outputs asked for only; before the first value, the first value
         h = window_taps(dt, window_s)
-        K = h.size - 1
-        pad = np.concatenate([np.repeat(y[:1], K, axis=0), y], axis=0)
-        y = lfilter(h, [1.0], pad, axis=0)[K:]
-    return y
+        idx = np.arange(every - 1, y.shape[0], every)
+        acc = h[0] * y[idx]
+        for k in range(1, h.size):
+            acc += h[k] * y[np.maximum(idx - k, 0)]
+        y = acc
+    elif every > 1:
+        y = y[every - 1::every]
+    return np.moveaxis(y, 0, axis)
 
 
 def filter_adjoint(g: np.ndarray, dt: float, lag_s: float = 0.0, window_s: float = 0.0) -> np.ndarray:

@@ -122,9 +122,15 @@ def per_sample(D: np.ndarray, g: np.ndarray, seg: np.ndarray, sets: np.ndarray) 
     """Per-sample Jacobian (S, M) from local gradients g (S, LOCAL), segments seg (S,) (-1: outside, a zero
     row) and parameter sets (S,)."""
     J = np.zeros((g.shape[0], D.shape[-1]))
-    for p in np.unique(sets):
-        for i in np.unique(seg[(sets == p) & (seg >= 0)]):
-            s = (sets == p) & (seg == i)
+    rows = np.flatnonzero(seg >= 0)
+    key = np.asarray(sets)[rows] * D.shape[1] + seg[rows]
+    order = np.argsort(key, kind="stable")       # the samples of each (set, segment) together
+    rows, key = rows[order], key[order]
+    cut = np.concatenate([[0], np.flatnonzero(np.diff(key)) + 1, [key.size]])
+    for a, b in zip(cut[:-1], cut[1:]):
+        if b > a:
+            p, i = divmod(int(key[a]), D.shape[1])
+            s = rows[a:b]
             J[s] = g[s] @ D[p, i]
     return J
 
