@@ -416,11 +416,11 @@ class Problem:
                                  wins=np.repeat([x[1] for x in lw], self.B))
             f = f.reshape(P, self.B, self.T)
             if drifts.shape[1]:
-                f = f + np.einsum("jtd,kd->kjt", self._drift_basis, drifts)
+                f = f + (drifts @ self._drift_basis.reshape(self.B * self.T, -1).T).reshape(P, self.B, self.T)
         w = self.weight if getattr(self, "weight", None) is not None else d.mask
         with np.errstate(over="ignore", invalid="ignore"):
-            err = np.where(d.mask[None], (f - np.where(d.mask, d.force_N, 0.0)[None]) ** 2 * w[None], 0.0)
-            loss = err.reshape(P, -1).sum(axis=1)
+            e = f[:, d.mask] - self.measured[None, :]       # the samples only
+            loss = (e * e) @ np.asarray(w, dtype=np.float64)[d.mask]
         sm = np.array([float(np.sum(self.smooth_rows(t) ** 2)) for t in th])
         return np.where(np.isfinite(loss) & ~bad, loss + sm, np.inf)
 
@@ -723,6 +723,53 @@ class Problem:
         x = self.rows(np.asarray(theta, dtype=np.float64))
         K = len(PARAM_COLUMNS)
         return self.forces_np(x[None, :K], x[None, K:])[self.data.mask]
+
+    def drift_normal(self, theta, weight) -> tuple[float, np.ndarray, np.ndarray]:
+        """(sum w r^2, J^T W J (n, n), J^T W r (n,)) of the recorded force's data rows with an offset drift and
+        no lag or averaging (``sensor.filters`` False), from ONE fused walking pass: the drift is linear in its
+        coefficients, J = [J_model, C] with C the drift basis, so the kernel fits the model force to the
+        recording minus the drift (J_model^T W J_model, J_model^T W r per segment) and sums w C g per segment
+        (J_model^T W C); C^T W C and C^T W r are closed-form. ``weight`` (samples,) in the mask's order."""
+        from vascsim.kernels import jacobian as JC
+        from vascsim.kernels import walk as W
+        from vascsim.kernels.types import LOCAL
+
+        th = np.asarray(theta, dtype=np.float64)
+        w = np.asarray(weight, dtype=np.float64)
+        row, corr, drift, _ = self._rows4(th)
+        K, N, Dn = len(PARAM_COLUMNS), self.vessel.segment_count, len(self.drift_names)
+        KN, m = K + N, self.data.mask
+        M = self.rows_jacobian(th)
+        Mk, Md = M[:KN], M[KN:KN + Dn]
+        C = self._drift_basis                                     # (B, T, Dn), 0 off the mask
+        self.fit_steps(1)                                         # the inputs on the device
+        dw, vw, aw, _, _ = self._geometry[2]["device"]
+        p = self.sensor.drift_order
+        sess = np.searchsorted(self.sessions, self.session_of)   # column block of each insertion
+        X = np.stack([C[b, :, sess[b] * p:(sess[b] + 1) * p] for b in range(self.B)], axis=1)   # (T, B, p)
+        fm = np.where(m, self.data.force_N - C @ drift, 0.0)      # the recording minus the drift
+        sim = self.sim
+        st = sim.steps(dw, vw, aw, sim.time_major(fm), sim.array(self.weight_tb(w)), per_set=self.B)
+        rec = sim.records(row[None, :], corr[None, :])
+        groups = W.default_groups(st.per_set, sim.device)
+        jtj, jtr, _, jtx = W.launch_walk_gauss_newton(sim.model, rec.params, rec.segments, st, sim.threads(st),
+                                                         groups, sim.types,
+                                                         extra=sim.array(np.ascontiguousarray(X.transpose(2, 0, 1))))
+        A = jtj.numpy().astype(np.float64).reshape(1, groups, N, LOCAL, LOCAL).sum(axis=1)
+        h = jtr.numpy().astype(np.float64).reshape(1, groups, N, LOCAL).sum(axis=1)
+        D = JC.local_jacobian(sim, row[None, :], corr[None, :])
+        A_kn, h_kn = (x[0] for x in JC.chain_normal(D, A, h))
+        xg = np.einsum("ilk,biql->bqk", D[0], jtx.numpy().astype(np.float64))     # (B, p, K + N)
+        X_kn = np.zeros((KN, Dn))
+        for b in range(self.B):
+            X_kn[:, sess[b] * p:(sess[b] + 1) * p] += xg[b].T
+        Cm = C[m]
+        r = self.recorded(th) - self.measured
+        wr = w * r
+        cross = Mk.T @ X_kn @ Md
+        JtJ = Mk.T @ A_kn @ Mk + cross + cross.T + Md.T @ (Cm.T @ (Cm * w[:, None])) @ Md
+        Jtr = Mk.T @ h_kn + Md.T @ (Cm.T @ wr)
+        return float(w @ (r * r)), JtJ, Jtr
 
     def recorded_jacobian(self, theta) -> np.ndarray:
         """d recorded / d theta (samples, n) in the mask's order (drift and fitted sensor columns included)."""

@@ -149,17 +149,21 @@ def walk_fit_kernel(
     ps_in: wp.array(dtype=Any),
     rec_in: wp.array2d(dtype=Any),
     steps: Any,
+    extra_in: wp.array3d(dtype=Any),
     # Data out:
     jtj_out: wp.array2d(dtype=Any),
     jtr_out: wp.array2d(dtype=Any),
     loss_out: wp.array2d(dtype=Any),
     grad_out: wp.array2d(dtype=Any),
     segment_out: wp.array2d(dtype=wp.int32),
+    jtx_out: wp.array3d(dtype=Any),
 ):
     """The fit's pieces of chunk c of insertion b, r = F - F_measured (0 without a measured force), g the step's
     local gradient: jtr_out[row, i] += sum w r g and, if jtj_out has rows, jtj_out[row, i] += sum w g g^T over
     its steps in segment i; loss_out[c, b] = sum w r^2; if grad_out has rows, grad_out[t, b] = g and
-    segment_out[t, b] = i (-1 outside the route, where F = 0 and g = 0)."""
+    segment_out[t, b] = i (-1 outside the route, where F = 0 and g = 0); for each of the Q per-step columns
+    extra_in [Q, T, B] (columns of the residual's Jacobian outside the model force, e.g. a sensor's offset
+    drift), jtx_out[b, i, q] += sum w x_q g over the steps in segment i (their products with the model's)."""
     c, b = wp.tid()
     p = b // steps.per_set
     row = p * groups + (b % steps.per_set) % groups
@@ -211,6 +215,10 @@ def walk_fit_kernel(
             if per_step:
                 grad_out[t, b] = g
                 segment_out[t, b] = seg
+            for q in range(extra_in.shape[0]):
+                xq = extra_in[q, t, col]
+                if xq != zero:
+                    wp.atomic_add(jtx_out, b, seg, q, (wt * xq) * g)
     if seg >= 0:
         wp.atomic_add(jtr_out, row, seg, h)
         if normal:
@@ -218,35 +226,42 @@ def walk_fit_kernel(
     loss_out[c, b] = loss
 
 
-def _fit_launch(m, ps, rec, steps, threads, groups, types, normal, per_step):
+def _fit_launch(m, ps, rec, steps, threads, groups, types, normal, per_step, extra=None):
     P, n = rec.shape
     dev = ps.device
     T, B = steps.depth_m.shape[0], threads[1]
+    if extra is None:
+        extra = nothing((0, T, steps.depth_m.shape[1]), types.scalar, dev)
+    Q = extra.shape[0]
+    jtx = (wp.zeros((B, n, Q), dtype=types.local_vec, device=dev) if Q
+           else nothing((0, n, 0), types.local_vec, dev))
     jtj = (wp.zeros((P * groups, n), dtype=types.local_mat, device=dev) if normal
            else nothing((0, n), types.local_mat, dev))
     jtr = wp.zeros((P * groups, n), dtype=types.local_vec, device=dev)
     loss = wp.empty(threads, dtype=types.scalar, device=dev)
     g = wp.zeros((T, B), dtype=types.local_vec, device=dev) if per_step else nothing((0, B), types.local_vec, dev)
     seg = wp.empty((T, B), dtype=wp.int32, device=dev) if per_step else nothing((0, B), wp.int32, dev)
-    launch(walk_fit_kernel, dim=threads, inputs=[m, groups, ps, rec, steps], outputs=[jtj, jtr, loss, g, seg],
-              device=dev)
-    return jtj, jtr, loss, g, seg
+    launch(walk_fit_kernel, dim=threads, inputs=[m, groups, ps, rec, steps, extra],
+           outputs=[jtj, jtr, loss, g, seg, jtx], device=dev)
+    return jtj, jtr, loss, g, seg, jtx
 
 
-def launch_walk_gauss_newton(m, ps, rec, steps, threads, groups, types):
-    """(J^T W J sums (P * groups, N) local matrices, J^T W r sums (P * groups, N) local vectors, loss (chunks, B))."""
-    return _fit_launch(m, ps, rec, steps, threads, groups, types, True, False)[:3]
+def launch_walk_gauss_newton(m, ps, rec, steps, threads, groups, types, extra=None):
+    """(J^T W J sums (P * groups, N) local matrices, J^T W r sums (P * groups, N) local vectors, loss (chunks, B));
+    with ``extra`` [Q, T, B] per-step columns also their sums (threads, N, Q) local vectors (walk_fit_kernel)."""
+    out = _fit_launch(m, ps, rec, steps, threads, groups, types, True, False, extra)
+    return out[:3] if extra is None else (*out[:3], out[5])
 
 
 def launch_walk_loss_grad(m, ps, rec, steps, threads, groups, types):
     """(loss gradient sums 2 sum w r g (P * groups, N) local vectors, loss (chunks, B))."""
-    _, jtr, loss, _, _ = _fit_launch(m, ps, rec, steps, threads, groups, types, False, False)
+    _, jtr, loss, _, _, _ = _fit_launch(m, ps, rec, steps, threads, groups, types, False, False)
     return jtr, loss
 
 
 def launch_walk_local_grad(m, ps, rec, steps, threads, types):
     """(local gradients [T, B] (zero outside the route), segments [T, B])."""
-    return _fit_launch(m, ps, rec, steps, threads, 1, types, False, True)[3:]
+    return _fit_launch(m, ps, rec, steps, threads, 1, types, False, True)[3:5]
 
 
 def default_groups(per_set: int, device) -> int:
