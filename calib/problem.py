@@ -409,12 +409,12 @@ class Problem:
             else:   # P sets over the one copy of the data: one walking launch
                 f = self.sim.force_of(self.sim.records(rows, corrs), self.fit_steps(P)).numpy().T.reshape(P, self.B, self.T)
         else:   # the sensor's lag, averaging and drift act on the force at sub-sample resolution
-            f = self.fine_forces(rows, corrs).reshape(P * self.B, -1)     # row k B + j: set k, insertion j
+            f = self.fine_forces(rows, corrs, time_major=True)     # [T U, P B], column k B + j: set k, insertion j
             if self.sensor.filters:
                 lw = [self._sensor_values(sens[k] if sens.shape[1] else None) for k in range(P)]
-                f = self._record(f, lags=np.repeat([x[0] for x in lw], self.B),
-                                 wins=np.repeat([x[1] for x in lw], self.B))
-            f = f.reshape(P, self.B, self.T)
+                f = self._record_time_major(f, np.repeat([x[0] for x in lw], self.B),
+                                            np.repeat([x[1] for x in lw], self.B))
+            f = f.T.reshape(P, self.B, self.T)
             if drifts.shape[1]:
                 f = f + (drifts @ self._drift_basis.reshape(self.B * self.T, -1).T).reshape(P, self.B, self.T)
         w = self.weight if getattr(self, "weight", None) is not None else d.mask
@@ -594,10 +594,11 @@ class Problem:
         dw, vw, aw = cache[1][U]
         return self.sim.steps(dw, vw, aw, per_set=self.B, block=np.zeros(copies) if copies > 1 else None)
 
-    def fine_forces(self, rows: np.ndarray, corr: np.ndarray, U=None) -> np.ndarray:
+    def fine_forces(self, rows: np.ndarray, corr: np.ndarray, U=None, time_major: bool = False) -> np.ndarray:
         """The model force before the sensor (P, B, T U) of P parameter sets (rows (P, K), corrections (P or 1,
         N)) at U points per sample interval: ONE force-only walking launch, the sets sharing one copy of the
-        inputs (the values of ``Simulator.rollout(...).force_N``)."""
+        inputs (the values of ``Simulator.rollout(...).force_N``); ``time_major``: as the kernel writes it,
+        [T U, P B] (column k B + j: set k, insertion j)."""
         rows = np.atleast_2d(np.asarray(rows, dtype=np.float64))
         corr = np.atleast_2d(np.asarray(corr, dtype=np.float64))
         P = max(rows.shape[0], corr.shape[0])
@@ -605,11 +606,36 @@ class Problem:
         corr = self.sim.correction(corr, P)
         st = self._fine_steps(P, U)
         f = self.sim.force_of(self.sim.records(rows, corr), st).numpy()      # [T U, P B]
+        if time_major:
+            return f.astype(np.float64, copy=False)
         return np.ascontiguousarray(f.T.reshape(P, self.B, -1), dtype=np.float64)
 
+    def _record_time_major(self, f: np.ndarray, lags: np.ndarray, wins: np.ndarray) -> np.ndarray:
+        """What the sensor records [T, R(, k)] of fine model forces [T U, R(, k)] (column r: insertion r % B, lag
+        lags[r], window wins[r]): the columns of one interval, lag and window filtered together along time."""
+        U = self.substeps
+        R = f.shape[1]
+        dts = np.resize(self.sample_dt, R) / U
+        out = np.empty((len(range(U - 1, f.shape[0], U)), R) + f.shape[2:])
+        groups: dict = {}
+        for r in range(R):
+            groups.setdefault((float(dts[r]), float(lags[r]), float(wins[r])), []).append(r)
+        for (dt, lag, win), idx in groups.items():
+            sel = slice(idx[0], idx[-1] + 1) if idx[-1] - idx[0] == len(idx) - 1 else np.asarray(idx)
+            out[:, sel] = _sensor.apply_filter(f[:, sel], dt, lag, win, axis=0, every=U)
+        return out
+
     def raw_force(self, row, corr, U=None) -> np.ndarray:
-        """The model force before the sensor (B, T U) at one parameter row."""
-        return self.fine_forces(row, corr, U)[0]
+        """The model force before the sensor (B, T U) at one parameter row (read-only; the last one is kept: a
+        residual, the Jacobian's sensor columns and the Gauss-Newton pieces ask for the same point)."""
+        U = self.substeps if U is None else U
+        key = (np.asarray(row, dtype=np.float64).tobytes(), np.asarray(corr, dtype=np.float64).tobytes(), U)
+        memo = getattr(self, "_raw_memo", None)
+        if memo is None or memo[0] != key or memo[1] is not self.data:
+            f = self.fine_forces(row, corr, U)[0]
+            f.setflags(write=False)
+            self._raw_memo = memo = (key, self.data, f)
+        return memo[2]
 
     def forces_np(self, rows: np.ndarray, corr: np.ndarray) -> np.ndarray:
         """Model forces (B, T) as the sensor records them, for P parameter rows (insertion b uses row b % P):
@@ -699,8 +725,9 @@ class Problem:
         lags, wins = np.full(self.B, lag), np.full(self.B, win)
         # the steps' local gradients chained per segment straight to theta (D_i M, not per step), on the inputs
         # already on the device
-        J = self.sim.jacobian_of(np.atleast_2d(row), np.atleast_2d(corr), self._fine_steps(1), chain=M[:KN])
-        J = self._record(J, lags, wins).reshape(self.B * self.T, -1)
+        J = self.sim.jacobian_of(np.atleast_2d(row), np.atleast_2d(corr), self._fine_steps(1), chain=M[:KN],
+                                 time_major=True)                        # (T U, B, n)
+        J = self._record_time_major(J, lags, wins).transpose(1, 0, 2).reshape(self.B * self.T, -1)
         if D:
             J = J + self._drift_basis.reshape(self.B * self.T, -1) @ M[KN:KN + D]
         if self.sensor_names:

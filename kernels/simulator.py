@@ -328,20 +328,25 @@ class Simulator:
         st = self.steps(self.time_major(d), self.time_major(v), self.time_major(a), per_set=d.shape[0])
         return self.jacobian_of(pk, corr, st)
 
-    def jacobian_of(self, rows, corr, steps, chain=None) -> np.ndarray:
+    def jacobian_of(self, rows, corr, steps, chain=None, time_major=False) -> np.ndarray:
         """As ``jacobian``, on prepared Steps of one parameter set: (B, T, K + N); with ``chain`` (K + N, n) the
-        Jacobian chained to n parameters, (B, T, n) (each segment's D_i chain once, not every step's row)."""
+        Jacobian chained to n parameters, (B, T, n) (each segment's D_i chain once, not every step's row);
+        ``time_major``: (T, B, .), as the kernel writes the steps."""
         rec = self.records(rows, corr)
         g, seg = W.launch_walk_local_grad(self.model, rec.params, rec.segments, steps, self.threads(steps),
                                           self.types)
         T, B = steps.depth_m.shape
-        gl = np.swapaxes(g.numpy().astype(np.float64), 0, 1).reshape(B * T, LOCAL)
-        sg = seg.numpy().T.ravel()
+        if time_major:
+            gl = g.numpy().astype(np.float64, copy=False).reshape(T * B, LOCAL)
+            sg = seg.numpy().ravel()
+        else:
+            gl = np.swapaxes(g.numpy().astype(np.float64), 0, 1).reshape(B * T, LOCAL)
+            sg = seg.numpy().T.ravel()
         D = JC.local_jacobian(self, rows, corr)
         if chain is not None:
             D = D @ np.asarray(chain, dtype=np.float64)
         J = JC.per_sample(D, gl, sg, np.zeros(B * T, dtype=np.int64))
-        return J.reshape(B, T, -1)
+        return J.reshape((T, B, -1) if time_major else (B, T, -1))
 
 
 def motion_batch(kind: str, batch: int, steps: int, dt_s: float, vessel: VesselModel, seed: int = 0,
