@@ -409,12 +409,13 @@ class Problem:
             else:   # P sets over the one copy of the data: one walking launch
                 f = self.sim.force_of(self.sim.records(rows, corrs), self.fit_steps(P)).numpy().T.reshape(P, self.B, self.T)
         else:   # the sensor's lag, averaging and drift act on the force at sub-sample resolution
-            f = self.fine_forces(rows, corrs, time_major=True)     # [T U, P B], column k B + j: set k, insertion j
-            if self.sensor.filters:
-                lw = [self._sensor_values(sens[k] if sens.shape[1] else None) for k in range(P)]
-                f = self._record_time_major(f, np.repeat([x[0] for x in lw], self.B),
-                                            np.repeat([x[1] for x in lw], self.B))
-            f = f.T.reshape(P, self.B, self.T)
+            lw = np.array([self._sensor_values(sens[k] if sens.shape[1] else None) for k in range(P)])
+            f = self.recorded_forces(rows, corrs, lw[:, 0], lw[:, 1]) if self.sensor.filters else None
+            if f is None:    # the model force at sub-sample resolution, filtered on the host
+                f = self.fine_forces(rows, corrs, time_major=True)    # [T U, P B], column k B + j: set k, insertion j
+                if self.sensor.filters:
+                    f = self._record_time_major(f, np.repeat(lw[:, 0], self.B), np.repeat(lw[:, 1], self.B))
+                f = f.T.reshape(P, self.B, self.T)
             if drifts.shape[1]:
                 f = f + (drifts @ self._drift_basis.reshape(self.B * self.T, -1).T).reshape(P, self.B, self.T)
         w = self.weight if getattr(self, "weight", None) is not None else d.mask
@@ -609,6 +610,42 @@ class Problem:
         if time_major:
             return f.astype(np.float64, copy=False)
         return np.ascontiguousarray(f.T.reshape(P, self.B, -1), dtype=np.float64)
+
+    def recorded_forces(self, rows: np.ndarray, corr: np.ndarray, lags, wins):
+        """What the sensor records (P, B, T) (before the drift) of P parameter sets with lag lags[k] and window
+        wins[k] (s): ONE walking launch that filters as it walks (kernels.walk.walk_record_kernel: the lag and
+        the averaging as a recursive state per thread, written at the samples only); None where an averaging
+        window has more taps than a thread keeps (then ``fine_forces`` and the host filter)."""
+        import warp as wp
+
+        from vascsim.kernels import walk as W
+
+        U = self.substeps
+        rows = np.atleast_2d(np.asarray(rows, dtype=np.float64))
+        P = rows.shape[0]
+        corr = self.sim.correction(np.atleast_2d(np.asarray(corr, dtype=np.float64)), P)
+        coef: dict = {}
+        sensor = np.zeros((P * self.B, 3 + W.RECORD_TAPS))   # per thread: b0, b1, a, the averaging's taps
+        for k in range(P):
+            for j in range(self.B):
+                key = (float(self.sample_dt[j]) / U, float(lags[k]), float(wins[k]))
+                if key not in coef:
+                    dt, lag, win = key
+                    c = np.zeros(3 + W.RECORD_TAPS)
+                    c[:3] = _sensor.lag_coefficients(dt, lag) if dt > 0 and lag > 0 else (1.0, 0.0, 0.0)
+                    h = _sensor.window_taps(dt, win) if dt > 0 and win > 0 else np.ones(1)
+                    if h.size > W.RECORD_TAPS:
+                        return None
+                    c[3:3 + h.size] = h
+                    coef[key] = c
+                sensor[k * self.B + j] = coef[key]
+        st = self._fine_steps(P)
+        st.chunk = int(st.depth_m.shape[0])       # a thread walks its whole insertion (the filter's state)
+        sim = self.sim
+        rec = sim.records(rows, corr)
+        out = wp.empty((self.T, P * self.B), dtype=sim.wp_dtype, device=sim.device)
+        W.launch_walk_record(sim.model, rec.params, rec.segments, st, sim.array(sensor), U, out, sim.threads(st))
+        return out.numpy().astype(np.float64, copy=False).T.reshape(P, self.B, self.T)
 
     def _record_time_major(self, f: np.ndarray, lags: np.ndarray, wins: np.ndarray) -> np.ndarray:
         """What the sensor records [T, R(, k)] of fine model forces [T U, R(, k)] (column r: insertion r % B, lag

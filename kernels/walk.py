@@ -140,6 +140,73 @@ def launch_walk_force(m, ps, rec, steps, force, threads, types):
     launch_walk_forces(m, ps, rec, steps, out, threads)
 
 
+# the sample averaging's taps a thread of walk_record_kernel keeps in registers (a longer window: on the host)
+RECORD_TAPS = 16
+
+
+@wp.kernel
+def walk_record_kernel(
+    # Model:
+    m: Any,
+    every: int,
+    # Data in:
+    ps_in: wp.array(dtype=Any),
+    rec_in: wp.array2d(dtype=Any),
+    steps: Any,
+    sensor_in: wp.array2d(dtype=Any),
+    # Data out:
+    force_out: wp.array2d(dtype=Any),
+):
+    """What a force sensor records of insertion b (thread (0, b); Steps.chunk the whole insertion): the model
+    force F at ``every`` steps per sample interval through a first-order lag (first-order hold: z_t = b0 F_t +
+    (b1 F_{t-1} + a z_{t-1}), settled at the start) and sample averaging (y = sum_k h_k z_{t-k}, before the
+    first step its value), written at every ``every``-th step: force_out[t // every, b]. sensor_in[b] = (b0, b1,
+    a, h_0 .. h_{RECORD_TAPS - 1}); no lag: (1, 0, 0); no averaging: h = (1, 0, ...). The same arithmetic as
+    calib/sensor.py's apply_filter."""
+    c, b = wp.tid()
+    p = set_of(steps, b, ps_in.shape[0])
+    col = column(steps, b, p)
+    ps, rec, cell, seg, g_cur, n, length, t0, t1 = thread_start(m, ps_in, rec_in, steps, p, c)
+    zero = type(length)(0.0)
+    b0 = sensor_in[b, 0]
+    b1 = sensor_in[b, 1]
+    a = sensor_in[b, 2]
+    ring = wp.vector(length=wp.static(RECORD_TAPS), dtype=type(length))
+    x_prev = zero
+    z = zero
+    for t in range(t0, t1):
+        d = steps.depth_m[t, col]
+        v = steps.velocity_m_s[t, col]
+        ang = steps.angle_rad[t, col]
+        f = zero
+        if in_route(d, v, ang, length):
+            seg, rec, g_cur, cell, k1, k2 = advance(m, rec_in, p, d, n, seg, rec, g_cur, cell)
+            f, drag, shear, contact, fn, vrel, flags, g = force_law(m.mode, ps, rec, seg, n, d, v, ang, k1, k2)
+        if t == t0:      # settled: every earlier value equals the first
+            x_prev = f
+            z = f
+            for k in range(wp.static(RECORD_TAPS)):
+                ring[k] = f
+        z = b0 * f + (b1 * x_prev + a * z)
+        x_prev = f
+        pos = t % wp.static(RECORD_TAPS)
+        ring[pos] = z
+        if t % every == every - 1:
+            acc = sensor_in[b, 3] * z
+            for k in range(1, wp.static(RECORD_TAPS)):
+                hk = sensor_in[b, 3 + k]
+                if hk != zero:
+                    acc = acc + hk * ring[(pos - k + wp.static(RECORD_TAPS)) % wp.static(RECORD_TAPS)]
+            force_out[t // every, b] = acc
+
+
+def launch_walk_record(m, ps, rec, steps, sensor, every, out, threads):
+    """The recorded force at the samples into ``out`` [T, threads] (walk_record_kernel) over ``threads`` =
+    (1, B): the inputs [T every, B], ``sensor`` [B, 3 + RECORD_TAPS]."""
+    launch(walk_record_kernel, dim=threads, inputs=[m, every, ps, rec, steps, sensor], outputs=[out],
+           device=ps.device)
+
+
 @wp.kernel
 def walk_fit_kernel(
     # Model:
