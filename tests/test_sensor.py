@@ -208,3 +208,37 @@ def test_wrong_mode_is_named(tmp_path):
     else:
         causes = res.diagnostics["likely_causes"]
         assert causes and causes[0].startswith("wrong --mode"), causes
+
+
+def test_the_filtering_walk_and_the_fused_drift_pass_equal_the_host_paths(tmp_path):
+    """walk_record_kernel (lag and averaging as a state per thread) equals the host filter of the sub-sample
+    force; with a drift alone, the fused Gauss-Newton pass (J_model^T W C from the kernel's extra columns) equals
+    J^T W J of the per-sample Jacobian."""
+    from vascsim.calib.backends import make_backend
+
+    v, files = _sessions(tmp_path, n=2, rate=50.0)
+    data = load_sessions(files)
+    pb = Problem(v, CLEAR, data, sensor={"lag_s": 0.02, "window_s": 0.01})
+    th = pb.theta0() + 0.01
+    rows, corrs = (np.stack(x) for x in zip(*(pb.rows_np(th + 0.02 * k) for k in range(3))))
+    lags, wins = np.array([0.02, 0.0, 0.035]), np.array([0.01, 0.013, 0.0])
+    got = pb.recorded_forces(rows, corrs, lags, wins)
+    f = pb.fine_forces(rows, corrs, time_major=True)
+    want = pb._record_time_major(f, np.repeat(lags, pb.B), np.repeat(wins, pb.B)).T.reshape(3, pb.B, pb.T)
+    m = data.mask
+    np.testing.assert_allclose(got[:, m], want[:, m], rtol=0, atol=1e-12 * np.abs(want).max())
+    # a window longer than the taps a thread keeps: the host path
+    assert pb.recorded_forces(rows, corrs, lags, np.full(3, 0.2)) is None
+
+    pd = Problem(v, CLEAR, data, sensor={"drift_order": 2})
+    assert not pd.sensor_is_identity and not pd.sensor.filters
+    be = make_backend("torch", pd)
+    th = pd.theta0() + 0.01
+    th[-4:] = [1e-5, -2e-5, 3e-6, 1e-6]
+    w = np.random.default_rng(0).uniform(0.2, 1.0, data.sample_count)
+    loss, A, g = be.normal(th, w)
+    r = be.residuals(th)[:w.size]
+    J = be.jacobian(th)[:w.size]
+    assert abs(loss / float(w @ (r * r)) - 1) < 1e-12
+    np.testing.assert_allclose(A, J.T @ (J * w[:, None]), rtol=0, atol=1e-12 * np.abs(A).max())
+    np.testing.assert_allclose(g, J.T @ (w * r), rtol=0, atol=1e-12 * np.abs(g).max())
