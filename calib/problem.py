@@ -760,17 +760,47 @@ class Problem:
         _, _, _, sens = self._rows4(theta)
         lag, win = self._sensor_values(sens if sens.size else None)
         lags, wins = np.full(self.B, lag), np.full(self.B, win)
-        # the steps' local gradients chained per segment straight to theta (D_i M, not per step), on the inputs
-        # already on the device
-        J = self.sim.jacobian_of(np.atleast_2d(row), np.atleast_2d(corr), self._fine_steps(1), chain=M[:KN],
-                                 time_major=True)                        # (T U, B, n)
-        J = self._record_time_major(J, lags, wins).transpose(1, 0, 2).reshape(self.B * self.T, -1)
+        if lag > 0 and not win > 0:     # forward mode in the walking kernel, written at the samples only
+            J = self._lag_jacobian(row, corr, M[:KN], lag)
+        else:
+            # the steps' local gradients chained per segment straight to theta (D_i M, not per step), on the
+            # inputs already on the device, then the host filter
+            J = self.sim.jacobian_of(np.atleast_2d(row), np.atleast_2d(corr), self._fine_steps(1), chain=M[:KN],
+                                     time_major=True)                    # (T U, B, n)
+            J = self._record_time_major(J, lags, wins)
+        J = J.transpose(1, 0, 2).reshape(self.B * self.T, -1)
         if D:
             J = J + self._drift_basis.reshape(self.B * self.T, -1) @ M[KN:KN + D]
         if self.sensor_names:
             for nm, col in zip(self.sensor_names, self._sensor_columns(row, corr, lag, win)):
                 J[:, self.names.index(nm)] = col.ravel()
         return J
+
+    def _lag_jacobian(self, row, corr, chain, lag_s) -> np.ndarray:
+        """(T, B, n) d recorded / d theta of the model force through a first-order lag (no averaging) at one
+        parameter row, ``chain`` (K + N, n) = d rows / d theta: ONE walking launch in forward mode
+        (kernels.walk.walk_lag_jacobian_kernel: the lag's state per thread, in its segment's local basis)."""
+        import warp as wp
+
+        from vascsim.kernels import jacobian as JC
+        from vascsim.kernels import walk as W
+
+        U = self.substeps
+        sim = self.sim
+        rows, corrs = np.atleast_2d(row), np.atleast_2d(corr)
+        sensor = np.array([_sensor.lag_coefficients(dt / U, lag_s) if dt > 0 else (1.0, 0.0, 0.0)
+                           for dt in self.sample_dt])
+        dm = JC.local_jacobian(sim, rows, corrs)[0] @ np.asarray(chain, dtype=np.float64)    # (N, LOCAL, n)
+        st = self._fine_steps(1)
+        st.chunk = int(st.depth_m.shape[0])       # a thread walks its whole insertion (the filter's state)
+        rec = sim.records(rows, corrs)
+        n = dm.shape[-1]
+        carry = wp.zeros((self.B, n), dtype=sim.wp_dtype, device=sim.device)
+        out = wp.empty((self.T, self.B, n), dtype=sim.wp_dtype, device=sim.device)
+        W.launch_walk_lag_jacobian(sim.model, rec.params, rec.segments, st, sim.array(sensor),
+                                   wp.array(np.ascontiguousarray(dm, dtype=sim.np_dtype), dtype=sim.wp_dtype,
+                                            device=sim.device), U, carry, out, sim.threads(st))
+        return out.numpy().astype(np.float64, copy=False)
 
     def _kernel_jacobian(self, d, v, a, row, corr):
         """(d F / d row (S, K), d F / d corr (S, N)) of every step of (d, v, a) at one parameter row, from the

@@ -376,6 +376,8 @@ def declare_overloads():
         common = [ty.Model, wp.array(dtype=ty.ParamSet), wp.array2d(dtype=ty.SegmentRecord), ty.Steps]
         wp.overload(W.walk_forces_kernel, common + [ty.StepOutputs])
         wp.overload(W.walk_record_kernel, common[:1] + [int] + common[1:] + [a2, a2])
+        wp.overload(W.walk_lag_jacobian_kernel, common[:1] + [int] + common[1:] + [a2, wp.array3d(dtype=s), a2,
+                                                                                  wp.array3d(dtype=s)])
         wp.overload(W.walk_fit_kernel, common[:1] + [int] + common[1:] + [wp.array3d(dtype=s)] + [
             wp.array2d(dtype=ty.local_mat), wp.array2d(dtype=ty.local_vec), a2, wp.array2d(dtype=ty.local_vec),
             wp.array2d(dtype=wp.int32), wp.array3d(dtype=ty.local_vec)])

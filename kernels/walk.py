@@ -207,6 +207,104 @@ def launch_walk_record(m, ps, rec, steps, sensor, every, out, threads):
            device=ps.device)
 
 
+@wp.func
+def chain_row(u: Any, dm_in: wp.array3d(dtype=Any), i: int, j: int):
+    """Component j of the local vector u chained to the fitted parameters by segment i's dm_in[i] (LOCAL, n);
+    the zero entries of u skipped."""
+    zero = type(u[0])(0.0)
+    acc = zero
+    for l in range(wp.static(LOCAL)):
+        if u[l] != zero:
+            acc = acc + u[l] * dm_in[i, l, j]
+    return acc
+
+
+@wp.kernel
+def walk_lag_jacobian_kernel(
+    # Model:
+    m: Any,
+    every: int,
+    # Data in:
+    ps_in: wp.array(dtype=Any),
+    rec_in: wp.array2d(dtype=Any),
+    steps: Any,
+    sensor_in: wp.array2d(dtype=Any),
+    dm_in: wp.array3d(dtype=Any),
+    # Data out:
+    carry_out: wp.array2d(dtype=Any),
+    jac_out: wp.array3d(dtype=Any),
+):
+    """The Jacobian of what a lagged sensor records, forward mode, of insertion b (thread (0, b); Steps.chunk
+    the whole insertion): the model force's local gradients g at ``every`` steps per sample interval through
+    the first-order lag z_t = b0 x_t + (b1 x_{t-1} + a z_{t-1}) (sensor_in[b] = (b0, b1, a, ...), settled at the
+    start), chained to the n fitted parameters by dm_in [N, LOCAL, n] (the segments' D_i times d rows / d theta)
+    and written at the samples: jac_out[t // every, b, :]. The state is kept in the local basis of the segment
+    the tip is in (u: 20 values a step) plus, in the fitted basis, what earlier segments left (carry_out[b],
+    decaying by a a step: updated only at the samples and at segment changes)."""
+    c, b = wp.tid()
+    p = set_of(steps, b, ps_in.shape[0])
+    col = column(steps, b, p)
+    ps, rec, cell, seg, g_cur, n, length, t0, t1 = thread_start(m, ps_in, rec_in, steps, p, c)
+    zero = type(length)(0.0)
+    b0 = sensor_in[b, 0]
+    b1 = sensor_in[b, 1]
+    a = sensor_in[b, 2]
+    nfit = dm_in.shape[2]
+    u = wp.vector(length=wp.static(LOCAL), dtype=type(length))
+    g_prev = wp.vector(length=wp.static(LOCAL), dtype=type(length))
+    cur = int(-1)           # the segment of u's basis
+    t_carry = t0            # the step the carry was last brought up to date at
+    for j in range(nfit):
+        carry_out[b, j] = zero
+    for t in range(t0, t1):
+        d = steps.depth_m[t, col]
+        v = steps.velocity_m_s[t, col]
+        ang = steps.angle_rad[t, col]
+        g = wp.vector(length=wp.static(LOCAL), dtype=type(length))
+        i = int(-1)
+        if in_route(d, v, ang, length):
+            seg, rec, g_cur, cell, k1, k2 = advance(m, rec_in, p, d, n, seg, rec, g_cur, cell)
+            f, drag, shear, contact, fn, vrel, flags, g = force_law_grad(m.mode, ps, rec, seg, n, d, v, ang, k1,
+                                                                         k2)
+            i = seg
+        if t == t0:         # settled: every earlier value equals the first
+            u = g
+            g_prev = g
+            cur = i
+        if i >= 0 and i != cur:
+            # a new segment: what u holds (its last step included) moves to the carry in the fitted basis
+            w_ = b1 * g_prev + a * u
+            fac = wp.pow(a, type(length)(t - 1 - t_carry))
+            for j in range(nfit):
+                x = fac * carry_out[b, j] * a
+                if cur >= 0:
+                    x = x + chain_row(w_, dm_in, cur, j)
+                carry_out[b, j] = x
+            t_carry = t
+            u = b0 * g
+            cur = i
+        else:
+            u = b0 * g + (b1 * g_prev + a * u)
+        g_prev = g
+        if t % every == every - 1:
+            fac = wp.pow(a, type(length)(t - t_carry))
+            for j in range(nfit):
+                x = fac * carry_out[b, j]
+                carry_out[b, j] = x
+                if cur >= 0:
+                    x = x + chain_row(u, dm_in, cur, j)
+                jac_out[t // every, b, j] = x
+            t_carry = t
+
+
+def launch_walk_lag_jacobian(m, ps, rec, steps, sensor, dm, every, carry, out, threads):
+    """The lagged sensor's Jacobian at the samples into ``out`` [T, threads, n] (walk_lag_jacobian_kernel) over
+    ``threads`` = (1, B): inputs [T every, B], ``sensor`` [B, 3 + ...], ``dm`` [N, LOCAL, n], ``carry`` [B, n]
+    scratch."""
+    launch(walk_lag_jacobian_kernel, dim=threads, inputs=[m, every, ps, rec, steps, sensor, dm],
+           outputs=[carry, out], device=ps.device)
+
+
 @wp.kernel
 def walk_fit_kernel(
     # Model:
