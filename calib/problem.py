@@ -611,6 +611,30 @@ class Problem:
             return f.astype(np.float64, copy=False)
         return np.ascontiguousarray(f.T.reshape(P, self.B, -1), dtype=np.float64)
 
+    def _sensor_rows(self, lags, wins):
+        """(P B, 3 + RECORD_TAPS) per walking thread (set k, insertion j: row k B + j) of P lags / windows: the
+        lag's (b0, b1, a) at the insertion's sub-sample interval (no lag: (1, 0, 0)), then the averaging's taps
+        (none: 1, 0, ...); None where a window has more taps than a thread keeps."""
+        from vascsim.kernels.walk import RECORD_TAPS
+
+        U = self.substeps
+        coef: dict = {}
+        out = np.zeros((len(lags) * self.B, 3 + RECORD_TAPS))
+        for k in range(len(lags)):
+            for j in range(self.B):
+                key = (float(self.sample_dt[j]) / U, float(lags[k]), float(wins[k]))
+                if key not in coef:
+                    dt, lag, win = key
+                    c = np.zeros(3 + RECORD_TAPS)
+                    c[:3] = _sensor.lag_coefficients(dt, lag) if dt > 0 and lag > 0 else (1.0, 0.0, 0.0)
+                    h = _sensor.window_taps(dt, win) if dt > 0 and win > 0 else np.ones(1)
+                    if h.size > RECORD_TAPS:
+                        return None
+                    c[3:3 + h.size] = h
+                    coef[key] = c
+                out[k * self.B + j] = coef[key]
+        return out
+
     def recorded_forces(self, rows: np.ndarray, corr: np.ndarray, lags, wins):
         """What the sensor records (P, B, T) (before the drift) of P parameter sets with lag lags[k] and window
         wins[k] (s): ONE walking launch that filters as it walks (kernels.walk.walk_record_kernel: the lag and
@@ -624,21 +648,9 @@ class Problem:
         rows = np.atleast_2d(np.asarray(rows, dtype=np.float64))
         P = rows.shape[0]
         corr = self.sim.correction(np.atleast_2d(np.asarray(corr, dtype=np.float64)), P)
-        coef: dict = {}
-        sensor = np.zeros((P * self.B, 3 + W.RECORD_TAPS))   # per thread: b0, b1, a, the averaging's taps
-        for k in range(P):
-            for j in range(self.B):
-                key = (float(self.sample_dt[j]) / U, float(lags[k]), float(wins[k]))
-                if key not in coef:
-                    dt, lag, win = key
-                    c = np.zeros(3 + W.RECORD_TAPS)
-                    c[:3] = _sensor.lag_coefficients(dt, lag) if dt > 0 and lag > 0 else (1.0, 0.0, 0.0)
-                    h = _sensor.window_taps(dt, win) if dt > 0 and win > 0 else np.ones(1)
-                    if h.size > W.RECORD_TAPS:
-                        return None
-                    c[3:3 + h.size] = h
-                    coef[key] = c
-                sensor[k * self.B + j] = coef[key]
+        sensor = self._sensor_rows(lags, wins)
+        if sensor is None:
+            return None
         st = self._fine_steps(P)
         st.chunk = int(st.depth_m.shape[0])       # a thread walks its whole insertion (the filter's state)
         sim = self.sim
@@ -760,9 +772,10 @@ class Problem:
         _, _, _, sens = self._rows4(theta)
         lag, win = self._sensor_values(sens if sens.size else None)
         lags, wins = np.full(self.B, lag), np.full(self.B, win)
-        if lag > 0 and not win > 0:     # forward mode in the walking kernel, written at the samples only
-            J = self._lag_jacobian(row, corr, M[:KN], lag)
-        else:
+        J = None
+        if (lag > 0) != (win > 0):      # forward mode in the walking kernel, written at the samples only
+            J = self._sensor_jacobian(row, corr, M[:KN], lag, win)
+        if J is None:
             # the steps' local gradients chained per segment straight to theta (D_i M, not per step), on the
             # inputs already on the device, then the host filter
             J = self.sim.jacobian_of(np.atleast_2d(row), np.atleast_2d(corr), self._fine_steps(1), chain=M[:KN],
@@ -776,10 +789,12 @@ class Problem:
                 J[:, self.names.index(nm)] = col.ravel()
         return J
 
-    def _lag_jacobian(self, row, corr, chain, lag_s) -> np.ndarray:
-        """(T, B, n) d recorded / d theta of the model force through a first-order lag (no averaging) at one
-        parameter row, ``chain`` (K + N, n) = d rows / d theta: ONE walking launch in forward mode
-        (kernels.walk.walk_lag_jacobian_kernel: the lag's state per thread, in its segment's local basis)."""
+    def _sensor_jacobian(self, row, corr, chain, lag_s, window_s):
+        """(T, B, n) d recorded / d theta of the model force through a first-order lag or sample averaging (not
+        both) at one parameter row, ``chain`` (K + N, n) = d rows / d theta: ONE walking launch in forward mode
+        (kernels.walk.walk_lag_jacobian_kernel: the lag's state per thread in its segment's local basis;
+        walk_window_jacobian_kernel: the averaging's taps summed per segment); None where the window has more
+        taps than a thread keeps."""
         import warp as wp
 
         from vascsim.kernels import jacobian as JC
@@ -787,19 +802,26 @@ class Problem:
 
         U = self.substeps
         sim = self.sim
+        sensor = self._sensor_rows([lag_s], [window_s])
+        if sensor is None:
+            return None
         rows, corrs = np.atleast_2d(row), np.atleast_2d(corr)
-        sensor = np.array([_sensor.lag_coefficients(dt / U, lag_s) if dt > 0 else (1.0, 0.0, 0.0)
-                           for dt in self.sample_dt])
         dm = JC.local_jacobian(sim, rows, corrs)[0] @ np.asarray(chain, dtype=np.float64)    # (N, LOCAL, n)
+        dm = wp.array(np.ascontiguousarray(dm, dtype=sim.np_dtype), dtype=sim.wp_dtype, device=sim.device)
         st = self._fine_steps(1)
         st.chunk = int(st.depth_m.shape[0])       # a thread walks its whole insertion (the filter's state)
         rec = sim.records(rows, corrs)
         n = dm.shape[-1]
-        carry = wp.zeros((self.B, n), dtype=sim.wp_dtype, device=sim.device)
         out = wp.empty((self.T, self.B, n), dtype=sim.wp_dtype, device=sim.device)
-        W.launch_walk_lag_jacobian(sim.model, rec.params, rec.segments, st, sim.array(sensor),
-                                   wp.array(np.ascontiguousarray(dm, dtype=sim.np_dtype), dtype=sim.wp_dtype,
-                                            device=sim.device), U, carry, out, sim.threads(st))
+        if lag_s > 0:
+            carry = wp.zeros((self.B, n), dtype=sim.wp_dtype, device=sim.device)
+            W.launch_walk_lag_jacobian(sim.model, rec.params, rec.segments, st, sim.array(sensor), dm, U, carry, out,
+                                       sim.threads(st))
+        else:
+            ring = wp.zeros((self.B, W.RECORD_TAPS), dtype=sim.types.local_vec, device=sim.device)
+            ring_seg = wp.zeros((self.B, W.RECORD_TAPS), dtype=wp.int32, device=sim.device)
+            W.launch_walk_window_jacobian(sim.model, rec.params, rec.segments, st, sim.array(sensor), dm, U, ring,
+                                          ring_seg, out, sim.threads(st))
         return out.numpy().astype(np.float64, copy=False)
 
     def _kernel_jacobian(self, d, v, a, row, corr):

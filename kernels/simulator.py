@@ -378,6 +378,8 @@ def declare_overloads():
         wp.overload(W.walk_record_kernel, common[:1] + [int] + common[1:] + [a2, a2])
         wp.overload(W.walk_lag_jacobian_kernel, common[:1] + [int] + common[1:] + [a2, wp.array3d(dtype=s), a2,
                                                                                   wp.array3d(dtype=s)])
+        wp.overload(W.walk_window_jacobian_kernel, common[:1] + [int] + common[1:] + [
+            a2, wp.array3d(dtype=s), wp.array2d(dtype=ty.local_vec), wp.array2d(dtype=wp.int32), wp.array3d(dtype=s)])
         wp.overload(W.walk_fit_kernel, common[:1] + [int] + common[1:] + [wp.array3d(dtype=s)] + [
             wp.array2d(dtype=ty.local_mat), wp.array2d(dtype=ty.local_vec), a2, wp.array2d(dtype=ty.local_vec),
             wp.array2d(dtype=wp.int32), wp.array3d(dtype=ty.local_vec)])

@@ -297,6 +297,82 @@ def walk_lag_jacobian_kernel(
             t_carry = t
 
 
+@wp.kernel
+def walk_window_jacobian_kernel(
+    # Model:
+    m: Any,
+    every: int,
+    # Data in:
+    ps_in: wp.array(dtype=Any),
+    rec_in: wp.array2d(dtype=Any),
+    steps: Any,
+    sensor_in: wp.array2d(dtype=Any),
+    dm_in: wp.array3d(dtype=Any),
+    # Data out:
+    ring_out: wp.array2d(dtype=Any),
+    ring_segment_out: wp.array2d(dtype=wp.int32),
+    jac_out: wp.array3d(dtype=Any),
+):
+    """The Jacobian of what an averaging sensor records (no lag), forward mode, of insertion b (thread (0, b);
+    Steps.chunk the whole insertion): at each sample, sum_k h_k g_{t-k} over the last RECORD_TAPS steps' local
+    gradients (sensor_in[b, 3 + k] = h_k; before the first step its value), the taps of one segment summed in
+    its local basis and chained once by dm_in [N, LOCAL, n]: jac_out[t // every, b, :]. ring_out /
+    ring_segment_out [B, RECORD_TAPS]: the last steps' gradients and segments (scratch)."""
+    c, b = wp.tid()
+    p = set_of(steps, b, ps_in.shape[0])
+    col = column(steps, b, p)
+    ps, rec, cell, seg, g_cur, n, length, t0, t1 = thread_start(m, ps_in, rec_in, steps, p, c)
+    zero = type(length)(0.0)
+    nfit = dm_in.shape[2]
+    for t in range(t0, t1):
+        d = steps.depth_m[t, col]
+        v = steps.velocity_m_s[t, col]
+        ang = steps.angle_rad[t, col]
+        g = wp.vector(length=wp.static(LOCAL), dtype=type(length))
+        i = int(-1)
+        if in_route(d, v, ang, length):
+            seg, rec, g_cur, cell, k1, k2 = advance(m, rec_in, p, d, n, seg, rec, g_cur, cell)
+            f, drag, shear, contact, fn, vrel, flags, g = force_law_grad(m.mode, ps, rec, seg, n, d, v, ang, k1,
+                                                                         k2)
+            i = seg
+        if t == t0:      # settled: every earlier value equals the first
+            for k in range(wp.static(RECORD_TAPS)):
+                ring_out[b, k] = g
+                ring_segment_out[b, k] = i
+        pos = t % wp.static(RECORD_TAPS)
+        ring_out[b, pos] = g
+        ring_segment_out[b, pos] = i
+        if t % every == every - 1:
+            row = t // every
+            for j in range(nfit):
+                jac_out[row, b, j] = zero
+            acc = wp.vector(length=wp.static(LOCAL), dtype=type(length))
+            run = int(-1)
+            for k in range(wp.static(RECORD_TAPS)):
+                hk = sensor_in[b, 3 + k]
+                if hk != zero:
+                    q = (pos - k + wp.static(RECORD_TAPS)) % wp.static(RECORD_TAPS)
+                    sk = ring_segment_out[b, q]
+                    if sk != run:
+                        if run >= 0:
+                            for j in range(nfit):
+                                jac_out[row, b, j] = jac_out[row, b, j] + chain_row(acc, dm_in, run, j)
+                        acc = wp.vector(length=wp.static(LOCAL), dtype=type(length))
+                        run = sk
+                    acc = acc + hk * ring_out[b, q]
+            if run >= 0:
+                for j in range(nfit):
+                    jac_out[row, b, j] = jac_out[row, b, j] + chain_row(acc, dm_in, run, j)
+
+
+def launch_walk_window_jacobian(m, ps, rec, steps, sensor, dm, every, ring, ring_segment, out, threads):
+    """The averaging sensor's Jacobian at the samples into ``out`` [T, threads, n] (walk_window_jacobian_kernel)
+    over ``threads`` = (1, B): inputs [T every, B], ``sensor`` [B, 3 + RECORD_TAPS], ``dm`` [N, LOCAL, n],
+    ``ring`` / ``ring_segment`` [B, RECORD_TAPS] scratch."""
+    launch(walk_window_jacobian_kernel, dim=threads, inputs=[m, every, ps, rec, steps, sensor, dm],
+           outputs=[ring, ring_segment, out], device=ps.device)
+
+
 def launch_walk_lag_jacobian(m, ps, rec, steps, sensor, dm, every, carry, out, threads):
     """The lagged sensor's Jacobian at the samples into ``out`` [T, threads, n] (walk_lag_jacobian_kernel) over
     ``threads`` = (1, B): inputs [T every, B], ``sensor`` [B, 3 + ...], ``dm`` [N, LOCAL, n], ``carry`` [B, n]

@@ -235,12 +235,13 @@ def test_the_filtering_walk_and_the_fused_drift_pass_equal_the_host_paths(tmp_pa
     th = pl.theta0() + 0.01
     row, corr = pl.rows_np(th)
     M = pl.rows_jacobian(th)[:len(row) + len(corr)]
-    got = pl._lag_jacobian(row, corr, M, 0.02)
     Jf = pl.sim.jacobian_of(row[None], corr[None], pl._fine_steps(1), chain=M, time_major=True)
-    want = pl._record_time_major(Jf, np.full(pl.B, 0.02), np.zeros(pl.B))
-    scale = np.abs(want).max(axis=(0, 1))
-    assert np.all(scale > 0)
-    np.testing.assert_allclose(got / scale, want / scale, rtol=0, atol=1e-12)
+    for lag, win in ((0.02, 0.0), (0.0, 0.013)):     # (and the averaging's, walk_window_jacobian_kernel)
+        got = pl._sensor_jacobian(row, corr, M, lag, win)
+        want = pl._record_time_major(Jf, np.full(pl.B, lag), np.full(pl.B, win))
+        scale = np.abs(want).max(axis=(0, 1))
+        assert np.all(scale > 0)
+        np.testing.assert_allclose(got / scale, want / scale, rtol=0, atol=1e-12)
 
     pd = Problem(v, CLEAR, data, sensor={"drift_order": 2})
     assert not pd.sensor_is_identity and not pd.sensor.filters
