@@ -9,8 +9,9 @@
 
 With sensor dynamics (``problem.sensor_is_identity`` False: a lag, sample averaging or drift terms) the
 residuals are the Problem's own recorded force (``Problem.recorded``: the force at sub-sample resolution through
-the sensor, plus the drift) and the Jacobian its ``recorded_jacobian``; ``normal`` is then built from that
-per-sample Jacobian.
+the sensor, plus the drift) and the Jacobian its ``recorded_jacobian`` (a lag or averaging: forward mode in the
+walking kernels, at the samples); ``normal`` is then J^T W J of that Jacobian, or, with a drift alone, the fused
+pass with the drift's columns in closed form (``Problem.drift_normal``).
 
 The backend names ("torch", "jax") choose the autodiff bridge ``forces_function()`` offers for user code: a
 differentiable function theta -> forces of that framework whose backward pass is J^T g from the same kernels
