@@ -58,7 +58,9 @@ class Backend:
         self.jacobians += 1
         th = np.asarray(theta, dtype=np.float64)
         w = self.pb.weight[self.pb.data.mask] if weight is None else np.asarray(weight, dtype=np.float64)
-        if not identity_sensor(self.pb) and not self.pb.sensor.filters:   # a drift alone: still one fused pass
+        sen = getattr(self.pb, "sensor", None)
+        if not identity_sensor(self.pb) and sen is not None and sen.drift_order > 0 and not sen.filters:
+            # a drift alone: still one fused pass
             self.evaluations += 1
             return self.pb.drift_normal(th, w)
         if not identity_sensor(self.pb):
