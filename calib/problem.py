@@ -273,11 +273,39 @@ class Problem:
             return (corr[..., :N], corr[..., N:N + D] if D else None, corr[..., N + D:N + D + E] if E else None)
         return corr, None, None
 
+    def _drift_blocks(self):
+        """[(sample indices in the mask's order, drift columns, basis (samples, order))] per session: a session's
+        drift terms reach its own samples only (the basis is block sparse)."""
+        cache = getattr(self, "_drift_blocks_cache", None)
+        if cache is None or cache[0] is not self._drift_basis:
+            m = self.data.mask
+            Cm = self._drift_basis[m]
+            ins = np.broadcast_to(np.arange(self.B)[:, None], m.shape)[m]
+            p = Cm.shape[-1] // max(len(self.sessions), 1)
+            blocks = []
+            for si, sv in enumerate(self.sessions):
+                idx = np.flatnonzero(self.session_of[ins] == sv)
+                cols = slice(si * p, (si + 1) * p)
+                if idx.size and p:
+                    blocks.append((idx, cols, np.ascontiguousarray(Cm[idx, cols])))
+            self._drift_blocks_cache = cache = (self._drift_basis, blocks)
+        return cache[1]
+
+    def _drift_samples(self, c) -> np.ndarray:
+        """(samples,) the drift of coefficients c (D,) at the samples, in the mask's order."""
+        out = np.zeros(self.data.sample_count)
+        c = np.asarray(c, dtype=np.float64)
+        for idx, cols, Cs in self._drift_blocks():
+            out[idx] = Cs @ c[cols]
+        return out
+
     def _add_drift(self, f: np.ndarray, c) -> np.ndarray:
         """f (B, T) plus the drift of coefficients c (D,) (after the filter: an offset in the sensor's output)."""
         if c is None or self._drift_basis.shape[-1] == 0:
             return f
-        return f + self._drift_basis @ np.asarray(c, dtype=np.float64)
+        out = np.array(f, dtype=np.float64)
+        out[self.data.mask] += self._drift_samples(c)
+        return out
 
     # ---- priors from an earlier fit -------------------------------------------------------------------
     def _setup_prior(self):
@@ -416,11 +444,12 @@ class Problem:
                 if self.sensor.filters:
                     f = self._record_time_major(f, np.repeat(lw[:, 0], self.B), np.repeat(lw[:, 1], self.B))
                 f = f.T.reshape(P, self.B, self.T)
-            if drifts.shape[1]:
-                f = f + (drifts @ self._drift_basis.reshape(self.B * self.T, -1).T).reshape(P, self.B, self.T)
         w = self.weight if getattr(self, "weight", None) is not None else d.mask
         with np.errstate(over="ignore", invalid="ignore"):
             e = f[:, d.mask] - self.measured[None, :]       # the samples only
+            if not self.sensor_is_identity and drifts.shape[1]:
+                for idx, cols, Cs in self._drift_blocks():   # each session's samples and its own columns
+                    e[:, idx] += drifts[:, cols] @ Cs.T
             loss = (e * e) @ np.asarray(w, dtype=np.float64)[d.mask]
         sm = np.array([float(np.sum(self.smooth_rows(t) ** 2)) for t in th])
         return np.where(np.isfinite(loss) & ~bad, loss + sm, np.inf)
@@ -857,20 +886,23 @@ class Problem:
         KN, m = K + N, self.data.mask
         M = self.rows_jacobian(th)
         Mk, Md = M[:KN], M[KN:KN + Dn]
-        C = self._drift_basis                                     # (B, T, Dn), 0 off the mask
         self.fit_steps(1)                                         # the inputs on the device
         dw, vw, aw, _, _ = self._geometry[2]["device"]
         p = self.sensor.drift_order
         sess = np.searchsorted(self.sessions, self.session_of)   # column block of each insertion
-        X = np.stack([C[b, :, sess[b] * p:(sess[b] + 1) * p] for b in range(self.B)], axis=1)   # (T, B, p)
-        fm = np.where(m, self.data.force_N - C @ drift, 0.0)      # the recording minus the drift
         sim = self.sim
+        cache = getattr(self, "_drift_extra", None)
+        if cache is None or cache[0] is not self._drift_basis or cache[1] is not self.data:
+            C = self._drift_basis                                 # (B, T, Dn), 0 off the mask
+            X = np.stack([C[b, :, sess[b] * p:(sess[b] + 1) * p] for b in range(self.B)], axis=1)   # (T, B, p)
+            self._drift_extra = cache = (self._drift_basis, self.data, sim.array(np.ascontiguousarray(X.transpose(2, 0, 1))))
+        fm = np.zeros(m.shape)
+        fm[m] = self.measured - self._drift_samples(drift)        # the recording minus the drift
         st = sim.steps(dw, vw, aw, sim.time_major(fm), sim.array(self.weight_tb(w)), per_set=self.B)
         rec = sim.records(row[None, :], corr[None, :])
         groups = W.default_groups(st.per_set, sim.device)
         jtj, jtr, _, jtx = W.launch_walk_gauss_newton(sim.model, rec.params, rec.segments, st, sim.threads(st),
-                                                         groups, sim.types,
-                                                         extra=sim.array(np.ascontiguousarray(X.transpose(2, 0, 1))))
+                                                      groups, sim.types, extra=cache[2])
         A = jtj.numpy().astype(np.float64).reshape(1, groups, N, LOCAL, LOCAL).sum(axis=1)
         h = jtr.numpy().astype(np.float64).reshape(1, groups, N, LOCAL).sum(axis=1)
         D = JC.local_jacobian(sim, row[None, :], corr[None, :])
@@ -879,12 +911,15 @@ class Problem:
         X_kn = np.zeros((KN, Dn))
         for b in range(self.B):
             X_kn[:, sess[b] * p:(sess[b] + 1) * p] += xg[b].T
-        Cm = C[m]
         r = self.recorded(th) - self.measured
         wr = w * r
+        CtWC, CtWr = np.zeros((Dn, Dn)), np.zeros(Dn)
+        for idx, cols, Cs in self._drift_blocks():                # block diagonal: a session's own columns
+            CtWC[cols, cols] = Cs.T @ (Cs * w[idx, None])
+            CtWr[cols] = Cs.T @ wr[idx]
         cross = Mk.T @ X_kn @ Md
-        JtJ = Mk.T @ A_kn @ Mk + cross + cross.T + Md.T @ (Cm.T @ (Cm * w[:, None])) @ Md
-        Jtr = Mk.T @ h_kn + Md.T @ (Cm.T @ wr)
+        JtJ = Mk.T @ A_kn @ Mk + cross + cross.T + Md.T @ CtWC @ Md
+        Jtr = Mk.T @ h_kn + Md.T @ CtWr
         return float(w @ (r * r)), JtJ, Jtr
 
     def recorded_jacobian(self, theta) -> np.ndarray:
