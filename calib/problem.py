@@ -790,11 +790,11 @@ class Problem:
         return out
 
     def step_jacobian_np(self, theta) -> np.ndarray:
-        """Exact Jacobian d F_s / d theta (B*T, n) of every step at one parameter vector: the kernels' two small
-        reverse passes (Simulator.step_jacobian) chained with the closed-form d rows / d theta, then through the
-        sensor (its lag and averaging act on each column like on the force), plus the drift and sensor columns."""
+        """Exact Jacobian d F_s / d theta (B*T, n) of every step at one parameter vector: the steps' local
+        gradients chained with the closed-form d rows / d theta and through the sensor (its lag and averaging act
+        on each column like on the force: forward mode in the walking kernel, ``_sensor_jacobian``, or the host
+        filter of the sub-sample Jacobian), plus the drift and sensor columns."""
         row, corr = self.rows_np(theta)
-        U = self.substeps
         M = self.rows_jacobian(theta)
         KN = len(PARAM_COLUMNS) + self.vessel.segment_count
         D = len(self.drift_names)
@@ -853,14 +853,6 @@ class Problem:
                                           ring_seg, out, sim.threads(st))
         return out.numpy().astype(np.float64, copy=False)
 
-    def _kernel_jacobian(self, d, v, a, row, corr):
-        """(d F / d row (S, K), d F / d corr (S, N)) of every step of (d, v, a) at one parameter row, from the
-        simulator's per-sample Jacobian (``Simulator.jacobian``, (B, T, K + N))."""
-        J = self.sim.jacobian(d, v, a, params=np.atleast_2d(row), radius_correction=np.atleast_2d(corr))
-        J = J.reshape(-1, J.shape[-1])
-        K = len(PARAM_COLUMNS)
-        return J[:, :K], J[:, K:]
-
     def recorded(self, theta) -> np.ndarray:
         """What the sensor records at theta, (samples,) in the mask's order: the model force through the
         sensor's lag and averaging (evaluated between samples), plus the drift. For a fit backend whose own
@@ -895,7 +887,8 @@ class Problem:
         if cache is None or cache[0] is not self._drift_basis or cache[1] is not self.data:
             C = self._drift_basis                                 # (B, T, Dn), 0 off the mask
             X = np.stack([C[b, :, sess[b] * p:(sess[b] + 1) * p] for b in range(self.B)], axis=1)   # (T, B, p)
-            self._drift_extra = cache = (self._drift_basis, self.data, sim.array(np.ascontiguousarray(X.transpose(2, 0, 1))))
+            X = sim.array(np.ascontiguousarray(X.transpose(2, 0, 1)))                            # [p, T, B]
+            self._drift_extra = cache = (self._drift_basis, self.data, X)
         fm = np.zeros(m.shape)
         fm[m] = self.measured - self._drift_samples(drift)        # the recording minus the drift
         st = sim.steps(dw, vw, aw, sim.time_major(fm), sim.array(self.weight_tb(w)), per_set=self.B)
