@@ -612,6 +612,25 @@ class Problem:
             return self._filter_rows(G, dts, adjoint=True, lags=lags, wins=wins)
         return self._filter_rows(F, dts, lags=lags, wins=wins, every=U)
 
+    def _per_thread(self, x: np.ndarray):
+        """A device array [T, B] of x (B, T): time-major on a GPU (a warp's threads read consecutive addresses at
+        every step); on a CPU, where a thread walks its whole insertion after the one before, a transposed view of
+        the insertion-major copy (each thread's steps consecutive in memory). The kernels index either alike."""
+        if self.sim.device.is_cuda:
+            return self.sim.time_major(x)
+        return self.sim.array(np.ascontiguousarray(x)).transpose()
+
+    def _thread_array(self, shape):
+        """An output [T, R(, k)] the walking kernels write per thread (column r): time-major on a GPU, on a CPU a
+        view of an [R, T(, k)] array (a thread's writes consecutive)."""
+        import warp as wp
+
+        sim = self.sim
+        if sim.device.is_cuda:
+            return wp.empty(shape, dtype=sim.wp_dtype, device=sim.device)
+        a = wp.empty((shape[1], shape[0]) + tuple(shape[2:]), dtype=sim.wp_dtype, device=sim.device)
+        return a.transpose((1, 0) + tuple(range(2, len(shape))))
+
     def _fine_steps(self, copies: int = 1, U=None):
         """kernels.types.Steps over the inputs at U points per sample interval (``_inputs``; uploaded once per
         U), ``copies`` parameter sets reading the one copy (Steps.block)."""
@@ -620,7 +639,7 @@ class Problem:
         if cache is None or cache[0] is not self.data:
             self._fine_device = cache = (self.data, {})
         if U not in cache[1]:
-            cache[1][U] = tuple(self.sim.time_major(x) for x in self._inputs(U))
+            cache[1][U] = tuple(self._per_thread(np.asarray(x, dtype=np.float64)) for x in self._inputs(U))
         dw, vw, aw = cache[1][U]
         return self.sim.steps(dw, vw, aw, per_set=self.B, block=np.zeros(copies) if copies > 1 else None)
 
@@ -635,7 +654,8 @@ class Problem:
         rows = np.broadcast_to(rows, (P, rows.shape[1])) if rows.shape[0] == 1 else rows
         corr = self.sim.correction(corr, P)
         st = self._fine_steps(P, U)
-        f = self.sim.force_of(self.sim.records(rows, corr), st).numpy()      # [T U, P B]
+        out = self._thread_array((st.depth_m.shape[0], P * self.B))
+        f = self.sim.force_of(self.sim.records(rows, corr), st, out=out).numpy()      # [T U, P B]
         if time_major:
             return f.astype(np.float64, copy=False)
         return np.ascontiguousarray(f.T.reshape(P, self.B, -1), dtype=np.float64)
@@ -684,7 +704,7 @@ class Problem:
         st.chunk = int(st.depth_m.shape[0])       # a thread walks its whole insertion (the filter's state)
         sim = self.sim
         rec = sim.records(rows, corr)
-        out = wp.empty((self.T, P * self.B), dtype=sim.wp_dtype, device=sim.device)
+        out = self._thread_array((self.T, P * self.B))
         W.launch_walk_record(sim.model, rec.params, rec.segments, st, sim.array(sensor), U, out, sim.threads(st))
         return out.numpy().astype(np.float64, copy=False).T.reshape(P, self.B, self.T)
 
@@ -841,7 +861,7 @@ class Problem:
         st.chunk = int(st.depth_m.shape[0])       # a thread walks its whole insertion (the filter's state)
         rec = sim.records(rows, corrs)
         n = dm.shape[-1]
-        out = wp.empty((self.T, self.B, n), dtype=sim.wp_dtype, device=sim.device)
+        out = self._thread_array((self.T, self.B, n))
         if lag_s > 0:
             carry = wp.zeros((self.B, n), dtype=sim.wp_dtype, device=sim.device)
             W.launch_walk_lag_jacobian(sim.model, rec.params, rec.segments, st, sim.array(sensor), dm, U, carry, out,
