@@ -590,14 +590,14 @@ class Problem:
         if U == 1:
             return d.depth_m, d.velocity_m_s, d.angle_rad
         cache = getattr(self, "_fine_cache", None)
-        if cache is None or cache[0] != U:
+        if cache is None or cache[0] != U or cache[4] is not d:   # (a copy of the problem on other data: its own)
             w = (np.arange(U) + 1.0) / U
 
             def up(x):
                 prev = np.concatenate([x[:, :1], x[:, :-1]], axis=1)
                 return (prev[..., None] * (1 - w) + x[..., None] * w).reshape(self.B, self.T * U)
 
-            self._fine_cache = cache = (U, up(d.depth_m), up(d.velocity_m_s), up(d.angle_rad), None)
+            self._fine_cache = cache = (U, up(d.depth_m), up(d.velocity_m_s), up(d.angle_rad), d)
         return cache[1], cache[2], cache[3]
 
     def _record(self, F, lags=None, wins=None, adjoint=False, U=None):

@@ -119,13 +119,20 @@ def test_drift_is_found_and_recovered(tmp_path):
 
 
 def test_lag_is_found_fitted_and_named(tmp_path):
+    from vascsim.calib.protocol import _simulated_jacobian
+
     v, files = _sessions(tmp_path, lag_s=0.03, n=2, noise=2e-7)
-    res = calibrate(Problem(v, CLEAR, load_sessions(files)), starts=1, robust="off")
+    pb = Problem(v, CLEAR, load_sessions(files))
+    res = calibrate(pb, starts=1, robust="off")
     st = res.estimates["sensor_lag_s"]
     assert st["identifiable"] and abs(st["estimate"] / 0.03 - 1) < 0.1 and st["ci95"][0] < st["estimate"] < st["ci95"][1]
     assert res.diagnostics["likely_causes"][0].startswith("sensor lag")
     vis = res.estimates["viscosity_Pa_s"]
     assert vis["ci95"][0] < CLEAR.viscosity_Pa_s < vis["ci95"][1]
+    # the report's protocol advice simulates other motion through the fitted lag (a copy of the problem on
+    # other data: none of the sub-sample inputs of the recording)
+    J, info = _simulated_jacobian(pb, res, "push", 0.02, 2, 0.01, 2000)
+    assert J.shape == (info["simulated"] * info["steps_per_insertion"], len(pb.names)) and np.all(np.isfinite(J))
 
 
 def test_declared_lag_is_used_and_not_estimated(tmp_path):
