@@ -641,6 +641,8 @@ class Problem:
         if U not in cache[1]:
             cache[1][U] = tuple(self._per_thread(np.asarray(x, dtype=np.float64)) for x in self._inputs(U))
         dw, vw, aw = cache[1][U]
+        if dw.shape != (self.T * U, self.B):    # the kernels write [T, B] outputs from these: never past them
+            raise ValueError(f"sub-sample inputs {dw.shape} do not match the data ({self.T} x {U}, {self.B})")
         return self.sim.steps(dw, vw, aw, per_set=self.B, block=np.zeros(copies) if copies > 1 else None)
 
     def fine_forces(self, rows: np.ndarray, corr: np.ndarray, U=None, time_major: bool = False) -> np.ndarray:
