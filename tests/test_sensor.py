@@ -217,15 +217,17 @@ def test_wrong_mode_is_named(tmp_path):
         assert causes and causes[0].startswith("wrong --mode"), causes
 
 
-def test_the_filtering_walk_and_the_fused_drift_pass_equal_the_host_paths(tmp_path):
+def test_the_filtering_walk_and_the_fused_drift_pass_equal_the_host_paths(tmp_path, device):
     """walk_record_kernel (lag and averaging as a state per thread) equals the host filter of the sub-sample
-    force; with a drift alone, the fused Gauss-Newton pass (J_model^T W C from the kernel's extra columns) equals
-    J^T W J of the per-sample Jacobian."""
+    force; the forward-mode Jacobians of a lag and of averaging equal the host filter of the sub-sample
+    Jacobian; with a drift alone, the fused Gauss-Newton pass (J_model^T W C from the kernel's extra columns)
+    equals J^T W J of the per-sample Jacobian. On every Warp device present (time-major on a GPU, per thread on
+    a CPU)."""
     from vascsim.calib.backends import make_backend
 
     v, files = _sessions(tmp_path, n=2, rate=50.0)
     data = load_sessions(files)
-    pb = Problem(v, CLEAR, data, sensor={"lag_s": 0.02, "window_s": 0.01})
+    pb = Problem(v, CLEAR, data, sensor={"lag_s": 0.02, "window_s": 0.01}, device=device)
     th = pb.theta0() + 0.01
     rows, corrs = (np.stack(x) for x in zip(*(pb.rows_np(th + 0.02 * k) for k in range(3))))
     lags, wins = np.array([0.02, 0.0, 0.035]), np.array([0.01, 0.013, 0.0])
@@ -238,7 +240,7 @@ def test_the_filtering_walk_and_the_fused_drift_pass_equal_the_host_paths(tmp_pa
     assert pb.recorded_forces(rows, corrs, lags, np.full(3, 0.2)) is None
     # the lag's Jacobian in forward mode (walk_lag_jacobian_kernel) equals the host filter of the chained
     # sub-sample Jacobian, column by column
-    pl = Problem(v, Params(), data, sensor={"lag_s": 0.02})   # the default tip: contact in the narrow segments
+    pl = Problem(v, Params(), data, sensor={"lag_s": 0.02}, device=device)   # the default tip
     th = pl.theta0() + 0.01
     row, corr = pl.rows_np(th)
     M = pl.rows_jacobian(th)[:len(row) + len(corr)]
@@ -250,7 +252,7 @@ def test_the_filtering_walk_and_the_fused_drift_pass_equal_the_host_paths(tmp_pa
         assert np.all(scale > 0)
         np.testing.assert_allclose(got / scale, want / scale, rtol=0, atol=1e-12)
 
-    pd = Problem(v, CLEAR, data, sensor={"drift_order": 2})
+    pd = Problem(v, CLEAR, data, sensor={"drift_order": 2}, device=device)
     assert not pd.sensor_is_identity and not pd.sensor.filters
     be = make_backend("torch", pd)
     th = pd.theta0() + 0.01
