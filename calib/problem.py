@@ -230,17 +230,29 @@ class Problem:
             return self._filter_rows(full, self.sample_dt)[m]
         raise ValueError(f"sensor_filter: {f.shape[0]} rows is neither the sample count nor B*T")
 
-    def _filter_rows(self, F: np.ndarray, dts: np.ndarray, adjoint: bool = False, lags=None, wins=None) -> np.ndarray:
+    def _filter_rows(self, F: np.ndarray, dts: np.ndarray, adjoint: bool = False, lags=None, wins=None,
+                     every: int = 1) -> np.ndarray:
         """Filter (R, T) or (R, T, k) along T, row r at sample interval dts[r] (and lag / window lags[r] /
-        wins[r]; default the sensor's)."""
+        wins[r]; default the sensor's); ``every`` > 1: only every ``every``-th output, from every - 1 (not with
+        ``adjoint``). Rows with the same interval, lag and window are filtered together, in one call along the
+        time axis of all of them (the same per-row arithmetic)."""
         if lags is None and wins is None and not self.sensor.filters:
-            return F
-        out = np.empty_like(F, dtype=np.float64)
-        fn = _sensor.filter_adjoint if adjoint else _sensor.apply_filter
-        for r in range(F.shape[0]):
-            lag = self.sensor.lag_s if lags is None else lags[r]
-            win = self.sensor.window_s if wins is None else wins[r]
-            out[r] = fn(F[r], dts[r], lag, win) if dts[r] > 0 else F[r]
+            return F if every == 1 else F[:, every - 1::every]
+        R = F.shape[0]
+        lag_r = np.full(R, self.sensor.lag_s) if lags is None else np.asarray(lags, dtype=np.float64)
+        win_r = np.full(R, self.sensor.window_s) if wins is None else np.asarray(wins, dtype=np.float64)
+        if adjoint:
+            out = np.empty_like(F, dtype=np.float64)
+            for r in range(R):
+                out[r] = _sensor.filter_adjoint(F[r], dts[r], lag_r[r], win_r[r]) if dts[r] > 0 else F[r]
+            return out
+        out = np.empty((R, len(range(every - 1, F.shape[1], every))) + F.shape[2:])
+        groups: dict = {}
+        for r in range(R):
+            groups.setdefault((float(dts[r]), float(lag_r[r]), float(win_r[r])), []).append(r)
+        for (dt, lag, win), idx in groups.items():
+            sel = slice(idx[0], idx[-1] + 1) if idx[-1] - idx[0] == len(idx) - 1 else np.asarray(idx)
+            out[sel] = _sensor.apply_filter(F[sel], dt, lag, win, axis=1, every=every)
         return out
 
     def _sensor_values(self, sens) -> tuple[float, float]:
@@ -267,11 +279,39 @@ class Problem:
             return (corr[..., :N], corr[..., N:N + D] if D else None, corr[..., N + D:N + D + E] if E else None)
         return corr, None, None
 
+    def _drift_blocks(self):
+        """[(sample indices in the mask's order, drift columns, basis (samples, order))] per session: a session's
+        drift terms reach its own samples only (the basis is block sparse)."""
+        cache = getattr(self, "_drift_blocks_cache", None)
+        if cache is None or cache[0] is not self._drift_basis:
+            m = self.data.mask
+            Cm = self._drift_basis[m]
+            ins = np.broadcast_to(np.arange(self.B)[:, None], m.shape)[m]
+            p = Cm.shape[-1] // max(len(self.sessions), 1)
+            blocks = []
+            for si, sv in enumerate(self.sessions):
+                idx = np.flatnonzero(self.session_of[ins] == sv)
+                cols = slice(si * p, (si + 1) * p)
+                if idx.size and p:
+                    blocks.append((idx, cols, np.ascontiguousarray(Cm[idx, cols])))
+            self._drift_blocks_cache = cache = (self._drift_basis, blocks)
+        return cache[1]
+
+    def _drift_samples(self, c) -> np.ndarray:
+        """(samples,) the drift of coefficients c (D,) at the samples, in the mask's order."""
+        out = np.zeros(self.data.sample_count)
+        c = np.asarray(c, dtype=np.float64)
+        for idx, cols, Cs in self._drift_blocks():
+            out[idx] = Cs @ c[cols]
+        return out
+
     def _add_drift(self, f: np.ndarray, c) -> np.ndarray:
         """f (B, T) plus the drift of coefficients c (D,) (after the filter: an offset in the sensor's output)."""
         if c is None or self._drift_basis.shape[-1] == 0:
             return f
-        return f + self._drift_basis @ np.asarray(c, dtype=np.float64)
+        out = np.array(f, dtype=np.float64)
+        out[self.data.mask] += self._drift_samples(c)
+        return out
 
     # ---- priors from an earlier fit -------------------------------------------------------------------
     def _setup_prior(self):
@@ -403,25 +443,20 @@ class Problem:
             else:   # P sets over the one copy of the data: one walking launch
                 f = self.sim.force_of(self.sim.records(rows, corrs), self.fit_steps(P)).numpy().T.reshape(P, self.B, self.T)
         else:   # the sensor's lag, averaging and drift act on the force at sub-sample resolution
-            fd, fv, fa = self._inputs()
-            f = self.sim.rollout(np.repeat(fd, P, 0), np.repeat(fv, P, 0), np.repeat(fa, P, 0), params=rows,
-                                 radius_correction=corrs).force_N
-            if self.sensor.filters:
-                lw = [self._sensor_values(sens[k] if sens.shape[1] else None) for k in range(P)]
-                dt0 = self.sample_dt
-                self.sample_dt = np.repeat(dt0, P)      # batch index j P + k: insertion j, parameter set k
-                try:
-                    f = self._record(f, lags=np.tile([x[0] for x in lw], self.B), wins=np.tile([x[1] for x in lw], self.B))
-                finally:
-                    self.sample_dt = dt0
-            if drifts.shape[1]:
-                # batch index j P + k: insertion j, parameter set k
-                f = f + np.einsum("jtd,kd->jkt", self._drift_basis, drifts).reshape(self.B * P, self.T)
-            f = f.reshape(self.B, P, self.T).transpose(1, 0, 2)    # (P, B, T), as the fused path's
+            lw = np.array([self._sensor_values(sens[k] if sens.shape[1] else None) for k in range(P)])
+            f = self.recorded_forces(rows, corrs, lw[:, 0], lw[:, 1]) if self.sensor.filters else None
+            if f is None:    # the model force at sub-sample resolution, filtered on the host
+                f = self.fine_forces(rows, corrs, time_major=True)    # [T U, P B], column k B + j: set k, insertion j
+                if self.sensor.filters:
+                    f = self._record_time_major(f, np.repeat(lw[:, 0], self.B), np.repeat(lw[:, 1], self.B))
+                f = f.T.reshape(P, self.B, self.T)
         w = self.weight if getattr(self, "weight", None) is not None else d.mask
         with np.errstate(over="ignore", invalid="ignore"):
-            err = np.where(d.mask[None], (f - np.where(d.mask, d.force_N, 0.0)[None]) ** 2 * w[None], 0.0)
-            loss = err.reshape(P, -1).sum(axis=1)
+            e = f[:, d.mask] - self.measured[None, :]       # the samples only
+            if not self.sensor_is_identity and drifts.shape[1]:
+                for idx, cols, Cs in self._drift_blocks():   # each session's samples and its own columns
+                    e[:, idx] += drifts[:, cols] @ Cs.T
+            loss = (e * e) @ np.asarray(w, dtype=np.float64)[d.mask]
         sm = np.array([float(np.sum(self.smooth_rows(t) ** 2)) for t in th])
         return np.where(np.isfinite(loss) & ~bad, loss + sm, np.inf)
 
@@ -558,14 +593,14 @@ class Problem:
         if U == 1:
             return d.depth_m, d.velocity_m_s, d.angle_rad
         cache = getattr(self, "_fine_cache", None)
-        if cache is None or cache[0] != U:
+        if cache is None or cache[0] != U or cache[4] is not d:   # (a copy of the problem on other data: its own)
             w = (np.arange(U) + 1.0) / U
 
             def up(x):
                 prev = np.concatenate([x[:, :1], x[:, :-1]], axis=1)
                 return (prev[..., None] * (1 - w) + x[..., None] * w).reshape(self.B, self.T * U)
 
-            self._fine_cache = cache = (U, up(d.depth_m), up(d.velocity_m_s), up(d.angle_rad), None)
+            self._fine_cache = cache = (U, up(d.depth_m), up(d.velocity_m_s), up(d.angle_rad), d)
         return cache[1], cache[2], cache[3]
 
     def _record(self, F, lags=None, wins=None, adjoint=False, U=None):
@@ -578,12 +613,132 @@ class Problem:
             G = np.zeros((R, self.T * U) + F.shape[2:])
             G[:, U - 1::U] = F
             return self._filter_rows(G, dts, adjoint=True, lags=lags, wins=wins)
-        return self._filter_rows(F, dts, lags=lags, wins=wins)[:, U - 1::U]
+        return self._filter_rows(F, dts, lags=lags, wins=wins, every=U)
+
+    def _per_thread(self, x: np.ndarray):
+        """A device array [T, B] of x (B, T): time-major on a GPU (a warp's threads read consecutive addresses at
+        every step); on a CPU, where a thread walks its whole insertion after the one before, a transposed view of
+        the insertion-major copy (each thread's steps consecutive in memory). The kernels index either alike."""
+        if self.sim.device.is_cuda:
+            return self.sim.time_major(x)
+        return self.sim.array(np.ascontiguousarray(x)).transpose()
+
+    def _thread_array(self, shape):
+        """An output [T, R(, k)] the walking kernels write per thread (column r): time-major on a GPU, on a CPU a
+        view of an [R, T(, k)] array (a thread's writes consecutive)."""
+        import warp as wp
+
+        sim = self.sim
+        if sim.device.is_cuda:
+            return wp.empty(shape, dtype=sim.wp_dtype, device=sim.device)
+        a = wp.empty((shape[1], shape[0]) + tuple(shape[2:]), dtype=sim.wp_dtype, device=sim.device)
+        return a.transpose((1, 0) + tuple(range(2, len(shape))))
+
+    def _fine_steps(self, copies: int = 1, U=None):
+        """kernels.types.Steps over the inputs at U points per sample interval (``_inputs``; uploaded once per
+        U), ``copies`` parameter sets reading the one copy (Steps.block)."""
+        U = self.substeps if U is None else U
+        cache = getattr(self, "_fine_device", None)
+        if cache is None or cache[0] is not self.data:
+            self._fine_device = cache = (self.data, {})
+        if U not in cache[1]:
+            cache[1][U] = tuple(self._per_thread(np.asarray(x, dtype=np.float64)) for x in self._inputs(U))
+        dw, vw, aw = cache[1][U]
+        if dw.shape != (self.T * U, self.B):    # the kernels write [T, B] outputs from these: never past them
+            raise ValueError(f"sub-sample inputs {dw.shape} do not match the data ({self.T} x {U}, {self.B})")
+        return self.sim.steps(dw, vw, aw, per_set=self.B, block=np.zeros(copies) if copies > 1 else None)
+
+    def fine_forces(self, rows: np.ndarray, corr: np.ndarray, U=None, time_major: bool = False) -> np.ndarray:
+        """The model force before the sensor (P, B, T U) of P parameter sets (rows (P, K), corrections (P or 1,
+        N)) at U points per sample interval: ONE force-only walking launch, the sets sharing one copy of the
+        inputs (the values of ``Simulator.rollout(...).force_N``); ``time_major``: as the kernel writes it,
+        [T U, P B] (column k B + j: set k, insertion j)."""
+        rows = np.atleast_2d(np.asarray(rows, dtype=np.float64))
+        corr = np.atleast_2d(np.asarray(corr, dtype=np.float64))
+        P = max(rows.shape[0], corr.shape[0])
+        rows = np.broadcast_to(rows, (P, rows.shape[1])) if rows.shape[0] == 1 else rows
+        corr = self.sim.correction(corr, P)
+        st = self._fine_steps(P, U)
+        out = self._thread_array((st.depth_m.shape[0], P * self.B))
+        f = self.sim.force_of(self.sim.records(rows, corr), st, out=out).numpy()      # [T U, P B]
+        if time_major:
+            return f.astype(np.float64, copy=False)
+        return np.ascontiguousarray(f.T.reshape(P, self.B, -1), dtype=np.float64)
+
+    def _sensor_rows(self, lags, wins):
+        """(P B, 3 + RECORD_TAPS) per walking thread (set k, insertion j: row k B + j) of P lags / windows: the
+        lag's (b0, b1, a) at the insertion's sub-sample interval (no lag: (1, 0, 0)), then the averaging's taps
+        (none: 1, 0, ...); None where a window has more taps than a thread keeps."""
+        from vascsim.kernels.walk import RECORD_TAPS
+
+        U = self.substeps
+        coef: dict = {}
+        out = np.zeros((len(lags) * self.B, 3 + RECORD_TAPS))
+        for k in range(len(lags)):
+            for j in range(self.B):
+                key = (float(self.sample_dt[j]) / U, float(lags[k]), float(wins[k]))
+                if key not in coef:
+                    dt, lag, win = key
+                    c = np.zeros(3 + RECORD_TAPS)
+                    c[:3] = _sensor.lag_coefficients(dt, lag) if dt > 0 and lag > 0 else (1.0, 0.0, 0.0)
+                    h = _sensor.window_taps(dt, win) if dt > 0 and win > 0 else np.ones(1)
+                    if h.size > RECORD_TAPS:
+                        return None
+                    c[3:3 + h.size] = h
+                    coef[key] = c
+                out[k * self.B + j] = coef[key]
+        return out
+
+    def recorded_forces(self, rows: np.ndarray, corr: np.ndarray, lags, wins):
+        """What the sensor records (P, B, T) (before the drift) of P parameter sets with lag lags[k] and window
+        wins[k] (s): ONE walking launch that filters as it walks (kernels.walk.walk_record_kernel: the lag and
+        the averaging as a recursive state per thread, written at the samples only); None where an averaging
+        window has more taps than a thread keeps (then ``fine_forces`` and the host filter)."""
+        import warp as wp
+
+        from vascsim.kernels import walk as W
+
+        U = self.substeps
+        rows = np.atleast_2d(np.asarray(rows, dtype=np.float64))
+        P = rows.shape[0]
+        corr = self.sim.correction(np.atleast_2d(np.asarray(corr, dtype=np.float64)), P)
+        sensor = self._sensor_rows(lags, wins)
+        if sensor is None:
+            return None
+        st = self._fine_steps(P)
+        st.chunk = int(st.depth_m.shape[0])       # a thread walks its whole insertion (the filter's state)
+        sim = self.sim
+        rec = sim.records(rows, corr)
+        out = self._thread_array((self.T, P * self.B))
+        W.launch_walk_record(sim.model, rec.params, rec.segments, st, sim.array(sensor), U, out, sim.threads(st))
+        return out.numpy().astype(np.float64, copy=False).T.reshape(P, self.B, self.T)
+
+    def _record_time_major(self, f: np.ndarray, lags: np.ndarray, wins: np.ndarray) -> np.ndarray:
+        """What the sensor records [T, R(, k)] of fine model forces [T U, R(, k)] (column r: insertion r % B, lag
+        lags[r], window wins[r]): the columns of one interval, lag and window filtered together along time."""
+        U = self.substeps
+        R = f.shape[1]
+        dts = np.resize(self.sample_dt, R) / U
+        out = np.empty((len(range(U - 1, f.shape[0], U)), R) + f.shape[2:])
+        groups: dict = {}
+        for r in range(R):
+            groups.setdefault((float(dts[r]), float(lags[r]), float(wins[r])), []).append(r)
+        for (dt, lag, win), idx in groups.items():
+            sel = slice(idx[0], idx[-1] + 1) if idx[-1] - idx[0] == len(idx) - 1 else np.asarray(idx)
+            out[:, sel] = _sensor.apply_filter(f[:, sel], dt, lag, win, axis=0, every=U)
+        return out
 
     def raw_force(self, row, corr, U=None) -> np.ndarray:
-        """The model force before the sensor (B, T U) at one parameter row."""
-        d, v, a = self._inputs(U)
-        return self.sim.rollout(d, v, a, params=np.atleast_2d(row), radius_correction=np.atleast_2d(corr)).force_N
+        """The model force before the sensor (B, T U) at one parameter row (read-only; the last one is kept: a
+        residual, the Jacobian's sensor columns and the Gauss-Newton pieces ask for the same point)."""
+        U = self.substeps if U is None else U
+        key = (np.asarray(row, dtype=np.float64).tobytes(), np.asarray(corr, dtype=np.float64).tobytes(), U)
+        memo = getattr(self, "_raw_memo", None)
+        if memo is None or memo[0] != key or memo[1] is not self.data:
+            f = self.fine_forces(row, corr, U)[0]
+            f.setflags(write=False)
+            self._raw_memo = memo = (key, self.data, f)
+        return memo[2]
 
     def forces_np(self, rows: np.ndarray, corr: np.ndarray) -> np.ndarray:
         """Model forces (B, T) as the sensor records them, for P parameter rows (insertion b uses row b % P):
@@ -595,11 +750,15 @@ class Problem:
                 return self.sim.force_of(self.sim.records(rows, corr), self.fit_steps(1)).numpy().T.copy()
             d = self.data
             return self.sim.rollout(d.depth_m, d.velocity_m_s, d.angle_rad, params=rows, radius_correction=corr).force_N
-        d, v, a = self._inputs()
         corr, drift, sens = self._split_drift(np.asarray(corr))
         lag, win = self._sensor_values(None if sens is None else sens[0])
         lags, wins = np.full(self.B, lag), np.full(self.B, win)
-        f = self._record(self.sim.rollout(d, v, a, params=rows, radius_correction=corr).force_N, lags, wins)
+        if np.atleast_2d(rows).shape[0] == 1 and np.atleast_2d(corr).shape[0] == 1:
+            F = self.raw_force(rows, corr)
+        else:    # insertion b with row b % P
+            d, v, a = self._inputs()
+            F = self.sim.rollout(d, v, a, params=rows, radius_correction=corr).force_N
+        f = self._record(F, lags, wins)
         return self._add_drift(f, None if drift is None else drift[0])
 
 
@@ -656,21 +815,27 @@ class Problem:
         return out
 
     def step_jacobian_np(self, theta) -> np.ndarray:
-        """Exact Jacobian d F_s / d theta (B*T, n) of every step at one parameter vector: the kernels' two small
-        reverse passes (Simulator.step_jacobian) chained with the closed-form d rows / d theta, then through the
-        sensor (its lag and averaging act on each column like on the force), plus the drift and sensor columns."""
+        """Exact Jacobian d F_s / d theta (B*T, n) of every step at one parameter vector: the steps' local
+        gradients chained with the closed-form d rows / d theta and through the sensor (its lag and averaging act
+        on each column like on the force: forward mode in the walking kernel, ``_sensor_jacobian``, or the host
+        filter of the sub-sample Jacobian), plus the drift and sensor columns."""
         row, corr = self.rows_np(theta)
-        d, v, a = self._inputs()
-        U = self.substeps
-        jp, jc = self._kernel_jacobian(d, v, a, row, corr)
         M = self.rows_jacobian(theta)
-        KN = jp.shape[1] + jc.shape[1]
+        KN = len(PARAM_COLUMNS) + self.vessel.segment_count
         D = len(self.drift_names)
         _, _, _, sens = self._rows4(theta)
         lag, win = self._sensor_values(sens if sens.size else None)
         lags, wins = np.full(self.B, lag), np.full(self.B, win)
-        J = (np.concatenate([jp, jc], axis=1) @ M[:KN]).reshape(self.B, self.T * U, -1)
-        J = self._record(J, lags, wins).reshape(self.B * self.T, -1)
+        J = None
+        if (lag > 0) != (win > 0):      # forward mode in the walking kernel, written at the samples only
+            J = self._sensor_jacobian(row, corr, M[:KN], lag, win)
+        if J is None:
+            # the steps' local gradients chained per segment straight to theta (D_i M, not per step), on the
+            # inputs already on the device, then the host filter
+            J = self.sim.jacobian_of(np.atleast_2d(row), np.atleast_2d(corr), self._fine_steps(1), chain=M[:KN],
+                                     time_major=True)                    # (T U, B, n)
+            J = self._record_time_major(J, lags, wins)
+        J = J.transpose(1, 0, 2).reshape(self.B * self.T, -1)
         if D:
             J = J + self._drift_basis.reshape(self.B * self.T, -1) @ M[KN:KN + D]
         if self.sensor_names:
@@ -678,13 +843,40 @@ class Problem:
                 J[:, self.names.index(nm)] = col.ravel()
         return J
 
-    def _kernel_jacobian(self, d, v, a, row, corr):
-        """(d F / d row (S, K), d F / d corr (S, N)) of every step of (d, v, a) at one parameter row, from the
-        simulator's per-sample Jacobian (``Simulator.jacobian``, (B, T, K + N))."""
-        J = self.sim.jacobian(d, v, a, params=np.atleast_2d(row), radius_correction=np.atleast_2d(corr))
-        J = J.reshape(-1, J.shape[-1])
-        K = len(PARAM_COLUMNS)
-        return J[:, :K], J[:, K:]
+    def _sensor_jacobian(self, row, corr, chain, lag_s, window_s):
+        """(T, B, n) d recorded / d theta of the model force through a first-order lag or sample averaging (not
+        both) at one parameter row, ``chain`` (K + N, n) = d rows / d theta: ONE walking launch in forward mode
+        (kernels.walk.walk_lag_jacobian_kernel: the lag's state per thread in its segment's local basis;
+        walk_window_jacobian_kernel: the averaging's taps summed per segment); None where the window has more
+        taps than a thread keeps."""
+        import warp as wp
+
+        from vascsim.kernels import jacobian as JC
+        from vascsim.kernels import walk as W
+
+        U = self.substeps
+        sim = self.sim
+        sensor = self._sensor_rows([lag_s], [window_s])
+        if sensor is None:
+            return None
+        rows, corrs = np.atleast_2d(row), np.atleast_2d(corr)
+        dm = JC.local_jacobian(sim, rows, corrs)[0] @ np.asarray(chain, dtype=np.float64)    # (N, LOCAL, n)
+        dm = wp.array(np.ascontiguousarray(dm, dtype=sim.np_dtype), dtype=sim.wp_dtype, device=sim.device)
+        st = self._fine_steps(1)
+        st.chunk = int(st.depth_m.shape[0])       # a thread walks its whole insertion (the filter's state)
+        rec = sim.records(rows, corrs)
+        n = dm.shape[-1]
+        out = self._thread_array((self.T, self.B, n))
+        if lag_s > 0:
+            carry = wp.zeros((self.B, n), dtype=sim.wp_dtype, device=sim.device)
+            W.launch_walk_lag_jacobian(sim.model, rec.params, rec.segments, st, sim.array(sensor), dm, U, carry, out,
+                                       sim.threads(st))
+        else:
+            ring = wp.zeros((self.B, W.RECORD_TAPS), dtype=sim.types.local_vec, device=sim.device)
+            ring_seg = wp.zeros((self.B, W.RECORD_TAPS), dtype=wp.int32, device=sim.device)
+            W.launch_walk_window_jacobian(sim.model, rec.params, rec.segments, st, sim.array(sensor), dm, U, ring,
+                                          ring_seg, out, sim.threads(st))
+        return out.numpy().astype(np.float64, copy=False)
 
     def recorded(self, theta) -> np.ndarray:
         """What the sensor records at theta, (samples,) in the mask's order: the model force through the
@@ -693,6 +885,60 @@ class Problem:
         x = self.rows(np.asarray(theta, dtype=np.float64))
         K = len(PARAM_COLUMNS)
         return self.forces_np(x[None, :K], x[None, K:])[self.data.mask]
+
+    def drift_normal(self, theta, weight) -> tuple[float, np.ndarray, np.ndarray]:
+        """(sum w r^2, J^T W J (n, n), J^T W r (n,)) of the recorded force's data rows with an offset drift and
+        no lag or averaging (``sensor.filters`` False), from ONE fused walking pass: the drift is linear in its
+        coefficients, J = [J_model, C] with C the drift basis, so the kernel fits the model force to the
+        recording minus the drift (J_model^T W J_model, J_model^T W r per segment) and sums w C g per segment
+        (J_model^T W C); C^T W C and C^T W r are closed-form. ``weight`` (samples,) in the mask's order."""
+        from vascsim.kernels import jacobian as JC
+        from vascsim.kernels import walk as W
+        from vascsim.kernels.types import LOCAL
+
+        th = np.asarray(theta, dtype=np.float64)
+        w = np.asarray(weight, dtype=np.float64)
+        row, corr, drift, _ = self._rows4(th)
+        K, N, Dn = len(PARAM_COLUMNS), self.vessel.segment_count, len(self.drift_names)
+        KN, m = K + N, self.data.mask
+        M = self.rows_jacobian(th)
+        Mk, Md = M[:KN], M[KN:KN + Dn]
+        self.fit_steps(1)                                         # the inputs on the device
+        dw, vw, aw, _, _ = self._geometry[2]["device"]
+        p = self.sensor.drift_order
+        sess = np.searchsorted(self.sessions, self.session_of)   # column block of each insertion
+        sim = self.sim
+        cache = getattr(self, "_drift_extra", None)
+        if cache is None or cache[0] is not self._drift_basis or cache[1] is not self.data:
+            C = self._drift_basis                                 # (B, T, Dn), 0 off the mask
+            X = np.stack([C[b, :, sess[b] * p:(sess[b] + 1) * p] for b in range(self.B)], axis=1)   # (T, B, p)
+            X = sim.array(np.ascontiguousarray(X.transpose(2, 0, 1)))                            # [p, T, B]
+            self._drift_extra = cache = (self._drift_basis, self.data, X)
+        fm = np.zeros(m.shape)
+        fm[m] = self.measured - self._drift_samples(drift)        # the recording minus the drift
+        st = sim.steps(dw, vw, aw, sim.time_major(fm), sim.array(self.weight_tb(w)), per_set=self.B)
+        rec = sim.records(row[None, :], corr[None, :])
+        groups = W.default_groups(st.per_set, sim.device)
+        jtj, jtr, _, jtx = W.launch_walk_gauss_newton(sim.model, rec.params, rec.segments, st, sim.threads(st),
+                                                      groups, sim.types, extra=cache[2])
+        A = jtj.numpy().astype(np.float64).reshape(1, groups, N, LOCAL, LOCAL).sum(axis=1)
+        h = jtr.numpy().astype(np.float64).reshape(1, groups, N, LOCAL).sum(axis=1)
+        D = JC.local_jacobian(sim, row[None, :], corr[None, :])
+        A_kn, h_kn = (x[0] for x in JC.chain_normal(D, A, h))
+        xg = np.einsum("ilk,biql->bqk", D[0], jtx.numpy().astype(np.float64))     # (B, p, K + N)
+        X_kn = np.zeros((KN, Dn))
+        for b in range(self.B):
+            X_kn[:, sess[b] * p:(sess[b] + 1) * p] += xg[b].T
+        r = self.recorded(th) - self.measured
+        wr = w * r
+        CtWC, CtWr = np.zeros((Dn, Dn)), np.zeros(Dn)
+        for idx, cols, Cs in self._drift_blocks():                # block diagonal: a session's own columns
+            CtWC[cols, cols] = Cs.T @ (Cs * w[idx, None])
+            CtWr[cols] = Cs.T @ wr[idx]
+        cross = Mk.T @ X_kn @ Md
+        JtJ = Mk.T @ A_kn @ Mk + cross + cross.T + Md.T @ CtWC @ Md
+        Jtr = Mk.T @ h_kn + Md.T @ CtWr
+        return float(w @ (r * r)), JtJ, Jtr
 
     def recorded_jacobian(self, theta) -> np.ndarray:
         """d recorded / d theta (samples, n) in the mask's order (drift and fitted sensor columns included)."""

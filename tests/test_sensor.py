@@ -119,13 +119,20 @@ def test_drift_is_found_and_recovered(tmp_path):
 
 
 def test_lag_is_found_fitted_and_named(tmp_path):
+    from vascsim.calib.protocol import _simulated_jacobian
+
     v, files = _sessions(tmp_path, lag_s=0.03, n=2, noise=2e-7)
-    res = calibrate(Problem(v, CLEAR, load_sessions(files)), starts=1, robust="off")
+    pb = Problem(v, CLEAR, load_sessions(files))
+    res = calibrate(pb, starts=1, robust="off")
     st = res.estimates["sensor_lag_s"]
     assert st["identifiable"] and abs(st["estimate"] / 0.03 - 1) < 0.1 and st["ci95"][0] < st["estimate"] < st["ci95"][1]
     assert res.diagnostics["likely_causes"][0].startswith("sensor lag")
     vis = res.estimates["viscosity_Pa_s"]
     assert vis["ci95"][0] < CLEAR.viscosity_Pa_s < vis["ci95"][1]
+    # the report's protocol advice simulates other motion through the fitted lag (a copy of the problem on
+    # other data: none of the sub-sample inputs of the recording)
+    J, info = _simulated_jacobian(pb, res, "push", 0.02, 2, 0.01, 2000)
+    assert J.shape == (info["simulated"] * info["steps_per_insertion"], len(pb.names)) and np.all(np.isfinite(J))
 
 
 def test_declared_lag_is_used_and_not_estimated(tmp_path):
@@ -208,3 +215,52 @@ def test_wrong_mode_is_named(tmp_path):
     else:
         causes = res.diagnostics["likely_causes"]
         assert causes and causes[0].startswith("wrong --mode"), causes
+
+
+def test_the_filtering_walk_and_the_fused_drift_pass_equal_the_host_paths(tmp_path, device):
+    """walk_record_kernel (lag and averaging as a state per thread) equals the host filter of the sub-sample
+    force; the forward-mode Jacobians of a lag and of averaging equal the host filter of the sub-sample
+    Jacobian; with a drift alone, the fused Gauss-Newton pass (J_model^T W C from the kernel's extra columns)
+    equals J^T W J of the per-sample Jacobian. On every Warp device present (time-major on a GPU, per thread on
+    a CPU)."""
+    from vascsim.calib.backends import make_backend
+
+    v, files = _sessions(tmp_path, n=2, rate=50.0)
+    data = load_sessions(files)
+    pb = Problem(v, CLEAR, data, sensor={"lag_s": 0.02, "window_s": 0.01}, device=device)
+    th = pb.theta0() + 0.01
+    rows, corrs = (np.stack(x) for x in zip(*(pb.rows_np(th + 0.02 * k) for k in range(3))))
+    lags, wins = np.array([0.02, 0.0, 0.035]), np.array([0.01, 0.013, 0.0])
+    got = pb.recorded_forces(rows, corrs, lags, wins)
+    f = pb.fine_forces(rows, corrs, time_major=True)
+    want = pb._record_time_major(f, np.repeat(lags, pb.B), np.repeat(wins, pb.B)).T.reshape(3, pb.B, pb.T)
+    m = data.mask
+    np.testing.assert_allclose(got[:, m], want[:, m], rtol=0, atol=1e-12 * np.abs(want).max())
+    # a window longer than the taps a thread keeps: the host path
+    assert pb.recorded_forces(rows, corrs, lags, np.full(3, 0.2)) is None
+    # the lag's Jacobian in forward mode (walk_lag_jacobian_kernel) equals the host filter of the chained
+    # sub-sample Jacobian, column by column
+    pl = Problem(v, Params(), data, sensor={"lag_s": 0.02}, device=device)   # the default tip
+    th = pl.theta0() + 0.01
+    row, corr = pl.rows_np(th)
+    M = pl.rows_jacobian(th)[:len(row) + len(corr)]
+    Jf = pl.sim.jacobian_of(row[None], corr[None], pl._fine_steps(1), chain=M, time_major=True)
+    for lag, win in ((0.02, 0.0), (0.0, 0.013)):     # (and the averaging's, walk_window_jacobian_kernel)
+        got = pl._sensor_jacobian(row, corr, M, lag, win)
+        want = pl._record_time_major(Jf, np.full(pl.B, lag), np.full(pl.B, win))
+        scale = np.abs(want).max(axis=(0, 1))
+        assert np.all(scale > 0)
+        np.testing.assert_allclose(got / scale, want / scale, rtol=0, atol=1e-12)
+
+    pd = Problem(v, CLEAR, data, sensor={"drift_order": 2}, device=device)
+    assert not pd.sensor_is_identity and not pd.sensor.filters
+    be = make_backend("torch", pd)
+    th = pd.theta0() + 0.01
+    th[-4:] = [1e-5, -2e-5, 3e-6, 1e-6]
+    w = np.random.default_rng(0).uniform(0.2, 1.0, data.sample_count)
+    loss, A, g = be.normal(th, w)
+    r = be.residuals(th)[:w.size]
+    J = be.jacobian(th)[:w.size]
+    assert abs(loss / float(w @ (r * r)) - 1) < 1e-12
+    np.testing.assert_allclose(A, J.T @ (J * w[:, None]), rtol=0, atol=1e-12 * np.abs(A).max())
+    np.testing.assert_allclose(g, J.T @ (w * r), rtol=0, atol=1e-12 * np.abs(g).max())
