@@ -511,7 +511,6 @@ class Calibration:
             scale, name = (1e3, f"radius_mm[{p.segment}]") if p.kind == "radius" else (1.0, p.key)
             ci = st.get("ci95") or [None, None]
             status = ("fitted" if st.get("identifiable")
-                      else f"FITTED, NOT IDENTIFIABLE (wide interval): {st.get('reason')}" if st.get("ci95")
                       else f"HELD AT THE PRIOR (not fitted): {st.get('reason') or 'not identifiable'}")
             rows.append(f"{name:<22} {g(st['estimate'], scale):>12} {g(st.get('std_error'), scale):>12} "
                         f"{g(ci[0], scale):>12} {g(ci[1], scale):>12}  {status}")

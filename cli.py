@@ -464,14 +464,11 @@ def cmd_calibrate(a):
     else:
         lines = [cal.table()]
         nrad = sum(1 for p in res.spec if p.kind == "radius")
-        held_r = [p for p, st in res.by_param() if p.kind == "radius" and not st["identifiable"] and not st.get("ci95")]
-        wide_r = [p for p, st in res.by_param() if p.kind == "radius" and not st["identifiable"] and st.get("ci95")]
+        held_r = [p for p, st in res.by_param() if p.kind == "radius" and not st["identifiable"]]
         if nrad:
-            lines.append(f"radii: {nrad - len(held_r) - len(wide_r)} of {nrad} segments identifiable" +
+            lines.append(f"radii: {nrad - len(held_r)} of {nrad} segments identifiable" +
                          (f"; held at the nominal radius: {', '.join(str(p.segment) for p in held_r)} (reasons in the "
-                          "report and model.json)" if held_r else "") +
-                         (f"; fitted with wide intervals (the data reject the nominal): "
-                          f"{', '.join(str(p.segment) for p in wide_r)}" if wide_r else ""))
+                          "report and model.json)" if held_r else ""))
         for k, v in pb.not_identifiable.items():
             lines.append(f"not identifiable: {k}: {v}")
         cn = res.condition_number

@@ -163,7 +163,7 @@ def fit_one(vessel, case, files, truth, robust):
     pairs = []
     for p, st in res.by_param():
         tv = true_value(p, truth)
-        if st["ci95"] is None or tv is None:
+        if st["ci95"] is None or not st.get("identifiable") or tv is None:
             continue
         pairs.append((p.key, bool(st["ci95"][0] <= tv <= st["ci95"][1])))
     R0 = vessel.segment_radius_m
@@ -177,6 +177,8 @@ def fit_one(vessel, case, files, truth, robust):
             "radius_rms_nominal": float(np.sqrt(np.mean((R0 / Rt - 1) ** 2))),
             "radius_identifiable": [bool(res.estimates.get(f"radius_m[{i}]", {}).get("identifiable")) for i in
                                     range(R0.size)],
+            "radius_rel_se": [(lambda st: st["std_error"] / st["estimate"] if st.get("std_error") else None)(
+                res.estimates.get(f"radius_m[{i}]", {})) for i in range(R0.size)],
             "misfit": res.diagnostics["misfit"], "causes": res.diagnostics["likely_causes"],
             "sensor": res.diagnostics.get("sensor"), "robust": rb.get("method", "off"),
             "left_out": rb.get("left_out", rb.get("down_weighted", 0)),
@@ -212,7 +214,7 @@ def summarise(case, rows, ls_rows=None):
         s["least_squares_radius_rms_mean"] = float(b.mean())
         s["radius_rms_over_least_squares"] = float(a.mean() / b.mean())
         if case == "contact":
-            worst, ok, n = [], 0, 0
+            worst, ok, ok_se, n = [], 0, 0, 0
             for r, q in zip(rows, ls_rows):
                 touch = set(BUMP_SEGMENTS)      # where the data hold force the model does not produce
                 for i, (ea, eb) in enumerate(zip(r["radius_rel_error"], q["radius_rel_error"])):
@@ -221,7 +223,12 @@ def summarise(case, rows, ls_rows=None):
                     n += 1
                     ok += abs(ea) <= 2 * max(abs(eb), 1e-4)
                     worst.append(abs(ea) / max(abs(eb), 1e-4))
+                    # the same against least squares' error as it is known: its standard error where the
+                    # realised error happened to be smaller (a lucky least-squares estimate is not a standard)
+                    se = (q.get("radius_rel_se") or [None] * (i + 1))[i]
+                    ok_se += abs(ea) <= 2 * max(abs(eb), se or 0.0, 1e-4)
             s["radii_outside_the_mismatch_within_2x_least_squares_error"] = f"{ok} of {n}"
+            s["radii_outside_the_mismatch_within_2x_least_squares_error_or_se"] = f"{ok_se} of {n}"
             s["outside_the_mismatch_worst_error_ratio"] = float(max(worst)) if worst else None
     return s
 

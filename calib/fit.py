@@ -329,7 +329,6 @@ class FitState:
     nit: int = 0
     irls_total: int = 0                      # reweighting rounds (robust fits)
     exempt: set = field(default_factory=set)  # held once, but the data reject the prior: profiled instead
-    wide_kept: dict = field(default_factory=dict)  # wide intervals whose prior the data reject: fitted, said so
     # ---- the uncertainty step's results
     r: np.ndarray | None = None
     kept: np.ndarray | None = None
@@ -690,7 +689,6 @@ def _fit_uncertainty(st: FitState) -> None:
     interval wider than the identifiability limit holds its parameter and refits (three passes at most)."""
     problem, prior, n, m, robust = st.problem, st.prior, st.n, st.m, st.robust
     st.cov_lap_hac = None
-    st.wide_kept = {}
     for _pass in range(3):
         theta, free = st.theta, st.free
         # ---- uncertainty of what is kept -----------------------------------------------------------------
@@ -796,7 +794,7 @@ def _fit_uncertainty(st: FitState) -> None:
         for j in kept:
             p = problem.spec[j]
             lo, hi = intervals[j]
-            if p.is_offset_like or _pass == 2 or j in st.wide_kept:
+            if p.is_offset_like or _pass == 2:
                 continue
             plo, phi = _to_phys(problem, p, lo), _to_phys(problem, p, hi)
             span = phi / plo if plo > 0 and math.isfinite(phi) else math.inf
@@ -804,23 +802,6 @@ def _fit_uncertainty(st: FitState) -> None:
             if rel > _limit(p, problem):
                 wide[j] = (f"its 95% interval ({how[j]}) {plo:.4g} .. {phi:.4g} spans a factor {span:.3g} "
                            f"(relative standard error {rel:.3g} > {_limit(p, problem):g}); held at the prior")
-        # ... unless the data reject the prior value: holding it there would bias every other estimate. Such a
-        # parameter stays fitted, its wide interval stated (a short trial refit decides, as for the holds above)
-        for j in list(wide):
-            trial_free = free.copy()
-            trial_free[j] = False
-            trial = theta.copy()
-            trial[j] = prior[j]
-            if not trial_free.any():
-                continue
-            _t, _c, _m, nit2, loss2 = st.polish(trial, trial_free, iters=min(25, st.max_iterations), tol=1e-8)
-            st.nit += nit2
-            rise = (loss2 - st.loss) / s2
-            if rise > chi2_dist.ppf(0.99, 1):
-                st.wide_kept[j] = (wide.pop(j).replace("; held at the prior", "") +
-                                   f"; not held: the data reject the prior value "
-                                   f"{_to_phys(problem, problem.spec[j], prior[j]):.4g} (chi^2 rise {rise:.3g} when "
-                                   "held there), so it stays fitted: read its interval, not the estimate")
         if not wide:
             break
         for j, reason in wide.items():
@@ -855,8 +836,6 @@ def _fit_result(st: FitState) -> FitResult:
         sd = _phys_se(problem, p, val, theta[j], se[j])
         estimates[key] = {"estimate": val, "std_error": float(sd), "ci95": [float(ci[0]), float(ci[1])],
                           "identifiable": True, "interval": how[j]}
-        if j in st.wide_kept:  # fitted (the prior value is rejected) but not known to the identifiability rule
-            estimates[key].update(identifiable=False, held_at_prior=False, reason=st.wide_kept[j])
     pr = getattr(problem, "prior_info", None)
     for j, name in enumerate(problem.names):
         if pr is not None and name in pr.names:
