@@ -369,6 +369,7 @@ def main():
                 ("bare_pingpong_ordinary_priority", dict(bare="ordinary")),
                 ("bare_pingpong_busy_machine", dict(bare="rt", burners=nb)),
                 ("udp_1khz_default_busy_machine", dict(burners=nb)),
+                ("bare_pingpong_wrong_tag_flood_40khz", dict(bare="rt", flood_hz=40_000.0, flood="tag")),
                 ("udp_1khz_wrong_tag_flood_40khz", dict(flood_hz=40_000.0, flood="tag")),
                 ("udp_1khz_wrong_tag_flood_40khz_spoofed_source", dict(flood_hz=40_000.0, flood="spoof")),
                 ("udp_1khz_zero_flood_2000hz", dict(flood_hz=2000.0)),
@@ -393,7 +394,14 @@ def main():
                       "default_busy_p99_le_3x_bare": res["p99_over_bare_p99_busy_machine"] <= 3.0,
                       "tag_flood_40khz_answered_ge_99pct": f["answered_share"] >= 0.99
                       and f.get("flood_rate_hz", 0) >= 0.9 * 40_000}
-    print(f"p99 / bare p99: quiet {res['p99_over_bare_p99']:.2f}, busy {res['p99_over_bare_p99_busy_machine']:.2f}")
+    # the floor under the same flood: a bare echo (which answers every datagram, the flood's too) with the same
+    # client and flooders on the same cores -- on a 2-core machine the client and two flood senders compete for
+    # the CPUs, so frames the client itself sends late count as lost whatever the server does
+    res["flood_answered_over_bare"] = f["answered_share"] / max(res["bare_pingpong_wrong_tag_flood_40khz"]
+                                                                ["answered_share"], 1e-12)
+    print(f"p99 / bare p99: quiet {res['p99_over_bare_p99']:.2f}, busy {res['p99_over_bare_p99_busy_machine']:.2f}; "
+          f"40 kHz flood answered: serve {f['answered_share']:.2%}, bare echo "
+          f"{res['bare_pingpong_wrong_tag_flood_40khz']['answered_share']:.2%}")
     print("targets:", res["targets"])
     write("runtime_latency", res, a.out)
 
