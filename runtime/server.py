@@ -43,6 +43,11 @@ SPIN_LEAD_S = 150e-6
 SPIN_TAIL_S = 300e-6
 BLOCK_TIMEOUT_S = 0.02
 IDLE_S = 0.05           # no frame for this long: the session is idle, the default loop blocks
+# datagrams a second beyond the session's own frames (a flood, wrong tags, other sources) above which the default
+# loop stops spinning and waits in select: a loop spinning at a real-time priority keeps the kernel's softirq
+# thread off its core, which then delivers the flood -- and the console's frame behind it -- late (40 kHz of
+# wrong-tag datagrams: 97.8-99.2% of the console's frames answered spinning, 99.8% waiting; bench/RESULTS.md)
+FLOOD_BLOCK_HZ = 2000.0
 
 
 class Ring:
@@ -283,6 +288,7 @@ class Server:
         next_status = t0 + status_interval_s
         last_status, last_bad = t0, 0
         next_check = t0 + 1.0
+        n_dgram, frames_at_check, t_check, flooded = 0, 0, t0, False
         restore_rt, rt_what = rt.enter(self.realtime, self.rt_priority)
         if self.realtime != "off":
             self.log(f"serve: real-time priority: {rt_what}")
@@ -311,7 +317,7 @@ class Server:
                     break
                 if always:
                     timeout = 0.0
-                elif never:
+                elif never or flooded:
                     timeout = BLOCK_TIMEOUT_S
                 elif poll:
                     # frames flowing: poll; idle (no frame for IDLE_S): block, so an idle server costs no core
@@ -331,6 +337,7 @@ class Server:
                     self.link_lost = str(e)
                     break
                 if batch:
+                    n_dgram += len(batch)
                     t_recv = pc()
                     w = wall()
                     n_before = self.stats.frames
@@ -349,6 +356,13 @@ class Server:
                     last_status, last_bad = now, bad
                     next_status = now + status_interval_s
                 if now >= next_check:
+                    extra_hz = (n_dgram - (self.stats.frames - frames_at_check)) / max(now - t_check, 1e-9)
+                    if not (always or never) and (extra_hz > FLOOD_BLOCK_HZ) != flooded:
+                        flooded = not flooded
+                        self.log(f"serve: {extra_hz:.0f} datagrams/s besides the console's frames: the loop waits "
+                                 "for each datagram instead of spinning" if flooded else
+                                 "serve: the extra datagrams stopped: the loop spins around each frame again")
+                    n_dgram, frames_at_check, t_check = 0, self.stats.frames, now
                     self._check_model_file()
                     gc.collect(0)
                     next_check = now + 1.0

@@ -303,3 +303,30 @@ def test_default_loop_blocks_when_idle_and_spin_mode_does_not(paper_vessel):
     # spinning takes a core (about 1 s of CPU in 1 s on a quiet machine, 0.4 s with twice as many busy processes
     # as cores); the default, idle, blocks: only its start-up collection
     assert cpu[None] < 2 * gc_cost + 0.1 and cpu[True] - cpu[None] > 0.15, cpu   # (0.25 s at 3x load)
+
+
+def test_a_flood_of_other_datagrams_makes_the_default_loop_wait_instead_of_spin(paper_vessel):
+    """A loop spinning at a real-time priority keeps the kernel's packet delivery off its core: under a flood the
+    default loop must wait in select (each datagram still wakes it), and say so once."""
+    from vascsim.runtime import server as S
+
+    class Flood:
+        timestamps = False
+        timeouts = []
+
+        def recv_raw(self, timeout_s=0.0):
+            self.timeouts.append(timeout_s)
+            time.sleep(1e-4)
+            return [(b"\x00junk-datagram\x00", ("10.0.0.9", 4000 + k)) for k in range(5)]   # ~40,000 a second
+
+        def send(self, msg, to=None):
+            pass
+
+    lines = []
+    tr = Flood()
+    srv = Server(CalibratedModel(paper_vessel, Params(), "paper"), tr, ConsoleProfile(), log=lines.append)
+    srv.serve(duration_s=1.4, status_interval_s=0)
+    said = [x for x in lines if "instead of spinning" in x]
+    assert len(said) == 1, lines
+    assert tr.timeouts[-1] == S.BLOCK_TIMEOUT_S
+    assert srv.stats.foreign + srv.stats.bad(srv.session.decoder.stats) > 1000   # every one counted, none answered
