@@ -154,7 +154,6 @@ def true_value(p, truth):
 
 
 def fit_one(vessel, case, files, truth, robust):
-    spec = CASES[case]
     data = load_sessions(files)
     t0 = time.perf_counter()
     pb = Problem(vessel, Params(), data, mode="paper")
@@ -225,8 +224,7 @@ def summarise(case, rows, ls_rows=None):
                     worst.append(abs(ea) / max(abs(eb), 1e-4))
                     # the same against least squares' error as it is known: its standard error where the
                     # realised error happened to be smaller (a lucky least-squares estimate is not a standard)
-                    se = (q.get("radius_rel_se") or [None] * (i + 1))[i]
-                    ok_se += abs(ea) <= 2 * max(abs(eb), se or 0.0, 1e-4)
+                    ok_se += abs(ea) <= 2 * max(abs(eb), q["radius_rel_se"][i] or 0.0, 1e-4)
             s["radii_outside_the_mismatch_within_2x_least_squares_error"] = f"{ok} of {n}"
             s["radii_outside_the_mismatch_within_2x_least_squares_error_or_se"] = f"{ok_se} of {n}"
             s["outside_the_mismatch_worst_error_ratio"] = float(max(worst)) if worst else None

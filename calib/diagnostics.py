@@ -18,6 +18,14 @@ from vascsim.core.forcemodel import COL
 # never read as information (or its lack)
 ROUND_OFF_REL = 1e-6
 
+
+def s2_floor(problem) -> float:
+    """The residual variance (N^2) of round-off: (ROUND_OFF_REL x the RMS recorded force)^2."""
+    meas = getattr(problem, "measured", None)
+    if meas is None or not np.size(meas):
+        return 0.0
+    return float((ROUND_OFF_REL * np.sqrt(np.mean(np.square(meas)))) ** 2)
+
 # the mesh's radii are trusted to this relative accuracy as a group: a common shift of the fitted radii
 # beyond it (and significant) says the model's force scale is off, not the mesh
 MESH_SHIFT_TOL = 0.05
@@ -340,10 +348,10 @@ def diagnose(problem, res, J) -> dict:
     # a recording of the model's own output (`serve --record`, or `console --record` through float32 on the
     # wire: force_N is the model force) fits to round-off: structure at that level is arithmetic, not misfit. No
     # force sensor resolves a part per million of its signal's RMS.
-    rms = float(np.sqrt(np.mean(problem.measured ** 2))) if problem.measured.size else 0.0
-    if rms > 0 and res.residual_std_N < ROUND_OFF_REL * rms:
+    floor2 = s2_floor(problem)
+    if floor2 > 0 and res.residual_std_N ** 2 < floor2:
         out["round_off_fit"] = True
-        out["note"] = (f"the residuals are at round-off ({res.residual_std_N / rms:.1e} of the RMS force): the data "
+        out["note"] = (f"the residuals are at round-off ({ROUND_OFF_REL * res.residual_std_N / math.sqrt(floor2):.1e} of the RMS force): the data "
                        "are a model's own output (e.g. `serve --record`), not a measurement; the estimates "
                        "reproduce that model, and the intervals say only what this protocol could resolve")
         flags, causes = [], []

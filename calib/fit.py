@@ -26,7 +26,7 @@ from scipy.stats import chi2 as chi2_dist
 
 from vascsim.calib import params as P
 from vascsim.calib.backends import make_backend, single_threaded_blas
-from vascsim.calib.diagnostics import ROUND_OFF_REL
+from vascsim.calib.diagnostics import s2_floor
 from vascsim.calib.problem import Problem
 from vascsim.core.errors import InputError
 
@@ -329,6 +329,7 @@ class FitState:
     nit: int = 0
     irls_total: int = 0                      # reweighting rounds (robust fits)
     exempt: set = field(default_factory=set)  # held once, but the data reject the prior: profiled instead
+    floor2: float = 0.0                      # the round-off residual variance (s2_floor), N^2
     # ---- the uncertainty step's results
     r: np.ndarray | None = None
     kept: np.ndarray | None = None
@@ -450,7 +451,7 @@ class FitState:
             rr = r_w[:m][inl]
             s2i = float(rr @ rr) / max(1, int(inl.sum()) - p)
             v = s2i if truncated else s2i / huber_tau(self.huber_c)
-        return v if raw else max(v, s2_floor(self.problem))
+        return v if raw else max(v, self.floor2)
 
     def _raw_jac(self, th):
         J = self.guarded(self.be.jacobian, th)
@@ -493,7 +494,7 @@ def _fit_begin(problem, backend, method, starts, seed, max_iterations, progress,
     if len(prior) == 0:
         raise InputError("nothing to fit", field="--fit")
     st = FitState(problem, be, method, starts, seed, max_iterations, progress, huber_c, drop, t0, prior,
-                  show=_progress(progress))
+                  show=_progress(progress), floor2=s2_floor(problem))
     if st.local:
         st.sw[np.asarray(drop, dtype=bool)] = 0.0
         problem.weight[problem.data.mask] = st.sw ** 2
@@ -724,7 +725,7 @@ def _fit_uncertainty(st: FitState) -> None:
                 cov_k = s2 * Pinv
                 # residuals correlated in time (a misfit below the flags: sub-sample sensor effects, encoder
                 # velocity) carry less information than white ones: the autocorrelation-consistent sandwich
-                hac = (None if st.s2_of(r, len(kept), raw=True) < s2_floor(problem) else   # round-off: no time
+                hac = (None if st.s2_of(r, len(kept), raw=True) < st.floor2 else   # round-off: no time
                        _hac_covariance(problem, lambda: st.full_jac(theta)[:, kept] / scale, r, m, s2, scale))
                 if hac is not None:
                     cov_wls = cov_k     # the least squares' own: for the profile-path checks
@@ -1358,14 +1359,6 @@ def _weak_parameters(problem, theta, r, J, free, m, s2=None) -> dict[int, str]:
         why += "; in paper mode viscosity and the shear coefficient act as one product k*eta where shear dominates"
     out[kept[j]] = why
     return out
-
-
-def s2_floor(problem) -> float:
-    """The residual variance (N^2) of round-off: (ROUND_OFF_REL x the RMS recorded force)^2."""
-    meas = getattr(problem, "measured", None)
-    if meas is None or not np.size(meas):
-        return 0.0
-    return float((ROUND_OFF_REL * np.sqrt(np.mean(np.square(meas)))) ** 2)
 
 
 def _laplace(problem, theta, r, J, free, m):
